@@ -1,0 +1,87 @@
+"""Validated numpy array fields for pydantic message models.
+
+``Array(dtype, shape, ...)`` returns an ``Annotated[np.ndarray, ...]`` type. Validation is strict
+where it matters for a robot: the dtype must be the declared one for arrays that come off the
+wire (lists and other numeric arrays built in-process are cast, since the sender controls them),
+every fixed dimension must match, the element count is capped (a "huge array" is rejected before
+anything allocates from it), and floats must be finite and inside stated bounds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import GetCoreSchemaHandler
+from pydantic_core import PydanticCustomError, core_schema
+
+__all__ = ["Array", "ArraySpec", "MAX_ELEMENTS"]
+
+#: default cap on the number of elements of any array field (images set their own)
+MAX_ELEMENTS = 1 << 16
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    dtype: str
+    shape: tuple[int | None, ...]  # None = any size along that axis
+    finite: bool = True
+    lo: float | None = None
+    hi: float | None = None
+    max_elements: int = MAX_ELEMENTS
+
+    def validate(self, value: Any) -> np.ndarray:
+        want = np.dtype(self.dtype)
+        if isinstance(value, np.ndarray):
+            arr = value
+            if arr.dtype != want:
+                if arr.dtype.kind not in "biuf" or (want.kind in "iu" and arr.dtype.kind == "f"):
+                    raise PydanticCustomError("array_dtype", "dtype {got} where {want} is required",
+                                              {"got": str(arr.dtype), "want": str(want)})
+                arr = arr.astype(want)
+        elif isinstance(value, (list, tuple)):
+            try:
+                arr = np.asarray(value, dtype=want)
+            except (TypeError, ValueError) as exc:
+                raise PydanticCustomError("array_type", "not a numeric array: {err}", {"err": str(exc)}) from None
+        else:
+            raise PydanticCustomError("array_type", "expected an array, got {t}", {"t": type(value).__name__})
+        if arr.ndim != len(self.shape):
+            raise PydanticCustomError("array_shape", "shape {got} where {want} is required",
+                                      {"got": arr.shape, "want": self._shape_str()})
+        for got, want_n in zip(arr.shape, self.shape):
+            if want_n is not None and got != want_n:
+                raise PydanticCustomError("array_shape", "shape {got} where {want} is required",
+                                          {"got": arr.shape, "want": self._shape_str()})
+        if arr.size > self.max_elements:
+            raise PydanticCustomError("array_size", "{n} elements exceed the limit of {m}",
+                                      {"n": arr.size, "m": self.max_elements})
+        if arr.dtype.kind == "f" and arr.size:
+            if self.finite and not np.isfinite(arr).all():
+                raise PydanticCustomError("array_finite", "contains NaN or Inf", {})
+            if self.lo is not None and float(arr.min()) < self.lo:
+                raise PydanticCustomError("array_bounds", "value {v} below the bound {b}", {"v": float(arr.min()), "b": self.lo})
+            if self.hi is not None and float(arr.max()) > self.hi:
+                raise PydanticCustomError("array_bounds", "value {v} above the bound {b}", {"v": float(arr.max()), "b": self.hi})
+        elif arr.dtype.kind in "iu" and arr.size:
+            if self.lo is not None and arr.min() < self.lo:
+                raise PydanticCustomError("array_bounds", "value {v} below the bound {b}", {"v": int(arr.min()), "b": self.lo})
+            if self.hi is not None and arr.max() > self.hi:
+                raise PydanticCustomError("array_bounds", "value {v} above the bound {b}", {"v": int(arr.max()), "b": self.hi})
+        return arr
+
+    def _shape_str(self) -> str:
+        return "(" + ", ".join("*" if n is None else str(n) for n in self.shape) + ")"
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        return core_schema.no_info_plain_validator_function(
+            self.validate,
+            serialization=core_schema.plain_serializer_function_ser_schema(lambda a: a.tolist(), when_used="json"),
+        )
+
+
+def Array(dtype: str, shape: tuple[int | None, ...], *, finite: bool = True, lo: float | None = None,
+          hi: float | None = None, max_elements: int = MAX_ELEMENTS) -> Any:
+    """An ndarray field type with the given dtype and shape (None = free axis)."""
+    return Annotated[np.ndarray, ArraySpec(dtype, tuple(shape), finite, lo, hi, max_elements)]

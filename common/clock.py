@@ -1,0 +1,165 @@
+"""The step clock: maps control ticks to time, in two modes (DESIGN §3).
+
+Time is counted from the episode start ``t0``. With ``control_hz`` control ticks per second and
+an action period ``dt``, there are ``ticks_per_step = control_hz * dt`` ticks per action step
+(10 by default), tick ``n`` is due at ``t0 + n / control_hz`` and step ``k`` starts at
+``t0 + k * dt`` (its first tick is ``n = k * ticks_per_step``).
+
+- :class:`RealtimeClock` reads a monotonic clock and blocks until a tick is due. Plain
+  ``time.sleep`` overshoots by up to a millisecond or more on a loaded machine, so the wait is
+  hybrid: sleep until ``spin_s`` before the deadline, then spin on the clock (yielding the GIL on
+  every turn so other threads, e.g. a transport callback, still run).
+- :class:`SteppedClock` never sleeps: time is whatever the last waited-for tick says. Runs are
+  deterministic and as fast as the caller can go.
+
+Both take their time source by injection (``time_fn``/``sleep_fn``), so tests can drive the
+realtime logic with :class:`ManualTime` instead of sleeping.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+__all__ = ["StepClock", "RealtimeClock", "SteppedClock", "ManualTime", "make_clock", "ticks_per_step"]
+
+
+def ticks_per_step(dt: float, control_hz: float) -> int:
+    """Number of control ticks in one action step; must be a positive integer."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: must be finite and > 0, got {dt!r}")
+    if not (math.isfinite(control_hz) and control_hz > 0):
+        raise ValueError(f"control_hz: must be finite and > 0, got {control_hz!r}")
+    r = control_hz * dt
+    n = int(round(r))
+    if n < 1 or abs(r - n) > 1e-6:
+        raise ValueError(f"control_hz * dt must be a positive integer (ticks per step), got {r!r}")
+    return n
+
+
+class StepClock:
+    """Common interface: ``start``, ``now``, ``tick_time``, ``wait_tick``."""
+
+    mode: str = ""
+
+    def __init__(self, dt: float = 0.1, control_hz: float = 100.0) -> None:
+        self.ticks_per_step = ticks_per_step(dt, control_hz)
+        self.dt = float(dt)
+        self.control_hz = float(control_hz)
+        self.period = 1.0 / self.control_hz
+
+    def start(self) -> None:
+        """Make 'now' the episode start (tick 0, step 0)."""
+        raise NotImplementedError
+
+    def now(self) -> float:
+        """Seconds since :meth:`start`."""
+        raise NotImplementedError
+
+    def step_time(self) -> float:
+        """Now, in step time (1.0 = one action period)."""
+        return self.now() / self.dt
+
+    def tick_time(self, n: int) -> float:
+        """When tick ``n`` is due, in seconds since start."""
+        return n * self.period
+
+    def wait_tick(self, n: int) -> float:
+        """Block until tick ``n`` is due; return the lateness in seconds (>= 0)."""
+        raise NotImplementedError
+
+
+class RealtimeClock(StepClock):
+    """Monotonic wall clock; step k starts at t0 + k·dt."""
+
+    mode = "realtime"
+
+    def __init__(
+        self,
+        dt: float = 0.1,
+        control_hz: float = 100.0,
+        *,
+        spin_s: float = 1e-3,
+        time_fn: Callable[[], float] = time.perf_counter,
+        sleep_fn: Callable[[float], None] = time.sleep,
+    ) -> None:
+        super().__init__(dt, control_hz)
+        if not (math.isfinite(spin_s) and spin_s >= 0):
+            raise ValueError(f"spin_s: must be finite and >= 0, got {spin_s!r}")
+        self.spin_s = float(spin_s)
+        self._time = time_fn
+        self._sleep = sleep_fn
+        self._t0 = self._time()
+
+    def start(self) -> None:
+        self._t0 = self._time()
+
+    def now(self) -> float:
+        return self._time() - self._t0
+
+    def wait_until(self, t: float) -> float:
+        """Block until ``t`` seconds after start (hybrid sleep); return the lateness."""
+        target = self._t0 + t
+        remaining = target - self._time()
+        if remaining > self.spin_s:
+            self._sleep(remaining - self.spin_s)
+        now = self._time()
+        while now < target:
+            self._sleep(0.0)  # yields the GIL; a fake sleep advances fake time
+            now = self._time()
+        return now - target
+
+    def wait_tick(self, n: int) -> float:
+        return self.wait_until(self.tick_time(n))
+
+
+class SteppedClock(StepClock):
+    """Deterministic time: advances only when the executor waits for its next tick."""
+
+    mode = "stepped"
+
+    def __init__(self, dt: float = 0.1, control_hz: float = 100.0) -> None:
+        super().__init__(dt, control_hz)
+        self._now = 0.0
+
+    def start(self) -> None:
+        self._now = 0.0
+
+    def now(self) -> float:
+        return self._now
+
+    def wait_tick(self, n: int) -> float:
+        self._now = max(self._now, self.tick_time(n))
+        return 0.0
+
+
+class ManualTime:
+    """A fake monotonic time source for tests: ``time()`` and ``sleep(s)`` (which advances it).
+
+    ``sleep(0)`` advances by ``min_sleep`` so a spinning wait always terminates.
+    """
+
+    def __init__(self, start: float = 1000.0, min_sleep: float = 1e-6) -> None:
+        self.t = float(start)
+        self.min_sleep = float(min_sleep)
+
+    def time(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += max(float(s), self.min_sleep)
+
+    def advance(self, s: float) -> None:
+        self.t += float(s)
+
+
+def make_clock(mode: str, dt: float = 0.1, control_hz: float = 100.0, **kwargs) -> StepClock:
+    """``"realtime"`` -> :class:`RealtimeClock` (kwargs: spin_s, time_fn, sleep_fn); ``"stepped"``."""
+    if mode == "realtime":
+        return RealtimeClock(dt, control_hz, **kwargs)
+    if mode == "stepped":
+        if kwargs:
+            raise ValueError(f"mode: 'stepped' takes no clock options, got {sorted(kwargs)}")
+        return SteppedClock(dt, control_hz)
+    raise ValueError(f"mode: must be 'realtime' or 'stepped', got {mode!r}")

@@ -1,0 +1,245 @@
+"""Message contracts: one pydantic v2 model per topic (DESIGN §4).
+
+Every message carries a header: ``schema`` (the contract version; a receiver rejects any other),
+``robot_id``, ``seq`` (per publisher, increasing) and ``stamp_ns`` (the sender's
+``time.monotonic_ns()``: comparable only on the same host; δ never uses it).
+
+Publishers fill ``robot_id``, ``seq`` and ``stamp_ns`` themselves (see ``common.transport``), so a
+service builds a message from its payload fields only. ``docs/PROTOCOL.md`` describes the wire
+format for implementations in other languages.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from common.arrays import Array
+
+SCHEMA_VERSION = 1
+ACTION_DIM = 10
+POS_DIM = 3
+
+#: loose sanity bound on any action component (metres for position; rot6d and gripper are O(1)).
+#: The executor enforces the real workspace and limits; this only rejects absurd payloads.
+ACTION_ABS_MAX = 10.0
+#: images are at most 256x256x3 per camera per step, at most 4 observation steps
+IMAGE_MAX_ELEMENTS = 4 * 256 * 256 * 3
+
+Actions = Array("float32", (None, ACTION_DIM), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX, max_elements=64 * ACTION_DIM)
+Vec3 = Array("float64", (3,), lo=-1e3, hi=1e3)
+Goal = Array("float32", (3,), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX)
+
+
+class Message(BaseModel):
+    """Base of every message: the header, and strictness (unknown fields are errors)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+
+    TOPIC: ClassVar[str] = ""
+    #: "latest" topics are state: a slow consumer wants the newest value only
+    LATEST_ONLY: ClassVar[bool] = False
+
+    schema_version: Literal[1] = Field(default=SCHEMA_VERSION, alias="schema")
+    robot_id: str = Field(default="", max_length=64)
+    seq: int = Field(default=0, ge=0)
+    stamp_ns: int = Field(default=0, ge=0)
+
+
+# --------------------------------------------------------------------------- trajectories
+
+
+class TrajectoryMsg(BaseModel):
+    """A continuous piecewise polynomial in step time (see ``common.trajectory.Trajectory``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+
+    t0: float = Field(allow_inf_nan=False)
+    durations: Array("float64", (None,), lo=1e-6, hi=1e3, max_elements=256)
+    coeffs: Array("float64", (None, ACTION_DIM, 6), lo=-1e6, hi=1e6, max_elements=256 * ACTION_DIM * 6)
+
+    @field_validator("coeffs")
+    @classmethod
+    def _pieces_match(cls, v: np.ndarray, info):  # noqa: ANN001
+        d = info.data.get("durations")
+        if d is not None and v.shape[0] != d.shape[0]:
+            raise ValueError(f"{v.shape[0]} coefficient pieces for {d.shape[0]} durations")
+        return v
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+
+class PolicyRequest(Message):
+    """executor -> inference: everything one inference needs (inference keeps no state)."""
+
+    TOPIC: ClassVar[str] = "policy/request"
+    LATEST_ONLY: ClassVar[bool] = True  # an older request is obsolete once a newer one exists
+
+    request_id: int = Field(ge=0)
+    episode: int = Field(ge=0)
+    obs_step: int = Field(ge=0)
+    obs: Array("float32", (None, None), lo=-1e3, hi=1e3, max_elements=16 * 256)  # (T_o, D_o)
+    images: dict[str, Array("uint8", (None, None, None, 3), max_elements=IMAGE_MAX_ELEMENTS)] = Field(
+        default_factory=dict, max_length=4
+    )
+    future_actions: Actions | None = None  # A^c_t, (T_f, D_a), absent on the first request
+    deadline_step: int = Field(ge=0)
+
+    @field_validator("obs")
+    @classmethod
+    def _obs_rows(cls, v: np.ndarray) -> np.ndarray:
+        if not 1 <= v.shape[0] <= 16:
+            raise ValueError(f"{v.shape[0]} observation steps (1..16 allowed)")
+        return v
+
+
+class PolicyChunk(Message):
+    """inference -> planner: a T_p x D_a action chunk for steps obs_step.. and the goal."""
+
+    TOPIC: ClassVar[str] = "chunk/policy"
+
+    request_id: int = Field(ge=0)
+    episode: int = Field(ge=0)
+    obs_step: int = Field(ge=0)
+    actions: Actions
+    goal: Goal
+    variant: str = Field(max_length=32)
+    model_id: str = Field(max_length=128)
+    inference_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
+
+
+Source = Literal["policy", "planner", "local_filter"]
+
+
+class PlannedChunk(PolicyChunk):
+    """planner -> refiner: the chunk, possibly replaced by a planned motion."""
+
+    TOPIC: ClassVar[str] = "chunk/planned"
+
+    source: Source
+    trigger: str = Field(max_length=64)
+    plan_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
+    plan_failed: bool = False
+
+
+class ExecChunk(PlannedChunk):
+    """refiner -> executor: the chunk as a continuous trajectory plus its samples at each step."""
+
+    TOPIC: ClassVar[str] = "chunk/exec"
+
+    trajectory: TrajectoryMsg | None = None
+    samples: Actions  # the trajectory (or the keypoints, in bypass) at each action step
+    refine_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
+    refine_failed: bool = False
+
+
+class ExecState(Message):
+    """executor -> planner, refiner, monitors: where the robot is and what it will do."""
+
+    TOPIC: ClassVar[str] = "exec/state"
+    LATEST_ONLY: ClassVar[bool] = True
+
+    episode: int = Field(ge=0)
+    step: int = Field(ge=0)
+    ee_pos: Vec3
+    ee_vel: Vec3
+    ee_acc: Vec3
+    gripper: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
+    committed_start_step: int = Field(ge=0)
+    committed: Actions  # committed actions for steps committed_start_step, ...
+    committed_traj: TrajectoryMsg | None = None  # the refined trajectory being followed, if any
+    active_chunk: int = Field(ge=-1)
+    delta_last: int = Field(ge=-1)
+    t_d: int = Field(ge=0)
+    delta_hist: list[int] = Field(default_factory=list, max_length=64)
+    counters: dict[str, int] = Field(default_factory=dict, max_length=64)
+
+
+# --------------------------------------------------------------------------- world and bookkeeping
+
+
+class Obstacle(BaseModel):
+    """A primitive obstacle with MuJoCo's size semantics (box: half-extents; sphere: [r];
+    cylinder: [r, half-height]; capsule: [r, half-length]; axis = local z)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+
+    kind: Literal["box", "sphere", "cylinder", "capsule"]
+    pos: Vec3
+    quat: Array("float64", (4,), lo=-1.0 - 1e-6, hi=1.0 + 1e-6)
+    size: Array("float64", (None,), lo=1e-4, hi=10.0, max_elements=3)
+
+    @field_validator("quat")
+    @classmethod
+    def _unit(cls, q: np.ndarray) -> np.ndarray:
+        if abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+            raise ValueError("quaternion is not unit length")
+        return q
+
+    @field_validator("size")
+    @classmethod
+    def _size_len(cls, s: np.ndarray, info) -> np.ndarray:  # noqa: ANN001
+        need = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}.get(info.data.get("kind"), None)
+        if need is not None and s.shape[0] != need:
+            raise ValueError(f"{info.data.get('kind')} needs {need} size values, got {s.shape[0]}")
+        return s
+
+    def as_dict(self) -> dict:
+        """The plain-dict form the planner and the simulator use."""
+        return {"kind": self.kind, "pos": self.pos, "quat": self.quat, "size": self.size}
+
+
+class Scene(Message):
+    """robot_sim (or perception) -> planner: obstacles and workspace; on change and at 1 Hz."""
+
+    TOPIC: ClassVar[str] = "scene"
+    LATEST_ONLY: ClassVar[bool] = True
+
+    scene_id: int = Field(ge=0)
+    obstacles: list[Obstacle] = Field(default_factory=list, max_length=64)
+    workspace_lo: Vec3
+    workspace_hi: Vec3
+
+
+class EpisodeEvent(Message):
+    """robot_sim -> all: episode start and end."""
+
+    TOPIC: ClassVar[str] = "episode"
+
+    event: Literal["start", "end"]
+    episode: int = Field(ge=0)
+    task: str = Field(max_length=64)
+    seed: int
+    outcome: Literal["success", "failure", "timeout", "aborted"] | None = None
+    metrics: dict[str, float] = Field(default_factory=dict, max_length=64)
+
+
+class LatencyStats(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    n: int = Field(ge=0)
+    p50_ms: float = Field(ge=0, allow_inf_nan=False)
+    p95_ms: float = Field(ge=0, allow_inf_nan=False)
+    p99_ms: float = Field(ge=0, allow_inf_nan=False)
+
+
+class Telemetry(Message):
+    """every service, 1 Hz, on ``telemetry/<service>``."""
+
+    TOPIC: ClassVar[str] = "telemetry"
+
+    service: str = Field(max_length=64)
+    pid: int = Field(ge=0)
+    uptime_s: float = Field(ge=0, allow_inf_nan=False)
+    counters: dict[str, int] = Field(default_factory=dict, max_length=256)
+    gauges: dict[str, float] = Field(default_factory=dict, max_length=256)
+    latency: dict[str, LatencyStats] = Field(default_factory=dict, max_length=64)
+
+
+#: topic name -> message type, for tools that subscribe by name
+TOPICS: dict[str, type[Message]] = {
+    m.TOPIC: m for m in (PolicyRequest, PolicyChunk, PlannedChunk, ExecChunk, ExecState, Scene, EpisodeEvent, Telemetry)
+}

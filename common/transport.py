@@ -1,0 +1,267 @@
+"""Zenoh transport: sessions from config, typed pub/sub, an asyncio bridge, liveliness.
+
+Threading rules (notes/zenoh.md §1, §4): Zenoh calls a subscriber callback on its own thread. The
+callback here only decodes (pure Python, no Zenoh call, nothing blocking) and hands the message
+over with ``loop.call_soon_threadsafe``; services do their work on their event loop. A payload
+that fails to decode is counted and logged with its key expression, and never raises.
+
+Never ``fork`` a process that holds a session: start children with ``spawn`` (or exec).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import logging
+import threading
+import time
+from typing import Any, Callable, Generic, TypeVar
+
+import zenoh
+
+from common.codec import DecodeError, decode, encode
+from common.config import StackConfig, ZenohConfig
+from common.keys import alive_key, topic_key
+from common.messages import Message
+
+log = logging.getLogger("lago.transport")
+M = TypeVar("M", bound=Message)
+
+__all__ = ["Transport", "TypedPublisher", "AsyncSubscription", "zenoh_config", "open_session"]
+
+
+def zenoh_config(zc: ZenohConfig, *, mode: str | None = None, listen: list[str] | None = None,
+                 connect: list[str] | None = None) -> zenoh.Config:
+    """Build a ``zenoh.Config`` from our typed settings (file first, then keys, then extras)."""
+    conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
+    mode = mode or zc.mode
+    conf.insert_json5("mode", json.dumps(mode))
+    endpoints = zc.connect if connect is None else connect
+    if endpoints:
+        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    if mode == "client":
+        # keep trying while the router comes up (or restarts) instead of failing at once
+        conf.insert_json5("connect/timeout_ms", json.dumps(-1))
+    lst = zc.listen if listen is None else listen
+    if lst:
+        conf.insert_json5("listen/endpoints", json.dumps(lst))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    for k, v in zc.tls.model_dump(exclude_none=True).items():
+        conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+    for k, v in zc.usrpwd.model_dump(exclude_none=True).items():
+        conf.insert_json5(f"transport/auth/usrpwd/{k}", json.dumps(v))
+    for k, v in zc.extra.items():
+        conf.insert_json5(k, json.dumps(v))
+    return conf
+
+
+def open_session(zc: ZenohConfig, **kw: Any) -> zenoh.Session:
+    return zenoh.open(zenoh_config(zc, **kw))
+
+
+class Counters:
+    """Thread-safe named counters (the Zenoh callback thread and the loop both write)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._c: collections.Counter[str] = collections.Counter()
+
+    def inc(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._c[name] += n
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._c[name]
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._c)
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one message type on one key; fills robot id, sequence number and stamp."""
+
+    def __init__(self, transport: "Transport", msg_type: type[M], key: str, express: bool = True):
+        self.msg_type = msg_type
+        self.key = key
+        self._t = transport
+        self._pub = transport.session.declare_publisher(key, express=express,
+                                                        congestion_control=zenoh.CongestionControl.DROP)
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def put(self, msg: M) -> int:
+        """Encode and publish ``msg``; returns its sequence number."""
+        if not isinstance(msg, self.msg_type):
+            raise TypeError(f"{self.key} carries {self.msg_type.__name__}, not {type(msg).__name__}")
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+        payload = encode(msg, robot_id=self._t.robot_id, seq=seq, stamp_ns=time.monotonic_ns())
+        self._pub.put(payload)
+        self._t.counters.inc(f"tx/{self.msg_type.TOPIC}")
+        return seq
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class AsyncSubscription(Generic[M]):
+    """Messages of one topic, delivered on an asyncio loop.
+
+    ``latest_only`` keeps just the newest message (state topics); otherwise a bounded FIFO that
+    drops the oldest when full (counted), so a slow consumer never blocks Zenoh.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, maxsize: int, latest_only: bool, counters: Counters, name: str):
+        self._loop = loop
+        self._latest_only = latest_only
+        self._q: collections.deque[M] = collections.deque(maxlen=1 if latest_only else maxsize)
+        self._event = asyncio.Event()
+        self._counters = counters
+        self._name = name
+        self.sub: Any = None
+
+    # called on the loop thread
+    def _push(self, msg: M) -> None:
+        if len(self._q) == self._q.maxlen:
+            self._counters.inc(f"dropped/{self._name}" if not self._latest_only else f"superseded/{self._name}")
+        self._q.append(msg)
+        self._event.set()
+
+    def offer(self, msg: M) -> None:
+        """Thread-safe hand-over from the Zenoh callback thread."""
+        try:
+            self._loop.call_soon_threadsafe(self._push, msg)
+        except RuntimeError:  # loop closed while shutting down
+            pass
+
+    def get_nowait(self) -> M | None:
+        if self._q:
+            msg = self._q.popleft()
+            if not self._q:
+                self._event.clear()
+            return msg
+        return None
+
+    async def get(self, timeout: float | None = None) -> M | None:
+        """The next message, or None after ``timeout`` seconds."""
+        while not self._q:
+            self._event.clear()
+            try:
+                await asyncio.wait_for(self._event.wait(), timeout)
+            except asyncio.TimeoutError:
+                return None
+        return self.get_nowait()
+
+    def __aiter__(self) -> "AsyncSubscription[M]":
+        return self
+
+    async def __anext__(self) -> M:
+        msg = await self.get()
+        assert msg is not None
+        return msg
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class Transport:
+    """One Zenoh session of one service, bound to a robot id."""
+
+    def __init__(self, config: StackConfig | ZenohConfig, robot_id: str | None = None, service: str = "anon",
+                 *, mode: str | None = None, listen: list[str] | None = None, connect: list[str] | None = None):
+        zc = config.zenoh if isinstance(config, StackConfig) else config
+        self.robot_id = robot_id or (config.robot_id if isinstance(config, StackConfig) else "r1")
+        self.service = service
+        self.counters = Counters()
+        self._log_times: dict[str, float] = {}
+        self.session = open_session(zc, mode=mode, listen=listen, connect=connect)
+        self._closed = False
+        self._entities: list[Any] = []
+
+    # ------------------------------------------------------------------ keys
+    def key(self, topic: str) -> str:
+        return topic_key(self.robot_id, topic)
+
+    # ------------------------------------------------------------------ publish
+    def publisher(self, msg_type: type[M], topic: str | None = None, *, express: bool = True) -> TypedPublisher[M]:
+        pub = TypedPublisher(self, msg_type, self.key(topic or msg_type.TOPIC), express=express)
+        self._entities.append(pub)
+        return pub
+
+    # ------------------------------------------------------------------ subscribe
+    def _decoder(self, msg_type: type[M], deliver: Callable[[M], None], topic: str) -> Callable[[zenoh.Sample], None]:
+        counters = self.counters
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            key = str(sample.key_expr)
+            try:
+                msg = decode(sample.payload.to_bytes(), msg_type)
+            except DecodeError as exc:
+                counters.inc(f"rejected/{topic}")
+                self._log_limited(key, "rejected payload on %s: %s", key, exc)
+                return
+            if msg.robot_id != self.robot_id:
+                counters.inc(f"rejected/{topic}")
+                self._log_limited(key, "rejected payload on %s: robot id %r, expected %r", key, msg.robot_id, self.robot_id)
+                return
+            counters.inc(f"rx/{topic}")
+            try:
+                deliver(msg)
+            except Exception:  # a handler bug must not kill Zenoh's thread
+                counters.inc(f"handler_errors/{topic}")
+                log.exception("handler for %s failed", key)
+
+        return on_sample
+
+    def _log_limited(self, key: str, fmt: str, *args: Any) -> None:
+        now = time.monotonic()
+        if now - self._log_times.get(key, -1e9) >= 1.0:  # at most one line per key per second
+            self._log_times[key] = now
+            log.warning(fmt, *args)
+
+    def subscribe(self, msg_type: type[M], callback: Callable[[M], None], topic: str | None = None) -> Any:
+        """Call ``callback(msg)`` on Zenoh's thread for each valid message (keep it short, never block)."""
+        t = topic or msg_type.TOPIC
+        sub = self.session.declare_subscriber(self.key(t), self._decoder(msg_type, callback, t))
+        self._entities.append(sub)
+        return sub
+
+    def subscribe_async(self, msg_type: type[M], loop: asyncio.AbstractEventLoop | None = None, topic: str | None = None,
+                        *, maxsize: int = 64, latest_only: bool | None = None) -> AsyncSubscription[M]:
+        t = topic or msg_type.TOPIC
+        loop = loop or asyncio.get_running_loop()
+        latest = msg_type.LATEST_ONLY if latest_only is None else latest_only
+        asub: AsyncSubscription[M] = AsyncSubscription(loop, maxsize, latest, self.counters, t)
+        asub.sub = self.subscribe(msg_type, asub.offer, t)
+        return asub
+
+    # ------------------------------------------------------------------ liveliness
+    def declare_alive(self, service: str | None = None) -> Any:
+        token = self.session.liveliness().declare_token(alive_key(self.robot_id, service or self.service))
+        self._entities.append(token)
+        return token
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # already gone with a dead router: nothing to release
+                pass
+        self._entities.clear()
+        self.session.close()
+
+    def __enter__(self) -> "Transport":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

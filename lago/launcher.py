@@ -1,0 +1,233 @@
+"""``lago up``: the router and every configured service as separate OS processes.
+
+Children are started with ``subprocess`` (fork + exec: a fresh interpreter, so no Zenoh state is
+ever inherited), their output is prefixed with the service name, a crashed child is restarted
+with exponential backoff, and Ctrl-C (or SIGTERM) stops the services first and the router last.
+
+The command of each process comes from :func:`stack_commands`, which ``docker-compose.yml`` is
+checked against, so the two launch paths cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Sequence
+
+from common.config import StackConfig, load_config
+from common.service import setup_logging
+
+log = logging.getLogger("lago.up")
+
+ROUTER = "router"
+
+
+@dataclass
+class ProcSpec:
+    name: str
+    argv: list[str]  # after "lago"
+    env: dict[str, str] = field(default_factory=dict)
+
+
+def stack_commands(cfg: StackConfig, config_path: str | None, only: Sequence[str] | None = None,
+                   router: bool | None = None) -> list[ProcSpec]:
+    """The processes of the stack, in start order, as ``lago`` sub-command argument lists."""
+    cfg_args = ["--config", str(config_path)] if config_path else []
+    specs: list[ProcSpec] = []
+    if cfg.launch_router if router is None else router:
+        specs.append(ProcSpec(ROUTER, ["router", *cfg_args]))
+    for name, spec in cfg.services.items():
+        if not spec.enabled or (only and name not in only):
+            continue
+        specs.append(ProcSpec(name, ["serve", name, *cfg_args, *spec.args], dict(spec.env)))
+    return specs
+
+
+class Child:
+    def __init__(self, spec: ProcSpec, out: IO[str], color: int):
+        self.spec = spec
+        self.out = out
+        self.color = color
+        self.proc: subprocess.Popen[str] | None = None
+        self.restarts = 0
+        self.started_at = 0.0
+        self.next_start = 0.0
+        self.backoff = 0.5
+        self.finished = False  # exited 0 on its own: not restarted
+
+    def start(self) -> None:
+        env = {**os.environ, **self.spec.env, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "lago.cli", *self.spec.argv],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            text=True, bufsize=1, env=env, start_new_session=True,
+        )
+        self.started_at = time.monotonic()
+        threading.Thread(target=self._pump, args=(self.proc,), daemon=True).start()
+
+    def _pump(self, proc: subprocess.Popen[str]) -> None:
+        prefix = f"\x1b[3{self.color}m{self.spec.name:>12}\x1b[0m | " if self.out.isatty() else f"{self.spec.name:>12} | "
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            self.out.write(prefix + line)
+            self.out.flush()
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc else None
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            try:
+                os.killpg(self.proc.pid, sig)  # type: ignore[union-attr]
+            except ProcessLookupError:
+                pass
+
+
+def wait_for_port(endpoint: str, timeout: float) -> bool:
+    """Poll until ``tcp/host:port`` accepts connections."""
+    if not endpoint.startswith(("tcp/", "tls/")):
+        time.sleep(0.3)
+        return True
+    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+    host = host.strip("[]")
+    if host in ("0.0.0.0", "::", ""):
+        host = "127.0.0.1"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+class Launcher:
+    """Runs a set of processes, restarting crashed ones, until asked to stop."""
+
+    def __init__(self, specs: list[ProcSpec], router_listen: list[str] | None = None, out: IO[str] | None = None,
+                 max_backoff: float = 10.0, exit_with: str | None = None):
+        self.children = [Child(s, out or sys.stdout, 1 + i % 6) for i, s in enumerate(specs)]
+        self.router_listen = router_listen or []
+        self.max_backoff = max_backoff
+        self.exit_with = exit_with
+        self.exit_code = 0
+        self._stop = threading.Event()
+
+    def child(self, name: str) -> Child:
+        for c in self.children:
+            if c.spec.name == name:
+                return c
+        raise KeyError(name)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def start_all(self) -> None:
+        for c in self.children:
+            c.start()
+            log.info("started %s (pid %d)", c.spec.name, c.pid)
+            if c.spec.name == ROUTER and self.router_listen:
+                if not wait_for_port(self.router_listen[0], 10.0):
+                    log.error("router did not open %s within 10 s", self.router_listen[0])
+
+    def supervise_once(self) -> None:
+        now = time.monotonic()
+        for c in self.children:
+            if c.finished or c.alive():
+                if c.alive() and now - c.started_at > 30.0:
+                    c.backoff = 0.5  # healthy for a while: forget earlier crashes
+                continue
+            if c.proc is not None and c.next_start == 0.0:
+                rc = c.proc.returncode
+                if rc == 0 and c.spec.name != ROUTER:
+                    log.info("%s finished", c.spec.name)
+                    c.finished = True
+                    if c.spec.name == self.exit_with:
+                        self.stop()
+                    continue
+                c.next_start = now + c.backoff
+                log.warning("%s exited with code %s; restarting in %.1f s", c.spec.name, rc, c.backoff)
+                c.backoff = min(c.backoff * 2, self.max_backoff)
+                if c.spec.name == self.exit_with:
+                    self.exit_code = rc or 1
+            elif c.next_start and now >= c.next_start:
+                c.next_start = 0.0
+                c.restarts += 1
+                c.start()
+                log.info("restarted %s (pid %d, restart %d)", c.spec.name, c.pid, c.restarts)
+
+    def run(self, duration: float | None = None) -> int:
+        self.start_all()
+        deadline = None if duration is None else time.monotonic() + duration
+        try:
+            while not self._stop.is_set():
+                self.supervise_once()
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                self._stop.wait(0.1)
+        finally:
+            self.shutdown()
+        return self.exit_code
+
+    def shutdown(self, timeout: float = 5.0) -> None:
+        # services first, so they close their sessions while the router still runs
+        for group in ([c for c in self.children if c.spec.name != ROUTER], [c for c in self.children if c.spec.name == ROUTER]):
+            for c in group:
+                c.signal(signal.SIGTERM)
+            deadline = time.monotonic() + timeout
+            for c in group:
+                while c.alive() and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                if c.alive():
+                    log.warning("%s did not stop in %.0f s; killing it", c.spec.name, timeout)
+                    c.signal(signal.SIGKILL)
+                    c.proc.wait()  # type: ignore[union-attr]
+        log.info("stack stopped")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="lago up",
+        description="Start the Zenoh router and the stack's services as separate processes; restart crashed "
+        "ones with backoff; Ctrl-C stops everything cleanly.",
+    )
+    p.add_argument("--config", help="stack config (default: $LAGO_CONFIG or config/stack.yaml)")
+    p.add_argument("--only", help="comma-separated subset of services to start")
+    p.add_argument("--no-router", action="store_true", help="do not start a router (connect to an existing one)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--exit-with", help="stop the stack when this service finishes")
+    p.add_argument("--print", action="store_true", help="print the commands and exit")
+    args = p.parse_args(argv)
+    setup_logging("up")
+    config_path = args.config or os.environ.get("LAGO_CONFIG")
+    try:
+        cfg = load_config(config_path)
+    except (ValueError, FileNotFoundError) as exc:
+        log.error("%s", exc)
+        return 2
+    if config_path is None and Path("config/stack.yaml").exists():
+        config_path = "config/stack.yaml"
+    only = [s.strip() for s in args.only.split(",")] if args.only else None
+    specs = stack_commands(cfg, config_path, only, router=False if args.no_router else None)
+    if args.print:
+        for s in specs:
+            print(s.name, "lago", " ".join(s.argv))
+        return 0
+    launcher = Launcher(specs, router_listen=cfg.router.listen, exit_with=args.exit_with)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: launcher.stop())
+    return launcher.run(args.duration)

@@ -1,0 +1,81 @@
+"""``lago status``: which services are alive (liveliness tokens) and their latest telemetry."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from typing import Sequence
+
+import zenoh
+
+from common.codec import DecodeError, decode
+from common.config import load_config
+from common.keys import alive_pattern, service_of_alive_key, topic_key
+from common.messages import Telemetry
+from common.transport import open_session
+
+
+def snapshot(config_path: str | None = None, wait_s: float = 1.2) -> dict[str, dict]:
+    """``{service: {"alive": bool, "telemetry": dict | None}}`` for the configured robot."""
+    cfg = load_config(config_path)
+    out: dict[str, dict] = {}
+    lock = threading.Lock()
+
+    def on_tele(sample: zenoh.Sample) -> None:
+        try:
+            t = decode(sample.payload.to_bytes(), Telemetry)
+        except DecodeError:
+            return
+        with lock:
+            out.setdefault(t.service, {"alive": False, "telemetry": None})["telemetry"] = t.model_dump(mode="json")
+
+    session = open_session(cfg.zenoh)
+    try:
+        sub = session.declare_subscriber(topic_key(cfg.robot_id, "telemetry/*"), on_tele)
+        for reply in session.liveliness().get(alive_pattern(cfg.robot_id), timeout=max(wait_s, 0.5)):
+            if reply.ok is not None:
+                _, svc = service_of_alive_key(str(reply.ok.key_expr))
+                with lock:
+                    out.setdefault(svc, {"alive": False, "telemetry": None})["alive"] = True
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            time.sleep(0.05)
+        sub.undeclare()
+    finally:
+        session.close()
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="lago status", description="List live services and their telemetry. "
+                                "With --service, exit 0 if that service is alive and 1 otherwise (a healthcheck).")
+    p.add_argument("--config")
+    p.add_argument("--service", help="check one service only")
+    p.add_argument("--wait", type=float, default=1.2, help="seconds to collect telemetry (default 1.2)")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    snap = snapshot(args.config, args.wait)
+    if args.service:
+        alive = snap.get(args.service, {}).get("alive", False)
+        if args.json:
+            print(json.dumps({"service": args.service, "alive": alive}))
+        else:
+            print(f"{args.service}: {'alive' if alive else 'NOT alive'}")
+        return 0 if alive else 1
+    if args.json:
+        print(json.dumps(snap))
+        return 0
+    if not snap:
+        print("no live services")
+        return 1
+    print(f"{'service':<14} {'alive':<6} {'uptime':>8}  counters / latency p50")
+    for name in sorted(snap):
+        s = snap[name]
+        t = s["telemetry"] or {}
+        ctr = ", ".join(f"{k}={v}" for k, v in sorted((t.get("counters") or {}).items()))
+        lat = ", ".join(f"{k} {v['p50_ms']:.1f}ms" for k, v in sorted((t.get("latency") or {}).items()))
+        up = f"{t['uptime_s']:.0f}s" if t else "-"
+        print(f"{name:<14} {'yes' if s['alive'] else 'no':<6} {up:>8}  {ctr}{' | ' + lat if lat else ''}")
+    return 0

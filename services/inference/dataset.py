@@ -1,0 +1,216 @@
+"""Training windows from ``lago collect`` zarr datasets (Diffusion Policy's ReplayBuffer layout).
+
+Layout: ``data/obs`` (N, D_o) f32, ``data/action`` (N, D_a) f32, ``data/goal`` (N, 3) f32,
+``data/ee_pos`` (N, 3), optional ``data/img_<camera>`` (N, H, W, 3) u8, ``meta/episode_ends``
+(E,) i64 exclusive cumulative ends.
+
+Window for current observation step t of an episode of length L (local indices):
+- observations: steps t-T_o+1 .. t, steps before 0 edge-padded with step 0 (pad_before = T_o-1);
+- actions (the chunk): steps t .. t+T_p-1, steps past L-1 edge-padded with step L-1;
+- the range of t is Diffusion Policy's SequenceSampler range for pad_before = T_o-1 and
+  pad_after = T_a-1 (its window starts at t-T_o+1): t in [0, L - T_p + T_o + T_a - 2], clipped
+  to L-1. With T_o = 2 this guarantees the T_a executed actions t..t+T_a-1 are real data;
+- A^c source: demonstration actions at steps t .. t+delta_max+T_f-1 with a per-step flag
+  ``inside`` (step <= L-1); the variant's sampler picks the delay and slices it (variants.py),
+  and a slice that leaves the episode is flagged invalid (treated as absent);
+- goal label: ``data/goal[t]``.
+
+Normalization: per-dimension min-max to [-1, 1] (DP's "limits" mode) for obs, action and goal,
+fitted on the training episodes. A dimension whose range is below 1e-4 is only recentred
+(scale 1), as DP does, so constant dims neither blow up nor get clipped.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS"]
+
+RANGE_EPS = 1e-4
+
+
+@dataclass
+class _Affine:
+    scale: np.ndarray
+    offset: np.ndarray
+
+
+class Normalizer:
+    """Per-key affine maps x_n = x * scale + offset (min-max to [-1, 1])."""
+
+    def __init__(self, params: dict[str, _Affine] | None = None):
+        self.params: dict[str, _Affine] = dict(params or {})
+
+    @staticmethod
+    def _fit_one(x: np.ndarray) -> _Affine:
+        x = np.asarray(x, dtype=np.float64).reshape(-1, x.shape[-1])
+        if x.shape[0] == 0:
+            raise ValueError("cannot fit a normalizer on an empty array")
+        lo, hi = x.min(axis=0), x.max(axis=0)
+        rng = hi - lo
+        const = rng < RANGE_EPS
+        scale = np.where(const, 1.0, 2.0 / np.where(const, 1.0, rng))
+        offset = np.where(const, -(lo + hi) / 2.0, -1.0 - scale * lo)
+        return _Affine(scale.astype(np.float32), offset.astype(np.float32))
+
+    @classmethod
+    def fit(cls, arrays: dict[str, np.ndarray]) -> "Normalizer":
+        return cls({k: cls._fit_one(v) for k, v in arrays.items()})
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.params
+
+    def normalize(self, key: str, x):
+        p = self.params[key]
+        return x * _like(p.scale, x) + _like(p.offset, x)
+
+    def unnormalize(self, key: str, x):
+        p = self.params[key]
+        return (x - _like(p.offset, x)) / _like(p.scale, x)
+
+    def to_json(self) -> dict:
+        return {k: {"scale": p.scale.tolist(), "offset": p.offset.tolist()} for k, p in self.params.items()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Normalizer":
+        return cls(
+            {
+                k: _Affine(np.asarray(v["scale"], dtype=np.float32), np.asarray(v["offset"], dtype=np.float32))
+                for k, v in d.items()
+            }
+        )
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_json(), indent=1))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Normalizer":
+        return cls.from_json(json.loads(Path(path).read_text()))
+
+
+def _like(a: np.ndarray, x):
+    """Cast a numpy parameter to x's kind (numpy array or torch tensor) without importing torch here."""
+    if isinstance(x, np.ndarray):
+        return a.astype(x.dtype, copy=False)
+    import torch  # local: dataset code stays usable without torch for inspection
+
+    return torch.as_tensor(a, dtype=x.dtype, device=x.device)
+
+
+class ReplayDataset:
+    """In-memory window sampler over a zarr replay buffer (see module docstring for indexing)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        n_obs_steps: int = 2,
+        horizon: int = 16,
+        n_action_steps: int = 8,
+        n_future_steps: int = 4,
+        delta_max: int = 4,
+        cameras: Sequence[str] = (),
+        episodes: Sequence[int] | None = None,
+    ):
+        import zarr
+
+        for name, v in (("n_obs_steps", n_obs_steps), ("horizon", horizon), ("n_action_steps", n_action_steps),
+                        ("n_future_steps", n_future_steps)):
+            if v < 1:
+                raise ValueError(f"{name} must be >= 1, got {v}")
+        if delta_max < 0:
+            raise ValueError(f"delta_max must be >= 0, got {delta_max}")
+        if not Path(path).exists():
+            raise ValueError(f"data: no dataset at {path}")
+        root = zarr.open_group(str(path), mode="r")
+        self.attrs = dict(root.attrs)
+        data = root["data"]
+        keys = set(data.keys())
+        for k in ("obs", "action", "goal"):
+            if k not in keys:
+                raise ValueError(f"data: dataset {path} has no data/{k}")
+        self.obs = np.asarray(data["obs"][:], dtype=np.float32)
+        self.action = np.asarray(data["action"][:], dtype=np.float32)
+        self.goal = np.asarray(data["goal"][:], dtype=np.float32)
+        self.cameras = tuple(cameras)
+        self.images = {}
+        for c in self.cameras:
+            if f"img_{c}" not in keys:
+                raise ValueError(f"cameras: dataset {path} has no data/img_{c}")
+            self.images[c] = np.asarray(data[f"img_{c}"][:], dtype=np.uint8)
+        ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+        N = self.obs.shape[0]
+        if self.action.shape[0] != N or self.goal.shape[0] != N or (len(ends) and ends[-1] != N):
+            raise ValueError("data: arrays and meta/episode_ends disagree on the number of steps")
+        starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
+        self.episode_starts, self.episode_ends = starts, ends
+        self.n_obs_steps, self.horizon = n_obs_steps, horizon
+        self.n_action_steps, self.n_future_steps, self.delta_max = n_action_steps, n_future_steps, delta_max
+        ep_ids = range(len(ends)) if episodes is None else list(episodes)
+        t_list, s_list, e_list = [], [], []
+        for ei in ep_ids:
+            s, e = int(starts[ei]), int(ends[ei])
+            L = e - s
+            if L <= 0:
+                continue
+            t_max = min(L - 1, L - horizon + n_obs_steps + n_action_steps - 2)
+            t_max = max(t_max, 0)
+            t_loc = np.arange(t_max + 1)
+            t_list.append(s + t_loc)
+            s_list.append(np.full(t_loc.shape, s))
+            e_list.append(np.full(t_loc.shape, e))
+        if not t_list:
+            raise ValueError(f"data: no usable episodes in {path}")
+        self.idx_t = np.concatenate(t_list)
+        self.idx_start = np.concatenate(s_list)
+        self.idx_end = np.concatenate(e_list)
+        self.train_episodes = list(ep_ids)
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action.shape[1])
+
+    def __len__(self) -> int:
+        return int(self.idx_t.shape[0])
+
+    def fit_normalizer(self) -> Normalizer:
+        rows = np.concatenate(
+            [np.arange(self.episode_starts[e], self.episode_ends[e]) for e in self.train_episodes]
+        )
+        return Normalizer.fit({"obs": self.obs[rows], "action": self.action[rows], "goal": self.goal[rows]})
+
+    def get_batch(self, idx: np.ndarray, normalizer: Normalizer | None = None) -> dict[str, np.ndarray]:
+        """Windows for dataset indices ``idx`` (B,). Keys: obs (B,T_o,D_o), action (B,T_p,D_a),
+        ac_src (B,delta_max+T_f,D_a), ac_src_inside (B,delta_max+T_f) bool, goal (B,3),
+        t (B,) global step, img_<cam> (B,T_o,H,W,3) u8. Normalized if a normalizer is given."""
+        idx = np.asarray(idx, dtype=np.int64)
+        t = self.idx_t[idx][:, None]
+        s = self.idx_start[idx][:, None]
+        last = self.idx_end[idx][:, None] - 1
+        obs_steps = np.maximum(t + np.arange(-self.n_obs_steps + 1, 1)[None], s)
+        act_steps = np.minimum(t + np.arange(self.horizon)[None], last)
+        ac_raw = t + np.arange(self.delta_max + self.n_future_steps)[None]
+        out = {
+            "obs": self.obs[obs_steps],
+            "action": self.action[act_steps],
+            "ac_src": self.action[np.minimum(ac_raw, last)],
+            "ac_src_inside": ac_raw <= last,
+            "goal": self.goal[t[:, 0]],
+            "t": t[:, 0].copy(),
+        }
+        for c, arr in self.images.items():
+            out[f"img_{c}"] = arr[obs_steps]
+        if normalizer is not None:
+            out["obs"] = normalizer.normalize("obs", out["obs"])
+            out["action"] = normalizer.normalize("action", out["action"])
+            out["ac_src"] = normalizer.normalize("action", out["ac_src"])
+            out["goal"] = normalizer.normalize("goal", out["goal"])
+        return out

@@ -1,0 +1,355 @@
+"""Collision scene for the planner: FCL objects, analytic distances and an inflated occupancy grid.
+
+The scene is rebuilt when a ``scene`` message arrives (about 1 Hz) and queried every cycle, so
+everything that depends only on the obstacles (FCL objects, local frames, the occupancy grid) is
+built once in :class:`Scene` and the per-query work is kept small.
+
+Two distance back-ends are used on purpose:
+
+* FCL (``python-fcl``) for the swept-sphere line-of-sight test (a capsule along the segment), the
+  exact primitive-vs-primitive test the paper describes.
+* Closed-form signed distance functions of the MuJoCo primitives, vectorized over many points, for
+  the optimizer and the fine clearance checks, where a per-point FCL call would dominate the time.
+  Tests check that both agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping, Sequence
+
+import fcl
+import numpy as np
+
+from common.geometry import quat_to_matrix
+
+__all__ = [
+    "DEFAULT_LO",
+    "DEFAULT_HI",
+    "Obstacle",
+    "OccupancyGrid",
+    "Scene",
+    "SceneParams",
+    "parse_obstacles",
+]
+
+DEFAULT_LO = (0.25, -0.45, 0.02)
+DEFAULT_HI = (0.80, 0.45, 0.60)
+
+_SIZE_LEN = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle in MuJoCo size semantics (see the shared conventions)."""
+
+    kind: str
+    pos: np.ndarray  # (3,)
+    quat: np.ndarray  # (4,) wxyz, normalized
+    size: np.ndarray  # box: half-extents (3); sphere: [r]; cylinder/capsule: [r, half-length]
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return quat_to_matrix(self.quat)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "pos": self.pos.tolist(),
+            "quat": self.quat.tolist(),
+            "size": self.size.tolist(),
+        }
+
+
+def _as_vec(x: Any, n: int, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be {n} finite numbers, got {x!r}")
+    return a
+
+
+def parse_obstacles(obstacles: Iterable[Mapping[str, Any] | Obstacle] | None) -> list[Obstacle]:
+    """Validate a list of obstacle dicts ``{"kind", "pos", "quat", "size"}`` into :class:`Obstacle`."""
+    out: list[Obstacle] = []
+    for k, ob in enumerate(obstacles or []):
+        if isinstance(ob, Obstacle):
+            out.append(ob)
+            continue
+        if not isinstance(ob, Mapping):
+            raise ValueError(f"obstacles[{k}] must be a mapping, got {type(ob).__name__}")
+        kind = ob.get("kind")
+        if kind not in _SIZE_LEN:
+            raise ValueError(f"obstacles[{k}].kind must be one of {sorted(_SIZE_LEN)}, got {kind!r}")
+        pos = _as_vec(ob.get("pos"), 3, f"obstacles[{k}].pos")
+        quat = _as_vec(ob.get("quat", (1.0, 0.0, 0.0, 0.0)), 4, f"obstacles[{k}].quat")
+        qn = np.linalg.norm(quat)
+        if qn < 1e-9:
+            raise ValueError(f"obstacles[{k}].quat must be non-zero")
+        size = np.asarray(ob.get("size"), dtype=np.float64).reshape(-1)
+        need = _SIZE_LEN[kind]
+        if size.shape[0] < need or not np.all(np.isfinite(size[:need])):
+            raise ValueError(f"obstacles[{k}].size for {kind} needs {need} finite numbers, got {ob.get('size')!r}")
+        size = size[:need].copy()
+        if np.any(size <= 0):
+            raise ValueError(f"obstacles[{k}].size must be positive, got {size.tolist()}")
+        out.append(Obstacle(kind=kind, pos=pos, quat=quat / qn, size=size))
+    return out
+
+
+def _fcl_geometry(ob: Obstacle):
+    s = ob.size
+    if ob.kind == "box":
+        return fcl.Box(*(2.0 * s))
+    if ob.kind == "sphere":
+        return fcl.Sphere(float(s[0]))
+    if ob.kind == "cylinder":
+        return fcl.Cylinder(float(s[0]), float(2.0 * s[1]))
+    return fcl.Capsule(float(s[0]), float(2.0 * s[1]))
+
+
+def _sdf_local(kind: str, size: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Signed distance of points ``q`` (M, 3) given in the obstacle's frame (negative inside)."""
+    if kind == "sphere":
+        return np.linalg.norm(q, axis=1) - size[0]
+    if kind == "box":
+        d = np.abs(q) - size
+        outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
+        inside = np.minimum(d.max(axis=1), 0.0)
+        return outside + inside
+    if kind == "cylinder":
+        d = np.stack([np.hypot(q[:, 0], q[:, 1]) - size[0], np.abs(q[:, 2]) - size[1]], axis=1)
+        return np.minimum(d.max(axis=1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=1)
+    # capsule: distance to the axis segment minus the radius
+    zc = np.clip(q[:, 2], -size[1], size[1])
+    return np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2 + (q[:, 2] - zc) ** 2) - size[0]
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """Geometry parameters of the planner's collision model."""
+
+    r_ee: float = 0.05  # end-effector collision sphere radius
+    s_m: float = 0.03  # safety margin beyond the sphere
+    resolution: float = 0.02  # occupancy grid cell size
+    lo: tuple[float, float, float] = DEFAULT_LO  # workspace box (end-effector limits)
+    hi: tuple[float, float, float] = DEFAULT_HI
+
+    def __post_init__(self) -> None:
+        for name in ("r_ee", "resolution"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v}")
+        if not (np.isfinite(self.s_m) and self.s_m >= 0):
+            raise ValueError(f"s_m must be >= 0, got {self.s_m}")
+        lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
+        if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo):
+            raise ValueError(f"lo/hi must be 3-vectors with hi > lo, got lo={self.lo} hi={self.hi}")
+
+    @property
+    def clearance(self) -> float:
+        """Required distance from the end-effector centre to any obstacle: r_ee + s_m."""
+        return self.r_ee + self.s_m
+
+
+@dataclass
+class OccupancyGrid:
+    """Boolean grid over the workspace; cell (i, j, k) has its centre at ``origin + (i, j, k) * res``.
+
+    ``occupied`` marks cells whose centre is closer than ``inflation`` to an obstacle.
+    ``blocked_padded`` is the same grid with a one-cell occupied border so that neighbour indices of
+    any interior cell stay in range without bounds checks (used by A*).
+    """
+
+    origin: np.ndarray  # (3,)
+    resolution: float
+    occupied: np.ndarray  # (nx, ny, nz) bool
+    inflation: float
+    blocked_padded: np.ndarray = field(repr=False, default=None)  # (nx+2, ny+2, nz+2) bool
+
+    def __post_init__(self) -> None:
+        if self.blocked_padded is None:
+            self.blocked_padded = np.pad(self.occupied, 1, constant_values=True)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.occupied.shape)  # type: ignore[return-value]
+
+    def world_to_index(self, p: np.ndarray) -> np.ndarray:
+        """Nearest cell index of points (..., 3) (may lie outside the grid)."""
+        return np.rint((np.asarray(p, float) - self.origin) / self.resolution).astype(np.int64)
+
+    def index_to_world(self, idx: np.ndarray) -> np.ndarray:
+        return self.origin + np.asarray(idx, float) * self.resolution
+
+    def in_bounds(self, idx: np.ndarray) -> np.ndarray:
+        idx = np.asarray(idx)
+        return np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=-1)
+
+    def is_free_index(self, idx: np.ndarray) -> np.ndarray:
+        idx = np.atleast_2d(idx)
+        ok = self.in_bounds(idx)
+        out = np.zeros(idx.shape[0], dtype=bool)
+        if np.any(ok):
+            i = idx[ok]
+            out[ok] = ~self.occupied[i[:, 0], i[:, 1], i[:, 2]]
+        return out
+
+    def is_free(self, p: np.ndarray) -> np.ndarray:
+        """Whether the nearest cell of each point (M, 3) is inside the grid and free."""
+        return self.is_free_index(self.world_to_index(np.atleast_2d(p)))
+
+
+class Scene:
+    """Obstacles + workspace, with FCL objects, analytic distances and the inflated grid.
+
+    Build once per ``scene`` message; all queries are read-only.
+    """
+
+    def __init__(
+        self,
+        obstacles: Iterable[Mapping[str, Any] | Obstacle] | None = (),
+        params: SceneParams | None = None,
+        *,
+        build_grid: bool = True,
+    ) -> None:
+        self.params = params or SceneParams()
+        self.obstacles: list[Obstacle] = parse_obstacles(obstacles)
+        self.lo = np.asarray(self.params.lo, dtype=np.float64)
+        self.hi = np.asarray(self.params.hi, dtype=np.float64)
+        # Local frames for the analytic SDF: q_local = (p - pos) @ R.
+        self._frames = [(ob.kind, ob.size, ob.pos, ob.rotation) for ob in self.obstacles]
+        self._fcl_objs = [
+            fcl.CollisionObject(_fcl_geometry(ob), fcl.Transform(ob.rotation, ob.pos)) for ob in self.obstacles
+        ]
+        self._creq = fcl.CollisionRequest()
+        self._dreq = fcl.DistanceRequest()
+        self.grid: OccupancyGrid | None = self._build_grid() if build_grid else None
+
+    # ------------------------------------------------------------------ distances
+    def __len__(self) -> int:
+        return len(self.obstacles)
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Min signed distance (M,) from points (M, 3) to the obstacle surfaces; +inf with no obstacles."""
+        p = np.asarray(points, dtype=np.float64)
+        single = p.ndim == 1
+        p = np.atleast_2d(p)
+        if p.shape[-1] != 3:
+            raise ValueError(f"points must have shape (M, 3), got {p.shape}")
+        d = np.full(p.shape[0], np.inf)
+        for kind, size, pos, R in self._frames:
+            np.minimum(d, _sdf_local(kind, size, (p - pos) @ R), out=d)
+        return d[0] if single else d
+
+    def signed_distance_each(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (M, n_obstacles) from each point to each obstacle."""
+        p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        if not self._frames:
+            return np.zeros((p.shape[0], 0))
+        return np.stack([_sdf_local(k, s, (p - pos) @ R) for k, s, pos, R in self._frames], axis=1)
+
+    def distance_gradient(self, points: np.ndarray, eps: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distance (M,) and its unit gradient (M, 3) by central differences (vectorized)."""
+        p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        m = p.shape[0]
+        offs = np.concatenate([np.eye(3), -np.eye(3)]) * eps
+        probe = (p[:, None, :] + offs[None]).reshape(-1, 3)
+        dd = self.signed_distance(np.concatenate([p, probe])).astype(np.float64)
+        d0, dp = dd[:m], dd[m:].reshape(m, 6)
+        g = (dp[:, :3] - dp[:, 3:]) / (2 * eps)
+        g = np.where(np.isfinite(g), g, 0.0)
+        n = np.linalg.norm(g, axis=1, keepdims=True)
+        g = np.where(n > 1e-9, g / np.maximum(n, 1e-12), 0.0)
+        return d0, g
+
+    def fcl_distance(self, point: np.ndarray, radius: float = 0.0) -> float:
+        """FCL distance from a sphere (point, radius) to the nearest obstacle (used as a cross-check)."""
+        p = _as_vec(point, 3, "point")
+        if not self._fcl_objs:
+            return float("inf")
+        s = fcl.CollisionObject(fcl.Sphere(max(float(radius), 1e-6)), fcl.Transform(p))
+        best = float("inf")
+        for o in self._fcl_objs:
+            best = min(best, fcl.distance(o, s, self._dreq, fcl.DistanceResult()))
+        return best
+
+    # ------------------------------------------------------------------ swept-sphere test
+    def segment_collides(self, p0: np.ndarray, p1: np.ndarray, radius: float | None = None) -> bool:
+        """Whether a sphere of ``radius`` (default r_ee) swept from p0 to p1 touches any obstacle.
+
+        Uses one FCL capsule along the segment (a sphere when the segment is degenerate).
+        """
+        a = _as_vec(p0, 3, "p0")
+        b = _as_vec(p1, 3, "p1")
+        r = self.params.r_ee if radius is None else float(radius)
+        if not (r > 0):
+            raise ValueError(f"radius must be positive, got {radius}")
+        if not self._fcl_objs:
+            return False
+        d = b - a
+        length = float(np.linalg.norm(d))
+        if length < 1e-9:
+            obj = fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(a))
+        else:
+            obj = fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(_z_to(d / length), 0.5 * (a + b)))
+        for o in self._fcl_objs:
+            if fcl.collide(o, obj, self._creq, fcl.CollisionResult()) > 0:
+                return True
+        return False
+
+    def line_of_sight(self, p0: np.ndarray, p1: np.ndarray, radius: float | None = None) -> bool:
+        """True when the swept sphere from p0 to p1 is collision-free."""
+        return not self.segment_collides(p0, p1, radius)
+
+    def polyline_clearance(self, points: np.ndarray, step: float | None = None) -> np.ndarray:
+        """Min signed distance along each segment of a polyline (K, 3), sampled every ``step`` metres.
+
+        Returns (K-1,) values; the sampled minimum is an upper bound of the true minimum that is
+        within ``step/2`` of it (distance functions are 1-Lipschitz).
+        """
+        P = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        if P.shape[0] < 2:
+            return np.zeros(0)
+        h = self.params.resolution * 0.25 if step is None else float(step)
+        seg = P[1:] - P[:-1]
+        n = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / h).astype(int))
+        nmax = int(n.max())
+        s = np.linspace(0.0, 1.0, nmax + 1)
+        # Same number of samples per segment keeps it one array op; short segments are oversampled.
+        pts = P[:-1, None, :] + s[None, :, None] * seg[:, None, :]
+        d = self.signed_distance(pts.reshape(-1, 3)).reshape(P.shape[0] - 1, nmax + 1)
+        return d.min(axis=1)
+
+    def in_workspace(self, points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        p = np.atleast_2d(np.asarray(points, float))
+        return np.all((p >= self.lo - tol) & (p <= self.hi + tol), axis=1)
+
+    # ------------------------------------------------------------------ grid
+    def _build_grid(self) -> OccupancyGrid:
+        res = float(self.params.resolution)
+        n = np.floor((self.hi - self.lo) / res + 1e-9).astype(int) + 1
+        axes = [self.lo[i] + res * np.arange(n[i]) for i in range(3)]
+        X, Y, Z = np.meshgrid(*axes, indexing="ij")
+        pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+        infl = self.params.clearance
+        occ = (self.signed_distance(pts) < infl).reshape(tuple(n))
+        return OccupancyGrid(origin=self.lo.copy(), resolution=res, occupied=occ, inflation=infl)
+
+
+def _z_to(u: np.ndarray) -> np.ndarray:
+    """A rotation matrix whose z axis is the unit vector ``u``."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(np.dot(z, u))
+    if c > 1.0 - 1e-12:
+        return np.eye(3)
+    if c < -1.0 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])
+    v = np.cross(z, u)
+    s2 = float(np.dot(v, v))
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + K + K @ K * ((1.0 - c) / s2)
+
+
+def obstacles_from_sequence(obstacles: Sequence[Obstacle]) -> list[dict[str, Any]]:
+    """Dicts for a list of :class:`Obstacle` (inverse of :func:`parse_obstacles`)."""
+    return [ob.to_dict() for ob in obstacles]

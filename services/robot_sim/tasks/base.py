@@ -1,0 +1,249 @@
+"""Common machinery of the simulated tasks: scene assembly, object poses, obstacles, observation.
+
+A task contributes its objects (MJCF bodies), a seeded randomized reset, the task part of the
+observation vector, a success predicate and a time limit. The base class assembles the full scene
+(table, arm, cameras, objects, optional obstacles) and keeps the sticky per-episode state that
+some predicates need (spills, placement order), updated once per control tick.
+
+Observation vector (float32), common prefix for every task:
+``ee_pos(3), ee_rot6d(6), gripper(1)`` followed by the task's components, listed in ``obs_keys``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import os
+
+# Headless offscreen rendering; must be chosen before mujoco is imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np
+
+from common.geometry import matrix_to_rot6d, quat_to_matrix
+from services.robot_sim.arm import ArmConfig, arm_xml
+
+EE_KEYS = [("ee_pos", 3), ("ee_rot6d", 6), ("gripper", 1)]
+MAX_OBSTACLES = 2
+# Obstacle shapes (MuJoCo box half-extents): a pillar across the carry path and a block hanging
+# across the approach path. Sizes are fixed so the collision structures never need rebuilding.
+PILLAR_SIZE = np.array([0.03, 0.08, 0.16])
+BLOCK_SIZE = np.array([0.05, 0.05, 0.04])
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def lookat_xyaxes(pos, target) -> str:
+    """MJCF ``xyaxes`` of a camera at ``pos`` looking at ``target`` with z up."""
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(-f, x)
+    return " ".join(f"{v:.5f}" for v in np.concatenate([x, y]))
+
+
+def segment_box_intersects(p0, p1, center, quat, half, margin: float = 0.0) -> bool:
+    """Whether segment p0-p1 meets an oriented box (slab test in the box frame)."""
+    R = quat_to_matrix(np.asarray(quat, float))
+    a = R.T @ (np.asarray(p0, float) - center)
+    b = R.T @ (np.asarray(p1, float) - center)
+    d = b - a
+    t0, t1 = 0.0, 1.0
+    h = np.asarray(half, float) + margin
+    for k in range(3):
+        if abs(d[k]) < 1e-12:
+            if abs(a[k]) > h[k]:
+                return False
+            continue
+        ta, tb = (-h[k] - a[k]) / d[k], (h[k] - a[k]) / d[k]
+        t0, t1 = max(t0, min(ta, tb)), min(t1, max(ta, tb))
+        if t0 > t1:
+            return False
+    return True
+
+
+@dataclass
+class Obstacle:
+    kind: str
+    pos: np.ndarray
+    quat: np.ndarray
+    size: np.ndarray
+
+    def as_dict(self) -> dict:
+        return {"kind": self.kind, "pos": [float(v) for v in self.pos],
+                "quat": [float(v) for v in self.quat], "size": [float(v) for v in self.size]}
+
+
+class Task:
+    """Base class. Subclasses set ``name``, ``time_limit``, ``task_keys`` and implement the hooks."""
+
+    name = "base"
+    time_limit = 20.0  # seconds
+    task_keys: list[tuple[str, int]] = []
+
+    def __init__(self, obstacles: bool = False, n_obstacles: int = 1, arm_cfg: ArmConfig = ArmConfig()):
+        if n_obstacles not in (1, 2):
+            raise ValueError(f"n_obstacles must be 1 or 2, got {n_obstacles}")
+        self.use_obstacles = bool(obstacles)
+        self.n_obstacles = int(n_obstacles)
+        self.arm_cfg = arm_cfg
+        self.m: mujoco.MjModel | None = None
+        self.d: mujoco.MjData | None = None
+        self._obstacles: list[Obstacle] = []
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def obs_keys(self) -> list[tuple[str, int]]:
+        return EE_KEYS + list(self.task_keys)
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(n for _, n in self.obs_keys)
+
+    # ------------------------------------------------------------------ scene
+    def objects_xml(self) -> str:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def build_xml(self) -> str:
+        body, act = arm_xml(self.arm_cfg)
+        obst = ""
+        if self.use_obstacles:
+            for i in range(MAX_OBSTACLES):
+                size = PILLAR_SIZE if i == 0 else BLOCK_SIZE
+                obst += (f'<body name="obstacle{i}" pos="0 0 -1"><geom name="obstacle{i}" type="box" '
+                         f'size="{size[0]} {size[1]} {size[2]}" rgba=".85 .2 .2 1" contype="1" conaffinity="1"/></body>')
+        cam0 = lookat_xyaxes([1.15, -0.55, 0.65], [0.5, 0.0, 0.05])
+        cam1 = lookat_xyaxes([1.15, 0.55, 0.65], [0.5, 0.0, 0.05])
+        return f"""
+<mujoco model="lago_{self.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <visual><global offwidth="640" offheight="480"/><quality shadowsize="1024"/></visual>
+  <default><geom solref="0.004 1" solimp="0.95 0.99 0.001" friction="1 0.01 0.001"/></default>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1=".6 .7 .8" rgb2=".2 .2 .25" width="64" height="64"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1=".55 .45 .35" rgb2=".5 .4 .3" width="64" height="64"/>
+    <material name="table" texture="grid" texrepeat="8 8"/>
+  </asset>
+  <worldbody>
+    <light pos="0.4 0 1.6" dir="0 0 -1" directional="true" diffuse=".7 .7 .7"/>
+    <light pos="1.0 -0.6 1.0" dir="-0.6 0.5 -0.6" diffuse=".3 .3 .3"/>
+    <geom name="table" type="box" size="0.8 0.8 0.02" pos="0.35 0 -0.02" material="table"/>
+    <camera name="ext0" pos="1.15 -0.55 0.65" xyaxes="{cam0}" fovy="50"/>
+    <camera name="ext1" pos="1.15 0.55 0.65" xyaxes="{cam1}" fovy="50"/>
+    {body}
+    {self.objects_xml()}
+    {obst}
+  </worldbody>
+  <actuator>{act}</actuator>
+</mujoco>"""
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Attach to the compiled model (look up ids once)."""
+        self.m, self.d = model, data
+        self.obstacle_geoms = np.array(
+            [model.geom(f"obstacle{i}").id for i in range(MAX_OBSTACLES)] if self.use_obstacles else [], dtype=int)
+
+    # ------------------------------------------------------------------ object poses
+    def set_free(self, joint: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+        j = self.m.joint(joint).id
+        a, v = self.m.jnt_qposadr[j], self.m.jnt_dofadr[j]
+        self.d.qpos[a:a + 3] = pos
+        self.d.qpos[a + 3:a + 7] = quat
+        self.d.qvel[v:v + 6] = 0.0
+
+    def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
+        b = self.m.body(body).id
+        return self.d.xpos[b].copy(), self.d.xmat[b].reshape(3, 3).copy()
+
+    def pose_obs(self, body: str) -> np.ndarray:
+        p, R = self.body_pose(body)
+        return np.concatenate([p, matrix_to_rot6d(R)])
+
+    def set_static(self, body: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+        b = self.m.body(body).id
+        self.m.body_pos[b] = pos
+        self.m.body_quat[b] = quat
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, rng: np.random.Generator) -> None:
+        """Randomize objects and (if enabled) obstacles; the caller runs mj_forward after."""
+        self.reset_objects(rng)
+        self._obstacles = []
+        if self.use_obstacles:
+            self._place_obstacles(rng)
+        self.reset_state()
+
+    def reset_objects(self, rng: np.random.Generator) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def reset_state(self) -> None:
+        """Clear sticky per-episode state."""
+
+    def update(self) -> None:
+        """Per-control-tick bookkeeping (spills, order of placement)."""
+
+    def task_obs(self) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def success(self) -> bool:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def failed(self) -> bool:
+        """An unrecoverable failure (e.g. spilled tea); ends the episode."""
+        return False
+
+    # ------------------------------------------------------------------ obstacles
+    def carry_path(self) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - abstract
+        """(object xy, goal xy) of the main transport, on the table."""
+        raise NotImplementedError
+
+    def _place_obstacles(self, rng: np.random.Generator) -> None:
+        """Put a pillar across the object->goal path; optionally a block on the approach path."""
+        a, b = self.carry_path()
+        d = b - a
+        yaw = float(np.arctan2(d[1], d[0]))
+        f = rng.uniform(0.42, 0.58)
+        c = a + f * d
+        pos = np.array([c[0], c[1], PILLAR_SIZE[2]])
+        q = yaw_quat(yaw)  # box x (thin) along the path, y (wide) across it
+        self.set_static("obstacle0", pos, q)
+        self._obstacles.append(Obstacle("box", pos, q, PILLAR_SIZE.copy()))
+        if self.n_obstacles == 2:
+            ee0 = self.initial_ee
+            obj = np.array([a[0], a[1], 0.05])
+            c2 = ee0 + rng.uniform(0.45, 0.6) * (obj - ee0)
+            d2 = obj - ee0
+            q2 = yaw_quat(float(np.arctan2(d2[1], d2[0])))
+            self.set_static("obstacle1", c2, q2)
+            self._obstacles.append(Obstacle("box", c2, q2, BLOCK_SIZE.copy()))
+        else:
+            self.set_static("obstacle1", np.array([0.0, 0.0, -1.0]))
+
+    def obstacles(self) -> list[dict]:
+        return [o.as_dict() for o in self._obstacles]
+
+    #: set by the simulator before reset: the EE position at the start of an episode
+    initial_ee = np.array([0.31, 0.0, 0.49])
+
+    # ------------------------------------------------------------------ expert helpers
+    def expert_info(self) -> dict:
+        """Ground-truth quantities the scripted expert plans from."""
+        return {}
+
+
+def sample_xy(rng: np.random.Generator, lo, hi) -> np.ndarray:
+    return np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1])])
+
+
+def sample_pair(rng: np.random.Generator, lo, hi, dmin: float, dmax: float, tries: int = 200):
+    """Two xy points in the box lo-hi with distance in [dmin, dmax]."""
+    for _ in range(tries):
+        a, b = sample_xy(rng, lo, hi), sample_xy(rng, lo, hi)
+        if dmin <= np.linalg.norm(a - b) <= dmax:
+            return a, b
+    raise RuntimeError("could not sample a point pair; widen the region")
