@@ -31,51 +31,49 @@ class ArraySpec:
     hi: float | None = None
     max_elements: int = MAX_ELEMENTS
 
-    def validate(self, value: Any) -> np.ndarray:
+    def validate(self, value: Any, info: Any = None) -> np.ndarray:
         want = np.dtype(self.dtype)
-        if isinstance(value, np.ndarray):
+        wire = bool(info is not None and info.context and info.context.get("wire"))
+        if type(value) is np.ndarray:
             arr = value
             if arr.dtype != want:
+                if wire:  # on the wire the dtype is part of the contract
+                    raise PydanticCustomError("array_dtype", "dtype {got} where {want} is required",
+                                              {"got": str(arr.dtype), "want": str(want)})
                 if arr.dtype.kind not in "biuf" or (want.kind in "iu" and arr.dtype.kind == "f"):
                     raise PydanticCustomError("array_dtype", "dtype {got} where {want} is required",
                                               {"got": str(arr.dtype), "want": str(want)})
                 arr = arr.astype(want)
-        elif isinstance(value, (list, tuple)):
+        elif isinstance(value, (list, tuple, np.ndarray)) and not wire:
             try:
                 arr = np.asarray(value, dtype=want)
             except (TypeError, ValueError) as exc:
                 raise PydanticCustomError("array_type", "not a numeric array: {err}", {"err": str(exc)}) from None
         else:
             raise PydanticCustomError("array_type", "expected an array, got {t}", {"t": type(value).__name__})
-        if arr.ndim != len(self.shape):
+        shape = arr.shape
+        if len(shape) != len(self.shape) or any(w is not None and g != w for g, w in zip(shape, self.shape)):
             raise PydanticCustomError("array_shape", "shape {got} where {want} is required",
-                                      {"got": arr.shape, "want": self._shape_str()})
-        for got, want_n in zip(arr.shape, self.shape):
-            if want_n is not None and got != want_n:
-                raise PydanticCustomError("array_shape", "shape {got} where {want} is required",
-                                          {"got": arr.shape, "want": self._shape_str()})
+                                      {"got": shape, "want": self._shape_str()})
         if arr.size > self.max_elements:
             raise PydanticCustomError("array_size", "{n} elements exceed the limit of {m}",
                                       {"n": arr.size, "m": self.max_elements})
-        if arr.dtype.kind == "f" and arr.size:
-            if self.finite and not np.isfinite(arr).all():
+        if arr.size and want.kind in "fiu" and (self.finite or self.lo is not None or self.hi is not None):
+            # two reductions cover finiteness too: NaN propagates into min/max, +-Inf shows in them
+            mn, mx = arr.min(), arr.max()
+            if want.kind == "f" and self.finite and not (np.isfinite(mn) and np.isfinite(mx)):
                 raise PydanticCustomError("array_finite", "contains NaN or Inf", {})
-            if self.lo is not None and float(arr.min()) < self.lo:
-                raise PydanticCustomError("array_bounds", "value {v} below the bound {b}", {"v": float(arr.min()), "b": self.lo})
-            if self.hi is not None and float(arr.max()) > self.hi:
-                raise PydanticCustomError("array_bounds", "value {v} above the bound {b}", {"v": float(arr.max()), "b": self.hi})
-        elif arr.dtype.kind in "iu" and arr.size:
-            if self.lo is not None and arr.min() < self.lo:
-                raise PydanticCustomError("array_bounds", "value {v} below the bound {b}", {"v": int(arr.min()), "b": self.lo})
-            if self.hi is not None and arr.max() > self.hi:
-                raise PydanticCustomError("array_bounds", "value {v} above the bound {b}", {"v": int(arr.max()), "b": self.hi})
+            if self.lo is not None and mn < self.lo:
+                raise PydanticCustomError("array_bounds", "value {v} below the bound {b}", {"v": float(mn), "b": self.lo})
+            if self.hi is not None and mx > self.hi:
+                raise PydanticCustomError("array_bounds", "value {v} above the bound {b}", {"v": float(mx), "b": self.hi})
         return arr
 
     def _shape_str(self) -> str:
         return "(" + ", ".join("*" if n is None else str(n) for n in self.shape) + ")"
 
     def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
-        return core_schema.no_info_plain_validator_function(
+        return core_schema.with_info_plain_validator_function(
             self.validate,
             serialization=core_schema.plain_serializer_function_ser_schema(lambda a: a.tolist(), when_used="json"),
         )

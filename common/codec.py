@@ -29,6 +29,7 @@ MAX_PAYLOAD = 16 * 1024 * 1024  # bytes; an image request is ~100 kB
 _DTYPES = {"<f4", "<f8", "|u1", "<i4", "<i8", "|b1", "<u2", "<i2"}
 
 M = TypeVar("M", bound=Message)
+_WIRE = {"wire": True}  # validation context: wire arrays must carry the declared dtype
 
 
 class DecodeError(ValueError):
@@ -52,14 +53,19 @@ def _ext_array(a: np.ndarray) -> msgpack.ExtType:
     return msgpack.ExtType(ARRAY_EXT, header + a.tobytes())
 
 
+_SCALARS = (int, float, str, bool, type(None), bytes)
+
+
 def _to_wire(v: Any) -> Any:
+    if type(v) in _SCALARS:  # the common case first: this runs once per field on every publish
+        return v
     if isinstance(v, np.ndarray):
         return _ext_array(v)
     if isinstance(v, BaseModel):
         return _model_dict(v)
     if isinstance(v, dict):
         return {k: _to_wire(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
+    if isinstance(v, (list, tuple)) and not isinstance(v, msgpack.ExtType):
         return [_to_wire(x) for x in v]
     if isinstance(v, np.generic):
         return v.item()
@@ -139,7 +145,7 @@ def decode(data: bytes | bytearray | memoryview, cls: type[M]) -> M:
     if version != SCHEMA_VERSION:
         raise DecodeError("schema", f"schema version {version!r}; this build speaks {SCHEMA_VERSION}")
     try:
-        return cls.model_validate(obj)
+        return cls.model_validate(obj, strict=True, context=_WIRE)
     except ValidationError as exc:
         err = exc.errors(include_url=False)[0]
         raise DecodeError(_field_name(err), err.get("msg", "invalid")) from None

@@ -1,0 +1,180 @@
+"""``lago bench transport``: one-way latency of typed vs raw Zenoh messages between two processes.
+
+Setup: a router-mode session in its own process on a free loopback port, a receiver process
+(started with ``spawn``) and this process as the sender, both clients of the router. The typed
+path publishes a ``chunk/policy`` message (16x10 float32 actions plus header) through
+``TypedPublisher`` and the receiver decodes and validates it before stamping arrival; the raw
+path publishes the same number of bytes with ``session.put``. Typed and raw messages alternate,
+so both see the same machine load. One-way latency uses the host's monotonic clock (shared by
+processes on one Linux host). Throughput: a burst of typed messages, counted at the receiver.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from typing import Sequence
+
+import numpy as np
+
+RAW_TOPIC = "bench/raw"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _chunk():
+    from common.messages import PolicyChunk
+
+    return PolicyChunk(request_id=1, episode=0, obs_step=0, actions=np.random.default_rng(0).uniform(-1, 1, (16, 10)).astype(np.float32),
+                       goal=np.zeros(3, np.float32), variant="la_cfg", model_id="bench", inference_ms=1.0)
+
+
+def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.Queue) -> None:
+    from common.config import ZenohConfig
+    from common.messages import PolicyChunk
+    from common.transport import Transport
+
+    typed_lat: list[float] = []
+    raw_lat: list[float] = []
+    burst = {"n": 0, "t0": 0.0, "t1": 0.0}
+    done = threading.Event()
+    t = Transport(ZenohConfig(connect=[endpoint]), robot_id="bench", service="bench_rx")
+
+    def on_typed(msg: PolicyChunk) -> None:
+        now = time.monotonic_ns()
+        if msg.request_id == 1:
+            typed_lat.append((now - msg.stamp_ns) / 1e3)
+        elif msg.request_id == 2:
+            if burst["n"] == 0:
+                burst["t0"] = time.perf_counter()
+            burst["n"] += 1
+            burst["t1"] = time.perf_counter()
+            if burst["n"] >= n_burst:
+                done.set()
+
+    def on_raw(sample) -> None:  # noqa: ANN001
+        now = time.monotonic_ns()
+        b = sample.payload.to_bytes()
+        raw_lat.append((now - struct.unpack_from("<q", b)[0]) / 1e3)
+
+    try:
+        t.subscribe(PolicyChunk, on_typed)
+        t.session.declare_subscriber(t.key(RAW_TOPIC), on_raw)
+        ready.set()
+        # the burst ends when all arrived, or nothing more came for 1 s (DROP may shed some)
+        deadline = time.monotonic() + 120.0
+        while not done.wait(0.1) and time.monotonic() < deadline:
+            if burst["n"] and time.perf_counter() - burst["t1"] > 1.0:
+                break
+        out.put({"typed": typed_lat, "raw": raw_lat, "burst_n": burst["n"],
+                 "burst_s": max(burst["t1"] - burst["t0"], 1e-9)})
+    finally:
+        t.close()
+
+
+def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0) -> dict:
+    """Run the benchmark; returns the JSON dict described in the module docstring."""
+    from common.codec import encode
+    from common.config import ZenohConfig
+    from common.messages import PolicyChunk
+    from common.transport import Transport
+
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-m", "lago.cli", "router", "--listen", endpoint],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ctx = mp.get_context("spawn")
+    ready, out = ctx.Event(), ctx.Queue()
+    rx = ctx.Process(target=_receiver, args=(endpoint, n, burst, ready, out), daemon=True)
+    try:
+        from lago.launcher import wait_for_port
+
+        if not wait_for_port(endpoint, 10.0):
+            raise RuntimeError("router did not start")
+        rx.start()
+        tx = Transport(ZenohConfig(connect=[endpoint]), robot_id="bench", service="bench_tx")
+        try:
+            if not ready.wait(30.0):
+                raise RuntimeError("receiver did not start")
+            pub = tx.publisher(PolicyChunk)
+            raw_pub = tx.session.declare_publisher(tx.key(RAW_TOPIC), express=True)
+            msg = _chunk()
+            size = len(encode(msg))
+            filler = bytes(size - 8)
+            time.sleep(0.5)  # routes to the new subscriber settle
+            period = 1.0 / rate_hz
+            nxt = time.perf_counter()
+            for i in range(2 * n):
+                if i % 2 == 0:
+                    pub.put(msg)
+                else:
+                    raw_pub.put(struct.pack("<q", time.monotonic_ns()) + filler)
+                nxt += period
+                while time.perf_counter() < nxt:
+                    pass
+            time.sleep(0.2)
+            burst_msg = msg.model_copy(update={"request_id": 2})
+            for i in range(burst):
+                pub.put(burst_msg)
+                if i % 200 == 199:
+                    time.sleep(0.0005)  # DROP congestion control: give the link room to drain
+            res = out.get(timeout=90.0)
+        finally:
+            tx.close()
+    finally:
+        rx.join(5.0)
+        if rx.is_alive():
+            rx.kill()
+        router.terminate()
+        try:
+            router.wait(5.0)
+        except subprocess.TimeoutExpired:
+            router.kill()
+    typed, raw = np.asarray(res["typed"]), np.asarray(res["raw"])
+    if len(typed) < n * 0.9 or len(raw) < n * 0.9:
+        raise RuntimeError(f"lost messages: typed {len(typed)}/{n}, raw {len(raw)}/{n}")
+    out_d = {
+        "typed_p50_us": float(np.percentile(typed, 50)),
+        "typed_p99_us": float(np.percentile(typed, 99)),
+        "raw_p50_us": float(np.percentile(raw, 50)),
+        "raw_p99_us": float(np.percentile(raw, 99)),
+        "ratio_p50": float(np.percentile(typed, 50) / np.percentile(raw, 50)),
+        "msgs_per_s": float(res["burst_n"] / res["burst_s"]),
+        "payload_bytes": size,
+        "n": int(min(len(typed), len(raw))),
+        "burst_received": int(res["burst_n"]),
+        "burst_sent": burst,
+    }
+    return out_d
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="lago bench transport", description=__doc__.split("\n\n")[0])
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("-n", type=int, default=2000, help="latency samples per path (default 2000)")
+    p.add_argument("--burst", type=int, default=20000, help="messages in the throughput burst")
+    p.add_argument("--rate", type=float, default=1000.0, help="send rate of the latency phase, Hz")
+    args = p.parse_args(argv)
+    r = run(args.n, args.burst, args.rate)
+    if args.json:
+        print(json.dumps(r))
+    else:
+        print(f"payload {r['payload_bytes']} B, {r['n']} samples per path, machine: {os.cpu_count()} cores")
+        print(f"{'path':<8}{'p50 us':>10}{'p99 us':>10}")
+        print(f"{'typed':<8}{r['typed_p50_us']:>10.1f}{r['typed_p99_us']:>10.1f}")
+        print(f"{'raw':<8}{r['raw_p50_us']:>10.1f}{r['raw_p99_us']:>10.1f}")
+        print(f"ratio p50 {r['ratio_p50']:.2f}; typed throughput {r['msgs_per_s']:.0f} msg/s "
+              f"({r['burst_received']}/{r['burst_sent']} received)")
+    return 0
