@@ -1,0 +1,106 @@
+"""Inference service: answers ``policy/request`` with ``chunk/policy``.
+
+Stateless by design: each request carries its observations and future-action condition, so the
+service can be restarted, moved to a GPU host or replicated. Requests arrive on a latest-only
+subscription: when inference is slower than the request rate, older requests are superseded
+(counted) instead of queueing. The network runs in a worker thread so telemetry keeps flowing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import time
+from pathlib import Path
+from typing import Sequence
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.messages import PolicyChunk, PolicyRequest
+from common.service import Service, ServiceContext, run_service, service_argparser
+
+log = logging.getLogger("lago.inference")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class InferenceParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    checkpoint: str = str(ROOT / "checkpoints" / "pick_place_la_cfg")
+    device: str = "auto"
+    #: CFG guidance scale w (1 = conditional pass only)
+    guidance: float = Field(1.0, ge=0.0, le=10.0)
+    #: extra latency added before answering, for experiments
+    inject_latency_ms: float = Field(0.0, ge=0.0)
+    #: seed each request's noise with its request id (reproducible rollouts)
+    seeded: bool = True
+    num_steps: int | None = Field(None, ge=1, le=100)
+    threads: int = Field(2, ge=1)
+
+
+class InferenceService(Service):
+    """Diffusion policy inference (LA-CFG + goal head)."""
+
+    name = "inference"
+
+    def __init__(self, config, params=None):
+        super().__init__(config, params)
+        args = self.params.pop("_args", None)
+        for flag, key in (("checkpoint", "checkpoint"), ("device", "device"), ("guidance", "guidance"),
+                          ("inject_latency_ms", "inject_latency_ms")):
+            v = getattr(args, flag, None) if args is not None else None
+            if v is not None:
+                self.params[key] = v
+        self.p = InferenceParams(**self.params)
+        import torch
+
+        from services.inference.policy import Policy
+
+        torch.set_num_threads(self.p.threads)
+        if not Path(self.p.checkpoint).exists():
+            raise FileNotFoundError(f"checkpoint {self.p.checkpoint} does not exist (train one with `lago train`)")
+        self.policy = Policy.load(self.p.checkpoint, device=self.p.device)
+        log.info("loaded %s (%s, %.1f M params) on %s", self.policy.model_id, self.policy.variant,
+                 self.policy.params / 1e6, self.policy.device)
+
+    def answer(self, req: PolicyRequest) -> PolicyChunk:
+        """Run the policy for one request (raises ValueError on shapes the checkpoint cannot take)."""
+        t0 = time.perf_counter()
+        actions, goal = self.policy.predict(
+            req.obs, req.future_actions, w=self.p.guidance,
+            seed=req.request_id if self.p.seeded else None,
+            images=dict(req.images) if req.images else None, num_steps=self.p.num_steps,
+        )
+        ms = (time.perf_counter() - t0) * 1e3
+        return PolicyChunk(request_id=req.request_id, episode=req.episode, obs_step=req.obs_step, actions=actions,
+                           goal=goal, variant=self.policy.variant, model_id=self.policy.model_id[:128], inference_ms=ms)
+
+    async def run(self, ctx: ServiceContext) -> None:
+        requests = ctx.transport.subscribe_async(PolicyRequest)
+        pub = ctx.transport.publisher(PolicyChunk)
+        ctx.gauges["params_m"] = self.policy.params / 1e6
+        while not ctx.stopping.is_set():
+            req = await requests.get(timeout=0.5)
+            if req is None:
+                continue
+            try:
+                chunk = await asyncio.to_thread(self.answer, req)
+            except ValueError as exc:
+                ctx.counters.inc("rejected_requests")
+                log.warning("rejected request %d (obs step %d): %s", req.request_id, req.obs_step, exc)
+                continue
+            if self.p.inject_latency_ms > 0:
+                await asyncio.sleep(self.p.inject_latency_ms / 1e3)
+            ctx.latency.add("inference", chunk.inference_ms)
+            pub.put(chunk)
+            ctx.counters.inc("chunks")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p: argparse.ArgumentParser = service_argparser("inference", InferenceService.__doc__ or "")
+    p.add_argument("--checkpoint", help="checkpoint directory (overrides services.inference.params.checkpoint)")
+    p.add_argument("--device", help="auto (default: CUDA when present), cpu, cuda, cuda:1")
+    p.add_argument("--guidance", type=float, help="CFG guidance scale w")
+    p.add_argument("--inject-latency-ms", dest="inject_latency_ms", type=float, help="add latency for experiments")
+    return run_service(InferenceService, argv, parser=p)
