@@ -17,14 +17,21 @@ D right-hand sides. Row layout of M c = b (GCOPTER's order):
 
 Lower and upper bandwidths are both 6; LAPACK's banded LU (dgbtrf, partial pivoting) factorizes
 once per solve and dgbtrs solves both M c = b and the adjoint Mᵀ G = ∂K/∂c.
+
+Adjoint (GCOPTER's ``propogateGrad``): for any cost K(c, T), with Mᵀ G = ∂K/∂c,
+dK/dq_i = G[waypoint row of q_i], and dK/dT_i = ∂K/∂T_i − Σ_r G[r]·((∂M/∂T_i) c)[r] over the rows
+r that hold T_i, where each such row's (∂M/∂T_i) c is the next derivative of its condition at the
+end of piece i (snap, crackle, velocity, velocity, acceleration, jerk for a junction block).
 """
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.linalg.lapack import dgbtrf, dgbtrs
 
-__all__ = ["MincoS3", "energy", "energy_grad", "TAIL_MODES"]
+__all__ = ["MincoS3", "energy", "energy_grad", "energy_and_grad", "TAIL_MODES"]
 
 TAIL_MODES = ("free", "fixed")
 _KL = 6
@@ -77,6 +84,39 @@ def energy_grad(coeffs: np.ndarray, durations: np.ndarray, weights: np.ndarray |
     return gc, gt
 
 
+# Jerk energy of one piece and one dim as a quadratic form in (c3, c4, c5):
+# E = hᵀ Q(T) h with Q[a, b] = _EQ_COEF[a, b] * T**_EQ_POW[a, b]; ∂E/∂T = hᵀ Q'(T) h (jerk² at T).
+_EQ_COEF = np.array([[36.0, 72.0, 120.0], [72.0, 192.0, 360.0], [120.0, 360.0, 720.0]])
+_EQ_POW = np.array([[1, 2, 3], [2, 3, 4], [3, 4, 5]])
+_EQD_COEF = _EQ_COEF * _EQ_POW
+_EQD_POW = _EQ_POW - 1
+_EQ2_COEF = np.concatenate([_EQ_COEF, _EQD_COEF])
+_EQ2_POW = np.concatenate([_EQ_POW, _EQD_POW])
+
+
+def energy_and_grad(coeffs: np.ndarray, durations: np.ndarray, weights: np.ndarray,
+                    per_piece: bool = False):
+    """Σ_d w_d E_d and its partials w.r.t. coeffs (N, 6, D) and durations (N,), in one pass.
+
+    With ``per_piece`` the energy is returned per piece, (N,), instead of as a float.
+    """
+    t = durations
+    pw = np.empty((t.shape[0], 6))
+    pw[:, 0] = 1.0
+    pw[:, 1:] = t[:, None]
+    np.cumprod(pw, axis=1, out=pw)
+    q2 = _EQ2_COEF * pw[:, _EQ2_POW]  # (N, 6, 3): rows 0..2 = Q, rows 3..5 = Q'
+    h = coeffs[:, 3:6]  # (N, 3, D)
+    qh2 = q2 @ (h * weights)  # (N, 6, D)
+    qh = qh2[:, :3]  # ½ ∂E/∂h
+    hq = h * qh
+    e = hq.sum(axis=(1, 2)) if per_piece else float(hq.sum())
+    gc = np.zeros_like(coeffs)
+    gc[:, 3:6] = 2.0 * qh
+    gt = (h * qh2[:, 3:]).sum(axis=(1, 2))
+    return e, gc, gt
+
+
 class MincoS3:
     """The MINCO s = 3 map (head, waypoints, tail, T) -> quintic coefficients.
 
@@ -102,86 +142,26 @@ class MincoS3:
         self.tail = tail
         n = self.n
         self._size = 6 * n
-        self._build_pattern()
+        (self._junction_dorders, self._tail_dorders, self._q_rows, self._ab_template,
+         self._b_rows, self._b_cols, self._b_src, self._adj_src, self._adj_piece) = _pattern(n, tail)
         self._lu = None
         self._piv = None
         self.coeffs = None  # (N, 6, D) after solve
         self.durations = None
 
-    # ------------------------------------------------------------------ band
-    def _build_pattern(self) -> None:
-        """Index pattern of M: (row, col, kind, piece) for every nonzero, fixed for (N, tail).
-
-        ``kind`` selects the value: a constant, or a power/derivative coefficient of T_piece.
-        Values are filled in :meth:`_fill` from a (N, 4, 6) table of derivative bases at T.
-        """
-        n = self.n
-        rows, cols, const, dorder, piece, sign = [], [], [], [], [], []
-
-        def add_const(r, c, v):
-            rows.append(r); cols.append(c); const.append(v); dorder.append(-1); piece.append(0); sign.append(1.0)
-
-        def add_basis(r, i, order, s=1.0):
-            # row r gets s * d^order/dτ^order β(τ) at τ = T_i over piece i's 6 columns
-            for k in range(order, 6):  # lower powers vanish after differentiation
-                rows.append(r); cols.append(6 * i + k); const.append(0.0)
-                dorder.append(order * 6 + k); piece.append(i); sign.append(s)
-
-        add_const(0, 0, 1.0)
-        add_const(1, 1, 1.0)
-        add_const(2, 2, 2.0)
-        for i in range(n - 1):
-            r0 = 6 * i + 3
-            nxt = 6 * (i + 1)
-            add_basis(r0 + 0, i, 3); add_const(r0 + 0, nxt + 3, -6.0)
-            add_basis(r0 + 1, i, 4); add_const(r0 + 1, nxt + 4, -24.0)
-            add_basis(r0 + 2, i, 0)
-            add_basis(r0 + 3, i, 0); add_const(r0 + 3, nxt + 0, -1.0)
-            add_basis(r0 + 4, i, 1); add_const(r0 + 4, nxt + 1, -1.0)
-            add_basis(r0 + 5, i, 2); add_const(r0 + 5, nxt + 2, -2.0)
-        r0 = 6 * n - 3
-        if self.tail == "fixed":
-            tail_orders = (0, 1, 2)
-        else:
-            tail_orders = (0, 3, 4)
-        for j, order in enumerate(tail_orders):
-            add_basis(r0 + j, n - 1, order)
-        self._rows = np.array(rows)
-        self._cols = np.array(cols)
-        self._const = np.array(const)
-        self._dorder = np.array(dorder)
-        self._piece = np.array(piece)
-        self._sign = np.array(sign)
-        self._is_basis = self._dorder >= 0
-        self._brow = _KL + _KU + self._rows - self._cols  # LAPACK band storage row
-        # Orders of the rows that depend on T_i, for the adjoint: (∂M/∂T_i) c evaluated at T_i is
-        # the next derivative of the row's condition. Interior junction rows 6i+3..6i+8 give
-        # snap, crackle, vel, vel, acc, jerk; tail rows give (vel, acc, jerk) or (vel, snap, crackle).
-        self._junction_dorders = np.array([4, 5, 1, 1, 2, 3])
-        self._tail_dorders = np.array([1, 2, 3]) if self.tail == "fixed" else np.array([1, 4, 5])
-        # Waypoint rows in b (interior waypoints then the end position).
-        self._q_rows = np.concatenate([6 * np.arange(n - 1) + 5, [6 * n - 3]]).astype(int)
-
     @staticmethod
-    def _deriv_basis(t: np.ndarray, max_order: int = 5) -> np.ndarray:
-        """(N, max_order+1, 6): d^r/dτ^r τ^k at τ = t for r = 0..max_order, k = 0..5."""
-        n = t.shape[0]
-        pw = np.ones((n, 6))
-        for k in range(1, 6):
-            pw[:, k] = pw[:, k - 1] * t
-        out = np.zeros((n, max_order + 1, 6))
-        for r in range(max_order + 1):
-            fall = _FALL6[r]
-            out[:, r, r:] = fall[r:] * pw[:, : 6 - r]
-        return out
+    def _deriv_basis(t: np.ndarray) -> np.ndarray:
+        """(N, 6, 6): d^r/dτ^r τ^k at τ = t for derivative order r = 0..5 and power k = 0..5."""
+        pw = np.empty((t.shape[0], 7))  # powers 0..5 then a zero column for vanishing terms
+        pw[:, 0] = 1.0
+        pw[:, 1:6] = t[:, None]
+        np.cumprod(pw[:, :6], axis=1, out=pw[:, :6])
+        pw[:, 6] = 0.0
+        return pw[:, _SHIFT6] * _FALL6
 
     def _fill(self, basis: np.ndarray) -> np.ndarray:
-        ab = np.zeros((_LDAB, self._size))
-        vals = self._const.copy()
-        m = self._is_basis
-        flat = basis[:, :5, :].reshape(self.n, 30)  # orders 0..4 used in M
-        vals[m] = self._sign[m] * flat[self._piece[m], self._dorder[m]]
-        ab[self._brow, self._cols] = vals
+        ab = self._ab_template.copy()
+        ab[self._b_rows, self._b_cols] = basis.reshape(-1)[self._b_src]  # every sign is +1
         return ab
 
     # ----------------------------------------------------------------- solve
@@ -201,16 +181,17 @@ class MincoS3:
             raise ValueError(f"durations: expected shape ({n},), got {durations.shape}")
         if not np.all(np.isfinite(durations)) or np.any(durations <= 0):
             raise ValueError("durations: must be finite and > 0")
+        return self.solve_rhs(durations, self.rhs(head, waypoints, tail_va))
+
+    def rhs(self, head: np.ndarray, waypoints: np.ndarray, tail_va: np.ndarray | None = None):
+        """Right-hand side b (6N, D) of M c = b; arguments as in :meth:`solve` (shapes checked)."""
+        n, d = self.n, self.dim
         head = np.asarray(head, dtype=np.float64)
         waypoints = np.asarray(waypoints, dtype=np.float64)
         if head.shape != (3, d):
             raise ValueError(f"head: expected shape (3, {d}), got {head.shape}")
         if waypoints.shape != (n, d):
             raise ValueError(f"waypoints: expected shape ({n}, {d}), got {waypoints.shape}")
-        basis = self._deriv_basis(durations)
-        lu, piv, info = dgbtrf(self._fill(basis), _KL, _KU, overwrite_ab=1)
-        if info != 0:
-            raise ValueError(f"durations: MINCO system is singular (LAPACK info {info})")
         b = np.zeros((self._size, d))
         b[0:3] = head
         b[self._q_rows] = waypoints
@@ -219,11 +200,22 @@ class MincoS3:
             if tail_va.shape != (2, d):
                 raise ValueError(f"tail_va: expected shape (2, {d}), got {tail_va.shape}")
             b[6 * n - 2: 6 * n] = tail_va
-        c, info = dgbtrs(lu, _KL, _KU, b, piv, trans=0, overwrite_b=1)
+        return b
+
+    def solve_rhs(self, durations: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Coefficients (N, 6, D) for a prepared right-hand side (see :meth:`rhs`); no checks on b.
+
+        The hot path of the optimizer: durations must be a finite, positive (N,) float array.
+        """
+        basis = self._deriv_basis(durations)
+        lu, piv, info = dgbtrf(self._fill(basis), _KL, _KU, overwrite_ab=1)
+        if info != 0:
+            raise ValueError(f"durations: MINCO system is singular (LAPACK info {info})")
+        c, info = dgbtrs(lu, _KL, _KU, b, piv, trans=0)
         self._lu, self._piv = lu, piv
         self._basis = basis
         self.durations = durations
-        self.coeffs = c.reshape(n, 6, d)
+        self.coeffs = c.reshape(self.n, 6, self.dim)
         return self.coeffs
 
     # --------------------------------------------------------------- adjoint
@@ -240,20 +232,81 @@ class MincoS3:
         G, info = dgbtrs(self._lu, _KL, _KU, gc, self._piv, trans=1)
         grad_q = G[self._q_rows]
         grad_head = G[0:3].copy()
-        c = self.coeffs  # (N, 6, D)
-        basis = self._basis  # (N, 6, 6)
-        # Derivatives of every piece at its end for the needed orders: (N, 6 orders, D)
-        ends = np.einsum("nrk,nkd->nrd", basis, c)
-        grad_t_total = np.array(grad_t, dtype=np.float64, copy=True)
-        if n > 1:
-            # Rows 6i+3..6i+8 for i < N-1 depend on T_i.
-            gj = G[3: 6 * n - 3].reshape(n - 1, 6, d)
-            dm = ends[: n - 1][:, self._junction_dorders, :]  # (N-1, 6, D)
-            grad_t_total[: n - 1] -= np.einsum("nrd,nrd->n", gj, dm)
-        gt_rows = G[6 * n - 3:]
-        dm_tail = ends[n - 1][self._tail_dorders]
-        grad_t_total[n - 1] -= np.sum(gt_rows * dm_tail)
+        ends = (self._basis @ self.coeffs).reshape(n * 6, d)  # derivatives at piece ends
+        contrib = (G[3:] * ends[self._adj_src]).sum(axis=1)
+        grad_t_total = np.asarray(grad_t, dtype=np.float64) - np.bincount(
+            self._adj_piece, weights=contrib, minlength=n)
         return grad_q, grad_t_total, grad_head
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern(n: int, tail: str):
+    """Index tables of M for (N, tail), cached so repeated problems of one size skip the loops.
+
+    A nonzero of M is either a constant (``dorder`` = -1) or entry ``dorder`` = 6·order + power
+    of the derivative basis of piece ``piece`` at its end time T_piece.
+    """
+    rows, cols, const, dorder, piece = [], [], [], [], []
+
+    def add_const(r, c, v):
+        rows.append(r); cols.append(c); const.append(v); dorder.append(-1); piece.append(0)
+
+    def add_basis(r, i, order):
+        # row r gets d^order/dτ^order β(τ) at τ = T_i over piece i's 6 columns
+        for k in range(order, 6):  # lower powers vanish after differentiation
+            rows.append(r); cols.append(6 * i + k); const.append(0.0)
+            dorder.append(order * 6 + k); piece.append(i)
+
+    add_const(0, 0, 1.0)
+    add_const(1, 1, 1.0)
+    add_const(2, 2, 2.0)
+    for i in range(n - 1):
+        r0 = 6 * i + 3
+        nxt = 6 * (i + 1)
+        add_basis(r0 + 0, i, 3); add_const(r0 + 0, nxt + 3, -6.0)
+        add_basis(r0 + 1, i, 4); add_const(r0 + 1, nxt + 4, -24.0)
+        add_basis(r0 + 2, i, 0)
+        add_basis(r0 + 3, i, 0); add_const(r0 + 3, nxt + 0, -1.0)
+        add_basis(r0 + 4, i, 1); add_const(r0 + 4, nxt + 1, -1.0)
+        add_basis(r0 + 5, i, 2); add_const(r0 + 5, nxt + 2, -2.0)
+    r0 = 6 * n - 3
+    if tail == "fixed":
+        tail_orders = (0, 1, 2)
+    else:
+        tail_orders = (0, 3, 4)
+    for j, order in enumerate(tail_orders):
+        add_basis(r0 + j, n - 1, order)
+    rows = np.array(rows)
+    cols = np.array(cols)
+    const = np.array(const)
+    dorder = np.array(dorder)
+    piece = np.array(piece)
+    brow = _KL + _KU + rows - cols  # LAPACK band storage row
+    # Orders of the rows that depend on T_i, for the adjoint: (∂M/∂T_i) c evaluated at T_i is
+    # the next derivative of the row's condition. Interior junction rows 6i+3..6i+8 give
+    # snap, crackle, vel, vel, acc, jerk; tail rows give (vel, acc, jerk) or (vel, snap, crackle).
+    junction_dorders = np.array([4, 5, 1, 1, 2, 3])
+    tail_dorders = np.array([1, 2, 3]) if tail == "fixed" else np.array([1, 4, 5])
+    # Waypoint rows in b (interior waypoints then the end position).
+    q_rows = np.concatenate([6 * np.arange(n - 1) + 5, [6 * n - 3]]).astype(int)
+    is_basis = dorder >= 0
+    # Band storage with the constant entries already in place; the T-dependent entries (all
+    # with sign +1) are copied per solve from the flattened (N, 6, 6) derivative basis.
+    ab_template = np.zeros((_LDAB, 6 * n))
+    ab_template[brow[~is_basis], cols[~is_basis]] = const[~is_basis]
+    b_rows = brow[is_basis]
+    b_cols = cols[is_basis]
+    b_src = piece[is_basis] * 36 + dorder[is_basis]
+    # For the adjoint: rows 3..6N-1 of M depend on T of one piece each; the row's (∂M/∂T) c is
+    # derivative ``order`` of that piece at its end.
+    orders = np.concatenate([np.tile(junction_dorders, n - 1), tail_dorders])
+    pieces = np.concatenate([np.repeat(np.arange(n - 1), 6), np.full(3, n - 1)])
+    adj_src = pieces * 6 + orders  # index into the (N*6) rows of basis @ c
+    out = (junction_dorders, tail_dorders, q_rows, ab_template, b_rows, b_cols, b_src, adj_src,
+           pieces)
+    for arr in out:
+        arr.flags.writeable = False  # shared between instances through the cache
+    return out
 
 
 def _falling() -> np.ndarray:
@@ -268,3 +321,5 @@ def _falling() -> np.ndarray:
 
 
 _FALL6 = _falling()
+# _SHIFT6[r, k] = k - r where k >= r, else 6 (the zero column): power of τ left after r derivatives.
+_SHIFT6 = np.array([[k - r if k >= r else 6 for k in range(6)] for r in range(6)])

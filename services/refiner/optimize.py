@@ -15,7 +15,7 @@ Choices, and why:
 - **Start.** The trajectory starts exactly at the given start state, so consecutive chunks join
   C² (position, velocity and acceleration match at the splice). Keypoint 0 sits at the same step
   and is therefore replaced by the start position; ``RefineResult.start_gap`` reports how far the
-  chunk's first action was from the committed state (this gap is what CON measures).
+  chunk's first action was from the committed state (one term of what CON measures).
 - **Tail.** ``tail="free"`` (default): end velocity and acceleration are free, which gives the
   natural minimum-jerk end conditions jerk = snap = 0. The next chunk splices in before the end
   of this one, so forcing a stop there would only slow the motion down. ``tail="stop"`` forces
@@ -23,6 +23,15 @@ Choices, and why:
 - **Durations.** T_i = T_min + φ(τ_i) with GCOPTER's C² map φ: ℝ → ℝ>0 (notes B5); the
   optimizer works on τ. T_min (default 0.5 steps) keeps durations away from 0: without it a pause
   (repeated keypoints, zero energy) would be squeezed towards zero time by λ_T.
+  ``time_mode="fixed_total"`` instead keeps ΣT equal to the initial total (K−1 steps by default)
+  and only redistributes it, T = T_min + (ΣT − N·T_min)·softmax(τ); then λ_T plays no part and
+  the refined chunk ends on the step the executor expects.
+- **Weights.** λ_T = 5000 balances, at the nominal one step per keypoint, the jerk that ~2 mm of
+  keypoint noise produces (the benchmark's chunks keep ~6.6 of 7 steps on average). With much
+  smoother keypoints the same λ_T speeds the motion up until T_min or the v/a limits bind; with
+  noisier ones it slows it down. Rot6d energy is weighted by ``rot_length``² (0.01): the jerk of a
+  point 10 cm from the flange. λ_P = 1e6 on the cubed normalized violation keeps the remaining
+  violation well inside the 3 % (v, a) and 2 mm (box) margins.
 - **Repeated keypoints** are legal (a robot that pauses) and give a valid trajectory: the linear
   system M(T) is non-singular for any T > 0 whatever the waypoints are, and T_min prevents the
   time collapse. Zero or negative durations and NaN/Inf input raise ``ValueError``.
@@ -38,26 +47,36 @@ Choices, and why:
   keypoints, C² with the start state) on the optimized durations, and does not enter J.
   ``gripper_rest_to_rest=False`` puts it into MINCO like the other dims.
 
+Solver. A small L-BFGS (:func:`lbfgs`, LBFGS-Lite's structure: Lewis-Overton line search,
+cautious updates) with a diagonal preconditioner from the per-piece energies, stopping on a
+relative decrease below ``rel_tol`` (1e-3) over 2 iterations or at ``max_iter``; ~8 iterations and
+~11 evaluations per chunk on the benchmark, whose costs end within ~0.3 % of a tight solve.
+
 Softened waypoints (``waypoint_weight`` set): the waypoints q_1..q_{K-1} become decision
 variables with the extra cost w Σ‖q_i − a_i‖² (SI units). The refined trajectory then no longer
 passes exactly through the chunk's actions: ISJ goes down (the spline need not follow the
 policy's sample noise) while the trajectory deviates from the chunk by roughly (energy gradient)/w.
 CON measured against the raw chunk grows by that deviation; at the splice itself continuity is
-unchanged (the start state is always exact). As w → ∞ it recovers the hard problem.
+unchanged (the start state is always exact). As w → ∞ it recovers the hard problem. For scale:
+a waypoint's jerk-energy stiffness is ~1e7 per m² at one-step pieces, so w must be of that
+order for the waypoints to stay within about a millimetre. Rest-to-rest dims (the gripper) keep
+hard waypoints. Soft waypoints can also pull a keypoint that lies outside the box back inside,
+which hard waypoints cannot.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize
 
 from common.trajectory import Trajectory
-from services.refiner.minco import MincoS3, energy, energy_grad
+from services.refiner.minco import MincoS3, energy, energy_and_grad
 
-__all__ = ["RefineParams", "RefineResult", "refine", "time_map", "time_map_inverse", "check_bounds"]
+__all__ = ["RefineParams", "RefineResult", "refine", "lbfgs", "time_map", "time_map_inverse",
+           "check_bounds"]
 
 DEFAULT_POS_LO = (0.25, -0.45, 0.02)
 DEFAULT_POS_HI = (0.80, 0.45, 0.60)
@@ -68,8 +87,8 @@ class RefineParams:
     """Weights, limits and solver settings. Limits are SI (m, m/s, m/s²)."""
 
     lambda_energy: float = 1.0          # λ_E on ∫‖jerk‖² (SI)
-    lambda_time: float = 100.0          # λ_T on total duration (s)
-    lambda_penalty: float = 1.0e4       # λ_P on the normalized limit penalty
+    lambda_time: float = 5000.0         # λ_T on total duration (s); see the module docstring
+    lambda_penalty: float = 1.0e6       # λ_P on the normalized limit penalty
     dt: float = 0.1                     # seconds per step
     pos_lo: tuple = DEFAULT_POS_LO      # workspace box on dims pos_dims
     pos_hi: tuple = DEFAULT_POS_HI
@@ -79,17 +98,19 @@ class RefineParams:
     gripper_dim: int | None = 9         # used only when dim > gripper_dim
     gripper_range: tuple = (0.0, 1.0)
     gripper_rest_to_rest: bool = True
-    energy_weights: tuple | None = None  # (D,) weights of each dim's jerk energy; default ones
-    pos_scale: float = 0.01             # m; normalizes box violations
+    energy_weights: tuple | None = None  # (D,) weights of each dim's jerk energy; None: see docs
+    rot_length: float = 0.1             # m; default rot6d energy weight is rot_length**2
+    pos_scale: float = 0.002            # m; normalizes box violations
     margin: float = 0.03                # fraction of v/a limits held back inside the penalty
     pos_margin: float = 0.002           # m held back inside the box in the penalty
     kappa: int = 8                      # penalty samples per piece (κ intervals)
     check_samples: int = 32             # samples per piece for the final bounds check
     init_duration: float = 1.0          # steps, initial guess for every piece
     min_duration: float = 0.5           # steps, T_min of the duration map
-    max_iter: int = 40                  # L-BFGS iterations per solve
-    rel_tol: float = 1e-6               # relative cost decrease to stop
+    max_iter: int = 20                  # L-BFGS iterations per solve
+    rel_tol: float = 1e-3               # relative cost decrease over 2 iterations to stop
     tail: str = "free"                  # "free" or "stop"
+    time_mode: str = "free"             # "free" (λ_T ΣT) or "fixed_total" (ΣT = ΣT_init)
     waypoint_weight: float | None = None  # None: hard waypoints; else soft with this weight
     penalty_retries: int = 2
 
@@ -100,7 +121,7 @@ class RefineParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
-        for name in ("lambda_energy", "lambda_time", "margin", "pos_margin", "rel_tol"):
+        for name in ("lambda_energy", "lambda_time", "margin", "pos_margin", "rel_tol", "rot_length"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
@@ -123,6 +144,8 @@ class RefineParams:
                 raise ValueError(f"{name}: must be an int >= 1, got {v!r}")
         if not (isinstance(self.penalty_retries, int) and self.penalty_retries >= 0):
             raise ValueError("penalty_retries: must be an int >= 0")
+        if self.time_mode not in ("free", "fixed_total"):
+            raise ValueError(f"time_mode: must be 'free' or 'fixed_total', got {self.time_mode!r}")
         if self.tail not in ("free", "stop"):
             raise ValueError(f"tail: must be 'free' or 'stop', got {self.tail!r}")
         if self.waypoint_weight is not None:
@@ -133,6 +156,20 @@ class RefineParams:
             ew = np.asarray(self.energy_weights, dtype=float)
             if ew.ndim != 1 or not np.all(np.isfinite(ew)) or np.any(ew < 0):
                 raise ValueError("energy_weights: must be a 1-D array of finite values >= 0")
+
+    def default_energy_weights(self, dim: int) -> np.ndarray:
+        """1 on position, rot_length² on rot6d (dims 3..8 of the 10-D layout), 0 on the gripper.
+
+        rot_length² makes a rot6d jerk cost what the jerk of a point rot_length from the flange
+        costs; the gripper is a command, its timing is not worth slowing the arm for.
+        """
+        w = np.ones(dim)
+        if dim == 10:
+            w[3:9] = self.rot_length ** 2
+        gd = self.gripper_dim
+        if gd is not None and gd < dim:
+            w[gd] = 0.0
+        return w
 
     def limits(self, dim: int):
         """Per-dim limits in step time: (lo, hi, vmax, amax), each (D,), ±inf where unbounded."""
@@ -174,14 +211,17 @@ class RefineResult:
 
 # ----------------------------------------------------------------------------- time map
 def time_map(tau: np.ndarray):
-    """GCOPTER's C² map ℝ → ℝ>0 and its derivative: (T, dT/dτ)."""
+    """GCOPTER's C² map ℝ → ℝ>0 and its derivative: (T, dT/dτ).
+
+    T = ½τ² + τ + 1 for τ > 0 and 1/(½τ² − τ + 1) for τ <= 0, i.e. T(τ) = 1/T(−τ); with
+    P = ½|τ|² + |τ| + 1 that is T = P or 1/P, and dT/dτ = (|τ| + 1) or (|τ| + 1)/P².
+    """
     tau = np.asarray(tau, dtype=np.float64)
+    a = np.abs(tau)
+    d = a + 1.0
+    p = 0.5 * a * a + d
     pos = tau > 0
-    den = 0.5 * tau * tau - tau + 1.0
-    t_neg = 1.0 / den
-    t = np.where(pos, 0.5 * tau * tau + tau + 1.0, t_neg)
-    dt = np.where(pos, tau + 1.0, (1.0 - tau) * t_neg * t_neg)
-    return t, dt
+    return np.where(pos, p, 1.0 / p), np.where(pos, d, d / (p * p))
 
 
 def time_map_inverse(t: np.ndarray) -> np.ndarray:
@@ -214,27 +254,175 @@ def _rest_to_rest(head: np.ndarray, q: np.ndarray, durations: np.ndarray) -> np.
     return c
 
 
+# ----------------------------------------------------------------------------- L-BFGS
+def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float = 1e-6,
+          past: int = 3, max_ls: int = 16, g_tol: float = 1e-10, precond=None):
+    """Minimize ``fun(x) -> (f, grad)`` by L-BFGS with a Lewis-Overton weak-Wolfe line search.
+
+    The structure follows LBFGS-Lite as GCOPTER uses it (notes B8): bracketing/bisecting line
+    search valid for piecewise-C² costs, cautious pair updates, stop on a relative decrease below
+    ``rel_tol`` over ``past`` iterations. Written here because for problems of ~10 variables
+    scipy's L-BFGS-B wrapper costs more per iteration than the cost function itself.
+
+    ``precond()``, if given, returns the inverse of a diagonal Hessian estimate at the point of
+    the last accepted evaluation; it replaces the scalar initial Hessian sᵀy/yᵀy.
+
+    Returns (x, f, iterations, converged, message).
+    """
+    c1, c2 = 1e-4, 0.9
+    x = np.array(x0, dtype=np.float64)
+    f, g = fun(x)
+    if not (math.isfinite(f) and np.all(np.isfinite(g))):
+        return x, f, 0, False, "non-finite cost or gradient at the initial point"
+    s_hist: list[np.ndarray] = []
+    y_hist: list[np.ndarray] = []
+    rho_hist: list[float] = []
+    f_hist = [f]
+    gnorm = math.sqrt(float(g @ g))
+    if gnorm <= g_tol:
+        return x, f, 0, True, "gradient below tolerance at the initial point"
+    hinv = precond() if precond is not None else None
+    if hinv is not None:
+        d = -hinv * g
+        step = 1.0
+    else:
+        d = -g
+        step = 1.0 / gnorm
+    it = 0
+    restarted = False
+    while it < max_iter:
+        gd = float(g @ d)
+        if gd >= 0.0:  # not a descent direction (numerical trouble): restart from steepest descent
+            s_hist.clear(); y_hist.clear(); rho_hist.clear()
+            d = -g
+            gd = -float(g @ g)
+            step = 1.0 / math.sqrt(-gd)
+        lo, hi = 0.0, math.inf
+        accepted = False
+        best = None  # best Armijo-satisfying trial, used if the curvature test never passes
+        for _ in range(max_ls):
+            x_new = x + step * d
+            f_new, g_new = fun(x_new)
+            if not math.isfinite(f_new) or f_new > f + c1 * step * gd:
+                hi = step
+            elif float(g_new @ d) < c2 * gd:
+                lo = step
+                if best is None or f_new < best[1]:
+                    best = (x_new, f_new, g_new)
+            else:
+                accepted = True
+                break
+            step = 0.5 * (lo + hi) if hi < math.inf else 2.0 * step
+        it += 1
+        if not accepted:
+            if best is None:
+                if (s_hist or precond is not None) and not restarted:
+                    # Retry once along the plain gradient with fresh memory.
+                    s_hist.clear(); y_hist.clear(); rho_hist.clear()
+                    restarted = True
+                    precond = None
+                    hinv = None
+                    d = -g
+                    step = 1.0 / math.sqrt(float(g @ g))
+                    continue
+                return x, f, it, False, "line search failed"
+            x_new, f_new, g_new = best
+        s_vec = x_new - x
+        y_vec = g_new - g
+        x, f, g = x_new, f_new, g_new
+        if precond is not None:
+            # The last evaluation was the accepted one, so the estimate belongs to x.
+            hinv = precond()
+        f_hist.append(f)
+        sy = float(s_vec @ y_vec)
+        if sy > 1e-12 * float(s_vec @ s_vec) * max(1.0, math.sqrt(float(g @ g))):
+            if len(s_hist) == mem:
+                s_hist.pop(0); y_hist.pop(0); rho_hist.pop(0)
+            s_hist.append(s_vec); y_hist.append(y_vec); rho_hist.append(1.0 / sy)
+        if float(np.max(np.abs(g))) <= g_tol * max(1.0, float(np.max(np.abs(x)))):
+            return x, f, it, True, "gradient below tolerance"
+        if len(f_hist) > past:
+            f_old = f_hist[-1 - past]
+            if (f_old - f) <= rel_tol * max(abs(f), 1e-300):
+                return x, f, it, True, "relative decrease below tolerance"
+        # Two-loop recursion.
+        q = -g
+        alphas = []
+        for s_i, y_i, r_i in zip(reversed(s_hist), reversed(y_hist), reversed(rho_hist)):
+            a_i = r_i * float(s_i @ q)
+            alphas.append(a_i)
+            q = q - a_i * y_i
+        if hinv is not None:
+            q = q * hinv
+        elif s_hist:
+            q = q * (1.0 / (rho_hist[-1] * float(y_hist[-1] @ y_hist[-1])))
+        for (s_i, y_i, r_i), a_i in zip(zip(s_hist, y_hist, rho_hist), reversed(alphas)):
+            b_i = r_i * float(y_i @ q)
+            q = q + (a_i - b_i) * s_i
+        d = q
+        step = 1.0
+    return x, f, it, False, "iteration limit"
+
+
 # ----------------------------------------------------------------------------- checks
 def check_bounds(traj: Trajectory, params: RefineParams, samples_per_piece: int | None = None):
-    """Largest SI excess over each limit kind, by dense sampling: dict position/velocity/acceleration."""
+    """Largest SI excess over each limit kind, by dense sampling: dict position/velocity/acceleration.
+
+    Each piece is sampled at ``samples_per_piece`` + 1 evenly spaced points, ends included.
+    """
     n_s = samples_per_piece or params.check_samples
-    lo, hi, vmax, amax = params.limits(traj.dim)
-    frac = np.linspace(0.0, 1.0, n_s + 1)
-    knots = np.concatenate([[0.0], np.cumsum(traj.durations)])
-    ts = traj.t0 + (knots[:-1, None] + traj.durations[:, None] * frac[None, :]).ravel()
-    p = traj.evaluate(ts, 0)
-    v = traj.evaluate(ts, 1)
-    a = traj.evaluate(ts, 2)
+    return _excess(np.transpose(traj.coeffs, (0, 2, 1)), traj.durations, params, n_s)
+
+
+def _sample_basis(n_intervals: int) -> np.ndarray:
+    """(3, J, 6): d^r/ds^r s^k at s = j/n_intervals, r = 0..2."""
+    frac = np.arange(n_intervals + 1) / n_intervals
+    out = np.zeros((3, frac.size, 6))
+    for r in range(3):
+        for k in range(r, 6):
+            out[r, :, k] = math.factorial(k) / math.factorial(k - r) * frac ** (k - r)
+    return out
+
+
+def _excess(c: np.ndarray, t: np.ndarray, params: RefineParams, n_s: int) -> dict:
+    """SI excess of the spline with coefficients c (N, 6, D) and durations t over every limit."""
+    lo, hi, vmax, amax = params.limits(c.shape[2])
+    basis = _sample_basis(n_s)
+    pw = t[:, None] ** np.arange(6)
+    ct = c * pw[:, :, None]  # value at s·T is Σ_k s^k (c_k T^k); derivative r gains T^-r
+    p = basis[0] @ ct
+    v = (basis[1] @ ct) / t[:, None, None]
+    a = (basis[2] @ ct) / (t * t)[:, None, None]
     with np.errstate(invalid="ignore"):
-        ex_p = np.max(np.maximum(np.nan_to_num(p - hi, nan=0.0, neginf=0.0),
-                                 np.nan_to_num(lo - p, nan=0.0, neginf=0.0)), initial=0.0)
-        ex_v = np.max(np.nan_to_num(np.abs(v) - vmax, neginf=0.0), initial=0.0) / params.dt
-        ex_a = np.max(np.nan_to_num(np.abs(a) - amax, neginf=0.0), initial=0.0) / params.dt ** 2
-    return {"position": float(max(ex_p, 0.0)), "velocity": float(max(ex_v, 0.0)),
-            "acceleration": float(max(ex_a, 0.0))}
+        ex_p = max(float(np.max(p - hi, initial=0.0)), float(np.max(lo - p, initial=0.0)))
+        ex_v = float(np.max(np.abs(v) - vmax, initial=0.0)) / params.dt
+        ex_a = float(np.max(np.abs(a) - amax, initial=0.0)) / params.dt ** 2
+    return {"position": ex_p, "velocity": ex_v, "acceleration": ex_a}
 
 
 # ----------------------------------------------------------------------------- problem
+@functools.lru_cache(maxsize=16)
+def _penalty_tables(kappa: int):
+    """Constant sampling tables for κ intervals per piece (pure; cached).
+
+    frac (J,) sample fractions, trap (J,) trapezoid weights, trap·frac, S (4J, 6) with
+    S[r·J + j, k] = d^r/ds^r s^k at s = frac_j for r = 0..3, and S's first 3J rows transposed.
+    """
+    j = kappa + 1
+    frac = np.arange(j) / kappa
+    trap = np.ones(j)
+    trap[0] = trap[-1] = 0.5
+    s_all = np.zeros((4, j, 6))
+    for r in range(4):
+        for k in range(r, 6):
+            s_all[r, :, k] = math.factorial(k) / math.factorial(k - r) * frac ** (k - r)
+    s_all = s_all.reshape(4 * j, 6)
+    s_t3 = np.ascontiguousarray(s_all[: 3 * j].T)
+    out = (frac, trap, trap * frac, s_all, s_t3)
+    for arr in out:
+        arr.flags.writeable = False
+    return out
+
 class _Problem:
     """Cost and gradient of the refinement problem for one chunk (step-time internals)."""
 
@@ -253,126 +441,189 @@ class _Problem:
         self.rest = np.array(rest, dtype=int)
         self.spl = np.array([d for d in range(dim) if d not in rest], dtype=int)
         self.minco = MincoS3(n, len(self.spl), "free" if params.tail == "free" else "fixed")
-        ew = np.ones(dim) if params.energy_weights is None else np.asarray(params.energy_weights, float)
+        ew = params.default_energy_weights(dim) if params.energy_weights is None else \
+            np.asarray(params.energy_weights, float)
         if ew.shape != (dim,):
             raise ValueError(f"energy_weights: expected length {dim}, got {ew.shape[0]}")
         dtv = params.dt
         # SI scaling of step-time quantities: E_SI = E_step / dt^5, T_SI = dt T_step.
         self.w_energy = params.lambda_energy * ew[self.spl] / dtv ** 5
-        self.w_time = params.lambda_time * dtv
+        self.fixed_total = params.time_mode == "fixed_total"
+        self.t_total = float(n * params.init_duration)  # replaced by refine() from init_durations
+        # A fixed total makes λ_T ΣT a constant: drop it.
+        self.w_time = 0.0 if self.fixed_total else params.lambda_time * dtv
         self.lam_p = params.lambda_penalty
         # Penalty dims: spline dims with any finite limit.
         lo_s, hi_s, vm_s, am_s = lo[self.spl], hi[self.spl], vmax[self.spl], amax[self.spl]
         bounded = np.isfinite(lo_s) | np.isfinite(hi_s) | np.isfinite(vm_s) | np.isfinite(am_s)
         self.pd = np.nonzero(bounded)[0]  # indices into spline dims
+        # A slice (a view, no copy) when the penalized dims are contiguous, as with the default.
+        if self.pd.size == 0:
+            self.pd_sel = None
+        elif np.all(np.diff(self.pd) == 1):
+            self.pd_sel = slice(int(self.pd[0]), int(self.pd[-1]) + 1)
+        else:
+            self.pd_sel = self.pd
         m, pm = params.margin, params.pos_margin
         span = hi_s - lo_s
         pm_eff = np.minimum(pm, 0.25 * np.where(np.isfinite(span), span, np.inf))
-        self.hi_m = (hi_s - pm_eff)[self.pd]
-        self.lo_m = (lo_s + pm_eff)[self.pd]
+        hi_m = hi_s - pm_eff
+        lo_m = lo_s + pm_eff
+        if not (params.waypoint_weight is not None):
+            # Hard waypoints inside the box but within the margin cannot move: widen the
+            # penalty's box to include them (never beyond the true box), otherwise the penalty
+            # would be unavoidable there and would only distort the time allocation.
+            pts = np.vstack([keypoints[1:, self.spl], head[0:1, self.spl]])
+            hi_m = np.where(pts.max(axis=0) <= hi_s, np.maximum(hi_m, pts.max(axis=0)), hi_m)
+            lo_m = np.where(pts.min(axis=0) >= lo_s, np.minimum(lo_m, pts.min(axis=0)), lo_m)
+        self.hi_m = hi_m[self.pd]
+        self.lo_m = lo_m[self.pd]
         self.vm_m = (vm_s * (1.0 - m))[self.pd]
         self.am_m = (am_s * (1.0 - m))[self.pd]
-        self.s_p = params.pos_scale
-        self.s_v = np.where(np.isfinite(vm_s), vm_s, 1.0)[self.pd]
-        self.s_a = np.where(np.isfinite(am_s), am_s, 1.0)[self.pd]
-        kap = params.kappa
-        self.kappa = kap
-        self.frac = np.arange(kap + 1) / kap
-        w = np.ones(kap + 1)
-        w[0] = w[-1] = 0.5
-        self.trap = w
-        fall = np.zeros((4, 6))
-        for r in range(4):
-            for kk in range(r, 6):
-                fall[r, kk] = math.factorial(kk) / math.factorial(kk - r)
-        self.fall = fall
+        inf = np.inf
+        center = np.zeros((3, self.pd.size))
+        half = np.full((3, self.pd.size), inf)
+        both = np.isfinite(self.lo_m) & np.isfinite(self.hi_m)
+        center[0] = np.where(both, 0.5 * (self.lo_m + self.hi_m), 0.0)
+        half[0] = np.where(both, 0.5 * (self.hi_m - self.lo_m), inf)
+        if np.any(np.isfinite(self.lo_m) != np.isfinite(self.hi_m)):
+            raise ValueError("pos_lo: one-sided action bounds are not supported")
+        half[1] = self.vm_m
+        half[2] = self.am_m
+        scale = np.ones((3, self.pd.size))
+        scale[0] = params.pos_scale
+        scale[1] = np.where(np.isfinite(vm_s), vm_s, 1.0)[self.pd]
+        scale[2] = np.where(np.isfinite(am_s), am_s, 1.0)[self.pd]
+        self.center = center[None, :, None, :]
+        self.half = half[None, :, None, :]
+        self.inv_scale = (1.0 / scale)[None, :, None, :]
+        self.kappa = params.kappa
+        self.frac, self.trap, self.trap_frac, self.s_all, self.s_all_t3 = _penalty_tables(params.kappa)
         self.q_fixed = keypoints[1:, self.spl]
         self.head_s = head[:, self.spl]
         self.tail_va = np.zeros((2, len(self.spl)))
         self.soft = params.waypoint_weight is not None
         self.w_q = float(params.waypoint_weight) if self.soft else 0.0
         self.t_min = params.min_duration
+        self.b_fixed = self.minco.rhs(self.head_s, self.q_fixed, self.tail_va)
         self.n_eval = 0
+        if self.soft:
+            # Curvature of the jerk energy w.r.t. each waypoint at unit durations (it scales as
+            # T^-5): energy of the spline through a unit bump at that waypoint, times 2.
+            unit = MincoS3(n, n, self.minco.tail)
+            eye = np.eye(n)
+            cu = unit.solve(np.zeros((3, n)), eye, np.ones(n), np.zeros((2, n)))
+            self.q_curv = 2.0 * energy(cu, np.ones(n))  # (N,)
 
     def unpack(self, x):
+        """Durations T, the chain-rule map of ∂/∂T to ∂/∂τ, and the waypoints."""
         n = self.n
-        t, dtdtau = time_map(x[:n])
-        t = t + self.t_min
+        if self.fixed_total:
+            e = np.exp(x[:n] - np.max(x[:n]))
+            u = e / np.sum(e)
+            r = self.t_total - n * self.t_min
+            t = self.t_min + r * u
+
+            def chain(g):  # dT_i/dτ_j = r u_i (δ_ij − u_j)
+                return r * u * (g - float(g @ u))
+            self.last_dt_dtau = r * u
+        else:
+            t, dtdtau = time_map(x[:n])
+            t = t + self.t_min
+
+            def chain(g):
+                return g * dtdtau
+            self.last_dt_dtau = dtdtau
         q = x[n:].reshape(n, len(self.spl)) if self.soft else self.q_fixed
-        return t, dtdtau, q
+        return t, chain, q
 
     def penalty(self, c, t):
-        """J_P (normalized, unweighted by λ_P) and its partials w.r.t. c (N,6,Dp) and T (N,)."""
-        n, kap = self.n, self.kappa
-        j = kap + 1
-        ts = t[:, None] * self.frac[None, :]  # (N, J)
-        pw = np.empty((n, j, 6))
-        pw[..., 0] = 1.0
-        for k in range(1, 6):
-            pw[..., k] = pw[..., k - 1] * ts
-        # Basis for value, vel, acc, jerk stacked: (N, 4J, 6)
-        basis = np.zeros((n, 4, j, 6))
-        basis[:, 0] = pw
-        f = self.fall
-        basis[:, 1, :, 1:] = pw[..., :5] * f[1, 1:]
-        basis[:, 2, :, 2:] = pw[..., :4] * f[2, 2:]
-        basis[:, 3, :, 3:] = pw[..., :3] * f[3, 3:]
-        basis = basis.reshape(n, 4 * j, 6)
-        vals = (basis @ c).reshape(n, 4, j, -1)
-        pos, vel, acc, jer = vals[:, 0], vals[:, 1], vals[:, 2], vals[:, 3]
+        """J_P (normalized, before λ_P) and its partials w.r.t. c (N, 6, Dp) and T (N,).
 
-        def hinge(x):
-            xp = np.maximum(x, 0.0)
-            x2 = xp * xp
-            return x2 * xp, 3.0 * x2
-
-        fh, dh = hinge((pos - self.hi_m) / self.s_p)
-        fl, dl = hinge((self.lo_m - pos) / self.s_p)
-        fv1, dv1 = hinge((vel - self.vm_m) / self.s_v)
-        fv2, dv2 = hinge((-vel - self.vm_m) / self.s_v)
-        fa1, da1 = hinge((acc - self.am_m) / self.s_a)
-        fa2, da2 = hinge((-acc - self.am_m) / self.s_a)
-        cost_j = (fh + fl + fv1 + fv2 + fa1 + fa2).sum(axis=2)  # (N, J)
-        gp = (dh - dl) / self.s_p
-        gv = (dv1 - dv2) / self.s_v
-        ga = (da1 - da2) / self.s_a
-        wq = self.trap[None, :] * (t[:, None] / kap)  # (N, J)
-        cost = float(np.sum(wq * cost_j))
-        g = np.stack([gp, gv, ga], axis=1) * wq[:, None, :, None]  # (N, 3, J, Dp)
-        grad_c = np.swapaxes(basis[:, : 3 * j], 1, 2) @ g.reshape(n, 3 * j, -1)
-        dot = np.sum(gp * vel + gv * acc + ga * jer, axis=2)  # (N, J)
-        grad_t = (self.trap[None, :] * self.frac[None, :] * dot).sum(axis=1) * (t / kap) \
-            + (self.trap[None, :] * cost_j).sum(axis=1) / kap
+        Every limit is written as |X − center| <= half for X = position, velocity, acceleration,
+        so one vectorized hinge covers the box and the symmetric v/a limits. Samples sit at the
+        fixed fractions s_j of each piece, so with c̃_k = c_k T^k the r-th derivative there is
+        T^-r Σ_k S_r[j, k] c̃_k with a constant matrix S_r: one matmul for all samples.
+        Returns (0.0, None, None) when no sample violates a limit.
+        """
+        n, j = self.n, self.kappa + 1
+        pw = np.empty((n, 6))
+        pw[:, 0] = 1.0
+        pw[:, 1:] = t[:, None]
+        np.cumprod(pw, axis=1, out=pw)
+        inv = 1.0 / pw[:, 1:4]  # T^-1, T^-2, T^-3
+        ct = c * pw[:, :, None]
+        vals = (self.s_all @ ct).reshape(n, 4, j, -1)  # (N, 4, J, Dp) before the T^-r scaling
+        vals[:, 1:] *= inv[:, :, None, None]
+        y = vals[:, :3] - self.center
+        x = (np.abs(y) - self.half) * self.inv_scale
+        if not (x > 0.0).any():
+            return 0.0, None, None
+        xp = np.maximum(x, 0.0)
+        x2 = xp * xp
+        cost_j = (x2 * xp).sum(axis=(1, 3))  # (N, J)
+        g = (3.0 * x2) * np.sign(y) * self.inv_scale  # ∂/∂(p, v, a) at each sample, (N, 3, J, Dp)
+        wq = self.trap * (t[:, None] / self.kappa)  # (N, J) quadrature weights
+        cost = float((wq * cost_j).sum())
+        gs = g * wq[:, None, :, None]
+        gs[:, 1] *= inv[:, 0, None, None]
+        gs[:, 2] *= inv[:, 1, None, None]
+        grad_c = (self.s_all_t3 @ gs.reshape(n, 3 * j, -1)) * pw[:, :, None]
+        dot = (g * vals[:, 1:]).sum(axis=(1, 3))  # (N, J): sample-time derivative terms
+        grad_t = (dot @ self.trap_frac) * (t / self.kappa) + (cost_j @ self.trap) / self.kappa
         return cost, grad_c, grad_t
 
     def fun(self, x):
         self.n_eval += 1
         n = self.n
-        t, dtdtau, q = self.unpack(x)
-        c = self.minco.solve(self.head_s, q, t, self.tail_va)
-        e = energy(c, t)
-        cost = float(e @ self.w_energy) + self.w_time * float(t.sum())
-        gc, gt = energy_grad(c, t, self.w_energy)
-        gt = gt + self.w_time
-        if self.pd.size:
-            cp, gcp, gtp = self.penalty(c[:, :, self.pd], t)
-            cost += self.lam_p * cp
-            gc[:, :, self.pd] += self.lam_p * gcp
-            gt = gt + self.lam_p * gtp
+        t, chain, q = self.unpack(x)
+        if self.soft:
+            c = self.minco.solve_rhs(t, self.minco.rhs(self.head_s, q, self.tail_va))
+        else:
+            c = self.minco.solve_rhs(t, self.b_fixed)
+        e_piece, gc, gt = energy_and_grad(c, t, self.w_energy, per_piece=True)
+        cost = float(e_piece.sum()) + self.w_time * float(t.sum())
+        # Diagonal curvature estimate for the preconditioner: a piece's energy scales roughly as
+        # T^-5 along its own duration, so ∂²E/∂T² ≈ 30 E / T². Twice that is used: coupling
+        # between neighbouring pieces stiffens the problem, and with the doubled estimate the
+        # unit step passes the line search more often (fewer evaluations on the benchmark).
+        self.last_hdiag_t = 60.0 * e_piece / (t * t)
+        self.last_t = t
+        gt += self.w_time
+        if self.pd_sel is not None:
+            cp, gcp, gtp = self.penalty(c[:, :, self.pd_sel], t)
+            if gcp is not None:
+                cost += self.lam_p * cp
+                gc[:, :, self.pd_sel] += self.lam_p * gcp
+                gt += self.lam_p * gtp
         gq, gT, _ = self.minco.propagate_grad(gc, gt)
+        if not self.soft:
+            return cost, chain(gT)
         grad = np.empty_like(x)
-        grad[:n] = gT * dtdtau
+        grad[:n] = chain(gT)
         if self.soft:
             dq = q - self.q_fixed
             cost += self.w_q * float(np.sum(dq * dq))
             grad[n:] = (gq + 2.0 * self.w_q * dq).ravel()
         return cost, grad
 
+    def precond(self) -> np.ndarray:
+        """Inverse diagonal Hessian estimate at the last evaluated point."""
+        h = self.last_hdiag_t * self.last_dt_dtau ** 2
+        h_floor = 1e-3 * max(float(np.max(h)), 1e-12) + 1e-12
+        h = 1.0 / np.maximum(h, h_floor)
+        if not self.soft:
+            return h
+        t_mean = float(np.mean(self.last_t))
+        hq = 2.0 * self.w_q + self.q_curv[:, None] * self.w_energy[None, :] * t_mean ** -5
+        return np.concatenate([h, 1.0 / np.maximum(hq, 1e-12).ravel()])
+
     def build(self, x) -> tuple[np.ndarray, np.ndarray]:
         """Durations (N,) and full coefficients (N, 6, D) at x."""
         t, _, q = self.unpack(x)
         c = np.empty((self.n, 6, self.dim))
-        c[:, :, self.spl] = self.minco.solve(self.head_s, q, t, self.tail_va)
+        b = self.minco.rhs(self.head_s, q, self.tail_va) if self.soft else self.b_fixed
+        c[:, :, self.spl] = self.minco.solve_rhs(t, b)
         if self.rest.size:
             c[:, :, self.rest] = _rest_to_rest(self.head[:, self.rest], self.kp[1:, self.rest], t)
         return t, c
@@ -435,8 +686,14 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     n = prob.n
     if durs is None:
         durs = np.full(n, params.init_duration)
-    t_init = np.maximum(durs - params.min_duration, 1e-3)
-    x = time_map_inverse(t_init)
+    if prob.fixed_total:
+        prob.t_total = float(np.sum(durs))
+        if prob.t_total <= n * params.min_duration:
+            raise ValueError("init_durations: total must exceed (K-1) * params.min_duration in "
+                             "fixed_total mode")
+        x = np.log(np.maximum(durs - params.min_duration, 1e-9))
+    else:
+        x = time_map_inverse(np.maximum(durs - params.min_duration, 1e-3))
     if prob.soft:
         x = np.concatenate([x, prob.q_fixed.ravel()])
     pdims = [d for d in params.pos_dims if d < kp.shape[1]]
@@ -449,33 +706,30 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     cost = float("nan")
     lam0 = prob.lam_p
     excess = {}
-    traj = None
     for attempt in range(params.penalty_retries + 1):
         prob.lam_p = lam0 * (10.0 ** attempt)
-        res = minimize(prob.fun, x, jac=True, method="L-BFGS-B",
-                       options={"maxiter": params.max_iter, "maxcor": 10, "ftol": params.rel_tol,
-                                "gtol": 1e-9, "maxls": 20})
-        iterations += int(res.nit)
-        x_new = np.asarray(res.x, dtype=np.float64)
-        if np.all(np.isfinite(x_new)) and np.isfinite(res.fun):
+        x_new, f_new, nit, conv, msg = lbfgs(prob.fun, x, max_iter=params.max_iter,
+                                             rel_tol=params.rel_tol, past=2,
+                                             precond=prob.precond)
+        iterations += nit
+        if np.all(np.isfinite(x_new)) and math.isfinite(f_new):
             x = x_new
-            cost = float(res.fun)
-            converged = bool(res.success)
+            cost = f_new
+            converged = conv
             success = True
             reason = ""
         else:
             success = False
-            reason = f"optimizer returned a non-finite result ({res.message})"
+            reason = f"optimizer returned a non-finite result ({msg})"
             break
         t, c = prob.build(x)
-        traj = Trajectory(t0=t0f, durations=t, coeffs=np.transpose(c, (0, 2, 1)))
-        excess = check_bounds(traj, params)
+        excess = _excess(c, t, params, params.check_samples)
         if all(v <= 1e-9 for v in excess.values()):
             break
-    if traj is None:
+    if not success:
         t, c = prob.build(x)
-        traj = Trajectory(t0=t0f, durations=t, coeffs=np.transpose(c, (0, 2, 1)))
-        excess = check_bounds(traj, params)
+        excess = _excess(c, t, params, params.check_samples)
+    traj = Trajectory(t0=t0f, durations=t, coeffs=np.transpose(c, (0, 2, 1)))
     bounds_ok = all(v <= 1e-9 for v in excess.values())
     if success and not bounds_ok:
         reason = _infeasibility_reason(kp, head, params, excess, prob.soft)

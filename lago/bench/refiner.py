@@ -1,0 +1,236 @@
+"""Refiner benchmark: MINCO refine time and bound satisfaction on demonstration-like chunks.
+
+Each chunk is a window of 8 consecutive actions (the T_a actions that will be executed) with
+Gaussian noise added, as a policy would produce them. Its start state (p, v, a) is taken from
+the clean actions by backward finite differences at the window's first step, playing the part
+of the committed trajectory. Every chunk is refined with time optimization (default
+``RefineParams``); the benchmark reports refine time percentiles and the fraction of refined
+trajectories within all bounds (box, gripper range, per-axis v/a limits, checked densely).
+
+Without ``--dataset`` the chunks come from synthetic pick-and-place motions: minimum-jerk
+segments between random waypoints in the workspace, with grasp/release pauses and gripper
+steps, sampled at Δt. With ``--dataset PATH`` windows are drawn from ``data/action`` of a zarr
+dataset in the project's layout (within episodes, per ``meta/episode_ends``).
+
+Usage: ``python -m lago.bench.refiner [--chunks 200] [--seed 0] [--dataset PATH] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from common.geometry import matrix_to_rot6d
+from services.refiner.optimize import RefineParams, refine
+
+__all__ = ["make_demo", "make_windows", "windows_from_dataset", "run", "main"]
+
+T_A = 8        # keypoints per chunk
+HISTORY = 2    # preceding steps used for the start state's finite differences
+WINDOW = HISTORY + T_A
+POS_SIGMA = 0.002   # m
+ROT_SIGMA = 0.005   # rot6d units
+DEMO_LO = np.array([0.32, -0.35, 0.05])
+DEMO_HI = np.array([0.72, 0.35, 0.45])
+
+
+def _min_jerk(p0: np.ndarray, p1: np.ndarray, n_steps: int) -> np.ndarray:
+    """n_steps samples (excluding p0, including p1) of a rest-to-rest minimum-jerk segment."""
+    u = np.arange(1, n_steps + 1) / n_steps
+    s = 10 * u ** 3 - 15 * u ** 4 + 6 * u ** 5
+    return p0 + s[:, None] * (p1 - p0)
+
+
+def _yaw_rot6d(yaw: np.ndarray) -> np.ndarray:
+    """Top-down gripper (z axis pointing down) rotated by yaw about the world z axis."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    r = np.zeros(yaw.shape + (3, 3))
+    r[..., 0, 0], r[..., 0, 1] = c, s
+    r[..., 1, 0], r[..., 1, 1] = s, -c
+    r[..., 2, 2] = -1.0
+    return matrix_to_rot6d(r)
+
+
+def make_demo(rng: np.random.Generator, dt: float = 0.1) -> np.ndarray:
+    """One synthetic pick-and-place demonstration, actions (N, 10) at Δt."""
+    lo, hi = DEMO_LO, DEMO_HI
+    start = rng.uniform(lo, hi)
+    pick = rng.uniform(lo, hi)
+    place = rng.uniform(lo, hi)
+    pick[2] = rng.uniform(0.04, 0.06)
+    place[2] = rng.uniform(0.05, 0.08)
+    lift = rng.uniform(0.12, 0.25)
+    above_pick = pick + [0, 0, lift]
+    above_place = place + [0, 0, lift]
+    route = [start, above_pick, pick, pick, above_pick, above_place, place, place, above_place]
+    grip = [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]  # gripper value held on arrival
+    yaws = [rng.uniform(-0.5, 0.5)]
+    yaw_pick = rng.uniform(-1.2, 1.2)
+    yaw_place = rng.uniform(-1.2, 1.2)
+    yaws += [yaw_pick] * 4 + [yaw_place] * 4
+    pos = [start[None]]
+    rot = [np.array([yaws[0]])]
+    g = [np.array([1.0])]
+    for i in range(1, len(route)):
+        dist = float(np.linalg.norm(route[i] - route[i - 1]))
+        if dist < 1e-9:  # grasp or release: pause while the gripper moves
+            n = int(rng.integers(3, 7))
+            seg = np.repeat(route[i][None], n, axis=0)
+        else:
+            speed = rng.uniform(0.10, 0.25)  # mean speed; min-jerk peak is 1.875x
+            n = max(3, int(np.ceil(dist / speed / dt)))
+            seg = _min_jerk(route[i - 1], route[i], n)
+        pos.append(seg)
+        u = np.arange(1, n + 1) / n
+        s = 10 * u ** 3 - 15 * u ** 4 + 6 * u ** 5
+        rot.append(yaws[i - 1] + s * (yaws[i] - yaws[i - 1]))
+        g.append(np.full(n, grip[i]))
+    p = np.concatenate(pos)
+    yaw = np.concatenate(rot)
+    gr = np.concatenate(g)
+    return np.concatenate([p, _yaw_rot6d(yaw), gr[:, None]], axis=1)
+
+
+def make_windows(n: int, seed: int = 0) -> np.ndarray:
+    """``n`` clean windows (n, 2 + 8, 10) from synthetic demonstrations."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        demo = make_demo(rng)
+        n_win = max(1, demo.shape[0] // WINDOW)
+        for _ in range(n_win):
+            s = int(rng.integers(0, demo.shape[0] - WINDOW + 1))
+            out.append(demo[s: s + WINDOW])
+            if len(out) == n:
+                break
+    return np.stack(out)
+
+
+def windows_from_dataset(path: str, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` windows (n, 2 + 8, 10) of consecutive actions from a zarr dataset."""
+    import zarr
+
+    root = zarr.open_group(path, mode="r")
+    actions = np.asarray(root["data/action"][:], dtype=np.float64)
+    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    starts = np.concatenate([[0], ends[:-1]])
+    valid = [(s, e) for s, e in zip(starts, ends) if e - s >= WINDOW]
+    if not valid:
+        raise ValueError(f"dataset: no episode in {path} has {WINDOW} steps")
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        s, e = valid[int(rng.integers(len(valid)))]
+        k = int(rng.integers(s, e - WINDOW + 1))
+        out.append(actions[k: k + WINDOW])
+    return np.stack(out)
+
+
+def _chunk_problem(window: np.ndarray, rng: np.random.Generator):
+    """Noisy keypoints (8, D) and the clean start state (3, D) of one window."""
+    start = np.stack([
+        window[HISTORY],
+        window[HISTORY] - window[HISTORY - 1],
+        window[HISTORY] - 2 * window[HISTORY - 1] + window[HISTORY - 2],
+    ])
+    kp = window[HISTORY:].copy()
+    d = kp.shape[1]
+    sig = np.zeros(d)
+    sig[: min(3, d)] = POS_SIGMA
+    if d >= 9:
+        sig[3:9] = ROT_SIGMA
+    kp += rng.normal(size=kp.shape) * sig
+    if d == 10:
+        # The gripper is a command in [0, 1]; the policy's output is clipped to its range.
+        start[:, 9] = [window[HISTORY, 9], 0.0, 0.0]
+        kp[:, 9] = np.clip(kp[:, 9] + rng.normal(size=kp.shape[0]) * 0.01, 0.0, 1.0)
+    return kp, start
+
+
+def run(chunks: np.ndarray | None = None, n: int = 200, seed: int = 0, params: RefineParams | None = None,
+        progress: bool = False) -> dict:
+    """Refine ``n`` chunks; returns ``p50_ms``, ``p95_ms``, ``bounds_ok_rate`` (plus ``_``-prefixed extras).
+
+    ``chunks``: optional (M, 2 + 8, D) windows of consecutive clean actions (two history steps
+    for the start state, then the 8 executed actions); noise is added here. Default: synthetic
+    pick-and-place windows.
+    """
+    if chunks is None:
+        chunks = make_windows(n, seed)
+    chunks = np.asarray(chunks, dtype=np.float64)
+    if chunks.ndim != 3 or chunks.shape[1] != WINDOW:
+        raise ValueError(f"chunks: expected shape (M, {WINDOW}, D), got {chunks.shape}")
+    params = params or RefineParams()
+    rng = np.random.default_rng(seed + 1)
+    problems = [_chunk_problem(w, rng) for w in chunks]
+    refine(*problems[0], params=params)  # warm caches and imports outside the timing
+    times, cpu, ok, iters, durs, reasons = [], [], [], [], [], {}
+    it = problems
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(problems, desc="refine", file=sys.stderr)
+    for kp, start in it:
+        c0 = time.thread_time()
+        t0 = time.perf_counter()
+        traj, res = refine(kp, start, params=params)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+        ok.append(res.bounds_ok)
+        iters.append(res.iterations)
+        durs.append(traj.duration)
+        if not res.bounds_ok:
+            key = res.reason.split(":")[0][:60]
+            reasons[key] = reasons.get(key, 0) + 1
+    ms = np.array(times) * 1e3
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "bounds_ok_rate": float(np.mean(ok)),
+        "_max_ms": float(ms.max()),
+        # CPU time of the refining thread: what the wall figures are when no other process
+        # competes for the core.
+        "_cpu_p50_ms": float(np.percentile(np.array(cpu) * 1e3, 50)),
+        "_cpu_p95_ms": float(np.percentile(np.array(cpu) * 1e3, 95)),
+        "_mean_iterations": float(np.mean(iters)),
+        "_mean_duration_steps": float(np.mean(durs)),
+        "_n": int(len(ms)),
+        "_failures": reasons,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="lago bench refiner", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--chunks", type=int, default=200, help="number of chunks (default 200)")
+    ap.add_argument("--seed", type=int, default=0, help="seed for chunks and noise (default 0)")
+    ap.add_argument("--dataset", type=str, default=None,
+                    help="zarr dataset to draw action windows from (default: synthetic demos)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    args = ap.parse_args(argv)
+    if args.chunks < 1:
+        ap.error("--chunks must be >= 1")
+    chunks = windows_from_dataset(args.dataset, args.chunks, args.seed) if args.dataset else None
+    r = run(chunks, n=args.chunks, seed=args.seed, progress=not args.json)
+    if args.json:
+        print(json.dumps({k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")}))
+        return 0
+    print(f"{'metric':<22}{'value':>10}")
+    print(f"{'refine p50 (ms)':<22}{r['p50_ms']:>10.2f}")
+    print(f"{'refine p95 (ms)':<22}{r['p95_ms']:>10.2f}")
+    print(f"{'refine max (ms)':<22}{r['_max_ms']:>10.2f}")
+    print(f"{'refine CPU p50 (ms)':<22}{r['_cpu_p50_ms']:>10.2f}")
+    print(f"{'refine CPU p95 (ms)':<22}{r['_cpu_p95_ms']:>10.2f}")
+    print(f"{'bounds ok rate':<22}{r['bounds_ok_rate']:>10.3f}")
+    print(f"{'mean iterations':<22}{r['_mean_iterations']:>10.1f}")
+    print(f"{'mean duration (steps)':<22}{r['_mean_duration_steps']:>10.2f}")
+    if r["_failures"]:
+        print("out of bounds: " + ", ".join(f"{k} x{v}" for k, v in r["_failures"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

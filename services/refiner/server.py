@@ -1,0 +1,153 @@
+"""Refiner service: ``chunk/planned`` -> MINCO refinement -> ``chunk/exec``.
+
+The splice step is predicted from the newest ``exec/state``: the chunk can take effect at the
+step after the one the executor is in (never before the chunk's own observation step). The
+refinement starts from the committed plan's position, velocity and acceleration at that step, so
+consecutive chunks join C²; the executor starts the trajectory no earlier than its ``t0``.
+A chunk that cannot be refined passes through as its keypoints, flagged and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from typing import Literal, Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.messages import ExecChunk, ExecState, PlannedChunk, TrajectoryMsg
+from common.service import Service, ServiceContext, run_service, service_argparser
+from common.trajectory import Trajectory
+
+log = logging.getLogger("lago.refiner")
+
+
+class RefinerParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    #: minco: refine; bypass: pass the keypoints through as a piecewise-linear trajectory
+    mode: Literal["minco", "bypass"] = "minco"
+    #: keypoints refined from the splice step on (the rest of the chunk is dropped)
+    keypoints: int = Field(12, ge=2, le=64)
+    #: "fixed_total" (default): keep the chunk's duration, redistribute it between pieces;
+    #: "free": the paper's λ_T·T term, which may compress a slow chunk to half its steps and
+    #: leave the executor without a plan before the next chunk arrives (see docs/ARCHITECTURE.md)
+    time_mode: Literal["free", "fixed_total"] = "fixed_total"
+    lambda_time: float = Field(5000.0, ge=0)
+    #: soft waypoint weight (None: hard waypoints)
+    waypoint_weight: float | None = Field(None, gt=0)
+    #: steps between the newest exec/state and the step a chunk can take effect at
+    splice_lead: int = Field(1, ge=0, le=8)
+
+
+def start_state(state: ExecState | None, step: int, fallback: np.ndarray) -> np.ndarray:
+    """(3, D) position, velocity, acceleration in step time of the committed plan at ``step``."""
+    D = fallback.shape[0]
+    pva = np.zeros((3, D))
+    pva[0] = fallback
+    if state is None:
+        return pva
+    if state.committed_traj is not None:
+        tr = Trajectory.from_dict(state.committed_traj.model_dump())
+        if tr.t0 - 1e-9 <= step <= tr.t_end + 1e-9 and tr.dim == D:
+            return tr.evaluate_pva(float(step))
+    c = np.asarray(state.committed, dtype=np.float64)
+    i = step - state.committed_start_step
+    if 0 <= i < len(c):
+        pva[0] = c[i]
+        if i >= 1:
+            pva[1] = c[i] - c[i - 1]
+        if i >= 2:
+            pva[2] = c[i] - 2 * c[i - 1] + c[i - 2]
+    else:
+        pva[0, :3] = state.ee_pos
+        pva[1, :3] = state.ee_vel * 0.1  # m/s -> m/step at the default Δt
+    return pva
+
+
+def trajectory_msg(traj: Trajectory) -> TrajectoryMsg:
+    """The wire form of a trajectory: coefficients padded to the six of a quintic."""
+    c = np.zeros((traj.n_pieces, traj.dim, 6))
+    c[:, :, : traj.coeffs.shape[2]] = traj.coeffs
+    return TrajectoryMsg(t0=float(traj.t0), durations=np.asarray(traj.durations, np.float64), coeffs=c)
+
+
+class RefinerService(Service):
+    """MINCO spatial-temporal refinement of every executed chunk."""
+
+    name = "refiner"
+
+    def __init__(self, config, params=None):
+        super().__init__(config, params)
+        args = self.params.pop("_args", None)
+        if args is not None and getattr(args, "mode", None):
+            self.params["mode"] = args.mode
+        self.p = RefinerParams(**self.params)
+        from services.refiner.optimize import RefineParams
+
+        lim = config.limits
+        self.refine_params = RefineParams(
+            dt=config.timing.dt, pos_lo=tuple(lim.workspace_lo), pos_hi=tuple(lim.workspace_hi),
+            vel_max=lim.v_max, acc_max=lim.a_max, time_mode=self.p.time_mode, lambda_time=self.p.lambda_time,
+            waypoint_weight=self.p.waypoint_weight,
+        )
+
+    def process(self, chunk: PlannedChunk, state: ExecState | None) -> tuple[ExecChunk, str]:
+        """Refine one chunk; returns the message and an outcome tag for the counters."""
+        from services.refiner.optimize import refine
+
+        t0 = time.perf_counter()
+        acts = np.asarray(chunk.actions, dtype=np.float64)
+        base = {k: getattr(chunk, k) for k in PlannedChunk.model_fields if k not in ("schema_version", "robot_id", "seq", "stamp_ns")}
+        if self.p.mode == "bypass":
+            traj = Trajectory.from_keypoints(float(chunk.obs_step), acts, "linear")
+            return self._msg(base, traj, chunk.actions, t0, False), "bypass"
+        splice = chunk.obs_step if state is None else max(chunk.obs_step, state.step + self.p.splice_lead)
+        i0 = splice - chunk.obs_step
+        kp = acts[i0 : i0 + self.p.keypoints]
+        if len(kp) < 2:
+            return self._msg(base, None, chunk.actions, t0, True), "too_late"
+        try:
+            traj, res = refine(kp, start_state(state, splice, kp[0]), self.refine_params, t0=float(splice))
+            if not res.success:
+                raise ValueError(res.reason or "optimizer failed")
+        except ValueError as exc:
+            log.warning("chunk %d not refined: %s", chunk.request_id, exc)
+            return self._msg(base, None, chunk.actions, t0, True), "failed"
+        samples = traj.sample_steps().astype(np.float32)
+        return self._msg(base, traj, samples, t0, False), "ok" if res.bounds_ok else "bounds_violated"
+
+    @staticmethod
+    def _msg(base: dict, traj: Trajectory | None, samples: np.ndarray, t0: float, failed: bool) -> ExecChunk:
+        tm = None if traj is None else trajectory_msg(traj)
+        return ExecChunk(**base, trajectory=tm, samples=np.asarray(samples, np.float32),
+                         refine_ms=(time.perf_counter() - t0) * 1e3, refine_failed=failed)
+
+    async def run(self, ctx: ServiceContext) -> None:
+        chunks = ctx.transport.subscribe_async(PlannedChunk, maxsize=16)
+        states = ctx.transport.subscribe_async(ExecState)
+        pub = ctx.transport.publisher(ExecChunk)
+        state: ExecState | None = None
+        while not ctx.stopping.is_set():
+            chunk = await chunks.get(timeout=0.5)
+            newest = states.get_nowait()
+            if newest is not None:
+                state = newest
+            if chunk is None:
+                continue
+            if state is not None and state.episode != chunk.episode:
+                state = None  # the state of another episode says nothing about this chunk
+            msg, outcome = self.process(chunk, state)
+            ctx.counters.inc(f"refine_{outcome}")
+            if msg.refine_failed:
+                ctx.counters.inc("refine_failures")
+            ctx.latency.add("refine", msg.refine_ms)
+            pub.put(msg)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p: argparse.ArgumentParser = service_argparser("refiner", RefinerService.__doc__ or "")
+    p.add_argument("--mode", choices=["minco", "bypass"], help="override services.refiner.params.mode")
+    return run_service(RefinerService, argv, parser=p)

@@ -1,0 +1,63 @@
+"""Refiner benchmark: synthetic demonstrations, dataset windows, JSON output."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import zarr
+
+from lago.bench.refiner import WINDOW, main, make_demo, make_windows, run, windows_from_dataset
+
+
+def test_synthetic_demos_are_feasible_motions():
+    rng = np.random.default_rng(0)
+    demo = make_demo(rng)
+    assert demo.shape[1] == 10 and demo.shape[0] > 30
+    v = np.diff(demo[:, :3], axis=0) / 0.1
+    assert np.max(np.abs(v)) < 0.6
+    assert set(np.unique(demo[:, 9])) <= {0.0, 1.0} and demo[:, 9].min() == 0.0
+    r = demo[:, 3:9]
+    np.testing.assert_allclose(np.linalg.norm(r[:, :3], axis=1), 1.0, atol=1e-12)
+    w = make_windows(7, seed=3)
+    assert w.shape == (7, WINDOW, 10)
+    np.testing.assert_array_equal(w, make_windows(7, seed=3))
+
+
+def test_run_reports_the_three_figures():
+    r = run(n=12, seed=1)
+    assert 0 < r["p50_ms"] <= r["p95_ms"]
+    assert 0.0 <= r["bounds_ok_rate"] <= 1.0
+    assert r["bounds_ok_rate"] >= 0.9
+    assert r["_n"] == 12
+
+
+def test_main_json_prints_exactly_one_object(capsys):
+    assert main(["--json", "--chunks", "5", "--seed", "2"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1
+    d = json.loads(out[0])
+    assert set(d) == {"p50_ms", "p95_ms", "bounds_ok_rate"}
+
+
+def test_dataset_windows(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    demos = [make_demo(rng) for _ in range(3)]
+    actions = np.concatenate(demos).astype(np.float32)
+    ends = np.cumsum([len(d) for d in demos]).astype(np.int64)
+    path = tmp_path / "ds.zarr"
+    root = zarr.open_group(str(path), mode="w")
+    root.create_array("data/action", data=actions)
+    root.create_array("meta/episode_ends", data=ends)
+    w = windows_from_dataset(str(path), 6, seed=0)
+    assert w.shape == (6, WINDOW, 10)
+    # Every window lies inside one episode: it matches a slice of that episode's actions.
+    for win in w:
+        hits = [i for i in range(len(actions) - WINDOW + 1) if np.array_equal(actions[i:i + WINDOW], win)]
+        assert hits
+        start = hits[0]
+        last = start + WINDOW - 1
+        assert np.searchsorted(ends, start, side="right") == np.searchsorted(ends, last, side="right")
+    assert main(["--json", "--chunks", "4", "--dataset", str(path)]) == 0
+    d = json.loads(capsys.readouterr().out.strip())
+    assert set(d) == {"p50_ms", "p95_ms", "bounds_ok_rate"}

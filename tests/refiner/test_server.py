@@ -1,0 +1,71 @@
+"""Refiner service: the splice start state, and the real process over a router."""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+
+from common.config import StackConfig, ZenohConfig
+from common.messages import ExecChunk, ExecState, PlannedChunk, Telemetry
+from common.trajectory import Trajectory
+from common.transport import Transport
+from services.refiner.server import RefinerService, trajectory_msg
+from tests.conftest import ROOT, lago_cmd, wait_until
+
+
+def planned(rid: int = 1, obs_step: int = 0, speed: float = 0.01) -> PlannedChunk:
+    a = np.zeros((16, 10), np.float32)
+    a[:, 0] = 0.5 + speed * np.arange(16)
+    a[:, 2] = 0.2
+    a[:, 3] = a[:, 7] = a[:, 9] = 1.0
+    return PlannedChunk(request_id=rid, episode=0, obs_step=obs_step, actions=a, goal=a[-1, :3].copy(), variant="la_cfg",
+                        model_id="m", inference_ms=1.0, source="policy", trigger="none", plan_ms=0.0)
+
+
+def test_refined_chunk_starts_on_the_committed_state():
+    svc = RefinerService(StackConfig(), {})
+    prev = svc.process(planned(1, 0, 0.01), None)[0]
+    prev_traj = Trajectory.from_dict(prev.trajectory.model_dump())
+    st = ExecState(episode=0, step=4, ee_pos=np.array([0.54, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
+                   committed_start_step=4, committed=prev_traj.evaluate(np.arange(4, 10.0)).astype(np.float32),
+                   committed_traj=trajectory_msg(prev_traj), active_chunk=1, delta_last=0, t_d=1)
+    msg, outcome = svc.process(planned(2, 3, 0.012), st)
+    assert outcome in ("ok", "bounds_violated") and not msg.refine_failed
+    new = Trajectory.from_dict(msg.trajectory.model_dump())
+    assert new.t0 == 5  # the step after the executor's current one
+    np.testing.assert_allclose(new.evaluate_pva(5.0), prev_traj.evaluate_pva(5.0), atol=1e-9)  # C² splice
+
+
+def test_too_late_chunk_passes_through_flagged():
+    svc = RefinerService(StackConfig(), {})
+    st = ExecState(episode=0, step=30, ee_pos=np.array([0.5, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
+                   committed_start_step=30, committed=np.zeros((0, 10), np.float32), active_chunk=1, delta_last=0, t_d=1)
+    msg, outcome = svc.process(planned(3, 0), st)
+    assert outcome == "too_late" and msg.refine_failed and msg.trajectory is None
+    np.testing.assert_array_equal(msg.samples, planned(3, 0).actions)
+
+
+def test_service_refines_over_zenoh_and_survives_garbage(router, stack_file):
+    cfg = stack_file(router, {"refiner": {"params": {"mode": "minco"}}})
+    proc = subprocess.Popen(lago_cmd("serve", "refiner", "--config", str(cfg)), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t = Transport(ZenohConfig(connect=[router]), robot_id="t1", service="probe")
+    try:
+        got: list[ExecChunk] = []
+        tele: list[Telemetry] = []
+        t.subscribe(ExecChunk, got.append)
+        t.subscribe(Telemetry, tele.append, topic="telemetry/refiner")
+        pub = t.publisher(PlannedChunk)
+        assert wait_until(lambda: len(tele) > 0, 30), "refiner did not come up"
+        for b in (b"", b"\x93\x01\x02", b"x" * 5000):
+            t.session.put(t.key(PlannedChunk.TOPIC), b)
+        pub.put(planned(5, 0))
+        assert wait_until(lambda: len(got) >= 1, 15)
+        assert got[0].request_id == 5 and got[0].trajectory is not None and not got[0].refine_failed
+        assert wait_until(lambda: tele[-1].counters.get("rejected/chunk/planned", 0) == 3, 5)
+        assert proc.poll() is None
+    finally:
+        t.close()
+        proc.terminate()
+        proc.wait(10)
