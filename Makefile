@@ -22,7 +22,7 @@ demo: venv
 	$(VENV)/bin/lago demo
 
 test: venv
-	$(VENV)/bin/pytest -q
+	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/pytest -q
 
 bench: venv
 	$(VENV)/bin/lago bench transport

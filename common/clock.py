@@ -19,10 +19,20 @@ realtime logic with :class:`ManualTime` instead of sleeping.
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Callable
 
-__all__ = ["StepClock", "RealtimeClock", "SteppedClock", "ManualTime", "make_clock", "ticks_per_step"]
+__all__ = [
+    "StepClock",
+    "RealtimeClock",
+    "SteppedClock",
+    "ManualTime",
+    "make_clock",
+    "ticks_per_step",
+    "set_thread_realtime_priority",
+    "reset_thread_priority",
+]
 
 
 def ticks_per_step(dt: float, control_hz: float) -> int:
@@ -163,3 +173,31 @@ def make_clock(mode: str, dt: float = 0.1, control_hz: float = 100.0, **kwargs) 
             raise ValueError(f"mode: 'stepped' takes no clock options, got {sorted(kwargs)}")
         return SteppedClock(dt, control_hz)
     raise ValueError(f"mode: must be 'realtime' or 'stepped', got {mode!r}")
+
+
+def set_thread_realtime_priority(priority: int = 10) -> bool:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (Linux); False if not permitted.
+
+    On a busy machine the ordinary scheduler wakes a sleeping control loop several milliseconds
+    late now and then; a FIFO thread preempts ordinary ones at once. The loop sleeps most of each
+    period, so it takes little from other work (and the kernel's RT throttling bounds it anyway).
+    Threads and processes started *after* this call inherit the policy: start them first.
+    """
+    if not 1 <= int(priority) <= 99:
+        raise ValueError(f"priority: must be in [1, 99], got {priority!r}")
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (PermissionError, OSError):
+        return False
+    return True
+
+
+def reset_thread_priority() -> None:
+    """Return the calling thread to the ordinary scheduler (no-op where unsupported)."""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except (PermissionError, OSError):
+            pass

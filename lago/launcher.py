@@ -65,7 +65,9 @@ class Child:
         self.finished = False  # exited 0 on its own: not restarted
 
     def start(self) -> None:
-        env = {**os.environ, **self.spec.env, "PYTHONUNBUFFERED": "1"}
+        # one BLAS thread per process: on a small machine BLAS thread pools in every service fight
+        # over the same cores (scipy's L-BFGS went from ~7 ms to ~170 ms per plan)
+        env = {"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **os.environ, **self.spec.env, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "lago.cli", *self.spec.argv],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

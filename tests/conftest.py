@@ -77,3 +77,51 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+class ServiceProc:
+    """A ``lago serve NAME`` process plus a probe transport on the same router."""
+
+    def __init__(self, name: str, cfg_path: Path, endpoint: str):
+        from common.config import ZenohConfig
+        from common.messages import Telemetry
+        from common.transport import Transport
+
+        self.name = name
+        self.proc = subprocess.Popen(lago_cmd("serve", name, "--config", str(cfg_path)), cwd=ROOT,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                     env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+        self.probe = Transport(ZenohConfig(connect=[endpoint]), robot_id="t1", service="probe")
+        self.telemetry: list = []
+        self.probe.subscribe(Telemetry, self.telemetry.append, topic=f"telemetry/{name}")
+
+    def wait_up(self, timeout: float = 60) -> None:
+        assert wait_until(lambda: bool(self.telemetry) or self.proc.poll() is not None, timeout), f"{self.name} did not start"
+        assert self.proc.poll() is None, f"{self.name} exited: {self.proc.stderr.read()[-2000:]}"
+
+    def counter(self, key: str) -> int:
+        return self.telemetry[-1].counters.get(key, 0) if self.telemetry else 0
+
+    def close(self) -> None:
+        self.probe.close()
+        self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+@pytest.fixture
+def serve(router, stack_file):
+    """Start ``lago serve NAME`` with the given services config; closes everything afterwards."""
+    procs: list[ServiceProc] = []
+
+    def start(name: str, services: dict | None = None) -> ServiceProc:
+        sp = ServiceProc(name, stack_file(router, services or {}), router)
+        procs.append(sp)
+        sp.wait_up()
+        return sp
+
+    yield start
+    for sp in procs:
+        sp.close()

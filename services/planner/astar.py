@@ -68,13 +68,13 @@ def _offsets() -> tuple[np.ndarray, np.ndarray]:
 _OFF, _OFF_COST = _offsets()
 
 
-def _padded_coords(grid: OccupancyGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Flat-index -> (i, j, k) lookup tables of the padded grid, cached on the grid object."""
+def _padded_coords(grid: OccupancyGrid) -> np.ndarray:
+    """Flat-index -> (i, j, k) table (float) of the padded grid, cached on the grid object."""
     cache = getattr(grid, "_astar_coords", None)
     if cache is None:
         shp = grid.blocked_padded.shape
-        I, J, K = np.meshgrid(*(np.arange(n, dtype=np.int64) for n in shp), indexing="ij")
-        cache = (I.ravel(), J.ravel(), K.ravel())
+        I, J, K = np.meshgrid(*(np.arange(n, dtype=np.float64) for n in shp), indexing="ij")
+        cache = np.stack([I.ravel(), J.ravel(), K.ravel()], axis=1)
         grid._astar_coords = cache  # type: ignore[attr-defined]
     return cache
 
@@ -114,6 +114,8 @@ def astar(
         return AStarResult(None, "start_blocked")
     if not grid.is_free_index(g)[0]:
         return AStarResult(None, "goal_blocked")
+    if grid.components[tuple(s)] != grid.components[tuple(g)]:
+        return AStarResult(None, "no_path")
 
     shp = np.asarray(grid.blocked_padded.shape, dtype=np.int64)
     strides = np.array([shp[1] * shp[2], shp[2], 1], dtype=np.int64)
@@ -125,23 +127,21 @@ def astar(
 
     # "dead" = blocked or already expanded: one lookup per neighbour batch.
     dead = grid.blocked_padded.ravel().copy()
-    cx, cy, cz = _padded_coords(grid)
+    coords = _padded_coords(grid)
     gscore = np.full(dead.size, np.inf)
     parent = np.full(dead.size, -1, dtype=np.int64)
     gscore[sf] = 0.0
     w = prm.heuristic_weight
-    gx, gy, gz = (int(v) for v in g + 1)
-    k1, k2 = _SQ3 - _SQ2, _SQ2 - 1.0
+    gpad = (g + 1).astype(np.float64)
+    # octile-3D on sorted |d|: (sqrt3 - sqrt2) d_min + (sqrt2 - 1) d_mid + d_max, pre-scaled by w
+    hw = w * np.array([_SQ3 - _SQ2, _SQ2 - 1.0, 1.0])
 
     def heur(f: np.ndarray) -> np.ndarray:
-        a = np.abs(cx[f] - gx)
-        b = np.abs(cy[f] - gy)
-        c = np.abs(cz[f] - gz)
-        lo = np.minimum(np.minimum(a, b), c)
-        hi = np.maximum(np.maximum(a, b), c)
-        return k1 * lo + k2 * (a + b + c - lo - hi) + hi
+        d = np.abs(coords[f] - gpad)
+        d.sort(axis=1)
+        return d @ hw
 
-    heap: list[tuple[float, int, int]] = [(w * float(heur(np.array([sf]))[0]), 0, sf)]
+    heap: list[tuple[float, int, int]] = [(float(heur(np.array([sf]))[0]), 0, sf)]
     counter = 1
     expansions = 0
     found = False
@@ -167,7 +167,7 @@ def astar(
         tent = tent[better]
         gscore[nb] = tent
         parent[nb] = cur
-        f = tent + w * heur(nb)
+        f = tent + heur(nb)
         for fi, ni in zip(f.tolist(), nb.tolist()):
             heapq.heappush(heap, (fi, counter, ni))
             counter += 1
@@ -176,9 +176,8 @@ def astar(
     chain = [gf]
     while chain[-1] != sf:
         chain.append(int(parent[chain[-1]]))
-    cx, cy, cz = _padded_coords(grid)
     ch = np.array(chain[::-1], dtype=np.int64)
-    cells = np.stack([cx[ch], cy[ch], cz[ch]], axis=1) - 1
+    cells = _padded_coords(grid)[ch].astype(np.int64) - 1
     return AStarResult(grid.index_to_world(cells), "ok", expansions, cells)
 
 

@@ -20,6 +20,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import fcl
 import numpy as np
+from scipy import ndimage
 
 from common.geometry import quat_to_matrix
 
@@ -35,6 +36,11 @@ __all__ = [
 
 DEFAULT_LO = (0.25, -0.45, 0.02)
 DEFAULT_HI = (0.80, 0.45, 0.60)
+
+_DIRS = np.array(
+    [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float
+)
+_DIRS /= np.linalg.norm(_DIRS, axis=1, keepdims=True)
 
 _SIZE_LEN = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
 
@@ -157,7 +163,8 @@ class OccupancyGrid:
 
     ``occupied`` marks cells whose centre is closer than ``inflation`` to an obstacle.
     ``blocked_padded`` is the same grid with a one-cell occupied border so that neighbour indices of
-    any interior cell stay in range without bounds checks (used by A*).
+    any interior cell stay in range without bounds checks (used by A*); ``components`` labels the
+    26-connected free regions.
     """
 
     origin: np.ndarray  # (3,)
@@ -165,10 +172,14 @@ class OccupancyGrid:
     occupied: np.ndarray  # (nx, ny, nz) bool
     inflation: float
     blocked_padded: np.ndarray = field(repr=False, default=None)  # (nx+2, ny+2, nz+2) bool
+    components: np.ndarray = field(repr=False, default=None)  # (nx, ny, nz) int32, 0 = occupied
 
     def __post_init__(self) -> None:
         if self.blocked_padded is None:
             self.blocked_padded = np.pad(self.occupied, 1, constant_values=True)
+        if self.components is None:
+            # 26-connected free-space components: A* answers "no_path" at once across components.
+            self.components = ndimage.label(~self.occupied, structure=np.ones((3, 3, 3), bool))[0]
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -221,6 +232,9 @@ class Scene:
         self._fcl_objs = [
             fcl.CollisionObject(_fcl_geometry(ob), fcl.Transform(ob.rotation, ob.pos)) for ob in self.obstacles
         ]
+        # Bounding spheres let the swept-sphere test skip FCL for obstacles far from the segment.
+        self._centres = np.array([ob.pos for ob in self.obstacles]).reshape(-1, 3)
+        self._bound_r = np.array([_bounding_radius(ob) for ob in self.obstacles])
         self._creq = fcl.CollisionRequest()
         self._dreq = fcl.DistanceRequest()
         self.grid: OccupancyGrid | None = self._build_grid() if build_grid else None
@@ -258,8 +272,18 @@ class Scene:
         d0, dp = dd[:m], dd[m:].reshape(m, 6)
         g = (dp[:, :3] - dp[:, 3:]) / (2 * eps)
         g = np.where(np.isfinite(g), g, 0.0)
-        n = np.linalg.norm(g, axis=1, keepdims=True)
-        g = np.where(n > 1e-9, g / np.maximum(n, 1e-12), 0.0)
+        n = np.linalg.norm(g, axis=1)
+        weak = np.isfinite(d0) & (n < 0.5)
+        if weak.any():
+            # Ridges of the distance field (e.g. a box centre) cancel the central difference:
+            # take the probe direction that increases the distance most instead.
+            h = 2.0 * self.params.resolution
+            pw = p[weak]
+            probe = (pw[:, None, :] + h * _DIRS[None]).reshape(-1, 3)
+            gain = self.signed_distance(probe).reshape(pw.shape[0], -1)
+            g[weak] = _DIRS[np.argmax(gain, axis=1)]
+            n[weak] = 1.0
+        g = np.where(n[:, None] > 1e-9, g / np.maximum(n, 1e-12)[:, None], 0.0)
         return d0, g
 
     def fcl_distance(self, point: np.ndarray, radius: float = 0.0) -> float:
@@ -287,13 +311,19 @@ class Scene:
         if not self._fcl_objs:
             return False
         d = b - a
-        length = float(np.linalg.norm(d))
+        dd = float(d @ d)
+        rel = self._centres - a
+        s = np.clip(rel @ d / dd, 0.0, 1.0) if dd > 0 else np.zeros(len(self._fcl_objs))
+        near = np.linalg.norm(rel - s[:, None] * d, axis=1) <= self._bound_r + r + 1e-9
+        if not near.any():
+            return False
+        length = float(np.sqrt(dd))
         if length < 1e-9:
             obj = fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(a))
         else:
             obj = fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(_z_to(d / length), 0.5 * (a + b)))
-        for o in self._fcl_objs:
-            if fcl.collide(o, obj, self._creq, fcl.CollisionResult()) > 0:
+        for k in np.nonzero(near)[0]:
+            if fcl.collide(self._fcl_objs[k], obj, self._creq, fcl.CollisionResult()) > 0:
                 return True
         return False
 
@@ -334,6 +364,17 @@ class Scene:
         infl = self.params.clearance
         occ = (self.signed_distance(pts) < infl).reshape(tuple(n))
         return OccupancyGrid(origin=self.lo.copy(), resolution=res, occupied=occ, inflation=infl)
+
+
+def _bounding_radius(ob: Obstacle) -> float:
+    s = ob.size
+    if ob.kind == "box":
+        return float(np.linalg.norm(s))
+    if ob.kind == "sphere":
+        return float(s[0])
+    if ob.kind == "cylinder":
+        return float(np.hypot(s[0], s[1]))
+    return float(s[0] + s[1])
 
 
 def _z_to(u: np.ndarray) -> np.ndarray:

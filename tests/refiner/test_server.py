@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import subprocess
-
 import numpy as np
 
-from common.config import StackConfig, ZenohConfig
-from common.messages import ExecChunk, ExecState, PlannedChunk, Telemetry
+from common.config import StackConfig
+from common.messages import ExecChunk, ExecState, PlannedChunk
 from common.trajectory import Trajectory
-from common.transport import Transport
 from services.refiner.server import RefinerService, trajectory_msg
-from tests.conftest import ROOT, lago_cmd, wait_until
+from tests.conftest import wait_until
 
 
 def planned(rid: int = 1, obs_step: int = 0, speed: float = 0.01) -> PlannedChunk:
@@ -46,26 +43,14 @@ def test_too_late_chunk_passes_through_flagged():
     np.testing.assert_array_equal(msg.samples, planned(3, 0).actions)
 
 
-def test_service_refines_over_zenoh_and_survives_garbage(router, stack_file):
-    cfg = stack_file(router, {"refiner": {"params": {"mode": "minco"}}})
-    proc = subprocess.Popen(lago_cmd("serve", "refiner", "--config", str(cfg)), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    t = Transport(ZenohConfig(connect=[router]), robot_id="t1", service="probe")
-    try:
-        got: list[ExecChunk] = []
-        tele: list[Telemetry] = []
-        t.subscribe(ExecChunk, got.append)
-        t.subscribe(Telemetry, tele.append, topic="telemetry/refiner")
-        pub = t.publisher(PlannedChunk)
-        assert wait_until(lambda: len(tele) > 0, 30), "refiner did not come up"
-        for b in (b"", b"\x93\x01\x02", b"x" * 5000):
-            t.session.put(t.key(PlannedChunk.TOPIC), b)
-        pub.put(planned(5, 0))
-        assert wait_until(lambda: len(got) >= 1, 15)
-        assert got[0].request_id == 5 and got[0].trajectory is not None and not got[0].refine_failed
-        assert wait_until(lambda: tele[-1].counters.get("rejected/chunk/planned", 0) == 3, 5)
-        assert proc.poll() is None
-    finally:
-        t.close()
-        proc.terminate()
-        proc.wait(10)
+def test_service_refines_over_zenoh_and_survives_garbage(serve):
+    sp = serve("refiner", {"refiner": {"params": {"mode": "minco"}}})
+    got: list[ExecChunk] = []
+    sp.probe.subscribe(ExecChunk, got.append)
+    pub = sp.probe.publisher(PlannedChunk)
+    for b in (b"", b"\x93\x01\x02", b"x" * 5000):
+        sp.probe.session.put(sp.probe.key(PlannedChunk.TOPIC), b)
+    assert wait_until(lambda: (pub.put(planned(5, 0)), len(got) >= 1)[1], 15)
+    assert got[0].request_id == 5 and got[0].trajectory is not None and not got[0].refine_failed
+    assert wait_until(lambda: sp.counter("rejected/chunk/planned") == 3, 5)
+    assert sp.proc.poll() is None

@@ -1,0 +1,164 @@
+"""Planner service: ``chunk/policy`` (+ ``exec/state``, ``scene``) -> ``chunk/planned``.
+
+Modes (``services.planner.params.mode``): ``none`` passes the policy chunk through; ``local`` is
+the paper's Local baseline (project colliding actions, short A* detours); ``goal`` is LAGO's
+goal-directed planning (trigger on a blocked line of sight or a far goal, EGO-style B-spline).
+
+Timing: a chunk answers observation step t but can only take effect after the executor's current
+step, so planning starts from the committed plan's state at the *splice step* (the step after the
+newest ``exec/state``). Actions before the splice step are in the past and kept as the policy
+made them (the executor drops them). Planning failures pass the policy chunk through, flagged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import time
+from typing import Literal, Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.messages import ExecState, PlannedChunk, PolicyChunk, Scene as SceneMsg
+from common.service import Service, ServiceContext, run_service, service_argparser
+
+log = logging.getLogger("lago.planner")
+
+
+class PlannerParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["none", "local", "goal"] = "goal"
+    r_ee: float = Field(0.05, gt=0)
+    s_m: float = Field(0.03, ge=0)
+    resolution: float = Field(0.02, gt=0)
+    d_th: float = Field(0.15, gt=0)
+    replan_goal_tol: float = Field(0.05, ge=0)
+    splice_lead: int = Field(1, ge=0, le=8)
+
+
+def splice_state(state: ExecState | None, step: int, dt: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """Committed position, velocity (m/s) and acceleration (m/s²) at ``step``, from ``exec/state``."""
+    if state is None:
+        return None, np.zeros(3), np.zeros(3)
+    c = np.asarray(state.committed, dtype=np.float64)[:, :3]
+    i = step - state.committed_start_step
+    if 0 <= i < len(c):
+        p = c[i]
+        v = (c[i] - c[i - 1]) / dt if i >= 1 else np.asarray(state.ee_vel)
+        a = (c[i] - 2 * c[i - 1] + c[i - 2]) / dt**2 if i >= 2 else np.zeros(3)
+        return p, v, a
+    return np.asarray(state.ee_pos, dtype=np.float64), np.asarray(state.ee_vel, dtype=np.float64), np.zeros(3)
+
+
+class PlannerService(Service):
+    """Line-of-sight check and goal-directed planning around obstacles."""
+
+    name = "planner"
+
+    def __init__(self, config, params=None):
+        super().__init__(config, params)
+        args = self.params.pop("_args", None)
+        if args is not None and getattr(args, "mode", None):
+            self.params["mode"] = args.mode
+        self.p = PlannerParams(**self.params)
+        from services.planner.collision import SceneParams
+        from services.planner.ego import Limits
+        from services.planner.trigger import GoalTrigger, TriggerParams
+
+        self.dt = config.timing.dt
+        self.scene_params = SceneParams(r_ee=self.p.r_ee, s_m=self.p.s_m, resolution=self.p.resolution,
+                                        lo=tuple(config.limits.workspace_lo), hi=tuple(config.limits.workspace_hi))
+        self.limits = Limits(v_max=config.limits.v_max, a_max=config.limits.a_max)
+        self.trigger = GoalTrigger(TriggerParams(d_th=self.p.d_th, replan_goal_tol=self.p.replan_goal_tol, dt=self.dt,
+                                                 lead_steps=0), limits=self.limits)
+        self.scene = self._build_scene(None)
+        self.scene_id: int | None = None
+        self.episode: int | None = None
+
+    def _build_scene(self, msg: SceneMsg | None):
+        from services.planner.collision import Scene, SceneParams
+
+        params = self.scene_params
+        if msg is not None:
+            params = SceneParams(r_ee=params.r_ee, s_m=params.s_m, resolution=params.resolution,
+                                 lo=tuple(msg.workspace_lo), hi=tuple(msg.workspace_hi))
+        return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
+
+    def set_scene(self, msg: SceneMsg) -> None:
+        if msg.scene_id != self.scene_id:
+            self.scene = self._build_scene(msg)
+            self.scene_id = msg.scene_id
+
+    def process(self, chunk: PolicyChunk, state: ExecState | None) -> tuple[PlannedChunk, bool]:
+        """Plan one chunk; returns the message and whether planning failed."""
+        from services.planner.local_filter import local_filter
+
+        t0 = time.perf_counter()
+        if chunk.episode != self.episode:
+            self.trigger.reset()
+            self.episode = chunk.episode
+        base = {k: getattr(chunk, k) for k in PolicyChunk.model_fields if k not in ("schema_version", "robot_id", "seq", "stamp_ns")}
+        acts = np.asarray(chunk.actions, dtype=np.float64)
+        if state is not None and state.episode != chunk.episode:
+            state = None
+        splice = chunk.obs_step if state is None else max(chunk.obs_step, state.step + self.p.splice_lead)
+        i0 = min(splice - chunk.obs_step, len(acts) - 1)
+        p_s, v_s, a_s = splice_state(state, splice, self.dt)
+        if p_s is None:
+            p_s = acts[i0, :3]
+        source, trigger, failed, out = "policy", self.p.mode, False, acts
+        try:
+            if self.p.mode == "local":
+                res = local_filter(acts[i0:], p_s, self.scene)
+                out = np.concatenate([acts[:i0], res.chunk])
+                source = "local_filter" if res.changed else "policy"
+                trigger = "collision" if res.n_colliding else "free"
+                failed = bool(res.detour_failed) or not res.collision_free
+            elif self.p.mode == "goal":
+                # the trigger indexes chunks from the splice step: pad the tail to keep T_p rows
+                ahead = np.concatenate([acts[i0:], np.repeat(acts[-1:], i0, axis=0)])
+                res = self.trigger.step(splice * self.dt, p_s, np.asarray(chunk.goal, np.float64), self.scene, ahead,
+                                        v_ee=v_s, a_ee=a_s)
+                out = np.concatenate([acts[:i0], res.chunk[: len(acts) - i0]])
+                source, trigger, failed = res.source, res.reason, res.flagged
+        except ValueError as exc:  # bad geometry from a scene or chunk: pass through, flagged
+            log.warning("planning failed for chunk %d: %s", chunk.request_id, exc)
+            out, source, trigger, failed = acts, "policy", "error", True
+        msg = PlannedChunk(**{**base, "actions": out.astype(np.float32)}, source=source, trigger=trigger[:64],
+                           plan_ms=(time.perf_counter() - t0) * 1e3, plan_failed=failed)
+        return msg, failed
+
+    async def run(self, ctx: ServiceContext) -> None:
+        chunks = ctx.transport.subscribe_async(PolicyChunk, maxsize=16)
+        states = ctx.transport.subscribe_async(ExecState)
+        scenes = ctx.transport.subscribe_async(SceneMsg)
+        pub = ctx.transport.publisher(PlannedChunk)
+        state: ExecState | None = None
+        while not ctx.stopping.is_set():
+            chunk = await chunks.get(timeout=0.5)
+            newest = states.get_nowait()
+            state = newest if newest is not None else state
+            scene = scenes.get_nowait()
+            if scene is not None:
+                try:
+                    self.set_scene(scene)
+                except ValueError as exc:
+                    ctx.counters.inc("rejected_scenes")
+                    log.warning("scene %d rejected: %s", scene.scene_id, exc)
+            if chunk is None:
+                continue
+            msg, failed = await asyncio.to_thread(self.process, chunk, state)
+            ctx.counters.inc(f"source_{msg.source}")
+            if failed:
+                ctx.counters.inc("plan_failures")
+            ctx.latency.add("plan", msg.plan_ms)
+            pub.put(msg)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p: argparse.ArgumentParser = service_argparser("planner", PlannerService.__doc__ or "")
+    p.add_argument("--mode", choices=["none", "local", "goal"], help="override services.planner.params.mode")
+    return run_service(PlannerService, argv, parser=p)

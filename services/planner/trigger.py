@@ -1,0 +1,205 @@
+"""Goal-directed planning trigger (paper §III-D) as a pure, clock-free state machine.
+
+Each inference cycle the caller passes the current time in seconds (any fixed origin; step time k
+is t = k * Δt), the end-effector position, the predicted goal
+ĝ_t, the collision scene and the policy's action chunk. The trigger
+
+* hands control to the policy (``source="policy"``, reason ``"near_goal"``) when ĝ_t is within
+  d_th and the swept-sphere line of sight to it is free;
+* otherwise plans toward ĝ_t (reason ``"los_blocked"`` or ``"far_goal"``) and returns a T_p-step
+  chunk whose positions follow the planned trajectory while orientation (rot6d) and gripper come
+  from the policy chunk (``source="planner"``);
+* keeps that plan across cycles (receding horizon, reason ``"keep_plan"``) and re-plans only when
+  ĝ_t moved by more than ``replan_goal_tol``, the remaining part of the kept plan now collides
+  (the scene changed), or the plan has run out while the goal is still not handed back;
+* when planning fails, passes the policy chunk through unchanged with ``flagged=True`` and reason
+  ``"plan_failed"`` (the planner's own reason is in ``plan_reason``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from services.planner.collision import Scene
+from services.planner.ego import EgoParams, Limits, PlanResult, plan
+
+__all__ = ["TriggerParams", "TriggerOutput", "GoalTrigger", "build_planned_chunk", "needs_planning"]
+
+D_A = 10
+
+
+@dataclass(frozen=True)
+class TriggerParams:
+    d_th: float = 0.15  # hand-back distance to the predicted goal (m)
+    replan_goal_tol: float = 0.05  # re-plan when the goal moves more than this (m)
+    dt: float = 0.1  # action period (s)
+    lead_steps: int = 1  # chunk action k targets the plan at t + (k + lead_steps) * dt
+    check_step: float = 0.01  # spatial step (m) of the kept-plan collision re-check
+
+    def __post_init__(self) -> None:
+        if not (self.d_th > 0):
+            raise ValueError(f"d_th must be positive, got {self.d_th}")
+        if not (self.replan_goal_tol >= 0):
+            raise ValueError(f"replan_goal_tol must be >= 0, got {self.replan_goal_tol}")
+        if not (self.dt > 0):
+            raise ValueError(f"dt must be positive, got {self.dt}")
+        if self.lead_steps < 0:
+            raise ValueError(f"lead_steps must be >= 0, got {self.lead_steps}")
+
+
+@dataclass
+class TriggerOutput:
+    source: str  # "policy" | "planner"
+    reason: str  # "near_goal" | "los_blocked" | "far_goal" | "keep_plan" | "plan_failed"
+    chunk: np.ndarray  # (T_p, 10)
+    flagged: bool = False  # True when planning was needed but failed (policy chunk passed through)
+    replanned: bool = False
+    replan_cause: str = ""  # "new" | "goal_moved" | "plan_collides" | "plan_expired" when replanned
+    plan_reason: str = ""  # the planner's reason on failure
+    d_goal: float = float("nan")
+    los_free: bool = True
+    plan: PlanResult | None = field(default=None, repr=False)
+
+
+def _vec3(x, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {x!r}")
+    return a
+
+
+def _chunk(x, name: str = "policy_chunk") -> np.ndarray:
+    c = np.asarray(x, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != D_A or c.shape[0] < 1 or not np.all(np.isfinite(c)):
+        raise ValueError(f"{name} must be a finite (T_p, {D_A}) array, got shape {c.shape}")
+    return c
+
+
+def needs_planning(scene: Scene, p_ee: np.ndarray, goal: np.ndarray, d_th: float) -> tuple[bool, str, float, bool]:
+    """The paper's trigger test: (plan?, reason, d_t, line of sight free)."""
+    p = _vec3(p_ee, "p_ee")
+    g = _vec3(goal, "goal")
+    d = float(np.linalg.norm(g - p))
+    los_free = scene.line_of_sight(p, g)
+    if not los_free:
+        return True, "los_blocked", d, False
+    if d > d_th:
+        return True, "far_goal", d, True
+    return False, "near_goal", d, True
+
+
+def build_planned_chunk(
+    plan_result: PlanResult,
+    t_rel: float,
+    policy_chunk: np.ndarray,
+    dt: float = 0.1,
+    lead_steps: int = 1,
+) -> np.ndarray:
+    """T_p x 10 chunk: positions from the plan at plan-relative times t_rel + (k + lead_steps) dt
+    (held at the goal after the plan ends), rot6d and gripper from ``policy_chunk``."""
+    pc = _chunk(policy_chunk)
+    if plan_result.spline is None:
+        raise ValueError("plan_result has no trajectory")
+    t = float(t_rel) + (np.arange(pc.shape[0]) + lead_steps) * dt
+    out = pc.copy()
+    out[:, :3] = plan_result.position_at(t)
+    return out
+
+
+class GoalTrigger:
+    """Receding-horizon switch between the policy and the goal-directed planner.
+
+    ``planner`` defaults to :func:`services.planner.ego.plan`; it is injectable so callers can
+    change parameters (it must accept the same arguments).
+    """
+
+    def __init__(
+        self,
+        params: TriggerParams | None = None,
+        limits: Limits | None = None,
+        ego_params: EgoParams | None = None,
+        planner: Callable[..., PlanResult] | None = None,
+    ) -> None:
+        self.params = params or TriggerParams()
+        self.limits = limits or Limits()
+        self.ego_params = ego_params or EgoParams()
+        self._planner = planner or plan
+        self.plan: PlanResult | None = None
+        self.plan_t0: float = 0.0
+        self.plan_goal: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.plan = None
+        self.plan_goal = None
+        self.plan_t0 = 0.0
+
+    def _kept_plan_collides(self, scene: Scene, t_plan: float) -> bool:
+        assert self.plan is not None and self.plan.spline is not None
+        sp = self.plan.spline
+        t0 = min(max(t_plan, 0.0), sp.duration)
+        n = max(2, int(np.ceil((sp.duration - t0) * self.limits.v_max / self.params.check_step)) + 1)
+        x = sp.evaluate(np.linspace(t0, sp.duration, n))
+        if len(scene) == 0:
+            return False
+        return bool(np.any(scene.signed_distance(x) < scene.params.clearance - 1e-6))
+
+    def step(
+        self,
+        t: float,
+        p_ee: np.ndarray,
+        goal: np.ndarray,
+        scene: Scene,
+        policy_chunk: np.ndarray,
+        v_ee: np.ndarray | None = None,
+        a_ee: np.ndarray | None = None,
+    ) -> TriggerOutput:
+        """One inference cycle; see the module docstring for the transitions."""
+        prm = self.params
+        pc = _chunk(policy_chunk)
+        p = _vec3(p_ee, "p_ee")
+        g = _vec3(goal, "goal")
+        if not np.isfinite(t):
+            raise ValueError(f"t must be finite, got {t}")
+        do_plan, reason, d, los = needs_planning(scene, p, g, prm.d_th)
+        if not do_plan:
+            self.reset()
+            return TriggerOutput("policy", reason, pc.copy(), d_goal=d, los_free=los)
+
+        cause = "new"
+        if self.plan is not None and self.plan_goal is not None:
+            tp = (t - self.plan_t0)
+            if float(np.linalg.norm(g - self.plan_goal)) > prm.replan_goal_tol:
+                cause = "goal_moved"
+            elif tp > self.plan.duration + prm.dt:
+                cause = "plan_expired"
+            elif self._kept_plan_collides(scene, tp):
+                cause = "plan_collides"
+            else:
+                chunk = build_planned_chunk(self.plan, tp, pc, prm.dt, prm.lead_steps)
+                return TriggerOutput(
+                    "planner", "keep_plan", chunk, d_goal=d, los_free=los, plan=self.plan
+                )
+            # Start the new plan from the kept plan's state when we were following it (continuity).
+            if v_ee is None and cause != "plan_expired":
+                tp_c = min(max(tp, 0.0), self.plan.duration)
+                v_ee = self.plan.velocity_at(tp_c)
+                a_ee = self.plan.acceleration_at(tp_c)
+        res = self._planner(
+            p, g, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self.ego_params
+        )
+        if not res.success:
+            self.reset()
+            return TriggerOutput(
+                "policy", "plan_failed", pc.copy(), flagged=True, replanned=True, replan_cause=cause,
+                plan_reason=res.reason, d_goal=d, los_free=los, plan=res,
+            )
+        self.plan = res
+        self.plan_t0 = float(t)
+        self.plan_goal = g.copy()
+        chunk = build_planned_chunk(res, 0.0, pc, prm.dt, prm.lead_steps)
+        return TriggerOutput(
+            "planner", reason, chunk, replanned=True, replan_cause=cause, d_goal=d, los_free=los, plan=res
+        )

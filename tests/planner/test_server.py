@@ -1,0 +1,53 @@
+"""Planner service: the three modes on a blocked chunk, and the real process over a router."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.config import StackConfig
+from common.messages import Obstacle, PlannedChunk, PolicyChunk, Scene
+from services.planner.server import PlannerService
+from tests.conftest import wait_until
+
+WALL = Scene(scene_id=1, obstacles=[Obstacle(kind="box", pos=[0.5, 0, 0.15], quat=[1, 0, 0, 0], size=[0.03, 0.1, 0.15])],
+             workspace_lo=[0.25, -0.45, 0.02], workspace_hi=[0.8, 0.45, 0.6])
+
+
+def through_wall(rid: int = 1, goal=(0.7, 0.0, 0.15)) -> PolicyChunk:
+    a = np.zeros((16, 10), np.float32)
+    a[:, 0] = np.linspace(0.35, 0.65, 16)
+    a[:, 2] = 0.15
+    a[:, 3] = a[:, 7] = a[:, 9] = 1.0
+    return PolicyChunk(request_id=rid, episode=0, obs_step=0, actions=a, goal=np.asarray(goal, np.float32), variant="la_cfg",
+                       model_id="m", inference_ms=1.0)
+
+
+@pytest.mark.parametrize("mode,source,clear", [("none", "policy", False), ("local", "local_filter", True), ("goal", "planner", True)])
+def test_modes_on_a_chunk_through_a_wall(mode, source, clear):
+    svc = PlannerService(StackConfig(), {"mode": mode})
+    svc.set_scene(WALL)
+    msg, failed = svc.process(through_wall(), None)
+    assert msg.source == source and not failed
+    d = svc.scene.signed_distance(msg.actions[:, :3].astype(np.float64))
+    assert (d.min() >= 0.05) == clear
+    np.testing.assert_array_equal(msg.actions[:, 3:], through_wall().actions[:, 3:])  # orientation, gripper kept
+
+
+def test_goal_inside_obstacle_passes_through_flagged():
+    svc = PlannerService(StackConfig(), {"mode": "goal"})
+    svc.set_scene(WALL)
+    msg, failed = svc.process(through_wall(goal=(0.5, 0.0, 0.15)), None)
+    assert failed and msg.plan_failed and msg.source == "policy"
+    np.testing.assert_array_equal(msg.actions, through_wall().actions)
+
+
+def test_service_plans_over_zenoh(serve):
+    sp = serve("planner", {"planner": {"params": {"mode": "goal"}}})
+    got: list[PlannedChunk] = []
+    sp.probe.subscribe(PlannedChunk, got.append)
+    scene_pub, pub = sp.probe.publisher(Scene), sp.probe.publisher(PolicyChunk)
+    sp.probe.session.put(sp.probe.key(PolicyChunk.TOPIC), b"\x00garbage")
+    assert wait_until(lambda: (scene_pub.put(WALL), pub.put(through_wall()), len(got) >= 1)[2], 20)
+    assert wait_until(lambda: any(m.source == "planner" for m in got), 10), [m.trigger for m in got]
+    assert wait_until(lambda: sp.counter("rejected/chunk/policy") == 1, 5)

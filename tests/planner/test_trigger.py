@@ -1,0 +1,110 @@
+import numpy as np
+import pytest
+
+from services.planner.collision import Scene
+from services.planner.ego import plan
+from services.planner.trigger import GoalTrigger, TriggerParams, build_planned_chunk, needs_planning
+
+BOX = [{"kind": "box", "pos": [0.5, 0.0, 0.3], "quat": [1, 0, 0, 0], "size": [0.05, 0.08, 0.08]}]
+START = np.array([0.3, 0.0, 0.3])
+GOAL = np.array([0.7, 0.0, 0.3])
+
+
+def _policy_chunk(T=16, seed=0):
+    rng = np.random.default_rng(seed)
+    c = np.zeros((T, 10))
+    c[:, :3] = START + np.linspace(0, 1, T)[:, None] * (GOAL - START)
+    c[:, 3:9] = rng.normal(size=(T, 6))
+    c[:, 9] = rng.uniform(size=T)
+    return c
+
+
+def test_needs_planning_reasons():
+    sc = Scene(BOX)
+    assert needs_planning(sc, START, GOAL, 0.15)[:2] == (True, "los_blocked")
+    free = Scene([])
+    assert needs_planning(free, START, GOAL, 0.15)[:2] == (True, "far_goal")
+    do, reason, d, los = needs_planning(free, START, START + [0.1, 0, 0], 0.15)
+    assert (do, reason, los) == (False, "near_goal", True) and d == pytest.approx(0.1)
+    # near but blocked still plans
+    wall = Scene([{"kind": "box", "pos": [0.35, 0.0, 0.3], "quat": [1, 0, 0, 0], "size": [0.005, 0.1, 0.1]}])
+    assert needs_planning(wall, START, START + [0.1, 0, 0], 0.15)[:2] == (True, "los_blocked")
+
+
+def test_build_planned_chunk_takes_orientation_and_gripper_from_policy():
+    r = plan(START, GOAL, Scene(BOX))
+    pc = _policy_chunk()
+    ch = build_planned_chunk(r, 0.3, pc, dt=0.1, lead_steps=1)
+    assert ch.shape == (16, 10)
+    assert np.array_equal(ch[:, 3:], pc[:, 3:])
+    assert np.allclose(ch[:, :3], r.position_at(0.3 + 0.1 * (np.arange(16) + 1)))
+    late = build_planned_chunk(r, r.duration + 1.0, pc)
+    assert np.allclose(late[:, :3], GOAL)  # held at the goal after the plan ends
+
+
+def test_state_machine_transitions():
+    sc = Scene(BOX)
+    tr = GoalTrigger()
+    pc = _policy_chunk()
+    o = tr.step(0.0, START, GOAL, sc, pc)
+    assert (o.source, o.reason, o.replanned, o.replan_cause) == ("planner", "los_blocked", True, "new")
+    assert np.array_equal(o.chunk[:, 3:], pc[:, 3:])
+    assert sc.signed_distance(o.chunk[:, :3]).min() >= sc.params.clearance - 1e-9
+    first_plan = tr.plan
+    # Follow the plan: kept across cycles, no re-plan.
+    p = o.chunk[0, :3]
+    o2 = tr.step(0.1, p, GOAL + [0.01, 0.0, 0.0], sc, pc)
+    assert (o2.source, o2.reason, o2.replanned) == ("planner", "keep_plan", False)
+    assert tr.plan is first_plan
+    assert np.allclose(o2.chunk[:, :3], first_plan.position_at(0.1 + 0.1 * (np.arange(16) + 1)))
+    # Goal moves by more than the tolerance: re-plan from the kept plan's state.
+    o3 = tr.step(0.2, o2.chunk[0, :3], GOAL + [0.0, 0.1, 0.0], sc, pc)
+    assert o3.replanned and o3.replan_cause == "goal_moved" and o3.source == "planner"
+    assert np.allclose(tr.plan.spline.evaluate(0.0, 1), first_plan.velocity_at(0.2))
+    # A new obstacle on the kept plan: re-plan.
+    rest = tr.plan.position_at(0.6)
+    sc2 = Scene(BOX + [{"kind": "sphere", "pos": rest.tolist(), "quat": [1, 0, 0, 0], "size": [0.03]}])
+    o4 = tr.step(0.3, o3.chunk[0, :3], GOAL + [0.0, 0.1, 0.0], sc2, pc)
+    assert o4.replanned and o4.replan_cause == "plan_collides"
+    if o4.source == "planner":
+        assert sc2.signed_distance(tr.plan.spline.evaluate(np.linspace(0, tr.plan.duration, 500))).min() >= 0.08 - 1e-9
+    # Near the goal with a free line of sight: back to the policy.
+    o5 = tr.step(5.0, GOAL - [0.05, 0.0, 0.0], GOAL, sc, pc)
+    assert (o5.source, o5.reason) == ("policy", "near_goal") and np.array_equal(o5.chunk, pc)
+    assert tr.plan is None
+
+
+def test_far_goal_without_obstacles_plans():
+    tr = GoalTrigger()
+    o = tr.step(0.0, START, GOAL, Scene([]), _policy_chunk())
+    assert (o.source, o.reason) == ("planner", "far_goal")
+
+
+def test_plan_expired_replans():
+    tr = GoalTrigger()
+    sc = Scene([])
+    o = tr.step(0.0, START, GOAL, sc, _policy_chunk())
+    # The robot did not follow the plan at all: once the plan has run out, plan again.
+    o2 = tr.step(o.plan.duration + 0.5, START, GOAL, sc, _policy_chunk())
+    assert o2.replanned and o2.replan_cause == "plan_expired"
+
+
+def test_failure_passes_policy_chunk_through_flagged():
+    sc = Scene(BOX)
+    tr = GoalTrigger()
+    pc = _policy_chunk()
+    o = tr.step(0.0, START, np.array([0.5, 0.0, 0.3]), sc, pc)  # goal inside the box
+    assert o.source == "policy" and o.reason == "plan_failed" and o.flagged
+    assert o.plan_reason == "goal_blocked"
+    assert np.array_equal(o.chunk, pc)
+    assert tr.plan is None
+
+
+def test_bad_input():
+    tr = GoalTrigger()
+    with pytest.raises(ValueError, match="policy_chunk"):
+        tr.step(0.0, START, GOAL, Scene([]), np.zeros((16, 9)))
+    with pytest.raises(ValueError, match="p_ee"):
+        tr.step(0.0, [0, 0], GOAL, Scene([]), _policy_chunk())
+    with pytest.raises(ValueError, match="d_th"):
+        TriggerParams(d_th=0)
