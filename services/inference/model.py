@@ -17,7 +17,7 @@ Two additions for LAGO:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Sequence
 
 import torch
@@ -117,10 +117,32 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
+class GemmConv1d(nn.Conv1d):
+    """Same-padded stride-1 Conv1d; on CPU computed as one im2col GEMM over the whole batch.
+
+    PyTorch's CPU conv for these small (C, T) shapes runs per sample, reading the weights once
+    per sample, so a batch of 2 (the CFG pair) costs about twice a batch of 1. One GEMM over
+    B*T columns reads them once, which is what makes batched CFG cheap here. Same weights and
+    result as nn.Conv1d (checked in the tests); CUDA uses the native kernel.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, C, T = x.shape
+        # large training batches are faster on the native kernel; inference batches (1-2) here
+        if x.is_cuda or B > 8 or self.stride != (1,) or self.dilation != (1,) or self.groups != 1:
+            return super().forward(x)
+        k = self.kernel_size[0]
+        p = self.padding[0]
+        cols = F.pad(x, (p, p)).unfold(2, k, 1)  # (B, C, T, k)
+        cols = cols.permute(0, 2, 1, 3).reshape(B * T, C * k)
+        y = F.linear(cols, self.weight.reshape(self.out_channels, C * k), self.bias)
+        return y.reshape(B, T, self.out_channels).transpose(1, 2)
+
+
 class Conv1dBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, k: int, n_groups: int):
         super().__init__()
-        self.conv = nn.Conv1d(c_in, c_out, k, padding=k // 2)
+        self.conv = GemmConv1d(c_in, c_out, k, padding=k // 2)
         self.norm = nn.GroupNorm(n_groups, c_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

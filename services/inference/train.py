@@ -23,7 +23,7 @@ import json
 import math
 import shutil
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,9 @@ class TrainConfig:
     cameras: tuple[str, ...] = ()
     image_widths: tuple[int, ...] = (64, 128, 256, 512)
     lowdim_hidden: int | None = None
+    step_embed_dim: int = 128
+    goal_hidden: int = 256
+    cond_embed_dim: int = 64
     p_drop: float = 0.2
     lambda_goal: float = 0.1
     delta_max: int = 4
@@ -73,6 +76,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     resume: bool = False
+    stop_after: int | None = None  # end this run early at this step (checkpointed); resume later
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -220,8 +224,13 @@ def _prune(out: Path, keep: int) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
-def build_model_config(cfg: TrainConfig, obs_dim: int, action_dim: int) -> ModelConfig:
+def build_model_config(cfg: TrainConfig, obs_dim: int, action_dim: int, image_hw: tuple[int, int] | None = None) -> ModelConfig:
+    image = {}
+    if image_hw is not None:
+        # DP crops 84 of 96 px (random in training, centre in eval): keep that ratio
+        image = dict(image_size=image_hw, crop_size=(int(round(image_hw[0] * 0.875)), int(round(image_hw[1] * 0.875))))
     return ModelConfig(
+        **image,
         variant=cfg.variant,
         obs_dim=obs_dim,
         action_dim=action_dim,
@@ -232,6 +241,9 @@ def build_model_config(cfg: TrainConfig, obs_dim: int, action_dim: int) -> Model
         cameras=cfg.cameras,
         image_widths=cfg.image_widths,
         lowdim_hidden=cfg.lowdim_hidden,
+        step_embed_dim=cfg.step_embed_dim,
+        goal_hidden=cfg.goal_hidden,
+        cond_embed_dim=cfg.cond_embed_dim,
     )
 
 
@@ -256,7 +268,13 @@ def train(config: TrainConfig) -> Path:
             raise ValueError(f"variant: checkpoint in {out} is {model_cfg.variant!r}, not {cfg.variant!r}")
         normalizer = Normalizer.load(resume_from / "normalizer.json")
     else:
-        model_cfg = build_model_config(cfg, ds.obs_dim, ds.action_dim)
+        hw = None
+        if cfg.cameras:
+            shapes = {tuple(ds.images[c].shape[1:3]) for c in cfg.cameras}
+            if len(shapes) != 1:
+                raise ValueError(f"cameras: image sizes differ between cameras: {sorted(shapes)}")
+            hw = shapes.pop()
+        model_cfg = build_model_config(cfg, ds.obs_dim, ds.action_dim, hw)
         normalizer = ds.fit_normalizer()
     net = PolicyNet(model_cfg).to(device)
     ema = EMA(net, cfg.ema_power, cfg.ema_max)
@@ -287,7 +305,8 @@ def train(config: TrainConfig) -> Path:
         bar = tqdm(total=cfg.steps, initial=step, desc=f"train {cfg.variant}", file=sys.stderr, dynamic_ncols=True)
     net.train()
     running = None
-    while step < cfg.steps:
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
+    while step < end:
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(step, warmup, cfg.steps)
         idx = torch.randint(0, len(ds), (cfg.batch,), generator=gen).numpy()
@@ -306,10 +325,10 @@ def train(config: TrainConfig) -> Path:
             bar.update(1)
             if step % 10 == 0 or step == cfg.steps:
                 bar.set_postfix(loss=f"{running:.4f}", goal=f"{info['l_goal']:.4f}")
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        if step % cfg.log_every == 0 or step == end:
             with log_path.open("a") as f:
                 f.write(json.dumps({"step": step, **info, "lr": opt.param_groups[0]["lr"]}) + "\n")
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+        if step % cfg.ckpt_every == 0 or step == end:
             last_ckpt = save_checkpoint(out, step, model_cfg, tcfg, normalizer, ema.model, net, opt, gen, ema.step)
             _prune(out, cfg.keep_last)
     if bar is not None:

@@ -1,0 +1,137 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from services.inference.dataset import Normalizer, ReplayDataset
+from services.inference.variants import TrainSpec, get_variant, make_condition
+
+from .synth import write_synthetic_dataset
+
+torch.set_num_threads(1)
+
+L, E = 40, 3
+
+
+@pytest.fixture(scope="module")
+def ds_path(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("d") / "demo.zarr", n_episodes=E, length=L, seed=0)
+
+
+@pytest.fixture(scope="module")
+def raw(ds_path):
+    g = zarr.open_group(str(ds_path), mode="r")
+    return {k: g[f"data/{k}"][:] for k in ("obs", "action", "goal", "ee_pos")}
+
+
+def test_layout_attrs(ds_path):
+    g = zarr.open_group(str(ds_path), mode="r")
+    assert list(g["meta/episode_ends"][:]) == [40, 80, 120]
+    for k in ("task", "obs_dim", "action_dim", "dt", "expert", "obstacles", "obs_keys"):
+        assert k in g.attrs
+    assert g["data/action"].shape == (120, 10) and g["data/obs"].dtype == np.float32
+
+
+def test_window_range_and_edge_padding(ds_path, raw):
+    ds = ReplayDataset(ds_path, 2, 16, 8, 4, 4)
+    # DP's range for pad_before = T_o - 1, pad_after = T_a - 1: t in [0, L - T_p + T_o + T_a - 2]
+    t_max = L - 16 + 2 + 8 - 2
+    assert len(ds) == E * (t_max + 1)
+    b = ds.get_batch(np.arange(len(ds)))
+    for i in range(len(ds)):
+        t = int(b["t"][i])
+        s = (t // L) * L
+        last = s + L - 1
+        for j, k in enumerate(range(t - 1, t + 1)):
+            np.testing.assert_array_equal(b["obs"][i, j], raw["obs"][max(k, s)])
+        for j in range(16):
+            np.testing.assert_array_equal(b["action"][i, j], raw["action"][min(t + j, last)])
+        np.testing.assert_array_equal(b["goal"][i], raw["goal"][t])
+    # executed actions t..t+T_a-1 are always real data
+    assert np.all(b["t"] % L + 8 <= L)
+
+
+def test_goal_labels_are_next_gripper_event(raw):
+    act, ee, goal = raw["action"][:L], raw["ee_pos"][:L], raw["goal"][:L]
+    events = [k for k in range(1, L) if act[k, 9] != act[k - 1, 9]]
+    assert len(events) == 2  # close, then open
+    for t in range(L):
+        nxt = [e for e in events if e > t]
+        np.testing.assert_allclose(goal[t], ee[nxt[0]] if nxt else ee[L - 1])
+
+
+def test_normalizer_fit_and_roundtrip(ds_path, raw, tmp_path):
+    ds = ReplayDataset(ds_path)
+    n = ds.fit_normalizer()
+    a = n.normalize("action", raw["action"])
+    rng = raw["action"].max(0) - raw["action"].min(0)
+    varying = rng > 1e-4
+    np.testing.assert_allclose(a.min(0)[varying], -1, atol=1e-5)
+    np.testing.assert_allclose(a.max(0)[varying], 1, atol=1e-5)
+    assert (~varying).any()  # the synthetic rotation is constant
+    np.testing.assert_allclose(a[:, ~varying], 0, atol=1e-6)  # constant dims are recentred
+    np.testing.assert_allclose(n.unnormalize("action", a), raw["action"], atol=1e-5)
+    t = torch.tensor(raw["obs"])
+    assert torch.allclose(n.unnormalize("obs", n.normalize("obs", t)), t, atol=1e-5)
+    n.save(tmp_path / "n.json")
+    json.loads((tmp_path / "n.json").read_text())  # plain JSON
+    n2 = Normalizer.load(tmp_path / "n.json")
+    np.testing.assert_array_equal(n2.normalize("goal", raw["goal"]), n.normalize("goal", raw["goal"]))
+
+
+def test_normalizer_fitted_on_train_episodes_only(ds_path, raw):
+    ds = ReplayDataset(ds_path, episodes=[0])
+    n = ds.fit_normalizer()
+    a = n.normalize("action", raw["action"][:L])
+    v = (raw["action"][:L].max(0) - raw["action"][:L].min(0)) > 1e-4
+    np.testing.assert_allclose(a.max(0)[v], 1, atol=1e-5)
+    assert set(ds.idx_start) == {0}
+
+
+def test_delay_randomized_condition_slices(ds_path, raw):
+    ds = ReplayDataset(ds_path, 2, 16, 8, 4, delta_max=4)
+    b = ds.get_batch(np.arange(len(ds)))
+    gen = torch.Generator().manual_seed(0)
+    reps = 8
+    src = torch.tensor(np.repeat(b["ac_src"], reps, 0))
+    inside = torch.tensor(np.repeat(b["ac_src_inside"], reps, 0))
+    tt = np.repeat(b["t"], reps)
+    ac, valid, delta = make_condition(src, inside, get_variant("la_cfg"), TrainSpec(p_drop=0.0, delta_max=4), 4, gen)
+    assert set(delta.tolist()) == {0, 1, 2, 3, 4}
+    for i in range(len(tt)):
+        t, d = int(tt[i]), int(delta[i])
+        last = (t // L) * L + L - 1
+        ok = t + d + 3 <= last
+        assert bool(valid[i]) == ok
+        if ok:  # A^c[k] = a_{t + delta + k}
+            np.testing.assert_array_equal(ac[i].numpy(), raw["action"][t + d : t + d + 4])
+        else:
+            assert torch.all(ac[i] == 0)
+    # aligned variants never shift
+    for v in ("cfg", "sail"):
+        _, _, d0 = make_condition(src, inside, get_variant(v), TrainSpec(p_drop=0.0), 4, gen)
+        assert torch.all(d0 == 0)
+
+
+def test_condition_drop_rate(ds_path):
+    ds = ReplayDataset(ds_path, 2, 16, 8, 4, 4)
+    b = ds.get_batch(np.zeros(4000, dtype=np.int64))  # t = 0: every slice is inside the episode
+    gen = torch.Generator().manual_seed(1)
+    ac, valid, _ = make_condition(torch.tensor(b["ac_src"]), torch.tensor(b["ac_src_inside"]),
+                                  get_variant("la_cfg"), TrainSpec(p_drop=0.2), 4, gen)
+    rate = 1 - float(valid.mean())
+    assert abs(rate - 0.2) < 0.03  # ~5 sigma for n = 4000
+    assert torch.all(ac[valid == 0] == 0)
+
+
+def test_bad_inputs(tmp_path, ds_path):
+    with pytest.raises(ValueError, match="data"):
+        ReplayDataset(tmp_path / "missing.zarr")
+    with pytest.raises(ValueError, match="cameras"):
+        ReplayDataset(ds_path, cameras=("ext0",))
+    with pytest.raises(ValueError, match="p_drop"):
+        TrainSpec(p_drop=1.5)
+    with pytest.raises(ValueError, match="variant"):
+        get_variant("bogus")

@@ -1,0 +1,177 @@
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from lago.bench.inference import run as bench_run
+from services.inference.policy import Policy
+from services.inference.train import TrainConfig, main as train_main, train
+
+from .synth import write_synthetic_dataset
+
+torch.set_num_threads(1)
+
+
+def _cfg(data, out, **kw):
+    base = dict(task="synthetic", variant="la_cfg", data=str(data), out=str(out), steps=8, batch=8,
+                down_dims=(16, 32), step_embed_dim=16, goal_hidden=32, cond_embed_dim=16, ckpt_every=4,
+                log_every=1, progress=False, seed=0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("d") / "demo.zarr", n_episodes=2, length=30, seed=1)
+
+
+@pytest.fixture(scope="module")
+def ckpt(data, tmp_path_factory):
+    return train(_cfg(data, tmp_path_factory.mktemp("run") / "r"))
+
+
+def test_checkpoint_files_are_safetensors_and_json(ckpt):
+    names = sorted(p.name for p in ckpt.iterdir())
+    assert names == ["config.json", "model.safetensors", "normalizer.json", "train_state.json",
+                     "train_state.safetensors"]
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["step"] == 8 and cfg["model"]["variant"] == "la_cfg"
+    assert json.loads((ckpt.parent / "latest.json").read_text())["checkpoint"] == ckpt.name
+
+
+def test_checkpoint_round_trip_identical_outputs(ckpt, data):
+    g = zarr.open_group(str(data), mode="r")
+    obs, act = g["data/obs"][3:5], g["data/action"][4:8]
+    p1 = Policy.load(ckpt, device="cpu")
+    p2 = Policy.load(ckpt.parent, device="cpu")  # run dir -> latest
+    for w in (1.0, 1.5):
+        a1, g1 = p1.predict(obs, act, w=w, seed=7)
+        a2, g2 = p2.predict(obs, act, w=w, seed=7)
+        np.testing.assert_array_equal(a1, a2)
+        np.testing.assert_array_equal(g1, g2)
+    assert a1.shape == (16, 10) and a1.dtype == np.float32 and g1.shape == (3,)
+    # a different seed gives a different sample; no condition differs from a condition
+    assert not np.allclose(p1.predict(obs, act, seed=8)[0], a1)
+    assert not np.allclose(p1.predict(obs, None, seed=7)[0], p1.predict(obs, act, seed=7)[0])
+    # batched CFG and naive CFG agree through the policy API too
+    ab, _ = p1.predict(obs, act, w=2.0, seed=3, mode="batched")
+    an, _ = p1.predict(obs, act, w=2.0, seed=3, mode="naive")
+    np.testing.assert_allclose(ab, an, atol=1e-4)
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    straight = train(_cfg(data, tmp_path / "a", steps=8))
+    train(_cfg(data, tmp_path / "b", steps=8, stop_after=4))
+    resumed = train(_cfg(data, tmp_path / "b", steps=8, resume=True))
+    log_a = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    log_b = [json.loads(x) for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log_b] == list(range(1, 9))
+    np.testing.assert_allclose([r["loss"] for r in log_b], [r["loss"] for r in log_a], rtol=1e-5)
+    from safetensors.torch import load_file
+
+    wa, wb = load_file(str(straight / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
+    for k in wa:
+        assert torch.allclose(wa[k], wb[k], atol=1e-6), k
+
+
+def test_predict_rejects_malformed_inputs(ckpt):
+    p = Policy.load(ckpt, device="cpu")
+    obs = np.zeros((2, p.obs_dim), np.float32)
+    fut = np.zeros((4, 10), np.float32)
+    bad = [
+        (dict(obs_hist=np.zeros((3, p.obs_dim))), "obs_hist"),
+        (dict(obs_hist=np.zeros((2, p.obs_dim + 1))), "obs_hist"),
+        (dict(obs_hist=np.full((2, p.obs_dim), np.nan)), "obs_hist"),
+        (dict(obs_hist=np.array([["a"] * p.obs_dim] * 2)), "obs_hist"),
+        (dict(obs_hist=obs, future_actions=np.zeros((3, 10))), "future_actions"),
+        (dict(obs_hist=obs, future_actions=np.zeros((4, 9))), "future_actions"),
+        (dict(obs_hist=obs, future_actions=np.full((4, 10), np.inf)), "future_actions"),
+        (dict(obs_hist=obs, future_actions=fut, w=float("nan")), "w"),
+        (dict(obs_hist=obs, future_actions=fut, w="strong"), "w"),
+        (dict(obs_hist=obs, images={"ext0": np.zeros((2, 96, 96, 3), np.uint8)}), "images"),
+    ]
+    for kw, field in bad:
+        with pytest.raises(ValueError, match=field):
+            p.predict(**kw)
+    with pytest.raises(ValueError, match="path"):
+        Policy.load(ckpt.parent / "nothing")
+
+
+def test_image_policy_train_and_predict(tmp_path):
+    data = write_synthetic_dataset(tmp_path / "img.zarr", n_episodes=1, length=20, cameras=("ext0",),
+                                   image_size=32, seed=2)
+    ck = train(_cfg(data, tmp_path / "r", steps=2, batch=2, ckpt_every=2, cameras=("ext0",),
+                    image_widths=(8, 8, 8, 8)))
+    p = Policy.load(ck, device="cpu")
+    assert p.cfg.image_size == (32, 32) and p.cfg.crop_size == (28, 28)  # DP's 84/96 ratio
+    imgs = {"ext0": np.zeros((2, 32, 32, 3), np.uint8)}
+    a, g = p.predict(np.zeros((2, p.obs_dim), np.float32), None, images=imgs, seed=0)
+    assert a.shape == (16, 10) and g.shape == (3,)
+    with pytest.raises(ValueError, match="images"):
+        p.predict(np.zeros((2, p.obs_dim), np.float32), None, images=None)
+    with pytest.raises(ValueError, match="images"):
+        p.predict(np.zeros((2, p.obs_dim), np.float32), None, images={"ext0": np.zeros((2, 32, 32, 3), np.float32)})
+
+
+def test_cli_main(data, tmp_path, capsys):
+    rc = train_main(["--task", "synthetic", "--variant", "dp", "--data", str(data), "--steps", "2", "--batch", "4",
+                     "--down-dims", "16,32", "--out", str(tmp_path / "cli"), "--no-progress", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert Policy.load(out["checkpoint"], device="cpu").variant == "dp"
+    rc = train_main(["--task", "other_task", "--variant", "dp", "--data", str(data), "--steps", "1",
+                     "--out", str(tmp_path / "cli2"), "--no-progress"])
+    assert rc == 2  # task mismatch is a clear error, not a crash
+
+
+def test_bench_keys():
+    res = bench_run(down_dims=(16, 32), iters=2, warmup=0)
+    for k in ("dp_ms", "la_cfg_w1_ms", "la_cfg_batched_ms", "naive_cfg_ms", "ratio_w1", "ratio_batched",
+              "params_m", "down_dims"):
+        assert k in res
+    assert res["down_dims"] == [16, 32] and res["dp_ms"] > 0
+
+
+def _chunk_errors(p, obs, act, goal, T_p, n_exec):
+    L = len(act)
+    pos_err, grip_ok, goal_err = [], [], []
+    for t in range(0, L - T_p + 2 + n_exec - 2 + 1):
+        o = obs[np.maximum(np.arange(t - 1, t + 1), 0)]
+        a, gl = p.predict(o, act[t : t + 4], w=1.0, seed=t)
+        ref = act[np.minimum(np.arange(t, t + T_p), L - 1)]
+        pos_err.append(np.abs(a[:n_exec, :3] - ref[:n_exec, :3]).mean())
+        grip_ok.append(((a[:n_exec, 9] > 0.5) == (ref[:n_exec, 9] > 0.5)).mean())
+        goal_err.append(np.linalg.norm(gl - goal[t]))
+    return float(np.mean(pos_err)), float(np.mean(grip_ok)), float(np.mean(goal_err))
+
+
+def test_tiny_model_overfits_one_demonstration(tmp_path):
+    """A small la_cfg model trained 400 steps on one 20-step demonstration.
+
+    Checks: the denoising loss falls >= 10x; the sampled executed actions (first T_a = 8 of
+    each chunk) have a mean position error < 5 cm (the motion spans ~30 cm) and under half
+    of an untrained network's; the gripper state is right on >= 70 % of executed steps; the goal
+    is within 1 cm. At this budget the samples are still blurry (a few cm), which is why the
+    action tolerance is loose; the goal head converges much faster.
+    """
+    from services.inference.model import PolicyNet
+
+    data = write_synthetic_dataset(tmp_path / "one.zarr", n_episodes=1, length=20, seed=3)
+    ck = train(_cfg(data, tmp_path / "of", steps=400, batch=32, lr=1e-3, down_dims=(64, 128), step_embed_dim=32,
+                    goal_hidden=64, cond_embed_dim=32, warmup=30, ckpt_every=400))
+    log = [json.loads(x)["l_dp"] for x in (tmp_path / "of" / "log.jsonl").read_text().splitlines()]
+    assert np.mean(log[:10]) > 10 * np.mean(log[-20:]), (np.mean(log[:10]), np.mean(log[-20:]))
+    g = zarr.open_group(str(data), mode="r")
+    obs, act, goal = g["data/obs"][:], g["data/action"][:], g["data/goal"][:]
+    p = Policy.load(ck, device="cpu")
+    pos, grip, gerr = _chunk_errors(p, obs, act, goal, 16, 8)
+    torch.manual_seed(0)
+    untrained = Policy(PolicyNet(p.cfg), p.normalizer, device="cpu")
+    pos0, _, _ = _chunk_errors(untrained, obs, act, goal, 16, 8)
+    print(f"overfit: pos {pos:.4f} (untrained {pos0:.4f}) grip {grip:.2f} goal {gerr:.4f}")
+    assert pos < 0.05 and pos < pos0 / 2, (pos, pos0)
+    assert grip >= 0.7, grip
+    assert gerr < 0.01, gerr
