@@ -68,6 +68,18 @@ class TrajectoryMsg(BaseModel):
             raise ValueError(f"{v.shape[0]} coefficient pieces for {d.shape[0]} durations")
         return v
 
+    @classmethod
+    def from_trajectory(cls, traj) -> "TrajectoryMsg":  # noqa: ANN001 - common.trajectory.Trajectory
+        """The wire form of a trajectory: coefficients padded to the six of a quintic."""
+        c = np.zeros((traj.n_pieces, traj.dim, 6))
+        c[:, :, : traj.coeffs.shape[2]] = traj.coeffs
+        return cls(t0=float(traj.t0), durations=np.asarray(traj.durations, np.float64), coeffs=c)
+
+    def to_trajectory(self):  # noqa: ANN201
+        from common.trajectory import Trajectory
+
+        return Trajectory(t0=self.t0, durations=self.durations, coeffs=self.coeffs)
+
 
 # --------------------------------------------------------------------------- the pipeline
 

@@ -50,7 +50,7 @@ def start_state(state: ExecState | None, step: int, fallback: np.ndarray) -> np.
     if state is None:
         return pva
     if state.committed_traj is not None:
-        tr = Trajectory.from_dict(state.committed_traj.model_dump())
+        tr = state.committed_traj.to_trajectory()
         if tr.t0 - 1e-9 <= step <= tr.t_end + 1e-9 and tr.dim == D:
             return tr.evaluate_pva(float(step))
     c = np.asarray(state.committed, dtype=np.float64)
@@ -65,13 +65,6 @@ def start_state(state: ExecState | None, step: int, fallback: np.ndarray) -> np.
         pva[0, :3] = state.ee_pos
         pva[1, :3] = state.ee_vel * 0.1  # m/s -> m/step at the default Δt
     return pva
-
-
-def trajectory_msg(traj: Trajectory) -> TrajectoryMsg:
-    """The wire form of a trajectory: coefficients padded to the six of a quintic."""
-    c = np.zeros((traj.n_pieces, traj.dim, 6))
-    c[:, :, : traj.coeffs.shape[2]] = traj.coeffs
-    return TrajectoryMsg(t0=float(traj.t0), durations=np.asarray(traj.durations, np.float64), coeffs=c)
 
 
 class RefinerService(Service):
@@ -121,7 +114,7 @@ class RefinerService(Service):
 
     @staticmethod
     def _msg(base: dict, traj: Trajectory | None, samples: np.ndarray, t0: float, failed: bool) -> ExecChunk:
-        tm = None if traj is None else trajectory_msg(traj)
+        tm = None if traj is None else TrajectoryMsg.from_trajectory(traj)
         return ExecChunk(**base, trajectory=tm, samples=np.asarray(samples, np.float32),
                          refine_ms=(time.perf_counter() - t0) * 1e3, refine_failed=failed)
 

@@ -7,7 +7,8 @@ import numpy as np
 from common.config import StackConfig
 from common.messages import ExecChunk, ExecState, PlannedChunk
 from common.trajectory import Trajectory
-from services.refiner.server import RefinerService, trajectory_msg
+from common.messages import TrajectoryMsg
+from services.refiner.server import RefinerService
 from tests.conftest import wait_until
 
 
@@ -23,13 +24,13 @@ def planned(rid: int = 1, obs_step: int = 0, speed: float = 0.01) -> PlannedChun
 def test_refined_chunk_starts_on_the_committed_state():
     svc = RefinerService(StackConfig(), {})
     prev = svc.process(planned(1, 0, 0.01), None)[0]
-    prev_traj = Trajectory.from_dict(prev.trajectory.model_dump())
+    prev_traj = prev.trajectory.to_trajectory()
     st = ExecState(episode=0, step=4, ee_pos=np.array([0.54, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
                    committed_start_step=4, committed=prev_traj.evaluate(np.arange(4, 10.0)).astype(np.float32),
-                   committed_traj=trajectory_msg(prev_traj), active_chunk=1, delta_last=0, t_d=1)
+                   committed_traj=TrajectoryMsg.from_trajectory(prev_traj), active_chunk=1, delta_last=0, t_d=1)
     msg, outcome = svc.process(planned(2, 3, 0.012), st)
     assert outcome in ("ok", "bounds_violated") and not msg.refine_failed
-    new = Trajectory.from_dict(msg.trajectory.model_dump())
+    new = msg.trajectory.to_trajectory()
     assert new.t0 == 5  # the step after the executor's current one
     np.testing.assert_allclose(new.evaluate_pva(5.0), prev_traj.evaluate_pva(5.0), atol=1e-9)  # C² splice
 

@@ -1,0 +1,271 @@
+"""robot_sim service: the MuJoCo arm and the executor as one process.
+
+The control loop runs on its own thread (the executor owns time: realtime or stepped); it
+publishes ``policy/request`` when the executor asks, ``exec/state`` at every action step,
+``scene`` on change and at 1 Hz, and ``episode`` at start and end. Chunks from ``chunk/exec`` are
+handed to the executor from the event loop. In stepped mode a request whose answer does not come
+is published again every second (inference may have started late or restarted), and an episode
+whose chunk never comes is aborted after ``chunk_timeout_s``.
+
+A hardware driver reuses this shell: ``params.driver`` selects the ``Robot`` implementation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.execution import Executor, ExecutorConfig, ExecutorState, Request
+from common.keys import alive_key
+from common.messages import EpisodeEvent, ExecChunk, ExecState, Obstacle, PolicyRequest, Scene, TrajectoryMsg
+from common.service import Service, ServiceContext, run_service, service_argparser
+
+log = logging.getLogger("lago.robot_sim")
+
+
+class RobotSimParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    task: str = "pick_place"
+    obstacles: bool = False
+    n_obstacles: int = Field(1, ge=1, le=2)
+    images: bool = False
+    episodes: int = Field(1, ge=0)  # 0: run episodes until stopped
+    seed: int = 0
+    clock: Literal["realtime", "stepped"] = "realtime"
+    delay: int = Field(0, ge=0, le=15)  # stepped: the chunk for step t takes effect at t + delay
+    shift: int = Field(0, ge=0, le=8)  # forced A^c shift (experiments)
+    chunk_timeout_s: float = Field(60.0, gt=0)
+    #: services that must be alive before the first episode starts (liveliness)
+    wait_for: list[str] = Field(default_factory=lambda: ["inference", "planner", "refiner"])
+    wait_timeout_s: float = Field(300.0, gt=0)
+    rt_priority: int = Field(10, ge=0, le=99)  # SCHED_FIFO for the control thread where permitted
+    log_dir: str | None = None  # per-episode logs (JSON summary + npz arrays)
+    record: str | None = None  # mp4 of camera ext0
+    viewer: bool = False
+
+
+def state_message(s: ExecutorState) -> ExecState:
+    hist = list(s.delta_hist)[:64]
+    return ExecState(
+        episode=s.episode, step=s.step, ee_pos=np.asarray(s.ee_pos, np.float64), ee_vel=np.asarray(s.ee_vel, np.float64),
+        ee_acc=np.asarray(s.ee_acc, np.float64), gripper=float(np.clip(s.gripper, 0.0, 1.0)),
+        committed_start_step=s.committed_start_step, committed=np.asarray(s.committed, np.float32).reshape(-1, 10)[:64],
+        committed_traj=None if s.committed_traj is None else TrajectoryMsg.from_trajectory(s.committed_traj),
+        active_chunk=s.active_chunk, delta_last=s.delta_last, t_d=s.t_d, delta_hist=hist,
+        counters={k: int(v) for k, v in list(s.counters.items())[:64]},
+    )
+
+
+def request_message(r: Request) -> PolicyRequest:
+    return PolicyRequest(request_id=r.request_id, episode=r.episode, obs_step=r.obs_step, obs=r.observations,
+                         images=dict(r.images), future_actions=r.future_actions, deadline_step=r.deadline_step)
+
+
+class RobotSimService(Service):
+    """Simulated robot + executor (owns the step clock and δ)."""
+
+    name = "robot_sim"
+
+    def __init__(self, config, params=None):
+        super().__init__(config, params)
+        args = self.params.pop("_args", None)
+        if args is not None:
+            for k in ("task", "episodes", "seed", "clock", "delay", "shift", "record", "log_dir"):
+                v = getattr(args, k, None)
+                if v is not None:
+                    self.params[k] = v
+            if getattr(args, "obstacles", False):
+                self.params["obstacles"] = True
+            if getattr(args, "viewer", False):
+                self.params["viewer"] = True
+        self.p = RobotSimParams(**self.params)
+        from services.robot_sim.sim import SimRobot
+
+        self.robot = SimRobot(self.p.task, seed=self.p.seed, obstacles=self.p.obstacles, images=self.p.images,
+                              n_obstacles=self.p.n_obstacles, viewer=self.p.viewer)
+        self.exec_cfg = ExecutorConfig.from_stack(
+            config.timing, config.limits, mode=self.p.clock, stepped_delay=self.p.delay, forced_shift=self.p.shift,
+            rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
+        )
+        self.stop = threading.Event()
+        self.results: list[dict] = []
+
+    # ------------------------------------------------------------------ control thread
+    def _scene(self, scene_id: int) -> Scene:
+        lim = self.config.limits
+        return Scene(scene_id=scene_id, obstacles=[Obstacle(**o) for o in self.robot.obstacles()],
+                     workspace_lo=np.asarray(lim.workspace_lo, float), workspace_hi=np.asarray(lim.workspace_hi, float))
+
+    def _episode(self, ctx: ServiceContext, ex: Executor, ep: int, pubs: dict) -> dict:
+        seed = self.p.seed + ep
+        self.robot.reset(seed)
+        ex.start_episode(ep)
+        pubs["episode"].put(EpisodeEvent(event="start", episode=ep, task=self.p.task, seed=seed))
+        scene = self._scene(scene_id=ep + 1)
+        pubs["scene"].put(scene)
+        R = self.exec_cfg.ticks_per_step
+        frames = [] if self.p.record else None
+        t_start = time.monotonic()
+        aborted = False
+        while not self.robot.done() and not self.stop.is_set():
+            t_wait = time.monotonic()
+            ex.run(n_ticks=R, stop=self.stop)
+            st = ex.state()
+            pubs["state"].put(state_message(st))
+            if st.step % 10 == 0:
+                pubs["scene"].put(scene)
+            if frames is not None:
+                frames.append(self.robot.render("ext0", 320, 240))
+            if self.p.clock == "stepped" and time.monotonic() - t_wait > self.p.chunk_timeout_s:
+                log.error("episode %d: no chunk for %.0f s; aborting", ep, self.p.chunk_timeout_s)
+                aborted = True
+                break
+            ctx.gauges["step"] = st.step
+            ctx.gauges["delta_last"] = st.delta_last
+        outcome = "aborted" if aborted or self.stop.is_set() else (
+            "success" if self.robot.success() else ("failure" if self.robot.failed() else "timeout"))
+        c = ex.counters
+        metrics = {
+            "time_s": float(self.robot.time), "steps": float(ex.state().step), "collisions": float(self.robot.collisions),
+            "starvation": float(c.get("starvation_events", 0)), "stale": float(c.get("chunks_stale", 0)),
+            "chunks": float(c.get("chunks_accepted", 0)), "wall_s": time.monotonic() - t_start,
+        }
+        pubs["episode"].put(EpisodeEvent(event="end", episode=ep, task=self.p.task, seed=seed, outcome=outcome, metrics=metrics))
+        result = {"episode": ep, "seed": seed, "task": self.p.task, "outcome": outcome, **metrics}
+        if self.p.log_dir:
+            self._write_log(ex, result)
+        if frames:
+            self._write_video(frames, ep)
+        log.info("episode %d (seed %d): %s in %.1f s sim, %d chunks, %d starvation, %d stale, %d collisions", ep, seed,
+                 outcome, metrics["time_s"], metrics["chunks"], metrics["starvation"], metrics["stale"], metrics["collisions"])
+        return result
+
+    def _write_log(self, ex: Executor, result: dict) -> None:
+        d = Path(self.p.log_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        ep = result["episode"]
+        logd = ex.executed_log()
+        b = ex.boundaries
+        np.savez_compressed(
+            d / f"episode_{ep:04d}.npz", **{f"log_{k}": np.asarray(v) for k, v in logd.items()},
+            b_obs_step=np.array([r.obs_step for r in b]), b_effect=np.array([r.effect_step for r in b]),
+            b_delta=np.array([r.delta for r in b]), b_accepted=np.array([r.accepted for r in b]),
+            b_committed=np.array([r.committed if r.committed is not None else np.full((self.exec_cfg.T_f, 10), np.nan) for r in b]).reshape(-1, self.exec_cfg.T_f, 10),
+            b_new=np.array([r.new for r in b]).reshape(-1, self.exec_cfg.T_f, 10),
+            b_source=np.array([str(r.meta.get("source", "")) for r in b]),
+            b_refined=np.array([r.refined for r in b]),
+            obstacles=json.dumps(self.robot.obstacles(), default=lambda a: np.asarray(a).tolist()),
+        )
+        (d / f"episode_{ep:04d}.json").write_text(json.dumps(result, indent=1))
+
+    def _write_video(self, frames: list, ep: int) -> None:
+        try:
+            import imageio.v2 as imageio
+
+            path = Path(self.p.record)
+            if self.p.episodes != 1:
+                path = path.with_name(f"{path.stem}_{ep:03d}{path.suffix}")
+            imageio.mimsave(path, frames, fps=int(round(1 / self.config.timing.dt)))
+            log.info("video written to %s", path)
+        except Exception as exc:  # video is a convenience; never lose the episode over it
+            log.warning("could not write video: %s", exc)
+
+    def _control(self, ctx: ServiceContext, ex: Executor, pubs: dict) -> None:
+        ep = 0
+        while not self.stop.is_set() and (self.p.episodes == 0 or ep < self.p.episodes):
+            self.results.append(self._episode(ctx, ex, ep, pubs))
+            ep += 1
+
+    # ------------------------------------------------------------------ event loop
+    async def _wait_for_services(self, ctx: ServiceContext) -> bool:
+        deadline = time.monotonic() + self.p.wait_timeout_s
+        want = set(self.p.wait_for)
+        while want and not ctx.stopping.is_set():
+            alive = set()
+            for name in want:
+                replies = await asyncio.to_thread(lambda n=name: list(ctx.transport.session.liveliness().get(
+                    alive_key(ctx.transport.robot_id, n), timeout=0.5)))
+                if any(r.ok is not None for r in replies):
+                    alive.add(name)
+            want -= alive
+            if not want:
+                break
+            if time.monotonic() > deadline:
+                log.error("services %s not alive after %.0f s", sorted(want), self.p.wait_timeout_s)
+                return False
+            log.info("waiting for %s", ", ".join(sorted(want)))
+            await asyncio.sleep(1.0)
+        return not ctx.stopping.is_set()
+
+    async def run(self, ctx: ServiceContext) -> None:
+        pubs = {"request": ctx.transport.publisher(PolicyRequest), "state": ctx.transport.publisher(ExecState),
+                "scene": ctx.transport.publisher(Scene), "episode": ctx.transport.publisher(EpisodeEvent)}
+        chunks = ctx.transport.subscribe_async(ExecChunk, maxsize=32)
+        last_req: dict = {}
+
+        def on_request(r: Request) -> None:  # control thread
+            last_req["msg"], last_req["t"] = request_message(r), time.monotonic()
+            pubs["request"].put(last_req["msg"])
+
+        ex = Executor(self.robot, self.exec_cfg, on_request=on_request)
+        if not await self._wait_for_services(ctx):
+            return
+        control = asyncio.create_task(asyncio.to_thread(self._control, ctx, ex, pubs))
+        try:
+            while not control.done():
+                msg = await chunks.get(timeout=0.2)
+                if msg is not None:
+                    traj = None
+                    if msg.trajectory is not None:
+                        try:
+                            traj = msg.trajectory.to_trajectory()
+                        except ValueError as exc:
+                            ctx.counters.inc("rejected_trajectories")
+                            log.warning("chunk %d: bad trajectory: %s", msg.request_id, exc)
+                    status = ex.submit_chunk(msg.request_id, msg.obs_step, actions=msg.actions, trajectory=traj, goal=msg.goal,
+                                             meta={"source": msg.source, "trigger": msg.trigger, "inference_ms": msg.inference_ms,
+                                                   "plan_ms": msg.plan_ms, "refine_ms": msg.refine_ms})
+                    ctx.counters.inc(f"chunk_{status}")
+                    ctx.latency.add("inference", msg.inference_ms)
+                    ctx.latency.add("plan", msg.plan_ms)
+                    ctx.latency.add("refine", msg.refine_ms)
+                    if "t" in last_req and last_req["msg"].request_id == msg.request_id:
+                        ctx.latency.add("request_to_chunk", (time.monotonic() - last_req["t"]) * 1e3)
+                # stepped mode: an unanswered request is sent again (inference may have restarted)
+                if ex.waiting_for_chunk() and "t" in last_req and time.monotonic() - last_req["t"] > 1.0:
+                    last_req["t"] = time.monotonic()
+                    pubs["request"].put(last_req["msg"])
+                    ctx.counters.inc("requests_resent")
+                if ctx.stopping.is_set():
+                    self.stop.set()
+        finally:
+            self.stop.set()
+            await control
+
+    def close(self) -> None:
+        self.robot.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p: argparse.ArgumentParser = service_argparser("robot_sim", RobotSimService.__doc__ or "")
+    p.add_argument("--task", help="pick_place, cup_transfer, peg_insertion, box_organizing")
+    p.add_argument("--obstacles", action="store_true", help="the unseen-obstacles variant")
+    p.add_argument("--episodes", type=int, help="episodes to run (0: until stopped)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--clock", choices=["realtime", "stepped"])
+    p.add_argument("--delay", type=int, help="stepped clock: chunk for step t takes effect at t + delay")
+    p.add_argument("--shift", type=int, help="force a shift of the future-action condition by s steps")
+    p.add_argument("--log-dir", dest="log_dir", help="write per-episode logs here")
+    p.add_argument("--record", help="write a video of camera ext0 to this .mp4")
+    p.add_argument("--viewer", action="store_true", help="open MuJoCo's passive viewer (needs a display)")
+    return run_service(RobotSimService, argv, parser=p)
