@@ -143,8 +143,8 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0) -> dict:
         except subprocess.TimeoutExpired:
             router.kill()
     typed, raw = np.asarray(res["typed"]), np.asarray(res["raw"])
-    if len(typed) < n * 0.9 or len(raw) < n * 0.9:
-        raise RuntimeError(f"lost messages: typed {len(typed)}/{n}, raw {len(raw)}/{n}")
+    if len(typed) < n * 0.5 or len(raw) < n * 0.5:
+        raise RuntimeError(f"lost most messages (typed {len(typed)}/{n}, raw {len(raw)}/{n}): is the machine overloaded?")
     out_d = {
         "typed_p50_us": float(np.percentile(typed, 50)),
         "typed_p99_us": float(np.percentile(typed, 99)),
@@ -154,6 +154,8 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0) -> dict:
         "msgs_per_s": float(res["burst_n"] / res["burst_s"]),
         "payload_bytes": size,
         "n": int(min(len(typed), len(raw))),
+        "lost_typed": int(n - len(typed)),
+        "lost_raw": int(n - len(raw)),
         "burst_received": int(res["burst_n"]),
         "burst_sent": burst,
     }

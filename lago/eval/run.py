@@ -1,0 +1,235 @@
+"""``lago eval``: rollouts through the real multi-process stack, then metrics, tables and plots.
+
+Every rollout goes through the five processes of the stack (router, robot_sim with the executor,
+inference, planner, refiner) over Zenoh on a free loopback port; nothing is short-circuited in
+one process. The stack's own output goes to ``runs/<name>/stack.log``; per-episode logs to
+``runs/<name>/episodes/``; the summary table, JSON and plots to ``runs/<name>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import yaml
+
+from common.config import load_config
+from common.messages import EpisodeEvent, ExecChunk, ExecState
+from common.transport import Transport
+from lago.launcher import Launcher, stack_commands
+
+log = logging.getLogger("lago.eval")
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "pick_place_la_cfg"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class EvalSpec:
+    task: str = "pick_place"
+    checkpoint: str = str(DEFAULT_CHECKPOINT)
+    planner: str = "goal"
+    refiner: str = "on"
+    clock: str = "stepped"
+    delay: int = 0
+    shift: int = 0
+    episodes: int = 10
+    seed: int = 1000  # held-out seeds: demonstrations are collected from seed 0 on
+    obstacles: bool = False
+    guidance: float = 1.0
+    inject_latency_ms: float = 0.0
+    device: str = "auto"
+    record: str | None = None
+    name: str | None = None
+    extra_params: dict = field(default_factory=dict)
+
+    def run_name(self) -> str:
+        if self.name:
+            return self.name
+        ck = Path(self.checkpoint).name
+        obst = "_obst" if self.obstacles else ""
+        return f"{self.task}{obst}_{ck}_{self.planner}_ref{self.refiner}_{self.clock}_d{self.delay}_s{self.shift}"
+
+
+def stack_config(spec: EvalSpec, port: int, log_dir: Path) -> dict:
+    """The stack file of one evaluation: the same services ``lago up`` runs, on a private port."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sim = {"task": spec.task, "obstacles": spec.obstacles, "episodes": spec.episodes, "seed": spec.seed,
+           "clock": spec.clock, "delay": spec.delay, "shift": spec.shift, "log_dir": str(log_dir)}
+    if spec.record:
+        sim["record"] = spec.record
+    cfg = {
+        "robot_id": "eval",
+        "zenoh": {"mode": "client", "connect": [endpoint]},
+        "router": {"listen": [endpoint]},
+        "services": {
+            "robot_sim": {"params": sim},
+            "inference": {"params": {"checkpoint": spec.checkpoint, "guidance": spec.guidance, "device": spec.device,
+                                     "inject_latency_ms": spec.inject_latency_ms}},
+            "planner": {"params": {"mode": spec.planner}},
+            "refiner": {"params": {"mode": "minco" if spec.refiner == "on" else "bypass"}},
+        },
+    }
+    for svc, params in spec.extra_params.items():
+        cfg["services"].setdefault(svc, {"params": {}})["params"].update(params)
+    return cfg
+
+
+class StatusLine:
+    """A one-line live view of the run (episode, step, δ, inference ms, chunk source) on stderr."""
+
+    def __init__(self, transport: Transport, episodes: int, live: bool):
+        self.episodes = episodes
+        self.live = live and sys.stderr.isatty()
+        self.state: ExecState | None = None
+        self.chunk: ExecChunk | None = None
+        self.ended: list[EpisodeEvent] = []
+        transport.subscribe(ExecState, lambda m: setattr(self, "state", m))
+        transport.subscribe(ExecChunk, lambda m: setattr(self, "chunk", m))
+        transport.subscribe(EpisodeEvent, lambda m: self.ended.append(m) if m.event == "end" else None)
+        self._last = ""
+
+    def render(self) -> str:
+        s, c = self.state, self.chunk
+        done = len(self.ended)
+        ok = sum(1 for e in self.ended if e.outcome == "success")
+        parts = [f"episodes {done}/{self.episodes} ({ok} ok)"]
+        if s is not None:
+            parts.append(f"ep {s.episode} step {s.step:3d} δ {s.delta_last:2d} T_d {s.t_d}")
+        if c is not None:
+            parts.append(f"inference {c.inference_ms:5.1f} ms plan {c.plan_ms:4.1f} ms refine {c.refine_ms:4.1f} ms source {c.source}")
+        return " | ".join(parts)
+
+    def show(self) -> None:
+        line = self.render()
+        if self.live:
+            sys.stderr.write("\r\x1b[2K" + line[:200])
+            sys.stderr.flush()
+        elif len(self.ended) and line.split(" | ")[0] != self._last:
+            sys.stderr.write(line.split(" | ")[0] + "\n")
+        self._last = line.split(" | ")[0]
+
+
+def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, command: str = "") -> tuple[dict, list, Path]:
+    """Run the rollouts; returns (aggregate metrics, per-episode metrics, run directory)."""
+    from common.metrics import aggregate, episode_metrics, load_run
+
+    if not Path(spec.checkpoint).exists():
+        raise FileNotFoundError(f"checkpoint {spec.checkpoint} does not exist")
+    run_dir = runs_dir / spec.run_name()
+    ep_dir = run_dir / "episodes"
+    if ep_dir.exists():
+        for f in ep_dir.glob("episode_*"):
+            f.unlink()
+    ep_dir.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    cfg_path = run_dir / "stack.yaml"
+    cfg_path.write_text(yaml.safe_dump(stack_config(spec, port, ep_dir), sort_keys=False))
+    cfg = load_config(cfg_path)
+    with open(run_dir / "stack.log", "w") as out:
+        launcher = Launcher(stack_commands(cfg, str(cfg_path)), router_listen=cfg.router.listen, out=out, exit_with="robot_sim")
+        th = threading.Thread(target=launcher.run, daemon=True)
+        th.start()
+        probe = None
+        try:
+            time.sleep(0.3)
+            probe = Transport(cfg, service="eval_probe")
+            status = StatusLine(probe, spec.episodes, live)
+            while th.is_alive():
+                status.show()
+                th.join(0.2)
+            status.show()
+            if live and sys.stderr.isatty():
+                sys.stderr.write("\n")
+        except KeyboardInterrupt:
+            launcher.stop()
+            th.join()
+            raise
+        finally:
+            if probe is not None:
+                probe.close()
+    episodes = load_run(ep_dir)
+    if not episodes:
+        raise RuntimeError(f"no episode finished; see {run_dir / 'stack.log'}")
+    scale = action_scale(spec.checkpoint)
+    per_ep = [episode_metrics(npz, summary, scale=scale) for npz, summary in episodes]
+    agg = aggregate(per_ep)
+    try:
+        from lago.eval.report import write_report
+
+        write_report(run_dir, per_ep, agg, title=spec.run_name(), command=command)
+    except Exception as exc:  # plots are a convenience; metrics are already computed
+        log.warning("report not written: %s", exc)
+    return agg, per_ep, run_dir
+
+
+def action_scale(checkpoint: str):
+    """(lo, hi) of the checkpoint's action normalizer, for CON on normalized actions."""
+    import numpy as np
+
+    from services.inference.policy import _resolve_checkpoint
+
+    ck = _resolve_checkpoint(checkpoint)
+    d = json.loads((ck / "normalizer.json").read_text())["action"]
+    scale, offset = np.asarray(d["scale"], float), np.asarray(d["offset"], float)
+    return (-1 - offset) / scale, (1 - offset) / scale
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lago eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="pick_place")
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT.relative_to(ROOT)), help="checkpoint or run directory")
+    p.add_argument("--planner", choices=["none", "local", "goal"], default="goal")
+    p.add_argument("--refiner", choices=["on", "off"], default="on")
+    p.add_argument("--clock", choices=["stepped", "realtime"], default="stepped")
+    p.add_argument("--delay", type=int, default=0, help="stepped clock: chunk for step t takes effect at t + d")
+    p.add_argument("--shift", type=int, default=0, help="force a shift of the future-action condition by s steps")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0..)")
+    p.add_argument("--obstacles", action="store_true", help="the unseen-obstacles variant")
+    p.add_argument("--guidance", type=float, default=1.0, help="CFG guidance scale w")
+    p.add_argument("--inject-latency-ms", type=float, default=0.0)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--record", help="write a video of camera ext0 (mp4)")
+    p.add_argument("--name", help="run name (default: from the settings)")
+    p.add_argument("--runs-dir", default=str(ROOT / "runs"))
+    p.add_argument("--json", action="store_true", help="print the aggregate metrics as one JSON object")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    spec = EvalSpec(task=args.task, checkpoint=args.checkpoint, planner=args.planner, refiner=args.refiner, clock=args.clock,
+                    delay=args.delay, shift=args.shift, episodes=args.episodes, seed=args.seed, obstacles=args.obstacles,
+                    guidance=args.guidance, inject_latency_ms=args.inject_latency_ms, device=args.device,
+                    record=args.record, name=args.name)
+    command = "lago eval " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[2:]))
+    try:
+        agg, _, run_dir = run_eval(spec, Path(args.runs_dir), live=not args.json, command=command)
+    except (FileNotFoundError, RuntimeError) as exc:
+        print(f"lago eval: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        keys = ["episodes", "sr", "atr_s", "con", "con_pos_m", "isj", "collisions", "starvation", "stale"]
+        print(json.dumps({k: agg[k] for k in keys}))
+    else:
+        from lago.eval.report import print_table
+
+        print_table(agg)
+        print(f"report: {run_dir}/summary.md")
+    return 0
