@@ -1,14 +1,16 @@
 """``lago demo``: the main job.
 
-Runs a stack through ``lago up`` for a fixed time and then reports what every service said in
-its telemetry. ``--stack`` picks the stack config; the default is the transport demo (a router, a
-talker and a listener as separate processes) until the full LAGO stack config exists.
+The full LAGO stack (router, robot_sim with the executor, inference, planner, refiner as separate
+processes, realtime clock) runs ``pick_place`` with unseen obstacles using the shipped
+checkpoint, shows a live status line, and ends with the metrics table, a video and plots under
+``runs/demo/``. ``--transport`` runs the small two-process transport demo instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import threading
 import time
 from pathlib import Path
@@ -27,9 +29,42 @@ TRANSPORT_DEMO = ROOT / "config" / "transport_demo.yaml"
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="lago demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--stack", default=str(TRANSPORT_DEMO), help=f"stack config (default {TRANSPORT_DEMO.relative_to(ROOT)})")
-    p.add_argument("--duration", type=float, default=8.0, help="seconds to run (default 8)")
+    p.add_argument("--episodes", type=int, default=3, help="episodes of the full demo (default 3)")
+    p.add_argument("--task", default="pick_place")
+    p.add_argument("--checkpoint", default=None, help="default: the shipped checkpoints/pick_place_la_cfg")
+    p.add_argument("--clock", choices=["realtime", "stepped"], default="realtime")
+    p.add_argument("--no-video", action="store_true")
+    p.add_argument("--transport", action="store_true", help="run the two-process transport demo instead")
+    p.add_argument("--stack", default=str(TRANSPORT_DEMO), help="transport demo: stack config")
+    p.add_argument("--duration", type=float, default=8.0, help="transport demo: seconds to run (default 8)")
     args = p.parse_args(argv)
+    if not args.transport:
+        return full_demo(args)
+    return transport_demo(args)
+
+
+def full_demo(args: argparse.Namespace) -> int:
+    from lago.eval.report import print_table
+    from lago.eval.run import DEFAULT_CHECKPOINT, EvalSpec, run_eval
+
+    run_dir = ROOT / "runs" / "demo"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    spec = EvalSpec(task=args.task, checkpoint=args.checkpoint or str(DEFAULT_CHECKPOINT), planner="goal", refiner="on",
+                    clock=args.clock, episodes=args.episodes, seed=2000, obstacles=True, name="demo",
+                    record=None if args.no_video else str(run_dir / "demo.mp4"))
+    print(f"LAGO demo: {spec.task} with unseen obstacles, {spec.episodes} episodes, {spec.clock} clock, "
+          f"checkpoint {Path(spec.checkpoint).name}; stack output in runs/demo/stack.log", flush=True)
+    try:
+        agg, _, out = run_eval(spec, ROOT / "runs", live=True, command="lago demo")
+    except (FileNotFoundError, RuntimeError) as exc:
+        print(f"lago demo: {exc}", file=sys.stderr)
+        return 2
+    print_table(agg)
+    print(f"plots and summary: {out}/  video: {spec.record or 'off'}")
+    return 0
+
+
+def transport_demo(args: argparse.Namespace) -> int:
     setup_logging("demo")
     cfg = load_config(args.stack)
     launcher = Launcher(stack_commands(cfg, args.stack), router_listen=cfg.router.listen)

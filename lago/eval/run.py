@@ -179,14 +179,11 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
 
 def action_scale(checkpoint: str):
     """(lo, hi) of the checkpoint's action normalizer, for CON on normalized actions."""
-    import numpy as np
-
+    from common.metrics import action_scale_from_normalizer
     from services.inference.policy import _resolve_checkpoint
 
     ck = _resolve_checkpoint(checkpoint)
-    d = json.loads((ck / "normalizer.json").read_text())["action"]
-    scale, offset = np.asarray(d["scale"], float), np.asarray(d["offset"], float)
-    return (-1 - offset) / scale, (1 - offset) / scale
+    return action_scale_from_normalizer(json.loads((ck / "normalizer.json").read_text())["action"])
 
 
 def parser() -> argparse.ArgumentParser:

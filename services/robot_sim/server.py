@@ -158,7 +158,7 @@ class RobotSimService(Service):
         b = ex.boundaries
         np.savez_compressed(
             d / f"episode_{ep:04d}.npz", **{f"log_{k}": np.asarray(v) for k, v in logd.items()},
-            b_obs_step=np.array([r.obs_step for r in b]), b_effect=np.array([r.effect_step for r in b]),
+            b_request_id=np.array([r.request_id for r in b]), b_obs_step=np.array([r.obs_step for r in b]), b_effect=np.array([r.effect_step for r in b]),
             b_delta=np.array([r.delta for r in b]), b_accepted=np.array([r.accepted for r in b]),
             b_committed=np.array([r.committed if r.committed is not None else np.full((self.exec_cfg.T_f, 10), np.nan) for r in b]).reshape(-1, self.exec_cfg.T_f, 10),
             b_new=np.array([r.new for r in b]).reshape(-1, self.exec_cfg.T_f, 10),

@@ -1,0 +1,430 @@
+"""Evaluation metrics (paper §IV "Evaluation Metrics", DESIGN §7): SR, ATR, CON, ISJ.
+
+Pure numpy: arrays in, numbers out. The per-episode inputs are the files the simulator service
+writes for each rollout (``episode_NNNN.json`` summary + ``episode_NNNN.npz`` arrays, see
+:func:`load_episode`).
+
+Definitions used here
+---------------------
+- **SR**: fraction of rollouts whose outcome is ``success``. Every rollout counts in the
+  denominator, including ``timeout``, ``failure`` and ``aborted`` ones.
+- **ATR**: mean duration (simulated seconds, ``time_s``) of the successful rollouts; NaN when
+  there are none.
+- **CON** (paper: ``||A^c_t - A_t^{0:T_f-1}||``): for each chunk boundary, the norm of the
+  (T_f, D) difference block between the actions that were committed for steps t..t+T_f-1 and the
+  new chunk's first T_f actions for the same steps. The paper writes one unsubscripted norm of the
+  whole overlapping block, so the default is the Frobenius norm of the block (the L2 norm of the
+  flattened T_f*D vector); ``reduce="step_mean"`` gives the mean over the T_f steps of the
+  per-step L2 norm instead, for comparison. CON of a rollout is the mean over its boundaries that
+  were accepted and had a full committed block (the first chunk of an episode has none; a stale
+  chunk is never executed, so it makes no boundary). On normalized actions (the policy's
+  min/max -> [-1, 1] normalizer) when a scale is given; ``con_pos`` is the same on the three
+  position dims in metres.
+- **ISJ** (paper: ``∫_0^T ||d³A/dt³||²₂ dt``): on the executed (commanded) end-effector position
+  at the control rate: third forward difference divided by dt³, squared L2 norm, times dt,
+  summed. Only interior samples are used (M samples give M-3 jerk values); nothing is padded,
+  because padding with a hold would invent jerk at the rollout's ends. Fewer than 4 samples give 0.
+- Run-level CON and ISJ: the mean over rollouts (all rollouts with a defined value, as the paper
+  reports them over its 20 rollouts per setting); the means over successful rollouts only are
+  reported alongside under ``con_success`` / ``isj_success``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections import Counter
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "OUTCOMES",
+    "RANGE_EPS",
+    "AGGREGATE_KEYS",
+    "success_rate",
+    "average_time",
+    "con",
+    "con_pos",
+    "isj",
+    "delta_histogram",
+    "latency_percentiles",
+    "action_scale_from_normalizer",
+    "episode_metrics",
+    "aggregate",
+    "load_episode",
+    "load_run",
+    "parse_obstacles",
+]
+
+OUTCOMES = ("success", "failure", "timeout", "aborted")
+# Same constant-dimension rule as the policy's normalizer: a dim whose range is below this is
+# mapped with unit scale rather than blown up.
+RANGE_EPS = 1e-4
+AGGREGATE_KEYS = ("episodes", "sr", "atr_s", "con", "con_pos_m", "isj", "collisions", "starvation", "stale")
+
+
+# ----------------------------------------------------------------------------- SR / ATR
+def success_rate(outcomes: Sequence) -> float:
+    """Fraction of rollouts that succeeded.
+
+    ``outcomes``: outcome strings (``"success"`` counts) or booleans. Empty -> ValueError.
+    """
+    outs = list(outcomes)
+    if not outs:
+        raise ValueError("outcomes: empty; SR needs at least one rollout")
+    ok = []
+    for o in outs:
+        if isinstance(o, (bool, np.bool_)):
+            ok.append(bool(o))
+        elif isinstance(o, str):
+            if o not in OUTCOMES:
+                raise ValueError(f"outcomes: unknown outcome {o!r} (expected one of {OUTCOMES})")
+            ok.append(o == "success")
+        else:
+            raise ValueError(f"outcomes: expected str or bool entries, got {type(o).__name__}")
+    return float(np.mean(ok))
+
+
+def average_time(times_s: Sequence[float], successes: Sequence[bool]) -> float:
+    """ATR: mean of ``times_s`` over the rollouts where ``successes`` is true; NaN if none."""
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    s = np.asarray(successes, dtype=bool).reshape(-1)
+    if t.shape != s.shape:
+        raise ValueError(f"times_s and successes: lengths differ ({t.size} vs {s.size})")
+    if not np.all(np.isfinite(t[s])):
+        raise ValueError("times_s: non-finite duration of a successful rollout")
+    if not s.any():
+        return float("nan")
+    return float(t[s].mean())
+
+
+# ----------------------------------------------------------------------------- CON
+def _check_blocks(committed, new) -> tuple[np.ndarray, np.ndarray]:
+    c = np.asarray(committed, dtype=np.float64)
+    n = np.asarray(new, dtype=np.float64)
+    if c.ndim == 2:
+        c = c[None]
+    if n.ndim == 2:
+        n = n[None]
+    if c.ndim != 3:
+        raise ValueError(f"committed: expected shape (B, T_f, D), got {np.asarray(committed).shape}")
+    if n.shape != c.shape:
+        raise ValueError(f"new: shape {n.shape} differs from committed {c.shape}")
+    return c, n
+
+
+def _normalizing_factor(scale, dim: int) -> np.ndarray:
+    """Per-dim factor f with x_n = f * x + offset (differences only need f)."""
+    if len(scale) != 2:
+        raise ValueError("scale: expected a (lo, hi) pair of per-dim arrays")
+    lo = np.asarray(scale[0], dtype=np.float64).reshape(-1)
+    hi = np.asarray(scale[1], dtype=np.float64).reshape(-1)
+    if lo.shape != (dim,) or hi.shape != (dim,):
+        raise ValueError(f"scale: lo and hi must have shape ({dim},), got {lo.shape} and {hi.shape}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError("scale: non-finite lo/hi")
+    rng = hi - lo
+    if np.any(rng < 0):
+        raise ValueError("scale: hi < lo in some dimension")
+    const = rng < RANGE_EPS
+    return np.where(const, 1.0, 2.0 / np.where(const, 1.0, rng))
+
+
+def _boundary_norms(c: np.ndarray, n: np.ndarray, reduce: str) -> np.ndarray:
+    d = c - n
+    if reduce == "frobenius":
+        return np.sqrt(np.sum(d * d, axis=(1, 2)))
+    if reduce == "step_mean":
+        return np.linalg.norm(d, axis=2).mean(axis=1)
+    raise ValueError(f"reduce: expected 'frobenius' or 'step_mean', got {reduce!r}")
+
+
+def con(committed, new, scale=None, mask=None, reduce: str = "frobenius") -> float:
+    """CON: mean over chunk boundaries of ``||A^c_t - A_t[0:T_f]||``.
+
+    ``committed``, ``new``: (B, T_f, D) (or one (T_f, D) block). A boundary whose committed block
+    holds any NaN (nothing committed, e.g. the first chunk of an episode) is skipped; so is one
+    where ``mask`` (B,) bool is false. ``new`` must be finite.
+    ``scale``: optional (lo, hi) per-dim arrays of the action normalizer; when given, both blocks
+    are mapped to [-1, 1] as the normalizer does (constant dims get unit scale) before the norm.
+    ``reduce``: ``"frobenius"`` (default; norm of the whole block) or ``"step_mean"`` (mean over
+    the T_f steps of the per-step L2 norm).
+    Returns NaN when no boundary qualifies.
+    """
+    c, n = _check_blocks(committed, new)
+    if not np.all(np.isfinite(n)):
+        raise ValueError("new: non-finite action in a new chunk")
+    keep = np.all(np.isfinite(c), axis=(1, 2))
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool).reshape(-1)
+        if m.shape != (c.shape[0],):
+            raise ValueError(f"mask: expected shape ({c.shape[0]},), got {m.shape}")
+        keep &= m
+    if scale is not None:
+        f = _normalizing_factor(scale, c.shape[2])
+        c, n = c * f, n * f
+    if not keep.any():
+        return float("nan")
+    return float(_boundary_norms(c[keep], n[keep], reduce).mean())
+
+
+def con_pos(committed, new, mask=None, reduce: str = "frobenius") -> float:
+    """CON on the position dims (0:3) only, in metres (no normalization)."""
+    c, n = _check_blocks(committed, new)
+    if c.shape[2] < 3:
+        raise ValueError(f"committed: needs at least 3 action dims for position, got {c.shape[2]}")
+    return con(c[..., :3], n[..., :3], scale=None, mask=mask, reduce=reduce)
+
+
+# ----------------------------------------------------------------------------- ISJ
+def isj(positions, dt: float) -> float:
+    """ISJ = ∫||d³p/dt³||² dt by finite differences.
+
+    ``positions``: (M, k) samples at a fixed period ``dt`` (s) (or (M,) for one axis). Jerk
+    ``j_i = (p[i+3] - 3 p[i+2] + 3 p[i+1] - p[i]) / dt³`` for i = 0..M-4 (interior only, no
+    padding); ISJ = Σ ||j_i||² dt. Fewer than 4 samples: 0.0 (no jerk can be measured).
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim == 1:
+        p = p[:, None]
+    if p.ndim != 2:
+        raise ValueError(f"positions: expected shape (M, k), got {p.shape}")
+    if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: must be a positive finite number, got {dt!r}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("positions: non-finite sample")
+    if p.shape[0] < 4:
+        return 0.0
+    j = np.diff(p, n=3, axis=0) / dt**3
+    return float(np.sum(j * j) * dt)
+
+
+# ----------------------------------------------------------------------------- δ, latency
+def delta_histogram(deltas, max_delta: int) -> np.ndarray:
+    """Counts of δ (int steps): entry k = #(δ == k) for k < max_delta, entry max_delta = #(δ >= max_delta).
+
+    Returns an int64 array of length ``max_delta + 1``. Negative or non-integer δ -> ValueError.
+    """
+    if not isinstance(max_delta, (int, np.integer)) or max_delta < 0:
+        raise ValueError(f"max_delta: must be a non-negative int, got {max_delta!r}")
+    d = np.asarray(deltas, dtype=np.float64).reshape(-1)
+    if d.size and (not np.all(np.isfinite(d)) or np.any(d != np.round(d))):
+        raise ValueError("deltas: must be integers (steps)")
+    if np.any(d < 0):
+        raise ValueError("deltas: negative δ")
+    return np.bincount(np.minimum(d.astype(np.int64), max_delta), minlength=max_delta + 1).astype(np.int64)
+
+
+def latency_percentiles(values, qs: Iterable[float] = (50, 90, 95, 99)) -> dict:
+    """Summary of a latency sample: ``{"n", "mean", "max", "p50", ...}`` (same unit as the input).
+
+    Non-finite values -> ValueError. An empty sample gives n = 0 and NaN statistics.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(v)):
+        raise ValueError("values: non-finite latency")
+    qs = [float(q) for q in qs]
+    if any(not 0 <= q <= 100 for q in qs):
+        raise ValueError(f"qs: percentiles must lie in [0, 100], got {qs}")
+    out: dict = {"n": int(v.size)}
+    nan = float("nan")
+    out["mean"] = float(v.mean()) if v.size else nan
+    out["max"] = float(v.max()) if v.size else nan
+    for q in qs:
+        key = f"p{q:g}".replace(".", "_")
+        out[key] = float(np.percentile(v, q)) if v.size else nan
+    return out
+
+
+def action_scale_from_normalizer(params: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) from an affine normalizer entry ``{"scale": [...], "offset": [...]}``.
+
+    The policy's checkpoint stores x_n = x * scale + offset (min-max to [-1, 1]); lo/hi are the
+    points that map to -1 / +1, so :func:`con` reproduces the same per-dim factor (including the
+    unit scale of constant dims).
+    """
+    try:
+        s = np.asarray(params["scale"], dtype=np.float64).reshape(-1)
+        o = np.asarray(params["offset"], dtype=np.float64).reshape(-1)
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"params: expected a dict with 'scale' and 'offset' ({exc})") from None
+    if s.shape != o.shape or np.any(~np.isfinite(s)) or np.any(s <= 0):
+        raise ValueError("params: scale must be positive, finite, and the same length as offset")
+    return (-1.0 - o) / s, (1.0 - o) / s
+
+
+# ----------------------------------------------------------------------------- per episode
+def _str_array(a) -> list[str]:
+    a = np.asarray(a)
+    return [str(x) for x in a.reshape(-1)] if a.size else []
+
+
+def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | None = 0.01) -> dict:
+    """Metrics of one rollout from its log arrays (``npz``) and summary (``summary``).
+
+    ``scale``: the action normalizer's (lo, hi) for CON on normalized actions; without it CON is
+    on raw actions (``con_space`` says which). ``dt_control``: control period (s) for ISJ; None
+    estimates it as the median spacing of ``log_t``.
+    Keys: episode, seed, task, outcome, success, time_s, con, con_pos_m, con_space, isj (on the
+    commanded position ``log_cmd[:, :3]``), isj_ee (on the measured ``log_ee_pos``), collisions,
+    starvation, stale, chunks, n_boundaries, n_con (boundaries CON averaged over), sources (counts
+    of accepted chunks per source), deltas (δ of every boundary), stale_deltas.
+    """
+    for k in ("outcome", "time_s"):
+        if k not in summary:
+            raise ValueError(f"summary: missing key {k!r}")
+    for k in ("log_cmd", "b_committed", "b_new", "b_delta", "b_accepted"):
+        if k not in npz:
+            raise ValueError(f"npz: missing array {k!r}")
+    outcome = str(summary["outcome"])
+    if outcome not in OUTCOMES:
+        raise ValueError(f"summary: unknown outcome {outcome!r}")
+    cmd = np.asarray(npz["log_cmd"], dtype=np.float64)
+    if cmd.ndim != 2 or cmd.shape[1] < 3:
+        raise ValueError(f"npz: log_cmd must be (M, D>=3), got {cmd.shape}")
+    if dt_control is None:
+        t = np.asarray(npz.get("log_t", []), dtype=np.float64)
+        if t.size < 2:
+            raise ValueError("dt_control: None needs at least two log_t samples to estimate it")
+        dt_control = float(np.median(np.diff(t)))
+    committed = np.asarray(npz["b_committed"], dtype=np.float64)
+    new = np.asarray(npz["b_new"], dtype=np.float64)
+    accepted = np.asarray(npz["b_accepted"], dtype=bool).reshape(-1)
+    deltas = np.asarray(npz["b_delta"]).reshape(-1).astype(np.int64)
+    B = accepted.size
+    if deltas.size != B or committed.shape[0] != B or new.shape[0] != B:
+        raise ValueError("npz: boundary arrays (b_*) have different lengths")
+    sources = _str_array(npz.get("b_source", np.array([], dtype=str)))
+    if sources and len(sources) != B:
+        raise ValueError("npz: b_source length differs from the other boundary arrays")
+    if B:
+        c_all = con(committed, new, scale=scale, mask=accepted)
+        c_pos = con_pos(committed, new, mask=accepted)
+        n_con = int(np.sum(accepted & np.all(np.isfinite(committed), axis=(1, 2))))
+    else:
+        c_all = c_pos = float("nan")
+        n_con = 0
+    ee = np.asarray(npz.get("log_ee_pos", np.zeros((0, 3))), dtype=np.float64)
+    src_counts = Counter(s for s, a in zip(sources, accepted) if a) if sources else Counter()
+    return {
+        "episode": int(summary.get("episode", -1)),
+        "seed": int(summary.get("seed", -1)),
+        "task": str(summary.get("task", "")),
+        "outcome": outcome,
+        "success": outcome == "success",
+        "time_s": float(summary["time_s"]),
+        "con": c_all,
+        "con_pos_m": c_pos,
+        "con_space": "normalized" if scale is not None else "raw",
+        "isj": isj(cmd[:, :3], dt_control),
+        "isj_ee": isj(ee, dt_control) if ee.size else 0.0,
+        "collisions": float(summary.get("collisions", 0.0)),
+        "starvation": float(summary.get("starvation", 0.0)),
+        "stale": float(summary.get("stale", int(np.sum(~accepted)))),
+        "chunks": float(summary.get("chunks", int(np.sum(accepted)))),
+        "n_boundaries": int(B),
+        "n_con": n_con,
+        "sources": dict(sorted(src_counts.items())),
+        "deltas": deltas.tolist(),
+        "stale_deltas": deltas[~accepted].tolist(),
+    }
+
+
+def _mean_finite(values) -> float:
+    v = np.asarray([x for x in values], dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
+def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
+    """Run-level metrics from :func:`episode_metrics` dicts.
+
+    Keys (exactly, for tables): episodes, sr, atr_s, con, con_pos_m, isj, collisions, starvation,
+    stale. con / con_pos_m / isj are means over all rollouts with a defined value; collisions,
+    starvation and stale are totals over the run. Extra keys: con_success, con_pos_m_success,
+    isj_success (means over successful rollouts), isj_ee, outcomes (counts), con_space,
+    boundaries, sources (accepted chunks per source), delta_hist (see :func:`delta_histogram`,
+    last bin = ``>= max_delta``), delta_max_bin, delta_mean.
+    """
+    eps = list(episodes)
+    if not eps:
+        raise ValueError("episodes: empty")
+    succ = [bool(e["success"]) for e in eps]
+    good = [e for e in eps if e["success"]]
+    deltas = [d for e in eps for d in e.get("deltas", [])]
+    sources: Counter = Counter()
+    for e in eps:
+        sources.update(e.get("sources", {}))
+    spaces = sorted({e.get("con_space", "raw") for e in eps})
+    out = {
+        "episodes": len(eps),
+        "sr": success_rate(succ),
+        "atr_s": average_time([e["time_s"] for e in eps], succ),
+        "con": _mean_finite(e["con"] for e in eps),
+        "con_pos_m": _mean_finite(e["con_pos_m"] for e in eps),
+        "isj": _mean_finite(e["isj"] for e in eps),
+        "collisions": float(sum(e["collisions"] for e in eps)),
+        "starvation": float(sum(e["starvation"] for e in eps)),
+        "stale": float(sum(e["stale"] for e in eps)),
+        # extras
+        "con_success": _mean_finite(e["con"] for e in good),
+        "con_pos_m_success": _mean_finite(e["con_pos_m"] for e in good),
+        "isj_success": _mean_finite(e["isj"] for e in good),
+        "isj_ee": _mean_finite(e.get("isj_ee", float("nan")) for e in eps),
+        "outcomes": {o: sum(e["outcome"] == o for e in eps) for o in OUTCOMES},
+        "con_space": spaces[0] if len(spaces) == 1 else "mixed",
+        "boundaries": int(sum(e.get("n_boundaries", 0) for e in eps)),
+        "sources": dict(sorted(sources.items())),
+        "delta_hist": delta_histogram(deltas, max_delta).tolist(),
+        "delta_max_bin": int(max_delta),
+        "delta_mean": float(np.mean(deltas)) if deltas else float("nan"),
+    }
+    return out
+
+
+# ----------------------------------------------------------------------------- files
+_EP_RE = re.compile(r"^episode_(\d+)\.npz$")
+
+
+def load_episode(run_dir, episode: int) -> tuple[dict, dict]:
+    """Read ``episode_NNNN.npz`` and ``episode_NNNN.json`` from ``run_dir``.
+
+    Returns (arrays, summary). Arrays are loaded without pickle; ``obstacles`` becomes the JSON
+    string (see :func:`parse_obstacles`).
+    """
+    d = Path(run_dir)
+    npz_path, js_path = d / f"episode_{int(episode):04d}.npz", d / f"episode_{int(episode):04d}.json"
+    if not npz_path.is_file():
+        raise ValueError(f"episode: no {npz_path}")
+    if not js_path.is_file():
+        raise ValueError(f"episode: no {js_path}")
+    with np.load(npz_path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    if "obstacles" in arrays:
+        arrays["obstacles"] = str(arrays["obstacles"][()] if arrays["obstacles"].ndim == 0 else arrays["obstacles"])
+    return arrays, json.loads(js_path.read_text())
+
+
+def load_run(run_dir) -> list[tuple[dict, dict]]:
+    """All episodes of a run directory, sorted by episode number: a list of (arrays, summary)."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise ValueError(f"run_dir: not a directory: {d}")
+    eps = sorted(int(m.group(1)) for p in d.iterdir() if (m := _EP_RE.match(p.name)))
+    return [load_episode(d, e) for e in eps]
+
+
+def parse_obstacles(arrays: dict) -> list[dict]:
+    """The obstacle list of an episode (``[]`` when the log has none)."""
+    raw = arrays.get("obstacles")
+    if raw is None:
+        return []
+    if isinstance(raw, np.ndarray):
+        raw = str(raw[()]) if raw.ndim == 0 else str(raw)
+    obs = json.loads(raw) if raw else []
+    if not isinstance(obs, list):
+        raise ValueError("obstacles: expected a JSON list")
+    return obs

@@ -1,0 +1,253 @@
+"""Metrics on synthetic data with known values (common/metrics.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from common import metrics as M
+
+
+# ----------------------------------------------------------------------------- SR / ATR
+def test_success_rate_and_atr_hand_made():
+    outcomes = ["success", "failure", "success", "timeout", "aborted"]
+    assert M.success_rate(outcomes) == pytest.approx(0.4)
+    assert M.success_rate([True, False, True, True]) == pytest.approx(0.75)
+    times = [10.0, 30.0, 14.0, 30.0, 5.0]
+    succ = [o == "success" for o in outcomes]
+    assert M.average_time(times, succ) == pytest.approx(12.0)
+    assert math.isnan(M.average_time([3.0, 4.0], [False, False]))
+
+
+def test_sr_atr_bad_input():
+    with pytest.raises(ValueError, match="outcomes"):
+        M.success_rate([])
+    with pytest.raises(ValueError, match="outcomes"):
+        M.success_rate(["win"])
+    with pytest.raises(ValueError, match="times_s"):
+        M.average_time([1.0, 2.0], [True])
+
+
+# ----------------------------------------------------------------------------- ISJ
+def test_isj_constant_jerk_curve():
+    j, T, dt = 2.5, 4.0, 0.01
+    t = np.arange(0.0, T + dt / 2, dt)
+    p = np.zeros((t.size, 3))
+    p[:, 1] = j * t**3 / 6.0  # constant jerk j along y
+    val = M.isj(p, dt)
+    assert val == pytest.approx(j**2 * T, rel=0.01)
+    # the discrete sum is exact on a cubic: (M - 3) jerk samples of j², each dt long
+    assert val == pytest.approx(j**2 * (t.size - 3) * dt, rel=1e-6)
+
+
+def test_isj_zero_on_quadratic_and_scales_with_jerk():
+    dt = 0.01
+    t = np.arange(0, 2, dt)
+    quad = np.stack([0.3 + 0.1 * t + 0.7 * t**2, np.zeros_like(t), np.zeros_like(t)], -1)
+    assert M.isj(quad, dt) == pytest.approx(0.0, abs=1e-6)
+    cub = np.stack([t**3, t**3, np.zeros_like(t)], -1)  # jerk 6 on two axes -> |j|² = 72
+    assert M.isj(cub, dt) == pytest.approx(72.0 * (t.size - 3) * dt, rel=1e-6)
+    assert M.isj(cub[:3], dt) == 0.0  # too short for a third difference
+
+
+def test_isj_bad_input():
+    with pytest.raises(ValueError, match="dt"):
+        M.isj(np.zeros((10, 3)), 0.0)
+    p = np.zeros((10, 3))
+    p[4, 0] = np.nan
+    with pytest.raises(ValueError, match="positions"):
+        M.isj(p, 0.01)
+
+
+# ----------------------------------------------------------------------------- CON
+def _blocks(rng, B=3, T_f=4, D=10):
+    committed = rng.uniform(-0.5, 0.5, size=(B, T_f, D))
+    committed[..., 0:3] = rng.uniform([0.3, -0.3, 0.1], [0.7, 0.3, 0.5], size=(B, T_f, 3))
+    return committed
+
+
+def test_con_known_offset_metres_and_normalized():
+    rng = np.random.default_rng(0)
+    committed = _blocks(rng)
+    offset = np.array([0.03, -0.04, 0.0])  # 5 cm per step
+    new = committed.copy()
+    new[..., 0:3] += offset
+    T_f = committed.shape[1]
+    # Frobenius norm of the (T_f, D) difference block: sqrt(T_f) * |offset|
+    assert M.con_pos(committed, new) == pytest.approx(math.sqrt(T_f) * 0.05, rel=1e-9)
+    assert M.con_pos(committed, new, reduce="step_mean") == pytest.approx(0.05, rel=1e-9)
+    assert M.con(committed, new) == pytest.approx(math.sqrt(T_f) * 0.05, rel=1e-9)
+    # normalized: x range 0.5 m -> factor 4, y range 0.2 m -> factor 10, z constant dim -> factor 1
+    lo = np.full(10, -1.0)
+    hi = np.full(10, 1.0)
+    lo[:3], hi[:3] = [0.3, -0.1, 0.2], [0.8, 0.1, 0.2]
+    per_step = math.hypot(4 * 0.03, 10 * 0.04)
+    assert M.con(committed, new, scale=(lo, hi)) == pytest.approx(math.sqrt(T_f) * per_step, rel=1e-9)
+    # position CON is never normalized
+    assert M.con_pos(committed, new) == pytest.approx(math.sqrt(T_f) * 0.05)
+
+
+def test_con_skips_uncommitted_and_masked_boundaries():
+    rng = np.random.default_rng(1)
+    committed = _blocks(rng, B=3)
+    new = committed.copy()
+    new[0, :, 0] += 0.1  # boundary 0: 0.1 per step -> 0.2 Frobenius
+    new[1, :, 0] += 0.3  # boundary 1 gets masked out
+    new[2, :, 0] += 7.0  # boundary 2 has nothing committed
+    committed[2] = np.nan
+    assert M.con_pos(committed, new, mask=[True, False, True]) == pytest.approx(0.2)
+    assert M.con_pos(committed, new) == pytest.approx((0.2 + 0.6) / 2)
+    assert math.isnan(M.con_pos(committed, new, mask=[False, False, True]))
+
+
+def test_con_bad_input():
+    c = np.zeros((2, 4, 10))
+    with pytest.raises(ValueError, match="new"):
+        M.con(c, np.zeros((2, 3, 10)))
+    bad = np.zeros((2, 4, 10))
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="new"):
+        M.con(c, bad)
+    with pytest.raises(ValueError, match="scale"):
+        M.con(c, c, scale=(np.zeros(3), np.ones(3)))
+    with pytest.raises(ValueError, match="reduce"):
+        M.con(c, c, reduce="max")
+
+
+def test_action_scale_from_normalizer_matches_affine():
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-2, 3, size=(50, 10))
+    x[:, 5] = 0.7  # a constant dim
+    lo, hi = x.min(0), x.max(0)
+    rngs = hi - lo
+    const = rngs < M.RANGE_EPS
+    scale = np.where(const, 1.0, 2.0 / np.where(const, 1.0, rngs))
+    offset = np.where(const, -(lo + hi) / 2.0, -1.0 - scale * lo)
+    lo2, hi2 = M.action_scale_from_normalizer({"scale": scale.tolist(), "offset": offset.tolist()})
+    a, b = x[None, :4], x[None, 4:8]
+    want = np.sqrt(np.sum(((a - b) * scale) ** 2))
+    assert M.con(a, b, scale=(lo2, hi2)) == pytest.approx(want, rel=1e-9)
+
+
+# ----------------------------------------------------------------------------- δ, latency
+def test_delta_histogram_and_percentiles():
+    h = M.delta_histogram([0, 1, 1, 3, 3, 3, 9, 20], max_delta=5)
+    assert h.tolist() == [1, 2, 0, 3, 0, 2]
+    assert M.delta_histogram([], 3).tolist() == [0, 0, 0, 0]
+    with pytest.raises(ValueError, match="deltas"):
+        M.delta_histogram([-1], 3)
+    lat = M.latency_percentiles(np.arange(1, 101), qs=(50, 99))
+    assert lat["n"] == 100 and lat["max"] == 100.0 and lat["mean"] == pytest.approx(50.5)
+    assert lat["p50"] == pytest.approx(50.5) and lat["p99"] == pytest.approx(99.01)
+    assert M.latency_percentiles([])["n"] == 0
+    with pytest.raises(ValueError, match="values"):
+        M.latency_percentiles([1.0, float("inf")])
+
+
+# ----------------------------------------------------------------------------- episodes
+def synthetic_episode(ep: int = 0, outcome: str = "success", offset: float = 0.02, jerk: float = 0.05,
+                      T_f: int = 4, n_bound: int = 4, stale_last: bool = True, sources=None):
+    """An episode in the simulator's log layout with known CON (metres) and ISJ."""
+    dt = 0.01
+    M_ticks = 400
+    t = np.arange(M_ticks) * dt
+    cmd = np.zeros((M_ticks, 10))
+    cmd[:, 0] = 0.4 + jerk * t**3 / 6.0
+    cmd[:, 1] = 0.0
+    cmd[:, 2] = 0.3
+    cmd[:, 3], cmd[:, 7], cmd[:, 9] = 1.0, 1.0, 1.0
+    obs = np.arange(n_bound) * 6
+    committed = np.full((n_bound, T_f, 10), np.nan)
+    new = np.zeros((n_bound, T_f, 10))
+    for b, s in enumerate(obs):
+        idx = np.minimum((s + np.arange(T_f)) * 10, M_ticks - 1)
+        new[b] = cmd[idx]
+        if b > 0:
+            committed[b] = cmd[idx]
+            committed[b, :, 1] += offset  # the known overlap error, along y
+    accepted = np.ones(n_bound, dtype=bool)
+    if stale_last:
+        accepted[-1] = False
+        committed[-1, :, 1] += 1.0  # a stale boundary must not count
+    src = sources or ["policy"] * n_bound
+    arrays = {
+        "log_t": t, "log_tau": t / 0.1, "log_step": (t / 0.1 + 1e-9).astype(np.int64), "log_cmd": cmd,
+        "log_ee_pos": cmd[:, :3].copy(), "log_chunk": np.where(t < 0.05, -1, 1).astype(np.int64),
+        "log_flags": np.zeros(M_ticks, dtype=np.int64),
+        "b_obs_step": obs, "b_effect": obs + 2, "b_delta": np.full(n_bound, 2), "b_accepted": accepted,
+        "b_committed": committed, "b_new": new, "b_source": np.array(src), "b_refined": np.ones(n_bound, dtype=bool),
+        "obstacles": json.dumps([{"kind": "box", "pos": [0.5, 0.1, 0.1], "quat": [1, 0, 0, 0], "size": [0.03, 0.05, 0.1]}]),
+    }
+    summary = {"episode": ep, "seed": 100 + ep, "task": "pick_place", "outcome": outcome, "time_s": M_ticks * dt,
+               "steps": 40.0, "collisions": 1.0, "starvation": 2.0, "stale": float(np.sum(~accepted)),
+               "chunks": float(np.sum(accepted)), "wall_s": 1.0}
+    expect = {"con_pos_m": math.sqrt(T_f) * offset, "isj": jerk**2 * (M_ticks - 3) * dt}
+    return arrays, summary, expect
+
+
+def test_episode_metrics_known_values():
+    arrays, summary, expect = synthetic_episode(offset=0.02, jerk=1.5)
+    m = M.episode_metrics(arrays, summary)
+    assert m["con_pos_m"] == pytest.approx(expect["con_pos_m"])
+    assert m["con"] == pytest.approx(expect["con_pos_m"])  # only y differs, raw actions
+    assert m["con_space"] == "raw"
+    assert m["isj"] == pytest.approx(expect["isj"], rel=1e-6)
+    assert m["n_boundaries"] == 4 and m["n_con"] == 2
+    assert m["sources"] == {"policy": 3}
+    assert m["deltas"] == [2, 2, 2, 2] and m["stale_deltas"] == [2]
+    assert m["success"] and m["stale"] == 1.0
+    lo, hi = np.full(10, -1.0), np.full(10, 1.0)
+    lo[1], hi[1] = -0.1, 0.1  # y range 0.2 m -> factor 10
+    mn = M.episode_metrics(arrays, summary, scale=(lo, hi))
+    assert mn["con"] == pytest.approx(10 * expect["con_pos_m"]) and mn["con_space"] == "normalized"
+    assert mn["con_pos_m"] == pytest.approx(expect["con_pos_m"])
+
+
+def test_episode_metrics_rejects_bad_input():
+    arrays, summary, _ = synthetic_episode()
+    with pytest.raises(ValueError, match="summary"):
+        M.episode_metrics(arrays, {**summary, "outcome": "meh"})
+    bad = dict(arrays)
+    del bad["b_new"]
+    with pytest.raises(ValueError, match="b_new"):
+        M.episode_metrics(bad, summary)
+
+
+def test_aggregate_keys_and_values():
+    eps = []
+    for i, (oc, off) in enumerate([("success", 0.01), ("failure", 0.03), ("success", 0.02)]):
+        a, s, _ = synthetic_episode(ep=i, outcome=oc, offset=off)
+        s["time_s"] = [10.0, 30.0, 20.0][i]
+        eps.append(M.episode_metrics(a, s))
+    agg = M.aggregate(eps)
+    for k in M.AGGREGATE_KEYS:
+        assert k in agg
+    assert agg["episodes"] == 3
+    assert agg["sr"] == pytest.approx(2 / 3)
+    assert agg["atr_s"] == pytest.approx(15.0)
+    assert agg["con_pos_m"] == pytest.approx(2 * 0.02)  # mean of sqrt(4)*{0.01, 0.03, 0.02}
+    assert agg["con_pos_m_success"] == pytest.approx(2 * 0.015)
+    assert agg["collisions"] == 3.0 and agg["starvation"] == 6.0 and agg["stale"] == 3.0
+    assert agg["delta_hist"][2] == 12 and sum(agg["delta_hist"]) == 12
+    assert agg["outcomes"] == {"success": 2, "failure": 1, "timeout": 0, "aborted": 0}
+    with pytest.raises(ValueError, match="episodes"):
+        M.aggregate([])
+
+
+def test_load_run_roundtrip(tmp_path):
+    for i in (1, 0):
+        a, s, _ = synthetic_episode(ep=i)
+        np.savez_compressed(tmp_path / f"episode_{i:04d}.npz", **a)
+        (tmp_path / f"episode_{i:04d}.json").write_text(json.dumps(s))
+    run = M.load_run(tmp_path)
+    assert [s["episode"] for _, s in run] == [0, 1]
+    arrays, summary = run[0]
+    assert arrays["b_committed"].shape == (4, 4, 10) and arrays["b_source"][0] == "policy"
+    assert M.parse_obstacles(arrays)[0]["kind"] == "box"
+    m = M.episode_metrics(arrays, summary)
+    assert m["con_pos_m"] == pytest.approx(2 * 0.02)
+    with pytest.raises(ValueError, match="episode"):
+        M.load_episode(tmp_path, 7)
