@@ -171,7 +171,7 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
     try:
         from lago.eval.report import write_report
 
-        write_report(run_dir, per_ep, agg, title=spec.run_name(), command=command)
+        write_report(ep_dir, per_ep, agg, title=spec.run_name(), command=command, out_dir=run_dir)
     except Exception as exc:  # plots are a convenience; metrics are already computed
         log.warning("report not written: %s", exc)
     return agg, per_ep, run_dir
@@ -184,6 +184,11 @@ def action_scale(checkpoint: str):
 
     ck = _resolve_checkpoint(checkpoint)
     return action_scale_from_normalizer(json.loads((ck / "normalizer.json").read_text())["action"])
+
+
+def _json_num(v):
+    """NaN (e.g. ATR with no success) is not JSON: report it as null."""
+    return None if isinstance(v, float) and v != v else v
 
 
 def parser() -> argparse.ArgumentParser:
@@ -223,7 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.json:
         keys = ["episodes", "sr", "atr_s", "con", "con_pos_m", "isj", "collisions", "starvation", "stale"]
-        print(json.dumps({k: agg[k] for k in keys}))
+        print(json.dumps({k: _json_num(agg[k]) for k in keys}))
     else:
         from lago.eval.report import print_table
 
