@@ -11,7 +11,7 @@ Frames: the TCP (site ``tcp``) sits between the fingertips, its z axis points ou
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import os
 
@@ -81,8 +81,9 @@ class ArmConfig:
     nullspace_gain: float = 0.2  # pull toward home per tick (fraction of the gap)
     rot_weight: float = 0.5  # metres per radian in the task-space error
     limit_margin: float = 0.02  # rad kept clear of each joint limit
+    max_pos_step: float = 0.03  # m of task-space error used per IK iteration
+    max_rot_step: float = 0.15  # rad of rotation error used per IK iteration
     home_q: tuple = tuple(HOME_Q.tolist())
-    extra: dict = field(default_factory=dict)
 
 
 def arm_xml(cfg: ArmConfig = ArmConfig()) -> tuple[str, str]:
@@ -141,14 +142,15 @@ def arm_xml(cfg: ArmConfig = ArmConfig()) -> tuple[str, str]:
             f'{ROBOT_COLLISION}/>'
             "</body>"
         )
-    body_open.append("")
     body_close.append("</body>")  # hand
     body = "".join(body_open) + "".join(reversed(body_close))
     act = []
     for i in range(7):
         act.append(
             f'<position name="act{i + 1}" joint="joint{i + 1}" kp="{cfg.kp[i]}" kv="{cfg.kv[i]}" '
-            f'ctrlrange="{Q_MIN[i]} {Q_MAX[i]}" forcerange="{-87 if i < 4 else -12 * 3} {87 if i < 4 else 12 * 3}"/>'
+            # No force clamp: clipping the servo's damping term while the velocity feed-forward
+            # (applied separately) is unclipped would make the pair unstable.
+            f'ctrlrange="{Q_MIN[i]} {Q_MAX[i]}"/>'
         )
     for side in ("l", "r"):
         act.append(
@@ -240,11 +242,16 @@ class ArmController:
         mujoco.mj_comPos(self.m, self.kin)
         mujoco.mj_jacSite(self.m, self.kin, self._jp, self._jr, self.site)
         J = np.vstack([self._jp[:, self.dadr], cfg.rot_weight * self._jr[:, self.dadr]])
-        e = np.concatenate([pos - p, cfg.rot_weight * rotation_error(R, Rc)])
+        ep, er = pos - p, rotation_error(R, Rc)
+        # Clamp the task-space error: DLS with a far (or unreachable) target otherwise takes huge
+        # steps near the boundary of the workspace and folds the arm.
+        ep *= min(1.0, cfg.max_pos_step / max(float(np.linalg.norm(ep)), 1e-12))
+        er *= min(1.0, cfg.max_rot_step / max(float(np.linalg.norm(er)), 1e-12))
+        e = np.concatenate([ep, cfg.rot_weight * er])
         JJt = J @ J.T + (cfg.ik_damping ** 2) * np.eye(6)
         Jpinv = J.T @ np.linalg.solve(JJt, np.eye(6))
         dq = Jpinv @ e
-        # Null-space pull toward home, weighted away from joints near their limits.
+        # Null-space pull toward home keeps the redundant DoF away from the joint limits.
         N = np.eye(7) - Jpinv @ J
         dq += N @ (cfg.nullspace_gain * (self.home - q))
         return q + dq
@@ -253,7 +260,7 @@ class ArmController:
         """Update the joint reference for one control tick toward the pose target."""
         q = self.q_ref.copy()
         for _ in range(self.cfg.ik_iters):
-            q = self.ik_step(q, pos, R)
+            q = np.clip(self.ik_step(q, pos, R), self.lo, self.hi)
         step = np.clip(q - self.q_ref, -QD_MAX * self.control_dt, QD_MAX * self.control_dt)
         q_new = np.clip(self.q_ref + step, self.lo, self.hi)
         self.qd_ref = (q_new - self.q_ref) / self.control_dt

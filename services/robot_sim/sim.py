@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import os
 
-import os
-
 # Headless offscreen rendering; must be chosen before mujoco is imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -58,7 +56,8 @@ class SimRobot(Robot):
             raise ValueError(f"image_size must be >= 8, got {image_size}")
         self.task_name = task_name
         self.task = make_task(task_name, obstacles=obstacles, n_obstacles=n_obstacles, arm_cfg=arm_cfg)
-        self.model = mujoco.MjModel.from_xml_string(self.task.build_xml())
+        self.xml = self.task.build_xml()  # the generated MJCF (save it to inspect the scene)
+        self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         if abs(self.model.opt.timestep * self.physics_per_control * self.control_hz - 1.0) > 1e-9:
             raise RuntimeError("physics timestep does not divide the control period")
@@ -194,8 +193,13 @@ class SimRobot(Robot):
         return Observation(lowdim=low, images=imgs)
 
     # ------------------------------------------------------------------ rendering
-    def render(self, camera: str = "ext0", width: int | None = None, height: int | None = None) -> np.ndarray:
-        """RGB uint8 (H, W, 3) image from a named camera (offscreen)."""
+    def render(self, camera: str = "ext0", width: int | None = None, height: int | None = None,
+               shadows: bool | None = None) -> np.ndarray:
+        """RGB uint8 (H, W, 3) image from a named camera (offscreen).
+
+        Shadows default to on only above 128 px: on a software GL they triple the cost of the
+        small observation images.
+        """
         width = width or self.image_size
         height = height or self.image_size
         if camera not in CAMERAS:
@@ -207,6 +211,9 @@ class SimRobot(Robot):
             self._renderer = mujoco.Renderer(self.model, height=height, width=width)
             self._render_size = (width, height)
         self._renderer.update_scene(self.data, camera=camera)
+        if shadows is None:
+            shadows = min(width, height) > 128
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
         return self._renderer.render().copy()
 
     def open_viewer(self) -> bool:

@@ -173,6 +173,7 @@ class Task:
     def reset(self, rng: np.random.Generator) -> None:
         """Randomize objects and (if enabled) obstacles; the caller runs mj_forward after."""
         self.reset_objects(rng)
+        mujoco.mj_kinematics(self.m, self.d)  # object poses below are read from the new state
         self._obstacles = []
         if self.use_obstacles:
             self._place_obstacles(rng)
@@ -207,10 +208,23 @@ class Task:
         a, b = self.carry_path()
         d = b - a
         yaw = float(np.arctan2(d[1], d[0]))
-        f = rng.uniform(0.42, 0.58)
-        c = a + f * d
-        pos = np.array([c[0], c[1], PILLAR_SIZE[2]])
         q = yaw_quat(yaw)  # box x (thin) along the path, y (wide) across it
+        keep = self.keepout_points()
+        Rt = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])  # world -> pillar (xy)
+        best, best_clear = None, -np.inf
+        for _ in range(40):
+            f = rng.uniform(0.35, 0.65)
+            c = a + f * d
+            # Clearance of the task's objects from the pillar footprint (negative: overlap).
+            loc = (keep - c) @ Rt.T
+            out = np.maximum(np.abs(loc) - PILLAR_SIZE[:2], 0.0)
+            clear = float(np.min(np.linalg.norm(out, axis=1))) if len(loc) else np.inf
+            if clear > best_clear:
+                best, best_clear = c, clear
+            if clear >= 0.05:
+                break
+        c = best
+        pos = np.array([c[0], c[1], PILLAR_SIZE[2]])
         self.set_static("obstacle0", pos, q)
         self._obstacles.append(Obstacle("box", pos, q, PILLAR_SIZE.copy()))
         if self.n_obstacles == 2:
@@ -224,6 +238,10 @@ class Task:
         else:
             self.set_static("obstacle1", np.array([0.0, 0.0, -1.0]))
 
+    def keepout_points(self) -> np.ndarray:
+        """(K, 2) points of the objects' footprints an obstacle must stay clear of."""
+        return np.zeros((0, 2))
+
     def obstacles(self) -> list[dict]:
         return [o.as_dict() for o in self._obstacles]
 
@@ -231,9 +249,17 @@ class Task:
     initial_ee = np.array([0.31, 0.0, 0.49])
 
     # ------------------------------------------------------------------ expert helpers
-    def expert_info(self) -> dict:
-        """Ground-truth quantities the scripted expert plans from."""
-        return {}
+    def expert_jobs(self) -> list:  # pragma: no cover - abstract
+        """The task as a list of ``services.robot_sim.expert.Job`` for the scripted expert."""
+        raise NotImplementedError
+
+
+def footprint(center, half, yaw: float = 0.0) -> np.ndarray:
+    """Corner, edge-midpoint and centre points of a rectangle footprint (9, 2)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s], [s, c]])
+    g = np.array([[i, j] for i in (-1, 0, 1) for j in (-1, 0, 1)], float) * np.asarray(half, float)
+    return np.asarray(center, float)[:2] + g @ R.T
 
 
 def sample_xy(rng: np.random.Generator, lo, hi) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.robot_sim.tasks.base import Task, sample_pair, yaw_quat
+from services.robot_sim.tasks.base import Task, footprint, sample_pair, yaw_quat
 
 CUBE_HALF = 0.02
 PAD_RADIUS = 0.045
@@ -19,7 +19,7 @@ REGION_HI = (0.64, 0.24)
 
 class PickPlace(Task):
     name = "pick_place"
-    time_limit = 20.0
+    time_limit = 30.0  # keyboard-style demonstrations are slow (axis-aligned, with stops)
     task_keys = [("cube_pos", 3), ("cube_rot6d", 6), ("pad_pos", 3)]
 
     def objects_xml(self) -> str:
@@ -43,6 +43,10 @@ class PickPlace(Task):
         p, _ = self.body_pose("cube")
         return p[:2].copy(), self.pad_xy.copy()
 
+    def keepout_points(self) -> np.ndarray:
+        p, _ = self.body_pose("cube")
+        return np.vstack([footprint(p, [CUBE_HALF, CUBE_HALF], self.cube_yaw), footprint(self.pad_xy, [0.03, 0.03])])
+
     def task_obs(self) -> np.ndarray:
         pad = np.array([self.pad_xy[0], self.pad_xy[1], 0.0])
         return np.concatenate([self.pose_obs("cube"), pad])
@@ -60,8 +64,8 @@ class PickPlace(Task):
         on_pad = np.linalg.norm(p[:2] - self.pad_xy) < PAD_RADIUS and p[2] < CUBE_HALF + 0.01
         return bool(on_pad and not self.cube_touching_fingers())
 
-    def expert_info(self) -> dict:
-        p, R = self.body_pose("cube")
-        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
-        return {"object": p, "object_yaw": yaw, "grasp_z": p[2] + 0.004,
-                "place": np.array([self.pad_xy[0], self.pad_xy[1], CUBE_HALF + 0.006]), "symmetric": np.pi / 2}
+    def expert_jobs(self) -> list:
+        from services.robot_sim.expert import Job
+
+        return [Job(body="cube", grasp_dz=0.004,
+                    place=np.array([self.pad_xy[0], self.pad_xy[1], CUBE_HALF + 0.006]))]

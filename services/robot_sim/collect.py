@@ -1,0 +1,176 @@
+"""``lago collect``: record expert demonstrations into a zarr dataset.
+
+Layout (zarr v3 group, Diffusion Policy ReplayBuffer style):
+``data/obs`` (N, D_o) f32, ``data/action`` (N, 10) f32, ``data/goal`` (N, 3) f32, ``data/ee_pos``
+(N, 3) f32, optional ``data/img_<camera>`` (N, 96, 96, 3) u8, ``meta/episode_ends`` (E,) i64.
+Attributes: task, obs_dim, action_dim, dt, expert, obstacles, obs_keys, plus attempts, seed.
+
+Only successful episodes are kept; every attempt (seed, seed+1, ...) is counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from services.robot_sim.expert import DT, STYLES, Expert, rollout
+from services.robot_sim.sim import CAMERAS, SimRobot
+from services.robot_sim.tasks import TASK_NAMES
+
+GRIP_THRESHOLD = 0.5
+
+
+def goal_labels(action: np.ndarray, ee_pos: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
+    """EE position at the next gripper open/close event strictly after each step.
+
+    An event is a step whose commanded gripper crosses ``GRIP_THRESHOLD`` relative to the previous
+    step. Steps with no later event get the episode's final EE position.
+    """
+    action = np.asarray(action)
+    ee_pos = np.asarray(ee_pos)
+    if action.ndim != 2 or action.shape[1] != 10:
+        raise ValueError(f"action must be (N, 10), got {action.shape}")
+    if ee_pos.shape != (action.shape[0], 3):
+        raise ValueError(f"ee_pos must be ({action.shape[0]}, 3), got {ee_pos.shape}")
+    goal = np.empty_like(ee_pos, dtype=np.float32)
+    start = 0
+    for end in np.asarray(episode_ends, dtype=np.int64):
+        if end <= start or end > action.shape[0]:
+            raise ValueError(f"episode_ends must be increasing and <= N, got {list(episode_ends)}")
+        closed = action[start:end, 9] < GRIP_THRESHOLD
+        events = np.flatnonzero(closed[1:] != closed[:-1]) + 1  # local step indices
+        for t in range(end - start):
+            later = events[events > t]
+            goal[start + t] = ee_pos[start + later[0]] if len(later) else ee_pos[end - 1]
+        start = int(end)
+    return goal
+
+
+def collect(task: str, episodes: int, out: str | Path, images: bool = False, expert: str = "scripted",
+            seed: int = 0, force: bool = False, obstacles: bool = False, max_attempts: int | None = None,
+            cameras: tuple[str, ...] = CAMERAS, progress: bool = True) -> dict:
+    """Collect ``episodes`` successful demonstrations of ``task`` into the zarr group at ``out``.
+
+    Returns ``{"episodes", "success_rate", "steps", "attempts", "out"}``. Raises FileExistsError
+    when ``out`` exists and ``force`` is false.
+    """
+    if task not in TASK_NAMES:
+        raise ValueError(f"task must be one of {TASK_NAMES}, got {task!r}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if expert not in STYLES:
+        raise ValueError(f"expert must be one of {STYLES}, got {expert!r}")
+    if expert == "keyboard" and task != "pick_place":
+        raise ValueError("expert='keyboard' is only provided for task 'pick_place'")
+    out = Path(out)
+    if out.exists():
+        if not force:
+            raise FileExistsError(f"output {out} already exists (use --force to overwrite)")
+        shutil.rmtree(out) if out.is_dir() else out.unlink()
+    max_attempts = max_attempts or 3 * episodes + 10
+    sim = SimRobot(task, seed=seed, obstacles=obstacles, images=images, cameras=cameras)
+    root = zarr.open_group(str(out), mode="w")
+    D = sim.obs_dim
+    arrs = {
+        "obs": root.create_array("data/obs", shape=(0, D), dtype="float32", chunks=(4096, D)),
+        "action": root.create_array("data/action", shape=(0, 10), dtype="float32", chunks=(4096, 10)),
+        "ee_pos": root.create_array("data/ee_pos", shape=(0, 3), dtype="float32", chunks=(4096, 3)),
+    }
+    if images:
+        for c in cameras:
+            arrs[f"img_{c}"] = root.create_array(f"data/img_{c}", shape=(0, sim.image_size, sim.image_size, 3),
+                                                 dtype="uint8", chunks=(128, sim.image_size, sim.image_size, 3))
+    ends: list[int] = []
+    actions, ee_all = [], []
+    attempts, total = 0, 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc=f"collect {task}", unit="ep", file=sys.stderr)
+    try:
+        while len(ends) < episodes and attempts < max_attempts:
+            s = seed + attempts
+            attempts += 1
+            sim.reset(s)
+            ep = rollout(sim, Expert(sim, s + 7919, expert), images=images)
+            if not ep["success"]:
+                continue
+            for k, arr in arrs.items():
+                arr.append(ep[k], axis=0)
+            actions.append(ep["action"])
+            ee_all.append(ep["ee_pos"])
+            total += ep["steps"]
+            ends.append(total)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(success=f"{len(ends) / attempts:.2f}")
+    finally:
+        if bar is not None:
+            bar.close()
+        sim.close()
+    ends_arr = np.asarray(ends, dtype=np.int64)
+    if ends:
+        goal = goal_labels(np.concatenate(actions), np.concatenate(ee_all), ends_arr)
+    else:
+        goal = np.zeros((0, 3), np.float32)
+    root.create_array("data/goal", data=goal.astype(np.float32), chunks=(4096, 3))
+    root.create_array("meta/episode_ends", data=ends_arr, chunks=(max(len(ends_arr), 1),))
+    root.attrs.update({
+        "task": task, "obs_dim": int(D), "action_dim": 10, "dt": DT, "expert": expert,
+        "obstacles": bool(obstacles), "obs_keys": [[k, int(n)] for k, n in sim.obs_keys],
+        "attempts": int(attempts), "seed": int(seed),
+        "cameras": list(cameras) if images else [],
+    })
+    return {"episodes": len(ends), "success_rate": len(ends) / max(attempts, 1), "steps": int(total),
+            "attempts": attempts, "out": str(out)}
+
+
+def load_dataset(path: str | Path) -> dict:
+    """Read a collected dataset into memory: ``{"attrs", "episode_ends", <data arrays>}``."""
+    root = zarr.open_group(str(path), mode="r")
+    out = {"attrs": dict(root.attrs), "episode_ends": np.asarray(root["meta/episode_ends"][:])}
+    for name in root["data"].array_keys():
+        out[name] = np.asarray(root[f"data/{name}"][:])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="lago collect", description="Record scripted expert demonstrations "
+                                "of a simulated task into a zarr dataset (only successful episodes are kept).")
+    p.add_argument("--task", required=True, choices=TASK_NAMES)
+    p.add_argument("--episodes", type=int, required=True, help="number of successful episodes to keep")
+    p.add_argument("--images", action="store_true", help="also record 96x96 images of ext0, ext1, wrist")
+    p.add_argument("--expert", default="scripted", choices=STYLES,
+                   help="demonstrator style (keyboard: axis-aligned piecewise, pick_place only)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first attempt (attempt i uses seed+i)")
+    p.add_argument("--obstacles", action="store_true", help="use the unseen-obstacles variant (not for training)")
+    p.add_argument("--out", required=True, help="output directory (zarr group)")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--json", action="store_true", help='print {"episodes", "success_rate", "steps"} on stdout')
+    args = p.parse_args(argv)
+    if Path(args.out).exists() and not args.force:
+        print(f"error: output {args.out} already exists (use --force to overwrite)", file=sys.stderr)
+        return 2
+    try:
+        res = collect(args.task, args.episodes, args.out, images=args.images, expert=args.expert, seed=args.seed,
+                      force=args.force, obstacles=args.obstacles, progress=True)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({"episodes": res["episodes"], "success_rate": res["success_rate"], "steps": res["steps"]}))
+    else:
+        print(f"kept {res['episodes']} episodes ({res['steps']} steps) from {res['attempts']} attempts "
+              f"(success rate {res['success_rate']:.2f}) -> {res['out']}", file=sys.stderr)
+    return 0 if res["episodes"] >= args.episodes else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

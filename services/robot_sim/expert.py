@@ -1,0 +1,331 @@
+"""Scripted demonstrators: 10 Hz end-effector action sequences with human-like variation.
+
+Every task describes itself to the expert as a list of pick-and-place *jobs* (see
+:class:`Job`): which body to grasp, where its origin must end up, how high to carry it. The expert
+turns jobs into motion phases and expands each phase into 10 Hz actions only when the phase
+starts, from the simulator's current state (so grasp offsets and slips are corrected like a
+person watching the scene would).
+
+Styles:
+- ``scripted``: minimum-jerk segments; per-episode speed, per-segment jitter, curved transport
+  paths with a random side (left/right bulge), random pre-grasp height, short random pauses and,
+  for symmetric objects, a random choice among equivalent grasp yaws (so the data is multimodal).
+- ``keyboard``: keyboard teleoperation: one axis at a time at constant speed, with stops between
+  key presses (long axis-aligned piecewise paths, for the long-range study).
+
+Action layout (COMMON): ``[pos(3), rot6d(6), gripper(1)]``; the action at step k is the target
+for step k. The simulator reaches it by linear interpolation from the previous action over the
+10 control ticks of the step (see :func:`rollout`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.geometry import axis_angle_to_matrix, matrix_to_rot6d, rotation_error
+from services.robot_sim.arm import yaw_down
+
+DT = 0.1
+STYLES = ("scripted", "keyboard")
+
+
+@dataclass
+class Job:
+    """One grasp-carry-release of a task, in world coordinates."""
+
+    body: str  # body to grasp (its origin is what ``place`` positions)
+    grasp_dz: float  # TCP height above the body origin when grasping
+    place: np.ndarray  # body-origin position at release (3,)
+    sym: float | None = np.pi / 2  # yaw symmetry period of the grasp; None: any yaw (round objects)
+    lift: tuple[float, float] = (0.11, 0.16)  # TCP carry height range
+    pre_place: float = 0.04  # TCP height above the release point before the final descent
+    carry_speed: float = 1.0  # scale on the carry speed (cup of tea: slower)
+    descend_speed: float = 0.45  # scale on speed for the final descents
+    max_accel: float = 1.0  # m/s^2 peak acceleration of a carry segment
+    arc: tuple[float, float] = (0.02, 0.08)  # lateral bulge of the carry path, m
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    speed: tuple[float, float] = (0.16, 0.26)  # per-episode mean segment speed, m/s
+    speed_jitter: float = 0.15  # relative per-segment speed noise
+    rot_speed: float = 1.2  # rad/s average for reorientation
+    pause_prob: float = 0.3
+    pause_steps: tuple[int, int] = (1, 4)
+    pregrasp: tuple[float, float] = (0.06, 0.11)  # height above the grasp point
+    grip_steps: tuple[int, int] = (3, 5)
+    settle_steps: tuple[int, int] = (2, 4)
+    retreat: tuple[float, float] = (0.06, 0.10)
+    key_speed: tuple[float, float] = (0.12, 0.16)  # keyboard: constant speed per key press, m/s
+    key_stop: tuple[int, int] = (1, 4)  # keyboard: steps between key presses
+    key_travel: tuple[float, float] = (0.12, 0.16)  # keyboard: travel height
+    v_max: float = 0.5  # per-axis speed bound of any planned segment (executor limit: 0.6 m/s)
+    a_max: float = 2.5  # per-axis acceleration bound at 10 Hz (executor limit: 3 m/s^2)
+
+
+def minjerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10 - 15 * s + 6 * s * s)
+
+
+def yaw_of(R: np.ndarray) -> float:
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+class Expert:
+    """Produces the action for each 10 Hz step of one episode of ``sim``'s task."""
+
+    def __init__(self, sim, seed: int, style: str = "scripted", cfg: ExpertConfig = ExpertConfig()):
+        if style not in STYLES:
+            raise ValueError(f"style must be one of {STYLES}, got {style!r}")
+        self.sim, self.style, self.cfg = sim, style, cfg
+        self.rng = np.random.default_rng(seed)
+        st = sim.read_state()
+        self.pos = np.asarray(st.ee_pos, float).copy()
+        self.R = sim.arm.ee_rot()
+        self.g = float(round(st.gripper))
+        self.speed = self.rng.uniform(*cfg.speed)
+        self.queue: list = []  # pending actions (10,)
+        self.phases = self._plan_phases(sim.task.expert_jobs())
+        self.finished = False
+
+    # ------------------------------------------------------------------ public
+    def act(self) -> np.ndarray | None:
+        """Next action, or None when the demonstration is over."""
+        while not self.queue:
+            if not self.phases:
+                self.finished = True
+                return None
+            phase = self.phases.pop(0)
+            phase()
+        return self.queue.pop(0)
+
+    # ------------------------------------------------------------------ primitives
+    def _emit(self, pos, R, g) -> None:
+        self.pos, self.R, self.g = np.asarray(pos, float), np.asarray(R, float), float(g)
+        self.queue.append(np.concatenate([self.pos, matrix_to_rot6d(self.R), [self.g]]))
+
+    def _seg_speed(self, scale: float = 1.0) -> float:
+        j = self.cfg.speed_jitter
+        return self.speed * scale * float(self.rng.uniform(1 - j, 1 + j))
+
+    def _move(self, target, R1=None, speed: float = 1.0, arc: float = 0.0, max_accel: float = 2.0,
+              min_steps: int = 3) -> None:
+        """Minimum-jerk move to ``target`` (optionally reorienting), with an optional lateral bulge."""
+        p0, R0 = self.pos.copy(), self.R.copy()
+        p1 = np.asarray(target, float)
+        R1 = R0 if R1 is None else R1
+        w = rotation_error(R1, R0)
+        dist = float(np.linalg.norm(p1 - p0))
+        v = self._seg_speed(speed)
+        # Min-jerk peak acceleration is 5.77 d / T^2; peak speed 1.875 d / T.
+        T = max(dist / max(v, 1e-3), np.sqrt(5.77 * dist / max_accel), float(np.linalg.norm(w)) / self.cfg.rot_speed,
+                min_steps * DT)
+        n = int(np.ceil(T / DT))
+        d = p1 - p0
+        side = np.array([-d[1], d[0], 0.0])
+        side = side / np.linalg.norm(side) if np.linalg.norm(side) > 1e-6 else np.zeros(3)
+        while True:
+            # Stretch the segment until the sampled path keeps inside the executor's limits.
+            s = minjerk(np.arange(0, n + 1) / n)[:, None]
+            path = p0 + s * d + np.sin(np.pi * s) * arc * side
+            v = np.diff(path, axis=0) / DT
+            a = np.diff(np.vstack([np.zeros((1, 3)), v, np.zeros((1, 3))]), axis=0) / DT
+            if np.abs(v).max() <= self.cfg.v_max and np.abs(a).max() <= self.cfg.a_max:
+                break
+            n += 1
+        for k in range(1, n + 1):
+            self._emit(path[k], axis_angle_to_matrix(float(s[k, 0]) * w) @ R0, self.g)
+
+    def _grip(self, g1: float) -> None:
+        n = int(self.rng.integers(self.cfg.grip_steps[0], self.cfg.grip_steps[1] + 1))
+        g0 = self.g
+        for k in range(1, n + 1):
+            self._emit(self.pos, self.R, g0 + (g1 - g0) * float(minjerk(np.array(k / n))))
+
+    def _pause(self, lo: int, hi: int) -> None:
+        for _ in range(int(self.rng.integers(lo, hi + 1))):
+            self._emit(self.pos, self.R, self.g)
+
+    def _maybe_pause(self) -> None:
+        if self.rng.random() < self.cfg.pause_prob:
+            self._pause(*self.cfg.pause_steps)
+
+    def _key_move(self, target, speed: float) -> None:
+        """Keyboard: constant speed, one axis at a time in the given order, stops in between."""
+        target = np.asarray(target, float)
+        for ax in self._axis_order:
+            delta = target[ax] - self.pos[ax]
+            if abs(delta) < 1e-4:
+                continue
+            n = int(np.ceil(abs(delta) / (speed * DT)))
+            p0 = self.pos.copy()
+            for k in range(1, n + 1):
+                p = p0.copy()
+                p[ax] = p0[ax] + delta * min(1.0, k * speed * DT / abs(delta))
+                self._emit(p, self.R, self.g)
+            self._pause(*self.cfg.key_stop)
+
+    def _key_rotate(self, R1) -> None:
+        """Keyboard: rotate at a constant rate in place."""
+        w = rotation_error(R1, self.R)
+        ang = float(np.linalg.norm(w))
+        if ang < 1e-3:
+            return
+        n = int(np.ceil(ang / (0.8 * self.cfg.rot_speed * DT)))
+        R0 = self.R.copy()
+        for k in range(1, n + 1):
+            self._emit(self.pos, axis_angle_to_matrix((k / n) * w) @ R0, self.g)
+        self._pause(*self.cfg.key_stop)
+
+    # ------------------------------------------------------------------ planning
+    def _grasp_R(self, job: Job) -> np.ndarray:
+        task = self.sim.task
+        _, Rb = task.body_pose(job.body)
+        if job.sym is None:
+            return yaw_down(yaw_of(self.R))
+        base = yaw_of(Rb)
+        cands = [base + k * job.sym for k in range(-4, 5)]
+        cands = [c for c in cands if abs(c) <= 1.25]
+        if self.style == "keyboard":
+            yaw = min(cands, key=abs)
+        else:
+            # Mostly the nearest equivalent grasp, sometimes another one: a second mode.
+            cands.sort(key=abs)
+            yaw = cands[0] if (len(cands) == 1 or self.rng.random() < 0.7) else cands[1]
+        return yaw_down(yaw)
+
+    def _plan_phases(self, jobs: list[Job]) -> list:
+        phases = []
+        for job in jobs:
+            phases += self._job_phases(job)
+        return phases
+
+    def _job_phases(self, job: Job) -> list:
+        cfg, rng, task = self.cfg, self.rng, self.sim.task
+        st: dict = {}
+        lift = float(rng.uniform(*job.lift))
+
+        def grasp_point():
+            p, _ = task.body_pose(job.body)
+            return np.array([p[0], p[1], p[2] + job.grasp_dz])
+
+        def place_point():
+            # Correct for where the body actually sits in the hand now.
+            p, _ = task.body_pose(job.body)
+            off = self.pos - p
+            return np.asarray(job.place, float) + off
+
+        if self.style == "keyboard":
+            self._axis_order = [0, 1, 2] if rng.random() < 0.5 else [1, 0, 2]
+            travel = float(rng.uniform(*cfg.key_travel))
+            spd = float(rng.uniform(*cfg.key_speed))
+
+            def k_approach():
+                g = grasp_point()
+                if self.pos[2] < travel:
+                    self._key_move([self.pos[0], self.pos[1], travel], spd)
+                self._key_move([g[0], g[1], self.pos[2]], spd)
+                self._key_rotate(self._grasp_R(job))
+                self._key_move(g, 0.6 * spd)
+                st["R"] = self.R.copy()
+
+            def k_grasp():
+                self._grip(0.0)
+                self._pause(*cfg.settle_steps)
+                self._key_move([self.pos[0], self.pos[1], travel], spd)
+
+            def k_carry():
+                pp = place_point()
+                self._key_move([pp[0], self.pos[1], self.pos[2]], spd)
+                self._key_move([self.pos[0], pp[1], self.pos[2]], spd)
+
+            def k_place():
+                pp = place_point()
+                self._key_move([self.pos[0], self.pos[1], pp[2]], 0.5 * spd)
+                self._grip(1.0)
+                self._pause(*cfg.settle_steps)
+                self._key_move([self.pos[0], self.pos[1], self.pos[2] + rng.uniform(*cfg.retreat)], spd)
+
+            return [k_approach, k_grasp, k_carry, k_place]
+
+        def approach():
+            g = grasp_point()
+            R1 = self._grasp_R(job)
+            h = float(rng.uniform(*cfg.pregrasp))
+            self._move(g + [0, 0, h], R1, arc=float(rng.uniform(-0.03, 0.03)))
+            self._maybe_pause()
+            self._move(grasp_point(), R1, speed=job.descend_speed)
+
+        def grasp():
+            self._grip(0.0)
+            self._pause(*cfg.settle_steps)
+            p = self.pos.copy()
+            self._move([p[0], p[1], lift], speed=0.8, max_accel=job.max_accel)
+
+        def carry():
+            pp = place_point()
+            side = 1.0 if rng.random() < 0.5 else -1.0
+            arc = side * float(rng.uniform(*job.arc))
+            self._move([pp[0], pp[1], max(lift, pp[2] + job.pre_place)], speed=job.carry_speed, arc=arc,
+                       max_accel=job.max_accel)
+            self._maybe_pause()
+
+        def place():
+            pp = place_point()  # once, from the current grasp: later self.pos is the plan, not the state
+            self._move([pp[0], pp[1], pp[2] + job.pre_place], speed=job.descend_speed, max_accel=job.max_accel)
+            self._move(pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel)
+            self._pause(1, 2)
+            self._grip(1.0)
+            self._pause(*cfg.settle_steps)
+            self._move(self.pos + [0, 0, rng.uniform(*cfg.retreat)], speed=0.7)
+
+        return [approach, grasp, carry, place]
+
+
+def rollout(sim, expert: Expert, max_steps: int | None = None, images: bool = False) -> dict:
+    """Run one expert episode at 10 Hz; 100 Hz control interpolates linearly between actions.
+
+    Returns arrays ``obs`` (T, D_o), ``action`` (T, 10), ``ee_pos`` (T, 3), optional ``img_<cam>``
+    (T, H, W, 3), and ``success`` (bool), ``failed`` (bool), ``steps`` (int).
+    """
+    ticks = int(round(sim.control_hz * DT))
+    max_steps = max_steps or int(np.ceil(sim.time_limit / DT))
+    prev = sim.read_state().as_action()
+    obs, acts, ee, imgs = [], [], [], {}
+    for _ in range(max_steps):
+        o = sim.observe()
+        a = expert.act()
+        if a is None:
+            break
+        obs.append(o.lowdim)
+        acts.append(a)
+        ee.append(o.lowdim[:3])
+        if images:
+            for c, im in o.images.items():
+                imgs.setdefault(c, []).append(im)
+        for j in range(1, ticks + 1):
+            sim.command(prev + (j / ticks) * (a - prev))
+            sim.advance()
+        prev = a
+        if sim.failed():
+            break
+    out = {
+        "obs": np.asarray(obs, np.float32).reshape(len(obs), sim.obs_dim),
+        "action": np.asarray(acts, np.float32).reshape(len(acts), 10),
+        "ee_pos": np.asarray(ee, np.float32).reshape(len(ee), 3),
+        "success": bool(sim.success() and not sim.failed()),
+        "failed": bool(sim.failed()),
+        "steps": len(acts),
+    }
+    for c, ims in imgs.items():
+        out[f"img_{c}"] = np.asarray(ims, np.uint8)
+    return out
+
+
+def run_expert(sim, seed: int, style: str = "scripted", **kw) -> dict:
+    """Reset ``sim`` to ``seed`` and roll out the expert (seeded from the same seed)."""
+    sim.reset(seed)
+    return rollout(sim, Expert(sim, seed + 7919, style), **kw)
