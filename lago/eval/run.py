@@ -128,6 +128,10 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
     """Run the rollouts; returns (aggregate metrics, per-episode metrics, run directory)."""
     from common.metrics import aggregate, episode_metrics, load_run
 
+    ck = Path(spec.checkpoint)
+    if not ck.is_absolute() and not ck.exists() and (ROOT / ck).exists():
+        spec.checkpoint = str(ROOT / ck)
+    spec.checkpoint = str(Path(spec.checkpoint).resolve())
     if not Path(spec.checkpoint).exists():
         raise FileNotFoundError(f"checkpoint {spec.checkpoint} does not exist")
     run_dir = runs_dir / spec.run_name()

@@ -58,7 +58,11 @@ class InferenceService(Service):
         from services.inference.policy import Policy
 
         torch.set_num_threads(self.p.threads)
-        if not Path(self.p.checkpoint).exists():
+        ck = Path(self.p.checkpoint)
+        if not ck.is_absolute() and not ck.exists() and (ROOT / ck).exists():
+            ck = ROOT / ck  # relative paths in stack files are relative to the repository
+        self.p = self.p.model_copy(update={"checkpoint": str(ck)})
+        if not ck.exists():
             raise FileNotFoundError(f"checkpoint {self.p.checkpoint} does not exist (train one with `lago train`)")
         self.policy = Policy.load(self.p.checkpoint, device=self.p.device)
         log.info("loaded %s (%s, %.1f M params) on %s", self.policy.model_id, self.policy.variant,
