@@ -35,6 +35,10 @@ log = logging.getLogger("lago.robot_sim")
 class RobotSimParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    #: the Robot under the executor: "sim" (MuJoCo), "ideal" (kinematic ideal arm with command
+    #: latency and tracking lag), or "package.module:Class" for a hardware driver
+    driver: str = "sim"
+    driver_params: dict = Field(default_factory=dict)
     task: str = "pick_place"
     obstacles: bool = False
     n_obstacles: int = Field(1, ge=1, le=2)
@@ -71,6 +75,25 @@ def request_message(r: Request) -> PolicyRequest:
                          images=dict(r.images), future_actions=r.future_actions, deadline_step=r.deadline_step)
 
 
+def make_robot(p: RobotSimParams):
+    """The episode-capable Robot selected by ``p.driver`` (see docs/HARDWARE.md for the contract)."""
+    kw = dict(seed=p.seed, obstacles=p.obstacles, images=p.images, n_obstacles=p.n_obstacles, **p.driver_params)
+    if p.driver == "sim":
+        from services.robot_sim.sim import SimRobot
+
+        return SimRobot(p.task, viewer=p.viewer, **kw)
+    if p.driver == "ideal":
+        from services.robot_sim.ideal_arm import IdealArm
+
+        return IdealArm(p.task, **kw)
+    import importlib
+
+    mod, _, cls = p.driver.partition(":")
+    if not cls:
+        raise ValueError(f"driver {p.driver!r}: expected 'sim', 'ideal' or 'package.module:Class'")
+    return getattr(importlib.import_module(mod), cls)(p.task, **kw)
+
+
 class RobotSimService(Service):
     """Simulated robot + executor (owns the step clock and δ)."""
 
@@ -88,11 +111,10 @@ class RobotSimService(Service):
                 self.params["obstacles"] = True
             if getattr(args, "viewer", False):
                 self.params["viewer"] = True
+            if getattr(args, "driver", None):
+                self.params["driver"] = args.driver
         self.p = RobotSimParams(**self.params)
-        from services.robot_sim.sim import SimRobot
-
-        self.robot = SimRobot(self.p.task, seed=self.p.seed, obstacles=self.p.obstacles, images=self.p.images,
-                              n_obstacles=self.p.n_obstacles, viewer=self.p.viewer)
+        self.robot = make_robot(self.p)
         self.exec_cfg = ExecutorConfig.from_stack(
             config.timing, config.limits, mode=self.p.clock, stepped_delay=self.p.delay, forced_shift=self.p.shift,
             rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
@@ -268,4 +290,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--log-dir", dest="log_dir", help="write per-episode logs here")
     p.add_argument("--record", help="write a video of camera ext0 to this .mp4")
     p.add_argument("--viewer", action="store_true", help="open MuJoCo's passive viewer (needs a display)")
+    p.add_argument("--driver", help="sim (default), ideal, or package.module:Class of a hardware driver")
     return run_service(RobotSimService, argv, parser=p)

@@ -1,0 +1,24 @@
+"""The whole stack as five processes over Zenoh: a short stepped rollout with the shipped checkpoint."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.metrics import load_run
+from lago.eval.run import DEFAULT_CHECKPOINT, EvalSpec, run_eval
+
+
+def test_stepped_rollout_through_all_five_processes(tmp_path):
+    spec = EvalSpec(task="pick_place", checkpoint=str(DEFAULT_CHECKPOINT), planner="goal", refiner="on", clock="stepped",
+                    delay=1, episodes=2, seed=1000, name="e2e")
+    agg, per_ep, run_dir = run_eval(spec, tmp_path, live=False)
+    assert agg["episodes"] == 2
+    assert agg["sr"] > 0, [e["outcome"] for e in per_ep]  # the shipped checkpoint succeeds at least once
+    for arrays, summary in load_run(run_dir / "episodes"):
+        acc = arrays["b_accepted"].astype(bool)
+        assert acc.sum() >= 3
+        # every executed chunk came through the planner (it sets the source) and the refiner
+        assert set(arrays["b_source"][acc].tolist()) <= {"policy", "planner", "local_filter"}
+        assert arrays["b_refined"][acc].all()
+        assert np.isfinite(arrays["log_cmd"]).all()
+    assert (run_dir / "summary.md").exists() and (run_dir / "delta_hist.png").exists()
