@@ -31,9 +31,19 @@ class ArraySpec:
     hi: float | None = None
     max_elements: int = MAX_ELEMENTS
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_dt", np.dtype(self.dtype))
+        object.__setattr__(self, "_checked", self._dt.kind in "fiu" and (self.finite or self.lo is not None or self.hi is not None))
+        # with finite=True the open bounds are the largest finite floats, so +-Inf fails the check
+        big = float(np.finfo(np.float64).max) if self.finite else np.inf
+        object.__setattr__(self, "_lo", -big if self.lo is None else float(self.lo))
+        object.__setattr__(self, "_hi", big if self.hi is None else float(self.hi))
+
     def validate(self, value: Any, info: Any = None) -> np.ndarray:
-        want = np.dtype(self.dtype)
-        wire = bool(info is not None and info.context and info.context.get("wire"))
+        # Runs for every array of every decoded message, mostly with cold caches (a few messages
+        # per second): the success path is kept to few, cheap operations.
+        want = self._dt
+        wire = info is not None and info.context is not None and info.context.get("wire", False)
         if type(value) is np.ndarray:
             arr = value
             if arr.dtype != want:
@@ -52,22 +62,34 @@ class ArraySpec:
         else:
             raise PydanticCustomError("array_type", "expected an array, got {t}", {"t": type(value).__name__})
         shape = arr.shape
-        if len(shape) != len(self.shape) or any(w is not None and g != w for g, w in zip(shape, self.shape)):
-            raise PydanticCustomError("array_shape", "shape {got} where {want} is required",
-                                      {"got": shape, "want": self._shape_str()})
-        if arr.size > self.max_elements:
-            raise PydanticCustomError("array_size", "{n} elements exceed the limit of {m}",
-                                      {"n": arr.size, "m": self.max_elements})
-        if arr.size and want.kind in "fiu" and (self.finite or self.lo is not None or self.hi is not None):
-            # two reductions cover finiteness too: NaN propagates into min/max, +-Inf shows in them
+        if len(shape) != len(self.shape):
+            raise self._shape_error(shape)
+        for g, w in zip(shape, self.shape):
+            if w is not None and g != w:
+                raise self._shape_error(shape)
+        size = arr.size
+        if size > self.max_elements:
+            raise PydanticCustomError("array_size", "{n} elements exceed the limit of {m}", {"n": size, "m": self.max_elements})
+        if size and self._checked:
+            lo, hi = self._lo, self._hi
+            if size <= 256:
+                # a Python loop beats two numpy reductions on small arrays; NaN fails both comparisons
+                for x in arr.ravel().tolist():
+                    if not (lo <= x <= hi):
+                        break
+                else:
+                    return arr
             mn, mx = arr.min(), arr.max()
             if want.kind == "f" and self.finite and not (np.isfinite(mn) and np.isfinite(mx)):
                 raise PydanticCustomError("array_finite", "contains NaN or Inf", {})
-            if self.lo is not None and mn < self.lo:
+            if mn < lo:
                 raise PydanticCustomError("array_bounds", "value {v} below the bound {b}", {"v": float(mn), "b": self.lo})
-            if self.hi is not None and mx > self.hi:
+            if mx > hi:
                 raise PydanticCustomError("array_bounds", "value {v} above the bound {b}", {"v": float(mx), "b": self.hi})
         return arr
+
+    def _shape_error(self, shape: tuple) -> PydanticCustomError:
+        return PydanticCustomError("array_shape", "shape {got} where {want} is required", {"got": shape, "want": self._shape_str()})
 
     def _shape_str(self) -> str:
         return "(" + ", ".join("*" if n is None else str(n) for n in self.shape) + ")"

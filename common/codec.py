@@ -14,6 +14,7 @@ array is built, and every field validated by its pydantic model. Every failure i
 from __future__ import annotations
 
 import struct
+import threading
 from typing import Any, TypeVar
 
 import msgpack
@@ -30,6 +31,7 @@ _DTYPES = {"<f4", "<f8", "|u1", "<i4", "<i8", "|b1", "<u2", "<i2"}
 
 M = TypeVar("M", bound=Message)
 _WIRE = {"wire": True}  # validation context: wire arrays must carry the declared dtype
+_local = threading.local()
 
 
 class DecodeError(ValueError):
@@ -44,13 +46,23 @@ class DecodeError(ValueError):
 # --------------------------------------------------------------------------- encode
 
 
+_SHAPE = [struct.Struct(f"<{n}I") for n in range(9)]  # ndim 0..8
+_HEADERS: dict[tuple[np.dtype, int], bytes] = {}  # (dtype, ndim) -> header prefix
+_new_ext = tuple.__new__  # ExtType's own __new__ re-checks types in Python on every array
+
+
 def _ext_array(a: np.ndarray) -> msgpack.ExtType:
-    if a.dtype.byteorder == ">":
-        a = a.astype(a.dtype.newbyteorder("<"))
-    a = np.ascontiguousarray(a)
-    dt = a.dtype.str.encode()
-    header = struct.pack(f"<B{len(dt)}sB{a.ndim}I", len(dt), dt, a.ndim, *a.shape)
-    return msgpack.ExtType(ARRAY_EXT, header + a.tobytes())
+    # Called for every array of every published message: keep the common path short.
+    key = (a.dtype, a.ndim)
+    prefix = _HEADERS.get(key)
+    if prefix is None:
+        if a.dtype.byteorder == ">":
+            return _ext_array(a.astype(a.dtype.newbyteorder("<")))
+        if a.ndim >= len(_SHAPE):
+            raise ValueError(f"arrays of {a.ndim} dimensions are not supported")
+        dt = a.dtype.str
+        prefix = _HEADERS[key] = bytes([len(dt)]) + dt.encode() + bytes([a.ndim])
+    return _new_ext(msgpack.ExtType, (ARRAY_EXT, b"".join((prefix, _SHAPE[a.ndim].pack(*a.shape), a.tobytes()))))
 
 
 _SCALARS = (int, float, str, bool, type(None), bytes)
@@ -93,10 +105,16 @@ def encode(msg: Message, **header: Any) -> bytes:
     body = _model_dict(msg)
     body.update(header)
     body["_type"] = type(msg).__name__
-    return msgpack.packb(body, use_bin_type=True)
+    packer = getattr(_local, "packer", None)
+    if packer is None:  # one Packer per thread: publishers may run on several threads
+        packer = _local.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(body)
 
 
 # --------------------------------------------------------------------------- decode
+
+
+_DTYPE_CACHE: dict[bytes, np.dtype] = {}
 
 
 def _ext_hook(code: int, data: bytes) -> Any:
@@ -104,22 +122,25 @@ def _ext_hook(code: int, data: bytes) -> Any:
         raise DecodeError("", f"unknown msgpack extension type {code}")
     try:
         n = data[0]
-        dt = data[1 : 1 + n].decode("ascii")
+        dt_raw = data[1 : 1 + n]
         ndim = data[1 + n]
         off = 2 + n
-        shape = struct.unpack_from(f"<{ndim}I", data, off)
-    except (IndexError, UnicodeDecodeError, struct.error):
+        shape = _SHAPE[ndim].unpack_from(data, off)
+    except (IndexError, struct.error):
         raise DecodeError("", "malformed array header") from None
+    dtype = _DTYPE_CACHE.get(dt_raw)
+    if dtype is None:
+        dt = dt_raw.decode("ascii", "replace")
+        if dt not in _DTYPES:
+            raise DecodeError("", f"array dtype {dt!r} is not allowed")
+        dtype = _DTYPE_CACHE[dt_raw] = np.dtype(dt)
     off += 4 * ndim
-    if dt not in _DTYPES:
-        raise DecodeError("", f"array dtype {dt!r} is not allowed")
-    dtype = np.dtype(dt)
     count = 1
     for s in shape:
         count *= s
     if count * dtype.itemsize != len(data) - off:
-        raise DecodeError("", f"array of shape {tuple(shape)} {dt} needs {count * dtype.itemsize} bytes, has {len(data) - off}")
-    return np.frombuffer(data, dtype=dtype, count=count, offset=off).reshape(shape)
+        raise DecodeError("", f"array of shape {tuple(shape)} {dtype.str} needs {count * dtype.itemsize} bytes, has {len(data) - off}")
+    return np.ndarray(shape, dtype, buffer=data, offset=off)  # a read-only view, no copy
 
 
 def _field_name(err: dict) -> str:

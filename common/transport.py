@@ -91,6 +91,7 @@ class TypedPublisher(Generic[M]):
                                                         congestion_control=zenoh.CongestionControl.DROP)
         self._seq = 0
         self._lock = threading.Lock()
+        self._tx_key = f"tx/{msg_type.TOPIC}"
 
     def put(self, msg: M) -> int:
         """Encode and publish ``msg``; returns its sequence number."""
@@ -101,7 +102,7 @@ class TypedPublisher(Generic[M]):
             seq = self._seq
         payload = encode(msg, robot_id=self._t.robot_id, seq=seq, stamp_ns=time.monotonic_ns())
         self._pub.put(payload)
-        self._t.counters.inc(f"tx/{self.msg_type.TOPIC}")
+        self._t.counters.inc(self._tx_key)
         return seq
 
     def undeclare(self) -> None:
@@ -195,27 +196,31 @@ class Transport:
     # ------------------------------------------------------------------ subscribe
     def _decoder(self, msg_type: type[M], deliver: Callable[[M], None], topic: str) -> Callable[[zenoh.Sample], None]:
         counters = self.counters
+        put = zenoh.SampleKind.PUT
+        rx, rejected, errors = f"rx/{topic}", f"rejected/{topic}", f"handler_errors/{topic}"
+        robot_id = self.robot_id
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
+            # runs on Zenoh's callback thread for every message: nothing here may block
+            if sample.kind != put:
                 return
-            key = str(sample.key_expr)
             try:
                 msg = decode(sample.payload.to_bytes(), msg_type)
             except DecodeError as exc:
-                counters.inc(f"rejected/{topic}")
-                self._log_limited(key, "rejected payload on %s: %s", key, exc)
+                counters.inc(rejected)
+                self._log_limited(str(sample.key_expr), "rejected payload on %s: %s", str(sample.key_expr), exc)
                 return
-            if msg.robot_id != self.robot_id:
-                counters.inc(f"rejected/{topic}")
-                self._log_limited(key, "rejected payload on %s: robot id %r, expected %r", key, msg.robot_id, self.robot_id)
+            if msg.robot_id != robot_id:
+                counters.inc(rejected)
+                key = str(sample.key_expr)
+                self._log_limited(key, "rejected payload on %s: robot id %r, expected %r", key, msg.robot_id, robot_id)
                 return
-            counters.inc(f"rx/{topic}")
+            counters.inc(rx)
             try:
                 deliver(msg)
             except Exception:  # a handler bug must not kill Zenoh's thread
-                counters.inc(f"handler_errors/{topic}")
-                log.exception("handler for %s failed", key)
+                counters.inc(errors)
+                log.exception("handler for %s failed", sample.key_expr)
 
         return on_sample
 
