@@ -31,7 +31,8 @@ def snapshot(config_path: str | None = None, wait_s: float = 1.2) -> dict[str, d
         with lock:
             out.setdefault(t.service, {"alive": False, "telemetry": None})["telemetry"] = t.model_dump(mode="json")
 
-    session = open_session(cfg.zenoh)
+    # a healthcheck must answer, not wait forever for a router that is down
+    session = open_session(cfg.zenoh.model_copy(update={"extra": {"connect/timeout_ms": 5000, **cfg.zenoh.extra}}))
     try:
         sub = session.declare_subscriber(topic_key(cfg.robot_id, "telemetry/*"), on_tele)
         for reply in session.liveliness().get(alive_pattern(cfg.robot_id), timeout=max(wait_s, 0.5)):
@@ -56,7 +57,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--wait", type=float, default=1.2, help="seconds to collect telemetry (default 1.2)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    snap = snapshot(args.config, args.wait)
+    try:
+        snap = snapshot(args.config, args.wait)
+    except zenoh.ZError as exc:
+        print(f"{args.service or 'router'}: router unreachable ({exc})")
+        return 1
     if args.service:
         alive = snap.get(args.service, {}).get("alive", False)
         if args.json:

@@ -49,5 +49,10 @@ def test_errors_name_the_key(tmp_path):
         load_config(p, env={})
 
 
+def test_other_lago_variables_are_not_config_keys(tmp_path):
+    cfg = load_config(None, env={"LAGO_LOG": "DEBUG", "LAGO_SLOW": "1", "LAGO_ROBOT_ID": "z9"})
+    assert cfg.robot_id == "z9"
+
+
 def test_env_overrides_shape():
     assert env_overrides({"LAGO_ROBOT_ID": "x", "LAGO_ZENOH__MODE": "peer"}) == {"robot_id": "x", "zenoh": {"mode": "peer"}}

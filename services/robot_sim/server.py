@@ -136,7 +136,7 @@ class RobotSimService(Service):
         scene = self._scene(scene_id=ep + 1)
         pubs["scene"].put(scene)
         R = self.exec_cfg.ticks_per_step
-        frames = [] if self.p.record else None
+        frames = [] if self.p.record and hasattr(self.robot, "data") else None
         t_start = time.monotonic()
         aborted = False
         while not self.robot.done() and not self.stop.is_set():
@@ -147,7 +147,9 @@ class RobotSimService(Service):
             if st.step % 10 == 0:
                 pubs["scene"].put(scene)
             if frames is not None:
-                frames.append(self.robot.render("ext0", 320, 240))
+                # keep the joint state only; frames are rendered after the episode so the
+                # (slow, CPU) renderer never delays the control loop
+                frames.append(np.array(self.robot.data.qpos, copy=True))
             if self.p.clock == "stepped" and time.monotonic() - t_wait > self.p.chunk_timeout_s:
                 log.error("episode %d: no chunk for %.0f s; aborting", ep, self.p.chunk_timeout_s)
                 aborted = True
@@ -190,9 +192,16 @@ class RobotSimService(Service):
         )
         (d / f"episode_{ep:04d}.json").write_text(json.dumps(result, indent=1))
 
-    def _write_video(self, frames: list, ep: int) -> None:
+    def _write_video(self, states: list, ep: int) -> None:
         try:
             import imageio.v2 as imageio
+            import mujoco
+
+            frames = []
+            for q in states:
+                self.robot.data.qpos[:] = q
+                mujoco.mj_forward(self.robot.model, self.robot.data)
+                frames.append(self.robot.render("ext0", 320, 240))
 
             path = Path(self.p.record)
             if self.p.episodes != 1:
@@ -204,9 +213,13 @@ class RobotSimService(Service):
 
     def _control(self, ctx: ServiceContext, ex: Executor, pubs: dict) -> None:
         ep = 0
-        while not self.stop.is_set() and (self.p.episodes == 0 or ep < self.p.episodes):
-            self.results.append(self._episode(ctx, ex, ep, pubs))
-            ep += 1
+        try:
+            while not self.stop.is_set() and (self.p.episodes == 0 or ep < self.p.episodes):
+                self.results.append(self._episode(ctx, ex, ep, pubs))
+                ep += 1
+        finally:
+            # GL contexts belong to the thread that rendered: release them here
+            self.robot.close()
 
     # ------------------------------------------------------------------ event loop
     async def _wait_for_services(self, ctx: ServiceContext) -> bool:
@@ -275,7 +288,10 @@ class RobotSimService(Service):
             await control
 
     def close(self) -> None:
-        self.robot.close()
+        try:
+            self.robot.close()  # already closed by the control thread when it ran
+        except Exception as exc:  # closing must not turn a clean stop into a crash
+            log.warning("closing the robot: %s", exc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,106 @@
+# The LAGO stack in containers: one container per process, the same commands `lago up` runs.
+#
+#   docker compose build                     # one image (CPU torch), see docker/Dockerfile
+#   docker compose up -d                     # router, robot_sim, inference, planner, refiner
+#   docker compose ps                        # health: `lago status --service NAME`
+#   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up -d   # inference on a GPU
+#
+# Each `command` is `lago` + the argv that lago.launcher.stack_commands() yields for
+# config/compose.yaml; tests/deploy/test_compose.py fails if the two drift apart.
+# Configuration: config/compose.yaml inside the image, overridden by LAGO_<SECTION>__<KEY>
+# variables passed through from the shell (listed below), e.g.
+#   LAGO_SERVICES__ROBOT_SIM__PARAMS__DRIVER=ideal docker compose up -d
+# Compose-only settings use other names (a LAGO_* variable must be a stack-config key, or
+# every `lago` command run in that shell refuses its config): DOCKER_LAGO_IMAGE,
+# DOCKER_LAGO_GPU_IMAGE, DOCKER_LAGO_PORT, TORCH_SPEC, TORCH_INDEX, TORCH_GPU_INDEX.
+# Mounted: ./checkpoints (read-only; the policy), ./runs (episode logs, written by uid 1000).
+
+x-lago: &lago
+  image: ${DOCKER_LAGO_IMAGE:-lago:cpu}
+  build:
+    context: .
+    dockerfile: docker/Dockerfile
+    args:
+      TORCH_SPEC: ${TORCH_SPEC:-torch==2.13.0}
+      TORCH_INDEX: ${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}
+  restart: unless-stopped
+  init: true  # a real PID 1: signals reach lago, zombies are reaped
+  stop_grace_period: 10s
+  # a key without a value passes the variable of the shell that runs compose through; unset
+  # there, it stays unset in the container and config/compose.yaml's value holds
+  environment: &lago-env
+    LAGO_CONFIG: config/compose.yaml
+    LAGO_ROBOT_ID:
+  volumes:
+    - ./checkpoints:/app/checkpoints:ro
+    - ./runs:/app/runs
+
+x-health: &health
+  interval: 15s
+  timeout: 10s
+  retries: 3
+  start_period: 60s
+
+services:
+  router:
+    <<: *lago
+    command: ["lago", "router", "--config", "config/compose.yaml"]
+    ports:
+      - "${DOCKER_LAGO_PORT:-7447}:7447"
+    healthcheck:
+      # the router has no liveliness token of its own: it is healthy when its port accepts
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"]
+      <<: *health
+      start_period: 10s
+
+  robot_sim:
+    <<: *lago
+    command: ["lago", "serve", "robot_sim", "--config", "config/compose.yaml"]
+    environment:
+      <<: *lago-env
+      LAGO_SERVICES__ROBOT_SIM__PARAMS__DRIVER:
+      LAGO_SERVICES__ROBOT_SIM__PARAMS__TASK:
+      LAGO_SERVICES__ROBOT_SIM__PARAMS__OBSTACLES:
+      LAGO_SERVICES__ROBOT_SIM__PARAMS__CLOCK:
+      LAGO_SERVICES__ROBOT_SIM__PARAMS__EPISODES:
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "lago", "status", "--service", "robot_sim", "--config", "config/compose.yaml"]
+      <<: *health
+
+  inference:
+    <<: *lago
+    command: ["lago", "serve", "inference", "--config", "config/compose.yaml"]
+    environment:
+      <<: *lago-env
+      LAGO_SERVICES__INFERENCE__PARAMS__CHECKPOINT:
+      LAGO_SERVICES__INFERENCE__PARAMS__DEVICE:
+      LAGO_SERVICES__INFERENCE__PARAMS__GUIDANCE:
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "lago", "status", "--service", "inference", "--config", "config/compose.yaml"]
+      <<: *health
+
+  planner:
+    <<: *lago
+    command: ["lago", "serve", "planner", "--config", "config/compose.yaml"]
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "lago", "status", "--service", "planner", "--config", "config/compose.yaml"]
+      <<: *health
+
+  refiner:
+    <<: *lago
+    command: ["lago", "serve", "refiner", "--config", "config/compose.yaml"]
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "lago", "status", "--service", "refiner", "--config", "config/compose.yaml"]
+      <<: *health

@@ -1,0 +1,51 @@
+# One image for every LAGO process (router, robot_sim, inference, planner, refiner).
+#
+#   docker build -f docker/Dockerfile -t lago:cpu .
+#   docker build -f docker/Dockerfile -t lago:cuda \
+#       --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu128 .
+#
+# TORCH_SPEC / TORCH_INDEX pick the PyTorch build installed before the package: the default is
+# the CPU wheel of torch 2.13.0; a CUDA wheel index gives the GPU build (choose the CUDA
+# version your driver supports from the indexes pytorch.org lists for this release). The
+# package's own `torch==2.13.0` requirement is then already satisfied (a local version label such
+# as +cpu or +cu128 matches it), so `pip install .` does not replace it.
+FROM python:3.11-slim
+
+ARG TORCH_SPEC="torch==2.13.0"
+ARG TORCH_INDEX="https://download.pytorch.org/whl/cpu"
+
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    MUJOCO_GL=egl \
+    OPENBLAS_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1
+
+# EGL/GL libraries for MuJoCo's offscreen rendering (camera images, videos); Mesa's software
+# renderer is used when no GPU driver is mounted.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libegl1 libgl1 libgles2 libgl1-mesa-dri libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+
+# An unprivileged user; the services need no root (realtime priority is best effort).
+RUN useradd --create-home --uid 1000 lago
+WORKDIR /app
+
+# torch first, in its own layer: it is by far the largest download and changes least
+RUN pip install --index-url "${TORCH_INDEX}" "${TORCH_SPEC}"
+
+COPY pyproject.toml README.md ./
+COPY common ./common
+COPY services ./services
+COPY lago ./lago
+RUN pip install .
+
+# Stack files and zenoh configs are read from the working directory at run time
+# (docker-compose.yml mounts checkpoints/, certs/ and runs/ next to them).
+COPY config ./config
+RUN mkdir -p /app/checkpoints /app/runs /app/certs && chown -R lago:lago /app/runs
+USER lago
+
+EXPOSE 7447
+# docker-compose.yml gives each container its full command: lago <sub-command> ...
+CMD ["lago", "--help"]
