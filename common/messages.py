@@ -169,6 +169,29 @@ class ExecState(Message):
     delta_hist: list[int] = Field(default_factory=list, max_length=64)
     counters: dict[str, int] = Field(default_factory=dict, max_length=64)
 
+    def committed_pva(self, step: int) -> np.ndarray | None:
+        """(3, 10) value, velocity and acceleration of the committed plan at ``step``, in step time.
+
+        From the refined trajectory when it covers ``step``, else by finite differences of the
+        committed actions; None when nothing is committed there. The planner and the refiner
+        both start from this state so that a new chunk joins the plan it replaces.
+        """
+        if self.committed_traj is not None:
+            tr = self.committed_traj.to_trajectory()
+            if tr.t0 - 1e-9 <= step <= tr.t_end + 1e-9:
+                return tr.evaluate_pva(float(step))
+        c = np.asarray(self.committed, dtype=np.float64)
+        i = step - self.committed_start_step
+        if not 0 <= i < len(c):
+            return None
+        pva = np.zeros((3, c.shape[1]))
+        pva[0] = c[i]
+        if i >= 1:
+            pva[1] = c[i] - c[i - 1]
+        if i >= 2:
+            pva[2] = c[i] - 2 * c[i - 1] + c[i - 2]
+        return pva
+
 
 # --------------------------------------------------------------------------- world and bookkeeping
 

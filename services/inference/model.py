@@ -507,3 +507,15 @@ class PolicyNet(nn.Module):
 
 def count_params(m: nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
+
+
+def resolve_device(device: "str | torch.device") -> torch.device:
+    """``"auto"`` is CUDA when present, else the CPU; anything else as torch names it."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"device: {e}") from None

@@ -21,7 +21,7 @@ from safetensors.torch import load_file
 
 from .dataset import Normalizer
 from .diffusion import DDIMSampler, DDPMSchedule, sample_actions
-from .model import ModelConfig, PolicyNet, count_params
+from .model import ModelConfig, PolicyNet, count_params, resolve_device
 
 __all__ = ["Policy"]
 
@@ -36,17 +36,6 @@ def _resolve_checkpoint(path: str | Path) -> Path:
         if (d / "config.json").exists():
             return d
     raise ValueError(f"path: no checkpoint (config.json or latest.json) at {p}")
-
-
-def _device(device: str | torch.device) -> torch.device:
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(device)
-    except RuntimeError as e:
-        raise ValueError(f"device: {e}") from None
 
 
 class Policy:
@@ -64,7 +53,7 @@ class Policy:
         for k in ("obs", "action", "goal"):
             if k not in normalizer:
                 raise ValueError(f"normalizer: missing key {k!r}")
-        self.device = _device(device)
+        self.device = resolve_device(device)
         self.net = net.to(self.device).eval()
         self.cfg: ModelConfig = net.cfg
         self.normalizer = normalizer

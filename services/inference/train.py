@@ -32,7 +32,7 @@ from safetensors.torch import load_file, save_file
 
 from .dataset import Normalizer, ReplayDataset
 from .diffusion import DDPMSchedule
-from .model import ModelConfig, PolicyNet, count_params
+from .model import ModelConfig, PolicyNet, count_params, resolve_device
 from .variants import TrainSpec, compute_loss, get_variant
 
 __all__ = ["TrainConfig", "EMA", "train", "main", "save_checkpoint", "latest_checkpoint", "resolve_device"]
@@ -97,15 +97,6 @@ class TrainConfig:
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(device)
-    except RuntimeError as e:
-        raise ValueError(f"device: {e}") from None
 
 
 class EMA:

@@ -43,14 +43,10 @@ def splice_state(state: ExecState | None, step: int, dt: float) -> tuple[np.ndar
     """Committed position, velocity (m/s) and acceleration (m/s²) at ``step``, from ``exec/state``."""
     if state is None:
         return None, np.zeros(3), np.zeros(3)
-    c = np.asarray(state.committed, dtype=np.float64)[:, :3]
-    i = step - state.committed_start_step
-    if 0 <= i < len(c):
-        p = c[i]
-        v = (c[i] - c[i - 1]) / dt if i >= 1 else np.asarray(state.ee_vel)
-        a = (c[i] - 2 * c[i - 1] + c[i - 2]) / dt**2 if i >= 2 else np.zeros(3)
-        return p, v, a
-    return np.asarray(state.ee_pos, dtype=np.float64), np.asarray(state.ee_vel, dtype=np.float64), np.zeros(3)
+    pva = state.committed_pva(step)
+    if pva is None:  # nothing committed there: the measured end effector
+        return np.asarray(state.ee_pos, dtype=np.float64), np.asarray(state.ee_vel, dtype=np.float64), np.zeros(3)
+    return pva[0, :3], pva[1, :3] / dt, pva[2, :3] / dt**2
 
 
 class PlannerService(Service):

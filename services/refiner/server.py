@@ -42,28 +42,16 @@ class RefinerParams(BaseModel):
     splice_lead: int = Field(1, ge=0, le=8)
 
 
-def start_state(state: ExecState | None, step: int, fallback: np.ndarray) -> np.ndarray:
+def start_state(state: ExecState | None, step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
     """(3, D) position, velocity, acceleration in step time of the committed plan at ``step``."""
-    D = fallback.shape[0]
-    pva = np.zeros((3, D))
-    pva[0] = fallback
-    if state is None:
+    pva = state.committed_pva(step) if state is not None else None
+    if pva is not None:
         return pva
-    if state.committed_traj is not None:
-        tr = state.committed_traj.to_trajectory()
-        if tr.t0 - 1e-9 <= step <= tr.t_end + 1e-9 and tr.dim == D:
-            return tr.evaluate_pva(float(step))
-    c = np.asarray(state.committed, dtype=np.float64)
-    i = step - state.committed_start_step
-    if 0 <= i < len(c):
-        pva[0] = c[i]
-        if i >= 1:
-            pva[1] = c[i] - c[i - 1]
-        if i >= 2:
-            pva[2] = c[i] - 2 * c[i - 1] + c[i - 2]
-    else:
+    pva = np.zeros((3, fallback.shape[0]))
+    pva[0] = fallback
+    if state is not None:  # nothing committed there: start from the measured end effector
         pva[0, :3] = state.ee_pos
-        pva[1, :3] = state.ee_vel * 0.1  # m/s -> m/step at the default Δt
+        pva[1, :3] = np.asarray(state.ee_vel) * dt  # m/s -> m/step
     return pva
 
 
@@ -103,7 +91,7 @@ class RefinerService(Service):
         if len(kp) < 2:
             return self._msg(base, None, chunk.actions, t0, True), "too_late"
         try:
-            traj, res = refine(kp, start_state(state, splice, kp[0]), self.refine_params, t0=float(splice))
+            traj, res = refine(kp, start_state(state, splice, kp[0], self.config.timing.dt), self.refine_params, t0=float(splice))
             if not res.success:
                 raise ValueError(res.reason or "optimizer failed")
         except ValueError as exc:
