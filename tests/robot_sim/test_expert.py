@@ -37,7 +37,6 @@ def test_expert_succeeds_fast(sims, task):
         assert e["steps"] * 0.1 <= sims[task].time_limit
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_expert_succeeds_20_seeds(sims, task):
     ok, _ = _successes(sims[task], range(100, 120))
