@@ -1,0 +1,108 @@
+"""Quick checks of a checkpoint without the stack, to follow training and to separate policy
+problems from pipeline problems:
+
+- ``open-loop``: on demonstration windows, the mean position error of the first T_a predicted
+  actions against the demonstration, and their jitter (mean norm of the second difference)
+  next to the demonstrations' own jitter;
+- ``closed-loop``: synchronous rollouts in the simulator in one process (no latency, no planner
+  or refiner; the 10 Hz actions are followed by linear interpolation exactly as the scripted
+  experts are), so a failure here is the policy's, not the pipeline's.
+
+This is a diagnostic; ``lago eval`` is the evaluation (real services over Zenoh).
+
+    python -m lago.eval.policy_check runs/train/pick_place_la_cfg --data data/pick_place --episodes 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+import numpy as np
+
+
+def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
+    import zarr
+
+    g = zarr.open_group(data, mode="r")
+    obs, act = np.asarray(g["data/obs"]), np.asarray(g["data/action"])
+    ends = np.asarray(g["meta/episode_ends"])
+    starts = np.concatenate([[0], ends[:-1]])
+    T_o = policy.n_obs_steps
+    rng = np.random.default_rng(0)
+    errs, jit = [], []
+    for _ in range(n):
+        e = rng.integers(len(ends))
+        if ends[e] - starts[e] <= T_o + horizon:
+            continue
+        t = int(rng.integers(starts[e] + T_o - 1, ends[e] - horizon))
+        a, _ = policy.predict(obs[t - T_o + 1 : t + 1], None, seed=t)
+        errs.append(np.linalg.norm(a[:horizon, :3] - act[t : t + horizon, :3], axis=1).mean())
+        jit.append(np.linalg.norm(np.diff(a[:horizon, :3], 2, axis=0), axis=1).mean())
+    demo_jit = float(np.linalg.norm(np.diff(act[:, :3], 2, axis=0), axis=1).mean())
+    return {"pos_err_m": float(np.mean(errs)), "jitter_m": float(np.mean(jit)), "demo_jitter_m": demo_jit, "windows": len(errs)}
+
+
+def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8) -> dict:
+    from services.robot_sim.sim import SimRobot
+
+    sim = SimRobot(task, seed=seed)
+    ticks = int(round(sim.control_hz * 0.1))
+    outcomes = []
+    try:
+        for ep in range(episodes):
+            sim.reset(seed + ep)
+            prev = sim.read_state().as_action()
+            hist = [sim.observe().lowdim] * policy.n_obs_steps
+            step = 0
+            while not sim.done():
+                acts, _ = policy.predict(np.stack(hist[-policy.n_obs_steps:]), None, seed=seed + step)
+                for a in acts[:T_a]:
+                    for j in range(1, ticks + 1):
+                        sim.command(prev + (j / ticks) * (a - prev))
+                        sim.advance()
+                    prev, step = a, step + 1
+                    hist.append(sim.observe().lowdim)
+                    if sim.done():
+                        break
+            outcomes.append(bool(sim.success()))
+    finally:
+        sim.close()
+    return {"episodes": episodes, "sr": float(np.mean(outcomes)) if outcomes else float("nan")}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m lago.eval.policy_check", description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--data", help="a `lago collect` dataset for the open-loop check")
+    p.add_argument("--task", default=None, help="task for the closed-loop check (default: the dataset's)")
+    p.add_argument("--episodes", type=int, default=0, help="closed-loop rollouts (0: skip)")
+    p.add_argument("--windows", type=int, default=30)
+    args = p.parse_args(argv)
+    import torch
+
+    from services.inference.policy import Policy
+
+    torch.set_num_threads(1)
+    policy = Policy.load(args.checkpoint)
+    out: dict = {"checkpoint": args.checkpoint}
+    if args.data:
+        out["open_loop"] = open_loop(policy, args.data, args.windows)
+    task = args.task
+    if task is None and args.data:
+        import zarr
+
+        task = str(zarr.open_group(args.data, mode="r").attrs["task"])
+    if args.episodes:
+        if task is None:
+            print("--task or --data is needed for the closed-loop check", file=sys.stderr)
+            return 2
+        out["closed_loop"] = closed_loop(policy, task, args.episodes)
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,26 @@
+"""The checkpoint diagnostic: open-loop error and jitter on a dataset, closed-loop rollouts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from tests.conftest import ROOT
+
+
+def test_policy_check_reports_open_and_closed_loop(tmp_path):
+    data, ck = tmp_path / "d", tmp_path / "ck"
+    lago = [sys.executable, "-m", "lago.cli"]
+    subprocess.run([*lago, "collect", "--task", "pick_place", "--episodes", "2", "--out", str(data), "--json"],
+                   cwd=ROOT, check=True, capture_output=True, timeout=120)
+    subprocess.run([*lago, "train", "--task", "pick_place", "--variant", "dp", "--data", str(data), "--steps", "5",
+                    "--down-dims", "16,32", "--out", str(ck), "--threads", "1", "--no-progress", "--json"],
+                   cwd=ROOT, check=True, capture_output=True, timeout=120)
+    r = subprocess.run([sys.executable, "-m", "lago.eval.policy_check", str(ck), "--data", str(data), "--episodes", "1",
+                        "--windows", "5"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    ol = out["open_loop"]
+    assert ol["windows"] > 0 and ol["pos_err_m"] > 0 and ol["demo_jitter_m"] > 0
+    assert out["closed_loop"] == {"episodes": 1, "sr": 0.0}  # 5 training steps cannot pick a cube
