@@ -59,6 +59,9 @@ def full_demo(args: argparse.Namespace) -> int:
     except (FileNotFoundError, RuntimeError) as exc:
         print(f"lago demo: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\nlago demo: interrupted; the stack was stopped", file=sys.stderr)
+        return 130
     print_table(agg)
     print(f"plots and summary: {out}/  video: {spec.record or 'off'}")
     return 0

@@ -12,6 +12,7 @@ import argparse
 import json
 import logging
 import shlex
+import signal
 import socket
 import sys
 import threading
@@ -149,6 +150,11 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
         th = threading.Thread(target=launcher.run, daemon=True)
         th.start()
         probe = None
+        # SIGTERM (e.g. from `timeout`) must stop the stack too: children run in their own
+        # sessions and would outlive us otherwise
+        old_term = None
+        if threading.current_thread() is threading.main_thread():
+            old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
             time.sleep(0.3)
             probe = Transport(cfg, service="eval_probe")
@@ -164,6 +170,8 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
             th.join()
             raise
         finally:
+            if old_term is not None:
+                signal.signal(signal.SIGTERM, old_term)
             if probe is not None:
                 probe.close()
     episodes = load_run(ep_dir)
@@ -179,6 +187,10 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
     except Exception as exc:  # plots are a convenience; metrics are already computed
         log.warning("report not written: %s", exc)
     return agg, per_ep, run_dir
+
+
+def _raise_interrupt(*_args) -> None:
+    raise KeyboardInterrupt
 
 
 def action_scale(checkpoint: str):
@@ -230,6 +242,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, RuntimeError) as exc:
         print(f"lago eval: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("lago eval: interrupted; the stack was stopped", file=sys.stderr)
+        return 130
     if args.json:
         keys = ["episodes", "sr", "atr_s", "con", "con_pos_m", "isj", "collisions", "starvation", "stale"]
         print(json.dumps({k: _json_num(agg[k]) for k in keys}))

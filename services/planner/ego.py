@@ -391,9 +391,14 @@ def _make_pairs(
     return np.concatenate(all_idx), np.concatenate(all_p), np.concatenate(all_v)
 
 
+_MAX_CHECK_SAMPLES = 20000
+#: a plan longer than this is a failure, not something to sample (re-timing diverged)
+MAX_PLAN_DURATION_S = 60.0
+
+
 def _check_samples(sp: UniformBSpline, step: float, v_hint: float) -> np.ndarray:
-    n = int(np.ceil(sp.duration * v_hint / step)) + 1
-    n = max(n, 8 * (sp.ctrl.shape[0] - 3) + 1)
+    n = int(np.ceil(min(sp.duration, MAX_PLAN_DURATION_S) * v_hint / step)) + 1
+    n = min(max(n, 8 * (sp.ctrl.shape[0] - 3) + 1), _MAX_CHECK_SAMPLES)
     return np.linspace(0.0, sp.duration, n)
 
 
@@ -552,6 +557,11 @@ def plan(
     p0 = _validate_vec(start_p, "start_p")
     v0 = np.zeros(3) if start_v is None else _validate_vec(start_v, "start_v")
     a0 = np.zeros(3) if start_a is None else _validate_vec(start_a, "start_a")
+    # The executor never moves beyond the limits, so neither does a plan's start; an
+    # out-of-limit start (a jump in the committed plan seen through finite differences) would
+    # otherwise make re-timing stretch the spline without bound.
+    v0 = np.clip(v0, -lim.v_max, lim.v_max)
+    a0 = np.clip(a0, -lim.a_max, lim.a_max)
     g_in = _validate_vec(goal, "goal")
     if scene.grid is None:
         raise ValueError("scene must be built with build_grid=True for planning")
@@ -655,9 +665,11 @@ def plan(
             break
         # Time re-allocation (notes A6): stretch the knot span, keep geometry, re-impose the start state.
         ratio = max(ratio_v, np.sqrt(ratio_a)) * 1.02
+        if not np.isfinite(ratio) or dt * ratio * (N - 3) > MAX_PLAN_DURATION_S:
+            break  # unreachable limits (e.g. a start state beyond them): fail on the check below
         retimes += 1
         knots_pts = sp.evaluate(dt * np.arange(N - 2))
-        dt = dt * ratio
+        dt = dt * min(ratio, 4.0)
         sp = fit_bspline(knots_pts, dt, v0, a0, None, None, hard_boundary=True)
         Q = sp.ctrl.copy()
     stats["retimes"] = retimes

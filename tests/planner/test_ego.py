@@ -243,3 +243,20 @@ def test_start_within_margin_moves_away():
     assert r.success, r.reason
     d = sc.signed_distance(r.spline.evaluate(np.linspace(0, r.duration, 1000)))
     assert d.min() >= sc.signed_distance(start) - 2e-3 and d[-1] >= sc.params.clearance
+
+
+def test_start_state_far_beyond_the_limits_fails_fast_without_blowing_up():
+    # A jump in the committed plan once produced v0 ~ hundreds of m/s; re-timing then stretched
+    # the spline to ~1e9 s and the collision check tried to allocate hundreds of GiB.
+    import time as _time
+
+    from services.planner.collision import Scene
+    from services.planner.ego import MAX_PLAN_DURATION_S, plan
+
+    scene = Scene([{"kind": "box", "pos": [0.5, 0.0, 0.15], "quat": [1, 0, 0, 0], "size": [0.03, 0.1, 0.15]}])
+    t0 = _time.perf_counter()
+    res = plan(np.array([0.35, 0.0, 0.15]), np.array([0.7, 0.0, 0.15]), scene,
+               start_v=np.array([300.0, -80.0, 50.0]), start_a=np.array([5e4, 0.0, 0.0]))
+    assert _time.perf_counter() - t0 < 10.0
+    assert res.spline is None or res.spline.duration <= MAX_PLAN_DURATION_S * 4
+    assert not res.success or (res.max_vel_ratio <= 1.01 and res.max_acc_ratio <= 1.01)
