@@ -103,10 +103,6 @@ class PlannerService(Service):
         splice = chunk.obs_step if state is None else max(chunk.obs_step, state.step + self.p.splice_lead)
         i0 = min(splice - chunk.obs_step, len(acts) - 1)
         p_s, v_s, a_s = splice_state(state, splice, self.dt)
-        # a jump in the committed plan shows up as a huge finite-difference velocity; the robot
-        # cannot start beyond its limits (the executor clamps), so neither may the plan
-        v_s = np.clip(v_s, -self.limits.v_max, self.limits.v_max)
-        a_s = np.clip(a_s, -self.limits.a_max, self.limits.a_max)
         if p_s is None:
             p_s = acts[i0, :3]
         source, trigger, failed, out = "policy", self.p.mode, False, acts

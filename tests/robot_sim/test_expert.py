@@ -10,14 +10,6 @@ from services.robot_sim.tasks import TASK_NAMES
 V_MAX, A_MAX = 0.6, 3.0  # COMMON end-effector limits, per axis
 
 
-@pytest.fixture(scope="module")
-def sims():
-    out = {t: SimRobot(t, seed=0) for t in TASK_NAMES}
-    yield out
-    for s in out.values():
-        s.close()
-
-
 def _successes(sim, seeds, style="scripted"):
     eps = [run_expert(sim, s, style) for s in seeds]
     return sum(e["success"] for e in eps), eps

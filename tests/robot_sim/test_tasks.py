@@ -13,14 +13,6 @@ from services.robot_sim.tasks.base import segment_box_intersects
 OBS_DIMS = {"pick_place": 22, "cup_transfer": 22, "peg_insertion": 22, "box_organizing": 34}
 
 
-@pytest.fixture(scope="module")
-def sims():
-    out = {t: SimRobot(t, seed=0) for t in TASK_NAMES}
-    yield out
-    for s in out.values():
-        s.close()
-
-
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_observation_layout(sims, task):
     sim = sims[task]
