@@ -42,7 +42,7 @@ from common.geometry import matrix_to_quat, matrix_to_rot6d, rot6d_to_matrix
 from common.robot import ACTION_DIM, Observation, Robot, RobotState
 from services.robot_sim.arm import FINGER_MAX, HOME_Q, ArmConfig, ArmController
 from services.robot_sim.tasks import make_task
-from services.robot_sim.tasks.base import segment_box_intersects
+from services.robot_sim.tasks.base import TaskEpisode, segment_box_intersects
 
 CAMERAS = ("ext0", "ext1", "wrist")
 
@@ -71,7 +71,7 @@ def _so3_exp(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
 
 
-class IdealArm(Robot):
+class IdealArm(TaskEpisode, Robot):
     """Kinematic arm with command latency and first-order tracking (see the module docstring).
 
     Args:
@@ -187,33 +187,11 @@ class IdealArm(Robot):
         return self.observe()
 
     @property
-    def time(self) -> float:
-        """Episode time in seconds."""
-        return self.ticks / self.control_hz
-
-    @property
     def time_limit(self) -> float:
         return self.task.time_limit if self._time_limit is None else self._time_limit
 
     def success(self) -> bool:
         return self._held is None and bool(self.task.success())
-
-    def failed(self) -> bool:
-        return bool(self.task.failed())
-
-    def done(self) -> bool:
-        return self.success() or self.failed() or self.time >= self.time_limit
-
-    def obstacles(self) -> list[dict]:
-        return self.task.obstacles()
-
-    @property
-    def obs_keys(self) -> list[tuple[str, int]]:
-        return self.task.obs_keys
-
-    @property
-    def obs_dim(self) -> int:
-        return self.task.obs_dim
 
     @property
     def held(self) -> str | None:

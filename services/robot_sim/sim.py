@@ -20,6 +20,7 @@ from common.geometry import rot6d_to_matrix
 from common.robot import ACTION_DIM, Observation, Robot, RobotState
 from services.robot_sim.arm import HOME_Q, ArmConfig, ArmController
 from services.robot_sim.tasks import make_task
+from services.robot_sim.tasks.base import TaskEpisode
 
 CAMERAS = ("ext0", "ext1", "wrist")
 
@@ -29,7 +30,7 @@ def _ensure_gl_backend() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-class SimRobot(Robot):
+class SimRobot(TaskEpisode, Robot):
     """A simulated Panda-like arm doing one task.
 
     Args:
@@ -106,37 +107,6 @@ class SimRobot(Robot):
         self._in_contact = False
         self._target = self.read_state().as_action()
         return self.observe()
-
-    @property
-    def time(self) -> float:
-        """Episode time in seconds."""
-        return self.ticks / self.control_hz
-
-    @property
-    def time_limit(self) -> float:
-        return self.task.time_limit
-
-    def success(self) -> bool:
-        return bool(self.task.success())
-
-    def failed(self) -> bool:
-        return bool(self.task.failed())
-
-    def done(self) -> bool:
-        """Success, unrecoverable failure, or the time limit reached."""
-        return self.success() or self.failed() or self.time >= self.time_limit
-
-    def obstacles(self) -> list[dict]:
-        """Obstacles of this episode in the shared scene format (empty without the flag)."""
-        return self.task.obstacles()
-
-    @property
-    def obs_keys(self) -> list[tuple[str, int]]:
-        return self.task.obs_keys
-
-    @property
-    def obs_dim(self) -> int:
-        return self.task.obs_dim
 
     # ------------------------------------------------------------------ Robot interface
     @property

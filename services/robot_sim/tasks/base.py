@@ -273,3 +273,41 @@ def sample_pair(rng: np.random.Generator, lo, hi, dmin: float, dmax: float, trie
         if dmin <= np.linalg.norm(a - b) <= dmax:
             return a, b
     raise RuntimeError("could not sample a point pair; widen the region")
+
+
+class TaskEpisode:
+    """The episode API the robot_sim shell uses, delegated to ``self.task`` (see docs/HARDWARE.md).
+
+    A robot that runs a task supplies ``task``, ``ticks`` and ``control_hz``.
+    """
+
+    @property
+    def time(self) -> float:
+        """Episode time in seconds."""
+        return self.ticks / self.control_hz
+
+    @property
+    def time_limit(self) -> float:
+        return self.task.time_limit
+
+    def success(self) -> bool:
+        return bool(self.task.success())
+
+    def failed(self) -> bool:
+        return bool(self.task.failed())
+
+    def done(self) -> bool:
+        """Success, unrecoverable failure, or the time limit reached."""
+        return self.success() or self.failed() or self.time >= self.time_limit
+
+    def obstacles(self) -> list[dict]:
+        """Obstacles of this episode in the shared scene format (empty without the flag)."""
+        return self.task.obstacles()
+
+    @property
+    def obs_keys(self) -> list[tuple[str, int]]:
+        return self.task.obs_keys
+
+    @property
+    def obs_dim(self) -> int:
+        return self.task.obs_dim
