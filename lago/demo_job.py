@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Sequence
@@ -19,8 +18,7 @@ from typing import Sequence
 from common.config import load_config
 from common.messages import Telemetry
 from common.service import setup_logging
-from common.transport import Transport
-from lago.launcher import Launcher, stack_commands
+from lago.launcher import Launcher, open_probe, stack_commands
 
 log = logging.getLogger("lago.demo")
 ROOT = Path(__file__).resolve().parent.parent
@@ -73,25 +71,18 @@ def transport_demo(args: argparse.Namespace) -> int:
     launcher = Launcher(stack_commands(cfg, args.stack), router_listen=cfg.router.listen)
     tele: dict[str, Telemetry] = {}
 
-    def run() -> None:
-        launcher.run(args.duration)
-
-    th = threading.Thread(target=run)
-    th.start()
     probe = None
-    try:
-        time.sleep(0.5)
-        probe = Transport(cfg, service="demo_probe")
-        for name in cfg.services:
-            # a dict assignment is atomic under the GIL: safe from Zenoh's callback thread
-            probe.subscribe(Telemetry, lambda m: tele.__setitem__(m.service, m), topic=f"telemetry/{name}")
-        th.join()
-    except KeyboardInterrupt:
-        launcher.stop()
-        th.join()
-    finally:
-        if probe is not None:
-            probe.close()
+    with launcher.background(args.duration) as th:
+        try:
+            time.sleep(0.5)
+            probe = open_probe(cfg, "demo_probe", launcher)
+            for name in cfg.services if probe is not None else ():
+                # a dict assignment is atomic under the GIL: safe from Zenoh's callback thread
+                probe.subscribe(Telemetry, lambda m: tele.__setitem__(m.service, m), topic=f"telemetry/{name}")
+            th.join()
+        finally:
+            if probe is not None:
+                probe.close()
     print("\nservice         uptime   rx     tx     rejected  latency p50 (ms)")
     for name in cfg.services:
         t = tele.get(name)

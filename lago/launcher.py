@@ -11,6 +11,7 @@ checked against, so the two launch paths cannot drift apart.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -21,9 +22,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Sequence
+from typing import IO, Iterator, Sequence
 
 from common.config import StackConfig, load_config
+from common.transport import Transport
 from common.service import setup_logging
 
 log = logging.getLogger("lago.up")
@@ -127,7 +129,9 @@ class Launcher:
         self.max_backoff = max_backoff
         self.exit_with = exit_with
         self.exit_code = 0
+        self.interrupted = threading.Event()  # set by the handlers that background() installs
         self._stop = threading.Event()
+        self._shutdown_lock = threading.Lock()
 
     def child(self, name: str) -> Child:
         for c in self.children:
@@ -138,8 +142,14 @@ class Launcher:
     def stop(self) -> None:
         self._stop.set()
 
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
     def start_all(self) -> None:
         for c in self.children:
+            if self._stop.is_set():
+                break
             c.start()
             log.info("started %s (pid %d)", c.spec.name, c.pid)
             if c.spec.name == ROUTER and self.router_listen:
@@ -185,7 +195,41 @@ class Launcher:
             self.shutdown()
         return self.exit_code
 
+    @contextlib.contextmanager
+    def background(self, duration: float | None = None) -> Iterator[threading.Thread]:
+        """Run the stack in a thread while the caller watches it; yields that thread.
+
+        SIGINT and SIGTERM (when called from the main thread) only set ``interrupted`` and ask the
+        stack to stop: no exception is raised at an arbitrary point of the caller. On leaving, the
+        stack is stopped and every child is confirmed dead, whatever happened in between, because
+        children run in their own sessions and would outlive this process otherwise.
+        """
+        th = threading.Thread(target=self.run, args=(duration,), name="launcher", daemon=True)
+        old: dict[int, object] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, self._on_signal)
+        th.start()
+        try:
+            yield th
+        finally:
+            self.stop()
+            th.join()
+            self.shutdown()  # idempotent: a no-op when run() already stopped everything
+            for sig, handler in old.items():
+                signal.signal(sig, handler)  # type: ignore[arg-type]
+
+    def _on_signal(self, *_args: object) -> None:
+        self.interrupted.set()
+        self.stop()
+
     def shutdown(self, timeout: float = 5.0) -> None:
+        with self._shutdown_lock:
+            self._shutdown(timeout)
+
+    def _shutdown(self, timeout: float) -> None:
+        if not any(c.alive() for c in self.children):
+            return
         # services first, so they close their sessions while the router still runs
         for group in ([c for c in self.children if c.spec.name != ROUTER], [c for c in self.children if c.spec.name == ROUTER]):
             for c in group:
@@ -199,6 +243,22 @@ class Launcher:
                     c.signal(signal.SIGKILL)
                     c.proc.wait()  # type: ignore[union-attr]
         log.info("stack stopped")
+
+
+def open_probe(cfg: StackConfig, name: str, launcher: Launcher, timeout_s: float = 10.0) -> Transport | None:
+    """A monitoring session on a stack that ``launcher`` runs, or None if it is stopping or unreachable.
+
+    Services retry their router connection forever; a probe must not, or a stack stopped while
+    starting (Ctrl-C in the first second) would leave its caller waiting on a router that is gone.
+    """
+    if launcher.interrupted.is_set() or launcher.stopping:
+        return None
+    extra = {**cfg.zenoh.extra, "connect/timeout_ms": int(timeout_s * 1000)}
+    try:
+        return Transport(cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"extra": extra})}), service=name)
+    except Exception as exc:  # zenoh raises its own error type when the router cannot be reached
+        log.warning("no monitoring session (%s); the stack runs on without it", exc)
+        return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

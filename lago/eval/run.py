@@ -12,10 +12,8 @@ import argparse
 import json
 import logging
 import shlex
-import signal
 import socket
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +24,7 @@ import yaml
 from common.config import load_config
 from common.messages import EpisodeEvent, ExecChunk, ExecState
 from common.transport import Transport
-from lago.launcher import Launcher, stack_commands
+from lago.launcher import Launcher, open_probe, stack_commands
 
 log = logging.getLogger("lago.eval")
 ROOT = Path(__file__).resolve().parents[2]
@@ -147,33 +145,25 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
     cfg = load_config(cfg_path)
     with open(run_dir / "stack.log", "w") as out:
         launcher = Launcher(stack_commands(cfg, str(cfg_path)), router_listen=cfg.router.listen, out=out, exit_with="robot_sim")
-        th = threading.Thread(target=launcher.run, daemon=True)
-        th.start()
         probe = None
-        # SIGTERM (e.g. from `timeout`) must stop the stack too: children run in their own
-        # sessions and would outlive us otherwise
-        old_term = None
-        if threading.current_thread() is threading.main_thread():
-            old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
-        try:
-            time.sleep(0.3)
-            probe = Transport(cfg, service="eval_probe")
-            status = StatusLine(probe, spec.episodes, live)
-            while th.is_alive():
-                status.show()
-                th.join(0.2)
-            status.show()
-            if live and sys.stderr.isatty():
-                sys.stderr.write("\n")
-        except KeyboardInterrupt:
-            launcher.stop()
-            th.join()
-            raise
-        finally:
-            if old_term is not None:
-                signal.signal(signal.SIGTERM, old_term)
-            if probe is not None:
-                probe.close()
+        with launcher.background() as th:
+            try:
+                time.sleep(0.3)
+                probe = open_probe(cfg, "eval_probe", launcher)
+                status = StatusLine(probe, spec.episodes, live) if probe is not None else None
+                while th.is_alive():
+                    if status is not None:
+                        status.show()
+                    th.join(0.2)
+                if status is not None:
+                    status.show()
+                if live and sys.stderr.isatty():
+                    sys.stderr.write("\n")
+            finally:
+                if probe is not None:
+                    probe.close()
+    if launcher.interrupted.is_set():
+        raise KeyboardInterrupt
     episodes = load_run(ep_dir)
     if not episodes:
         raise RuntimeError(f"no episode finished; see {run_dir / 'stack.log'}")
@@ -187,10 +177,6 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
     except Exception as exc:  # plots are a convenience; metrics are already computed
         log.warning("report not written: %s", exc)
     return agg, per_ep, run_dir
-
-
-def _raise_interrupt(*_args) -> None:
-    raise KeyboardInterrupt
 
 
 def action_scale(checkpoint: str):
