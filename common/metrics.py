@@ -262,14 +262,18 @@ def _str_array(a) -> list[str]:
     return [str(x) for x in a.reshape(-1)] if a.size else []
 
 
-def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | None = 0.01) -> dict:
+def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | None = 0.01,
+                    dt_action: float = 0.1) -> dict:
     """Metrics of one rollout from its log arrays (``npz``) and summary (``summary``).
 
     ``scale``: the action normalizer's (lo, hi) for CON on normalized actions; without it CON is
     on raw actions (``con_space`` says which). ``dt_control``: control period (s) for ISJ; None
     estimates it as the median spacing of ``log_t``.
     Keys: episode, seed, task, outcome, success, time_s, con, con_pos_m, con_space, isj (on the
-    commanded position ``log_cmd[:, :3]``), isj_ee (on the measured ``log_ee_pos``), collisions,
+    commanded position ``log_cmd[:, :3]`` at the control rate), isj_action (the same command sampled
+    at the action period ``dt_action``: the scale of action-level ISJ, which does not see the
+    per-tick limiting the control-rate figure is dominated by), isj_ee (on the measured
+    ``log_ee_pos``), collisions,
     starvation, stale, chunks, n_boundaries, n_con (boundaries CON averaged over), sources (counts
     of accepted chunks per source), deltas (δ of every boundary), stale_deltas.
     """
@@ -320,6 +324,7 @@ def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | No
         "con_pos_m": c_pos,
         "con_space": "normalized" if scale is not None else "raw",
         "isj": isj(cmd[:, :3], dt_control),
+        "isj_action": isj(cmd[:: max(1, round(dt_action / dt_control)), :3], dt_action),
         "isj_ee": isj(ee, dt_control) if ee.size else 0.0,
         "collisions": float(summary.get("collisions", 0.0)),
         "starvation": float(summary.get("starvation", 0.0)),
@@ -373,6 +378,7 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
         "con_success": _mean_finite(e["con"] for e in good),
         "con_pos_m_success": _mean_finite(e["con_pos_m"] for e in good),
         "isj_success": _mean_finite(e["isj"] for e in good),
+        "isj_action": _mean_finite(e.get("isj_action", float("nan")) for e in eps),
         "isj_ee": _mean_finite(e.get("isj_ee", float("nan")) for e in eps),
         "outcomes": {o: sum(e["outcome"] == o for e in eps) for o in OUTCOMES},
         "con_space": spaces[0] if len(spaces) == 1 else "mixed",

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("services.robot_sim.collect:main", "record scripted demonstrations into a zarr dataset"),
     "train": ("services.inference.train:main", "train a policy variant on a dataset"),
     "eval": ("lago.eval.run:main", "evaluate a checkpoint through the multi-process stack"),
+    "study": ("lago.eval.experiments.cli:main", "train for and run the paper's studies (Q1-Q3, long range)"),
     "bench": ("lago.cli:bench", "benchmarks: transport, executor, planner, refiner, inference"),
 }
 

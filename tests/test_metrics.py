@@ -195,6 +195,9 @@ def test_episode_metrics_known_values():
     assert m["con"] == pytest.approx(expect["con_pos_m"])  # only y differs, raw actions
     assert m["con_space"] == "raw"
     assert m["isj"] == pytest.approx(expect["isj"], rel=1e-6)
+    # the same cubic sampled at the action period: finite differences stay exact
+    n_action = len(arrays["log_cmd"][::10])
+    assert m["isj_action"] == pytest.approx(1.5**2 * (n_action - 3) * 0.1, rel=1e-6)
     assert m["n_boundaries"] == 4 and m["n_con"] == 2
     assert m["sources"] == {"policy": 3}
     assert m["deltas"] == [2, 2, 2, 2] and m["stale_deltas"] == [2]

@@ -1,0 +1,344 @@
+"""The paper's studies as grids of ``lago eval`` runs, with cached results and reports.
+
+Each study is a list of :class:`Point` (a label, the grouping values a table and a plot need, and
+the :class:`~lago.eval.run.EvalSpec` of its rollouts). Running a study runs every point through the
+real multi-process stack (``run_eval``), reuses a point whose ``runs/studies/<study>/<point>``
+already holds a summary of the same command, and writes ``reports/studies/<study>.md`` with our
+figures beside the paper's, plus a PNG plot. A point whose checkpoint does not exist is listed in
+the report as not run, with the command that trains it (``lago study train``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from lago.eval.experiments import paper
+from lago.eval.run import ROOT, EvalSpec
+
+TASKS = ("pick_place", "cup_transfer", "peg_insertion", "box_organizing")
+STUDIES = ("q1", "q2", "q3", "long")
+REPORTS = ROOT / "reports" / "studies"
+RUNS = ROOT / "runs" / "studies"
+
+
+@dataclass
+class Point:
+    study: str
+    label: str
+    keys: dict  # grouping values: variant, task, shift, planner, refiner
+    spec: EvalSpec
+    result: dict | None = None
+    note: str = ""
+    wall_s: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return self.label.replace(" ", "_").replace("/", "-")
+
+
+@dataclass
+class StudySettings:
+    episodes: int = 50
+    delay: int = 3  # stepped clock: the δ every study runs at unless it varies it
+    seed: int = 1000
+    device: str = "auto"
+    checkpoints: Path = ROOT / "checkpoints"
+    q1_task: str = "pick_place"
+    tasks: tuple[str, ...] = TASKS
+    extra: dict = field(default_factory=dict)
+
+
+def checkpoint_path(settings: StudySettings, task: str, variant: str, demos: str = "scripted") -> Path:
+    """Where a study's checkpoint lives: the shipped one when it exists, else ``studies/``."""
+    suffix = "" if demos == "scripted" else f"_{demos}"
+    shipped = settings.checkpoints / f"{task}{suffix}_{variant}"
+    if (shipped / "config.json").exists():
+        return shipped
+    return settings.checkpoints / "studies" / f"{task}{suffix}_{variant}"
+
+
+def _spec(settings: StudySettings, **kw) -> EvalSpec:
+    base = dict(episodes=settings.episodes, seed=settings.seed, device=settings.device, clock="stepped",
+                delay=settings.delay, refiner="on", planner="none")
+    base.update(kw)
+    return EvalSpec(**base)
+
+
+def q1_points(s: StudySettings) -> list[Point]:
+    """Shift robustness: SAIL, CFG, LA-CFG under forced A^c shifts 0..4 (planner off, w = 1).
+
+    The clock runs at δ = 0 so the forced shift is the only misalignment of the condition."""
+    pts = []
+    for v in ("sail", "cfg", "la_cfg"):
+        for shift in range(5):
+            ck = checkpoint_path(s, s.q1_task, v)
+            pts.append(Point("q1", f"{v} s{shift}", {"variant": v, "shift": shift},
+                             _spec(s, task=s.q1_task, checkpoint=str(ck), shift=shift, delay=0)))
+    return pts
+
+
+def q2_points(s: StudySettings) -> list[Point]:
+    """Smoothness: DP against LAGO (planner off), and LAGO without the refiner, on every task."""
+    pts = []
+    for task in s.tasks:
+        pts.append(Point("q2", f"{task} dp", {"task": task, "method": "dp"},
+                         _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "dp")))))
+        pts.append(Point("q2", f"{task} lago", {"task": task, "method": "lago"},
+                         _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg")))))
+        pts.append(Point("q2", f"{task} lago no-refiner", {"task": task, "method": "lago_no_refiner"},
+                         _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg")), refiner="off")))
+    return pts
+
+
+def q3_points(s: StudySettings) -> list[Point]:
+    """Unseen obstacles: no avoidance, the Local filter and goal-directed planning."""
+    pts = []
+    for task in s.tasks:
+        for planner in ("none", "local", "goal"):
+            pts.append(Point("q3", f"{task} {planner}", {"task": task, "planner": planner},
+                             _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg")), planner=planner,
+                                   obstacles=True)))
+    return pts
+
+
+def long_points(s: StudySettings) -> list[Point]:
+    """Long range: a policy trained on keyboard demonstrations, with and without goal planning."""
+    ck = str(checkpoint_path(s, "pick_place", "la_cfg", demos="keyboard"))
+    return [Point("long", f"keyboard {p}", {"planner": p}, _spec(s, task="pick_place", checkpoint=ck, planner=p))
+            for p in ("none", "goal")]
+
+
+POINTS: dict[str, Callable[[StudySettings], list[Point]]] = {"q1": q1_points, "q2": q2_points, "q3": q3_points,
+                                                            "long": long_points}
+
+
+def eval_command(spec: EvalSpec) -> str:
+    """The ``lago eval`` command line that reproduces one point."""
+    ck = Path(spec.checkpoint)
+    try:
+        ck = ck.resolve().relative_to(ROOT)
+    except ValueError:
+        pass
+    args = ["lago", "eval", "--task", spec.task, "--checkpoint", str(ck), "--planner", spec.planner,
+            "--refiner", spec.refiner, "--clock", spec.clock, "--delay", str(spec.delay), "--shift", str(spec.shift),
+            "--episodes", str(spec.episodes), "--seed", str(spec.seed)]
+    if spec.obstacles:
+        args.append("--obstacles")
+    if spec.guidance != 1.0:
+        args += ["--guidance", str(spec.guidance)]
+    return " ".join(shlex.quote(a) for a in args)
+
+
+def run_points(points: list[Point], runs_dir: Path = RUNS, rerun: bool = False,
+               progress: Callable[[str], None] = print, cached_only: bool = False) -> list[Point]:
+    """Evaluate every point whose checkpoint exists (cached by command); fill ``result``.
+
+    ``cached_only``: load cached points and run nothing (for rewriting reports)."""
+    from lago.eval.run import run_eval
+
+    for i, pt in enumerate(points):
+        cmd = eval_command(pt.spec)
+        pt.spec.name = pt.name
+        d = runs_dir / pt.study
+        summary = d / pt.name / "summary.json"
+        ck = Path(pt.spec.checkpoint)
+        if not (ck / "config.json").exists() and not (ck / "latest.json").exists():
+            pt.note = f"not run: no checkpoint at {ck.relative_to(ROOT) if ck.is_relative_to(ROOT) else ck}"
+            progress(f"[{i + 1}/{len(points)}] {pt.label}: {pt.note}")
+            continue
+        if summary.exists() and not rerun:
+            saved = json.loads(summary.read_text())
+            if saved.get("command") == cmd:
+                pt.result = saved["aggregate"]
+                pt.wall_s = float(saved.get("wall_s", 0.0))
+                progress(f"[{i + 1}/{len(points)}] {pt.label}: cached (sr {pt.result['sr']:.2f})")
+                continue
+        if cached_only:
+            pt.note = "not run yet"
+            continue
+        progress(f"[{i + 1}/{len(points)}] {pt.label}: {cmd}")
+        t0 = time.monotonic()
+        agg, _, run_dir = run_eval(pt.spec, d, live=False, command=cmd)
+        pt.wall_s = time.monotonic() - t0
+        pt.result = agg
+        saved = json.loads(summary.read_text()) if summary.exists() else {"aggregate": agg}
+        saved.update(command=cmd, wall_s=pt.wall_s)
+        summary.write_text(json.dumps(saved, indent=1, default=_json_default))
+        progress(f"    sr {agg['sr']:.2f} con {_fmt(agg['con'])} isj {_fmt(agg['isj'])} "
+                 f"collisions {agg['collisions']:.0f} ({pt.wall_s:.0f} s)")
+    return points
+
+
+def _json_default(o):  # noqa: ANN001, ANN202 - numpy scalars in the aggregate
+    try:
+        return o.item()
+    except AttributeError:
+        return str(o)
+
+
+def _fmt(v, digits: int = 3) -> str:  # noqa: ANN001
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    if isinstance(v, float) and (abs(v) >= 1e4 or (0 < abs(v) < 1e-3)):
+        return f"{v:.2e}"
+    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
+
+
+# --------------------------------------------------------------------------- reports
+def _r(pt: Point | None, key: str) -> str:
+    if pt is None or pt.result is None:
+        return "—"
+    return _fmt(pt.result.get(key))
+
+
+def _find(points: list[Point], **keys) -> Point | None:
+    for p in points:
+        if all(p.keys.get(k) == v for k, v in keys.items()):
+            return p
+    return None
+
+
+def _header(study: str, title: str, points: list[Point], cli: str) -> list[str]:
+    ran = [p for p in points if p.result is not None]
+    lines = [f"# {title}", "", "Produced by:", "", "```", cli, "```", ""]
+    if ran:
+        eps = sorted({int(p.result["episodes"]) for p in ran})
+        lines.append(f"Rollouts per point: {', '.join(map(str, eps))}; stepped clock; seeds from {points[0].spec.seed}. "
+                     f"Wall time of the points run: {sum(p.wall_s for p in ran) / 60:.1f} min.")
+        lines.append("")
+    lines.append("Each point is one `lago eval` through the multi-process stack; its command is in the table "
+                 f"below and its plots are under `runs/studies/{study}/<point>/`.")
+    lines.append("")
+    return lines
+
+
+def _commands(points: list[Point]) -> list[str]:
+    lines = ["## Points", "", "| point | status | command |", "|---|---|---|"]
+    for p in points:
+        status = "ran" if p.result is not None else (p.note or "not run")
+        lines.append(f"| {p.label} | {status} | `{eval_command(p.spec)}` |")
+    return lines + [""]
+
+
+def report_q1(points: list[Point], cli: str) -> str:
+    lines = _header("q1", "Q1: robustness to shifted future-action conditions", points, cli)
+    lines += ["| variant | " + " | ".join(f"s={s} SR" for s in range(5)) + " | " + " | ".join(f"s={s} CON" for s in range(5)) + " |",
+              "|---|" + "---|" * 10]
+    for v in ("sail", "cfg", "la_cfg"):
+        row = [_r(_find(points, variant=v, shift=s), "sr") for s in range(5)]
+        row += [_r(_find(points, variant=v, shift=s), "con") for s in range(5)]
+        lines.append(f"| {v} | " + " | ".join(row) + " |")
+    lines += ["", f"Paper: {paper.Q1_CLAIM}", "", "CON is on normalized actions (the paper's convention is not stated).", ""]
+    return "\n".join(lines + _commands(points))
+
+
+def report_q2(points: list[Point], cli: str) -> str:
+    lines = _header("q2", "Q2: smoothness, DP against LAGO (planner off)", points, cli)
+    lines += ["| task | method | SR | ATR s | CON | ISJ (100 Hz) | ISJ (10 Hz) | paper SR | paper ATR | paper CON | paper ISJ |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for task in sorted({p.keys["task"] for p in points}, key=TASKS.index):
+        for method in ("dp", "lago", "lago_no_refiner"):
+            pt = _find(points, task=task, method=method)
+            ref = paper.TABLE_I.get(task, {}).get(method)
+            if method == "lago_no_refiner" and task == "box_organizing":
+                ref_cells = ["—", "—", _fmt(paper.NO_REFINER_BOX["con"]), _fmt(paper.NO_REFINER_BOX["isj"], 2)]
+            elif ref is None:
+                ref_cells = ["—"] * 4
+            else:
+                ref_cells = [_fmt(ref[0], 2), _fmt(ref[1], 2), _fmt(ref[2], 4), _fmt(ref[3], 2)]
+            lines.append(f"| {task} | {method} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'con')} | {_r(pt, 'isj')} | "
+                         f"{_r(pt, 'isj_action')} | " + " | ".join(ref_cells) + " |")
+    lines += ["", "The paper's figures are from real robots (Table I); its units for CON and ISJ are not stated. "
+              "Ours: CON on normalized actions; ISJ of the commanded end-effector position in m²/s⁵, at the "
+              "100 Hz control rate and, for scale, of the executed actions at the 10 Hz action rate.", ""]
+    return "\n".join(lines + _commands(points))
+
+
+def report_q3(points: list[Point], cli: str) -> str:
+    lines = _header("q3", "Q3: unseen obstacles", points, cli)
+    lines += ["| task | planner | SR | collisions (contact onsets, total) | paper SR |", "|---|---|---|---|---|"]
+    for task in sorted({p.keys["task"] for p in points}, key=TASKS.index):
+        for planner in ("none", "local", "goal"):
+            pt = _find(points, task=task, planner=planner)
+            ref = paper.TABLE_II.get(task, {}).get(planner)
+            lines.append(f"| {task} | {planner} | {_r(pt, 'sr')} | {_r(pt, 'collisions')} | {_fmt(ref, 2) if ref is not None else '—'} |")
+    lines += ["", "Paper: Table II (real robot; no pick-and-place column). `none` = No-Avoid, `local` = Local, "
+              "`goal` = Goal-Directed.", ""]
+    return "\n".join(lines + _commands(points))
+
+
+def report_long(points: list[Point], cli: str) -> str:
+    lines = _header("long", "Long-range motion: keyboard demonstrations, with and without goal planning", points, cli)
+    lines += ["| planner | SR | ATR s | ISJ |", "|---|---|---|---|"]
+    for planner in ("none", "goal"):
+        pt = _find(points, planner=planner)
+        lines.append(f"| {planner} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'isj')} |")
+    lines += ["", f"Paper: {paper.LONG_RANGE_CLAIM}", ""]
+    return "\n".join(lines + _commands(points))
+
+
+REPORTERS = {"q1": report_q1, "q2": report_q2, "q3": report_q3, "long": report_long}
+
+
+def plot(study: str, points: list[Point], path: Path) -> bool:
+    """One PNG per study; False when nothing ran."""
+    ran = [p for p in points if p.result is not None]
+    if not ran:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if study == "q1":
+        fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+        for v in ("sail", "cfg", "la_cfg"):
+            xs = [s for s in range(5) if (pt := _find(points, variant=v, shift=s)) and pt.result]
+            if not xs:
+                continue
+            for ax, key in zip(axes, ("sr", "con")):
+                ax.plot(xs, [_find(points, variant=v, shift=s).result[key] for s in xs], "o-", label=v)
+        for ax, key in zip(axes, ("SR", "CON (normalized)")):
+            ax.set_xlabel("forced shift s [steps]")
+            ax.set_ylabel(key)
+            ax.grid(alpha=0.3)
+        axes[0].legend()
+    else:
+        keys = {"q2": ("sr", "con", "isj"), "q3": ("sr", "collisions"), "long": ("sr", "atr_s")}[study]
+        fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 3.4))
+        labels = [p.label for p in ran]
+        for ax, key in zip(axes, keys):
+            vals = [p.result.get(key) if p.result.get(key) is not None else float("nan") for p in ran]
+            ax.bar(range(len(ran)), vals, color="tab:blue")
+            ax.set_xticks(range(len(ran)), labels, rotation=60, ha="right", fontsize=7)
+            ax.set_title(key)
+            if key == "isj":
+                ax.set_yscale("log")
+            ax.grid(alpha=0.3, axis="y")
+    fig.suptitle({"q1": "Q1: shifted future-action conditions", "q2": "Q2: smoothness (planner off)",
+                  "q3": "Q3: unseen obstacles", "long": "Long range (keyboard demonstrations)"}[study])
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def write_report(study: str, points: list[Point], cli: str, out_dir: Path = REPORTS) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    text = REPORTERS[study](points, cli)
+    png = out_dir / f"{study}.png"
+    if plot(study, points, png):
+        text += f"\n![{study}]({png.name})\n"
+    path = out_dir / f"{study}.md"
+    path.write_text(text)
+    data = [{"label": p.label, "keys": p.keys, "command": eval_command(p.spec), "result": p.result, "note": p.note,
+             "wall_s": p.wall_s} for p in points]
+    (out_dir / f"{study}.json").write_text(json.dumps(data, indent=1, default=_json_default))
+    return path

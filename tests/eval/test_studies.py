@@ -1,0 +1,86 @@
+"""The study grids, their checkpoint resolution, caching and reports (no rollouts: the e2e tests run the stack)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from lago.eval.experiments import cli, paper
+from lago.eval.experiments import studies as S
+
+
+@pytest.fixture
+def settings(tmp_path):
+    ck = tmp_path / "checkpoints"
+    (ck / "pick_place_la_cfg").mkdir(parents=True)
+    (ck / "pick_place_la_cfg" / "config.json").write_text("{}")
+    return S.StudySettings(episodes=7, checkpoints=ck)
+
+
+def test_grids_cover_the_papers_studies(settings):
+    q1 = S.q1_points(settings)
+    assert {(p.keys["variant"], p.keys["shift"]) for p in q1} == {(v, s) for v in ("sail", "cfg", "la_cfg") for s in range(5)}
+    assert all(p.spec.delay == 0 and p.spec.planner == "none" and p.spec.shift == p.keys["shift"] for p in q1)
+    q2 = S.q2_points(settings)
+    assert len(q2) == 12 and {p.keys["method"] for p in q2} == {"dp", "lago", "lago_no_refiner"}
+    assert all((p.spec.refiner == "off") == (p.keys["method"] == "lago_no_refiner") for p in q2)
+    q3 = S.q3_points(settings)
+    assert len(q3) == 12 and all(p.spec.obstacles for p in q3)
+    assert {p.spec.planner for p in q3} == {"none", "local", "goal"}
+    long = S.long_points(settings)
+    assert [p.spec.planner for p in long] == ["none", "goal"] and "keyboard" in long[0].spec.checkpoint
+    assert all(p.spec.episodes == 7 for p in q1 + q2 + q3 + long)
+
+
+def test_shipped_checkpoint_is_preferred(settings):
+    assert S.checkpoint_path(settings, "pick_place", "la_cfg") == settings.checkpoints / "pick_place_la_cfg"
+    assert S.checkpoint_path(settings, "pick_place", "dp") == settings.checkpoints / "studies" / "pick_place_dp"
+    assert S.checkpoint_path(settings, "pick_place", "la_cfg", "keyboard").name == "pick_place_keyboard_la_cfg"
+
+
+def test_eval_command_reproduces_the_point(settings):
+    pt = S.q3_points(settings)[2]
+    cmd = S.eval_command(pt.spec)
+    assert cmd.startswith("lago eval --task pick_place ") and "--planner goal" in cmd and cmd.endswith("--obstacles")
+    assert "--episodes 7" in cmd and "--delay 3" in cmd
+
+
+def test_missing_checkpoints_are_reported_not_run_and_cache_is_used(settings, tmp_path):
+    pts = S.q3_points(S.StudySettings(episodes=7, checkpoints=settings.checkpoints, tasks=("pick_place", "cup_transfer")))
+    # a cached result for one point whose checkpoint exists
+    cached = pts[0]
+    d = tmp_path / "runs" / "q3" / cached.name
+    d.mkdir(parents=True)
+    agg = {"episodes": 7, "sr": 0.5, "atr_s": 12.0, "con": 0.1, "con_pos_m": 0.01, "isj": 5.0, "collisions": 3.0,
+           "starvation": 0.0, "stale": 0.0}
+    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": S.eval_command(cached.spec)}))
+    S.run_points(pts, runs_dir=tmp_path / "runs", progress=lambda m: None, cached_only=True)
+    assert cached.result["sr"] == 0.5
+    cup = [p for p in pts if p.keys["task"] == "cup_transfer"]
+    assert all(p.result is None and p.note.startswith("not run: no checkpoint") for p in cup)
+    # a stale cache (another command) is not reused
+    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": "lago eval --other"}))
+    fresh = S.q3_points(settings)
+    S.run_points(fresh, runs_dir=tmp_path / "runs", progress=lambda m: None, cached_only=True)
+    assert fresh[0].result is None
+
+
+def test_reports_put_the_papers_numbers_beside_ours(settings, tmp_path):
+    pts = S.q2_points(settings)
+    for p in pts:
+        if p.keys["task"] == "pick_place":
+            p.result = {"episodes": 7, "sr": 0.25, "atr_s": 10.0, "con": 0.5, "con_pos_m": 0.05, "isj": 2e5,
+                        "isj_action": 30.0, "collisions": 0.0, "starvation": 0.0, "stale": 0.0}
+    path = S.write_report("q2", pts, "lago study q2 --episodes 7", out_dir=tmp_path)
+    text = path.read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| pick_place | dp |"))
+    assert "0.250" in row and "2.00e+05" in row and str(paper.TABLE_I["pick_place"]["dp"][0]) in row
+    assert (tmp_path / "q2.png").stat().st_size > 1000
+    assert "| box_organizing | lago_no_refiner |" in text and "0.041" in text
+    assert json.loads((tmp_path / "q2.json").read_text())[0]["command"].startswith("lago eval")
+
+
+def test_cli_rejects_unknown_task():
+    with pytest.raises(SystemExit):
+        cli.main(["q3", "--tasks", "juggling", "--report-only"])
