@@ -41,10 +41,38 @@ def _chunk():
                        goal=np.zeros(3, np.float32), variant="la_cfg", model_id="bench", inference_ms=1.0)
 
 
-def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.Queue) -> None:
+def _timed(fn, times: list):  # noqa: ANN001, ANN202
+    def wrapper(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        t0 = time.perf_counter_ns()
+        r = fn(*a, **k)
+        times.append(time.perf_counter_ns() - t0)
+        return r
+
+    return wrapper
+
+
+def _unvalidated_decode(data, cls):  # noqa: ANN001, ANN202
+    """The floor: parse only, no validation (``--floor``; never used outside this benchmark)."""
+    import msgpack
+
+    from common.codec import _ext_hook
+
+    obj = msgpack.unpackb(data, raw=False, ext_hook=_ext_hook)
+    obj.pop("_type", None)
+    return cls.model_construct(**obj)
+
+
+def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.Queue, mode: str = "full") -> None:
+    import common.transport as ct
     from common.config import ZenohConfig
     from common.messages import PolicyChunk
     from common.transport import Transport
+
+    decode_ns: list[int] = []
+    if mode == "floor":
+        ct.decode = _unvalidated_decode
+    elif mode == "breakdown":
+        ct.decode = _timed(ct.decode, decode_ns)
 
     typed_lat: list[float] = []
     raw_lat: list[float] = []
@@ -79,13 +107,19 @@ def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.
             if burst["n"] and time.perf_counter() - burst["t1"] > 1.0:
                 break
         out.put({"typed": typed_lat, "raw": raw_lat, "burst_n": burst["n"],
-                 "burst_s": max(burst["t1"] - burst["t0"], 1e-9)})
+                 "burst_s": max(burst["t1"] - burst["t0"], 1e-9), "decode_ns": decode_ns[:n_lat]})
     finally:
         t.close()
 
 
-def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0) -> dict:
-    """Run the benchmark; returns the JSON dict described in the module docstring."""
+def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = "full") -> dict:
+    """Run the benchmark; returns the JSON dict described in the module docstring.
+
+    ``mode``: "full" (the benchmark), "breakdown" (also time encode and decode where they run:
+    adds ``encode_p50_us`` and ``decode_p50_us``) or "floor" (the receiver skips validation: the
+    lower bound any validating codec is measured against; not a figure of the real path).
+    """
+    import common.transport as ct
     from common.codec import encode
     from common.config import ZenohConfig
     from common.messages import PolicyChunk
@@ -97,7 +131,11 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0) -> dict:
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ctx = mp.get_context("spawn")
     ready, out = ctx.Event(), ctx.Queue()
-    rx = ctx.Process(target=_receiver, args=(endpoint, n, burst, ready, out), daemon=True)
+    rx = ctx.Process(target=_receiver, args=(endpoint, n, burst, ready, out, mode), daemon=True)
+    encode_ns: list[int] = []
+    plain_encode = ct.encode
+    if mode == "breakdown":
+        ct.encode = _timed(plain_encode, encode_ns)
     try:
         from lago.launcher import wait_for_port
 
@@ -137,6 +175,7 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0) -> dict:
         rx.join(5.0)
         if rx.is_alive():
             rx.kill()
+        ct.encode = plain_encode
         router.terminate()
         try:
             router.wait(5.0)
@@ -158,7 +197,12 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0) -> dict:
         "lost_raw": int(n - len(raw)),
         "burst_received": int(res["burst_n"]),
         "burst_sent": burst,
+        "mode": mode,
     }
+    if mode == "breakdown":
+        out_d["encode_p50_us"] = float(np.percentile(encode_ns[:n], 50) / 1e3) if encode_ns else float("nan")
+        dec = res.get("decode_ns") or []
+        out_d["decode_p50_us"] = float(np.percentile(dec, 50) / 1e3) if dec else float("nan")
     return out_d
 
 
@@ -168,8 +212,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("-n", type=int, default=2000, help="latency samples per path (default 2000)")
     p.add_argument("--burst", type=int, default=20000, help="messages in the throughput burst")
     p.add_argument("--rate", type=float, default=1000.0, help="send rate of the latency phase, Hz")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--breakdown", action="store_true", help="also time encode (sender) and decode (receiver) in place")
+    g.add_argument("--floor", action="store_true",
+                   help="diagnostic: the receiver parses without validating (the floor a validating codec can reach)")
     args = p.parse_args(argv)
-    r = run(args.n, args.burst, args.rate)
+    r = run(args.n, args.burst, args.rate, "breakdown" if args.breakdown else "floor" if args.floor else "full")
     if args.json:
         print(json.dumps(r))
     else:
@@ -177,6 +225,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{'path':<8}{'p50 us':>10}{'p99 us':>10}")
         print(f"{'typed':<8}{r['typed_p50_us']:>10.1f}{r['typed_p99_us']:>10.1f}")
         print(f"{'raw':<8}{r['raw_p50_us']:>10.1f}{r['raw_p99_us']:>10.1f}")
+        if "encode_p50_us" in r:
+            print(f"encode p50 {r['encode_p50_us']:.1f} us (sender), decode p50 {r['decode_p50_us']:.1f} us (receiver)")
+        if r["mode"] == "floor":
+            print("floor mode: the typed path was NOT validated")
         print(f"ratio p50 {r['ratio_p50']:.2f}; typed throughput {r['msgs_per_s']:.0f} msg/s "
               f"({r['burst_received']}/{r['burst_sent']} received)")
     return 0
