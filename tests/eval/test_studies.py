@@ -14,7 +14,8 @@ from lago.eval.experiments import studies as S
 def settings(tmp_path):
     ck = tmp_path / "checkpoints"
     (ck / "pick_place_la_cfg").mkdir(parents=True)
-    (ck / "pick_place_la_cfg" / "config.json").write_text("{}")
+    for f in ("config.json", "normalizer.json", "model.safetensors"):
+        (ck / "pick_place_la_cfg" / f).write_text("{}")
     return S.StudySettings(episodes=7, checkpoints=ck)
 
 
@@ -54,13 +55,21 @@ def test_missing_checkpoints_are_reported_not_run_and_cache_is_used(settings, tm
     d.mkdir(parents=True)
     agg = {"episodes": 7, "sr": 0.5, "atr_s": 12.0, "con": 0.1, "con_pos_m": 0.01, "isj": 5.0, "collisions": 3.0,
            "starvation": 0.0, "stale": 0.0}
-    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": S.eval_command(cached.spec)}))
+    ck_id = S.checkpoint_id(cached.spec.checkpoint)
+    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": S.eval_command(cached.spec),
+                                                "checkpoint_id": ck_id}))
     S.run_points(pts, runs_dir=tmp_path / "runs", progress=lambda m: None, cached_only=True)
     assert cached.result["sr"] == 0.5
+    # new weights under the same path: the cached result is not reused
+    (settings.checkpoints / "pick_place_la_cfg" / "model.safetensors").write_text("{ }")
+    again = S.q3_points(settings)
+    S.run_points(again, runs_dir=tmp_path / "runs", progress=lambda m: None, cached_only=True)
+    assert again[0].result is None
+    (settings.checkpoints / "pick_place_la_cfg" / "model.safetensors").write_text("{}")
     cup = [p for p in pts if p.keys["task"] == "cup_transfer"]
     assert all(p.result is None and p.note.startswith("not run: no checkpoint") for p in cup)
     # a stale cache (another command) is not reused
-    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": "lago eval --other"}))
+    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": "lago eval --other", "checkpoint_id": ck_id}))
     fresh = S.q3_points(settings)
     S.run_points(fresh, runs_dir=tmp_path / "runs", progress=lambda m: None, cached_only=True)
     assert fresh[0].result is None

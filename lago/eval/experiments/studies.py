@@ -135,6 +135,21 @@ def eval_command(spec: EvalSpec) -> str:
     return " ".join(shlex.quote(a) for a in args)
 
 
+def checkpoint_id(path: str | Path) -> str:
+    """A content fingerprint of a checkpoint: cached results of replaced weights are not reused."""
+    import hashlib
+
+    from services.inference.policy import _resolve_checkpoint
+
+    ck = _resolve_checkpoint(path)
+    h = hashlib.sha256()
+    for f in ("config.json", "normalizer.json", "model.safetensors"):
+        with open(ck / f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()[:16]
+
+
 def run_points(points: list[Point], runs_dir: Path = RUNS, rerun: bool = False,
                progress: Callable[[str], None] = print, cached_only: bool = False) -> list[Point]:
     """Evaluate every point whose checkpoint exists (cached by command); fill ``result``.
@@ -152,9 +167,10 @@ def run_points(points: list[Point], runs_dir: Path = RUNS, rerun: bool = False,
             pt.note = f"not run: no checkpoint at {ck.relative_to(ROOT) if ck.is_relative_to(ROOT) else ck}"
             progress(f"[{i + 1}/{len(points)}] {pt.label}: {pt.note}")
             continue
+        ck_id = checkpoint_id(ck)
         if summary.exists() and not rerun:
             saved = json.loads(summary.read_text())
-            if saved.get("command") == cmd:
+            if saved.get("command") == cmd and saved.get("checkpoint_id") == ck_id:
                 pt.result = saved["aggregate"]
                 pt.wall_s = float(saved.get("wall_s", 0.0))
                 progress(f"[{i + 1}/{len(points)}] {pt.label}: cached (sr {pt.result['sr']:.2f})")
@@ -168,7 +184,7 @@ def run_points(points: list[Point], runs_dir: Path = RUNS, rerun: bool = False,
         pt.wall_s = time.monotonic() - t0
         pt.result = agg
         saved = json.loads(summary.read_text()) if summary.exists() else {"aggregate": agg}
-        saved.update(command=cmd, wall_s=pt.wall_s)
+        saved.update(command=cmd, wall_s=pt.wall_s, checkpoint_id=ck_id)
         summary.write_text(json.dumps(saved, indent=1, default=_json_default))
         progress(f"    sr {agg['sr']:.2f} con {_fmt(agg['con'])} isj {_fmt(agg['isj'])} "
                  f"collisions {agg['collisions']:.0f} ({pt.wall_s:.0f} s)")
