@@ -80,6 +80,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--task", default=None, help="task for the closed-loop check (default: the dataset's)")
     p.add_argument("--episodes", type=int, default=0, help="closed-loop rollouts (0: skip)")
     p.add_argument("--windows", type=int, default=30)
+    p.add_argument("--t-a", type=int, default=8, help="closed loop: actions executed per chunk (default 8)")
+    p.add_argument("--seed", type=int, default=1000, help="closed loop: seed of the first episode")
     args = p.parse_args(argv)
     import torch
 
@@ -99,7 +101,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if task is None:
             print("--task or --data is needed for the closed-loop check", file=sys.stderr)
             return 2
-        out["closed_loop"] = closed_loop(policy, task, args.episodes)
+        if not 1 <= args.t_a <= policy.cfg.horizon:
+            print(f"--t-a must be in 1..{policy.cfg.horizon}", file=sys.stderr)
+            return 2
+        out["closed_loop"] = closed_loop(policy, task, args.episodes, seed=args.seed, T_a=args.t_a)
+        out["closed_loop"]["t_a"] = args.t_a
     print(json.dumps(out))
     return 0
 
