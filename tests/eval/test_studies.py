@@ -34,9 +34,14 @@ def test_grids_cover_the_papers_studies(settings):
     assert all(p.spec.episodes == 7 for p in q1 + q2 + q3 + long)
 
 
-def test_shipped_checkpoint_is_preferred(settings):
+def test_checkpoint_resolution(settings):
+    # the shipped checkpoint when the study has none of its own; the study's own when it exists
     assert S.checkpoint_path(settings, "pick_place", "la_cfg") == settings.checkpoints / "pick_place_la_cfg"
     assert S.checkpoint_path(settings, "pick_place", "dp") == settings.checkpoints / "studies" / "pick_place_dp"
+    own = settings.checkpoints / "studies" / "pick_place_la_cfg"
+    own.mkdir(parents=True)
+    (own / "config.json").write_text("{}")
+    assert S.checkpoint_path(settings, "pick_place", "la_cfg") == own
     assert S.checkpoint_path(settings, "pick_place", "la_cfg", "keyboard").name == "pick_place_keyboard_la_cfg"
 
 

@@ -5,8 +5,8 @@
 
 ``train`` collects each task's demonstrations once (``data/<task>``), trains each variant in
 ``runs/train/study/<name>`` (resumable: a rerun continues, a finished run is skipped) and exports
-the weights to ``checkpoints/studies/<name>`` (a shipped ``checkpoints/<name>`` is never
-overwritten and is what the studies use when it exists). Every study point is one ``lago eval``
+the weights to ``checkpoints/studies/<name>``, which the studies use in preference to a
+shipped ``checkpoints/<name>`` (so every compared variant has the same budget). Every study point is one ``lago eval``
 cached under ``runs/studies/<study>/``; reports go to ``reports/studies/``. On a GPU host,
 ``lago study train --device cuda`` then ``lago study all`` reruns everything.
 """
@@ -86,10 +86,6 @@ def train_all(tasks: Sequence[str], variants: Sequence[str], demos: str, steps: 
             if start < steps:
                 records.append({"job": f"train {name}", "steps": steps - start, "wall_s": wall,
                                 "steps_per_s": (steps - start) / max(wall, 1e-9), "device": device, "batch": batch})
-            shipped = checkpoints / name
-            if (shipped / "config.json").exists():
-                print(f"  {name}: the shipped checkpoint {shipped.relative_to(ROOT)} stays in use", file=sys.stderr)
-                continue
             dest = checkpoints / "studies" / name
             dest.mkdir(parents=True, exist_ok=True)
             for f in ("model.safetensors", "config.json", "normalizer.json"):

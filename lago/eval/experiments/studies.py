@@ -55,12 +55,14 @@ class StudySettings:
 
 
 def checkpoint_path(settings: StudySettings, task: str, variant: str, demos: str = "scripted") -> Path:
-    """Where a study's checkpoint lives: the shipped one when it exists, else ``studies/``."""
+    """A study's checkpoint: ``studies/<name>`` (trained by ``lago study train``, so every variant
+    has the same budget) when it exists, else the shipped ``<name>``, else the expected path."""
     suffix = "" if demos == "scripted" else f"_{demos}"
+    study = settings.checkpoints / "studies" / f"{task}{suffix}_{variant}"
     shipped = settings.checkpoints / f"{task}{suffix}_{variant}"
-    if (shipped / "config.json").exists():
-        return shipped
-    return settings.checkpoints / "studies" / f"{task}{suffix}_{variant}"
+    if (study / "config.json").exists() or not (shipped / "config.json").exists():
+        return study
+    return shipped
 
 
 def _spec(settings: StudySettings, **kw) -> EvalSpec:
