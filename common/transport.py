@@ -28,7 +28,7 @@ from common.messages import Message
 log = logging.getLogger("lago.transport")
 M = TypeVar("M", bound=Message)
 
-__all__ = ["Transport", "TypedPublisher", "AsyncSubscription", "zenoh_config", "open_session"]
+__all__ = ["Transport", "TypedPublisher", "AsyncSubscription", "StampOrder", "ChunkOrder", "zenoh_config", "open_session"]
 
 
 def zenoh_config(zc: ZenohConfig, *, mode: str | None = None, listen: list[str] | None = None,
@@ -80,15 +80,83 @@ class Counters:
             return dict(self._c)
 
 
+class StampOrder:
+    """``accept`` filter for a topic with one publishing process per robot (``exec/state``,
+    ``policy/request``, ``scene``: the executor's host): a message whose sender stamp is not newer
+    than the newest accepted one is a duplicate or arrived out of order, and is refused.
+
+    Stamps are the sender's monotonic clock, so a restarted publisher on the same host still
+    stamps later than its predecessor. ``on_accept(previous, msg)`` runs for each accepted
+    message (``previous`` is None for the first), under the filter's lock.
+    """
+
+    def __init__(self, on_accept: Callable[[Any, Any], None] | None = None):
+        self._lock = threading.Lock()
+        self.newest: Any = None
+        self._on_accept = on_accept
+
+    def __call__(self, msg: Any) -> bool:
+        with self._lock:
+            if self.newest is not None and msg.stamp_ns <= self.newest.stamp_ns:
+                return False
+            prev, self.newest = self.newest, msg
+            if self._on_accept is not None:
+                self._on_accept(prev, msg)
+            return True
+
+
+class ChunkOrder:
+    """``accept`` filter for chunks (``chunk/policy``, ``chunk/planned``): refuses an exact
+    duplicate (same request and sender stamp), a chunk older than the newest one accepted in its
+    episode, one of an older episode, and one that can no longer take effect by the newest
+    ``exec/state`` (δ beyond ``usable`` steps).
+
+    A new answer to the newest request (the executor re-sent it) passes; a copy of any answer
+    already accepted does not. ``reset()`` forgets the order, for when the executor's stream
+    restarted (its episodes and request ids begin again).
+    """
+
+    def __init__(self, usable: int, state: Callable[[], Any] | None = None):
+        self._lock = threading.Lock()
+        self._usable = int(usable)
+        self._state = state
+        self._newest: tuple[int, int] | None = None  # (episode, request id)
+        self._stamps: set[int] = set()  # sender stamps of the answers accepted for it
+
+    def reset(self) -> None:
+        with self._lock:
+            self._newest = None
+            self._stamps = set()
+
+    def __call__(self, msg: Any) -> bool:
+        st = self._state() if self._state is not None else None
+        if st is not None and st.episode == msg.episode and st.step + 1 - msg.obs_step > self._usable:
+            return False
+        key = (msg.episode, msg.request_id)
+        with self._lock:
+            if self._newest is not None:
+                if key < self._newest or (key == self._newest and msg.stamp_ns in self._stamps):
+                    return False
+                if key != self._newest:
+                    self._stamps = set()
+            self._newest = key
+            if len(self._stamps) < 64:  # a request is re-sent about once a second: a few answers each
+                self._stamps.add(msg.stamp_ns)
+            return True
+
+
 class TypedPublisher(Generic[M]):
     """Publishes one message type on one key; fills robot id, sequence number and stamp."""
 
-    def __init__(self, transport: "Transport", msg_type: type[M], key: str, express: bool = True):
+    def __init__(self, transport: "Transport", msg_type: type[M], key: str, express: bool = True, block: bool = False):
         self.msg_type = msg_type
         self.key = key
         self._t = transport
-        self._pub = transport.session.declare_publisher(key, express=express,
-                                                        congestion_control=zenoh.CongestionControl.DROP)
+        # DROP: a state-like value is superseded by the next one anyway, and a stalled subscriber
+        # must never stall the publisher. BLOCK: for one-shot messages whose loss costs a cycle
+        # (chunks), and wherever a run must be reproducible (stepped clock)
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self._pub = transport.session.declare_publisher(key, express=express, congestion_control=cc)
         self._seq = 0
         self._lock = threading.Lock()
         self._tx_key = f"tx/{msg_type.TOPIC}"
@@ -188,16 +256,20 @@ class Transport:
         return topic_key(self.robot_id, topic)
 
     # ------------------------------------------------------------------ publish
-    def publisher(self, msg_type: type[M], topic: str | None = None, *, express: bool = True) -> TypedPublisher[M]:
-        pub = TypedPublisher(self, msg_type, self.key(topic or msg_type.TOPIC), express=express)
+    def publisher(self, msg_type: type[M], topic: str | None = None, *, express: bool = True,
+                  block: bool = False) -> TypedPublisher[M]:
+        """A typed publisher; ``block=True`` waits for a congested route instead of dropping."""
+        pub = TypedPublisher(self, msg_type, self.key(topic or msg_type.TOPIC), express=express, block=block)
         self._entities.append(pub)
         return pub
 
     # ------------------------------------------------------------------ subscribe
-    def _decoder(self, msg_type: type[M], deliver: Callable[[M], None], topic: str) -> Callable[[zenoh.Sample], None]:
+    def _decoder(self, msg_type: type[M], deliver: Callable[[M], None], topic: str,
+                 accept: Callable[[M], bool] | None = None) -> Callable[[zenoh.Sample], None]:
         counters = self.counters
         put = zenoh.SampleKind.PUT
         rx, rejected, errors = f"rx/{topic}", f"rejected/{topic}", f"handler_errors/{topic}"
+        stale = f"stale/{topic}"
         robot_id = self.robot_id
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -210,11 +282,28 @@ class Transport:
                 counters.inc(rejected)
                 self._log_limited(str(sample.key_expr), "rejected payload on %s: %s", str(sample.key_expr), exc)
                 return
+            except Exception as exc:  # a decoder gap must cost one payload, never the callback thread
+                counters.inc(rejected)
+                self._log_limited(str(sample.key_expr), "rejected payload on %s: %s: %s", str(sample.key_expr),
+                                  type(exc).__name__, exc)
+                return
             if msg.robot_id != robot_id:
                 counters.inc(rejected)
                 key = str(sample.key_expr)
                 self._log_limited(key, "rejected payload on %s: robot id %r, expected %r", key, msg.robot_id, robot_id)
                 return
+            if accept is not None:
+                # before delivery, so a stale message can never displace a fresh one in a
+                # latest-only slot or a bounded FIFO
+                try:
+                    ok = accept(msg)
+                except Exception:
+                    counters.inc(errors)
+                    log.exception("filter for %s failed", sample.key_expr)
+                    return
+                if not ok:
+                    counters.inc(stale)
+                    return
             counters.inc(rx)
             try:
                 deliver(msg)
@@ -230,20 +319,26 @@ class Transport:
             self._log_times[key] = now
             log.warning(fmt, *args)
 
-    def subscribe(self, msg_type: type[M], callback: Callable[[M], None], topic: str | None = None) -> Any:
-        """Call ``callback(msg)`` on Zenoh's thread for each valid message (keep it short, never block)."""
+    def subscribe(self, msg_type: type[M], callback: Callable[[M], None], topic: str | None = None,
+                  accept: Callable[[M], bool] | None = None) -> Any:
+        """Call ``callback(msg)`` on Zenoh's thread for each valid message (keep it short, never block).
+
+        ``accept(msg)``, when given, runs first on the same thread; a message it refuses is
+        counted as ``stale/<topic>`` and dropped (see :class:`StampOrder`).
+        """
         t = topic or msg_type.TOPIC
-        sub = self.session.declare_subscriber(self.key(t), self._decoder(msg_type, callback, t))
+        sub = self.session.declare_subscriber(self.key(t), self._decoder(msg_type, callback, t, accept))
         self._entities.append(sub)
         return sub
 
     def subscribe_async(self, msg_type: type[M], loop: asyncio.AbstractEventLoop | None = None, topic: str | None = None,
-                        *, maxsize: int = 64, latest_only: bool | None = None) -> AsyncSubscription[M]:
+                        *, maxsize: int = 64, latest_only: bool | None = None,
+                        accept: Callable[[M], bool] | None = None) -> AsyncSubscription[M]:
         t = topic or msg_type.TOPIC
         loop = loop or asyncio.get_running_loop()
         latest = msg_type.LATEST_ONLY if latest_only is None else latest_only
         asub: AsyncSubscription[M] = AsyncSubscription(loop, maxsize, latest, self.counters, t)
-        asub.sub = self.subscribe(msg_type, asub.offer, t)
+        asub.sub = self.subscribe(msg_type, asub.offer, t, accept)
         return asub
 
     # ------------------------------------------------------------------ liveliness

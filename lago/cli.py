@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("services.inference.train:main", "train a policy variant on a dataset"),
     "eval": ("lago.eval.run:main", "evaluate a checkpoint through the multi-process stack"),
     "study": ("lago.eval.experiments.cli:main", "train for and run the paper's studies (Q1-Q3, long range)"),
+    "soak": ("lago.soak:main", "run the stack in realtime for a while: RSS, starvation, loop period"),
     "bench": ("lago.cli:bench", "benchmarks: transport, executor, planner, refiner, inference"),
 }
 

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.messages import PolicyChunk, PolicyRequest
 from common.service import Service, ServiceContext, run_service, service_argparser
+from common.transport import StampOrder
 
 log = logging.getLogger("lago.inference")
 ROOT = Path(__file__).resolve().parents[2]
@@ -81,11 +82,14 @@ class InferenceService(Service):
                            goal=goal, variant=self.policy.variant, model_id=self.policy.model_id[:128], inference_ms=ms)
 
     async def run(self, ctx: ServiceContext) -> None:
-        requests = ctx.transport.subscribe_async(PolicyRequest)
-        pub = ctx.transport.publisher(PolicyChunk)
+        # a replayed or reordered request must not displace the newest one (latest-only slot)
+        requests = ctx.transport.subscribe_async(PolicyRequest, accept=StampOrder())
+        pub = ctx.transport.publisher(PolicyChunk, block=True)  # a lost chunk costs a whole request cycle
         ctx.gauges["params_m"] = self.policy.params / 1e6
+        ctx.gauges["queue_len"] = 0.0
         while not ctx.stopping.is_set():
             req = await requests.get(timeout=0.5)
+            ctx.gauges["queue_len"] = float(len(requests))
             if req is None:
                 continue
             try:

@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.messages import ExecState, PlannedChunk, PolicyChunk, Scene as SceneMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
+from common.transport import ChunkOrder, StampOrder
 
 log = logging.getLogger("lago.planner")
 
@@ -73,6 +74,15 @@ class PlannerService(Service):
         self.scene = self._build_scene(None)
         self.scene_id: int | None = None
         self.episode: int | None = None
+        # stale, duplicate and out-of-order messages are dropped before they reach the loop: a
+        # replayed chunk would otherwise move the trigger's state, an old state the splice step
+        self.state_order = StampOrder(on_accept=self._on_state)
+        self.chunk_order = ChunkOrder(config.timing.T_p - 1, state=lambda: self.state_order.newest)
+        self.scene_order = StampOrder()
+
+    def _on_state(self, prev: ExecState | None, msg: ExecState) -> None:
+        if prev is not None and (msg.episode, msg.step) < (prev.episode, prev.step):
+            self.chunk_order.reset()  # a newer executor process: its request ids begin again
 
     def _build_scene(self, msg: SceneMsg | None):
         from services.planner.collision import Scene, SceneParams
@@ -123,15 +133,21 @@ class PlannerService(Service):
         except ValueError as exc:  # bad geometry from a scene or chunk: pass through, flagged
             log.warning("planning failed for chunk %d: %s", chunk.request_id, exc)
             out, source, trigger, failed = acts, "policy", "error", True
-        msg = PlannedChunk(**{**base, "actions": out.astype(np.float32)}, source=source, trigger=trigger[:64],
-                           plan_ms=(time.perf_counter() - t0) * 1e3, plan_failed=failed)
+        try:
+            msg = PlannedChunk(**{**base, "actions": out.astype(np.float32)}, source=source, trigger=trigger[:64],
+                               plan_ms=(time.perf_counter() - t0) * 1e3, plan_failed=failed)
+        except ValueError as exc:  # a plan the wire cannot carry (beyond its bounds): pass through, flagged
+            log.warning("chunk %d: planned chunk not sendable: %s", chunk.request_id, str(exc).splitlines()[-1])
+            failed = True
+            msg = PlannedChunk(**{**base, "actions": acts.astype(np.float32)}, source="policy", trigger="error",
+                               plan_ms=(time.perf_counter() - t0) * 1e3, plan_failed=True)
         return msg, failed
 
     async def run(self, ctx: ServiceContext) -> None:
-        chunks = ctx.transport.subscribe_async(PolicyChunk, maxsize=16)
-        states = ctx.transport.subscribe_async(ExecState)
-        scenes = ctx.transport.subscribe_async(SceneMsg)
-        pub = ctx.transport.publisher(PlannedChunk)
+        chunks = ctx.transport.subscribe_async(PolicyChunk, maxsize=16, accept=self.chunk_order)
+        states = ctx.transport.subscribe_async(ExecState, accept=self.state_order)
+        scenes = ctx.transport.subscribe_async(SceneMsg, accept=self.scene_order)
+        pub = ctx.transport.publisher(PlannedChunk, block=True)  # a lost chunk costs a whole request cycle
         state: ExecState | None = None
         while not ctx.stopping.is_set():
             chunk = await chunks.get(timeout=0.5)

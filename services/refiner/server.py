@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.messages import ExecChunk, ExecState, PlannedChunk, TrajectoryMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
+from common.transport import ChunkOrder, StampOrder
 from common.trajectory import Trajectory
 
 log = logging.getLogger("lago.refiner")
@@ -74,6 +75,13 @@ class RefinerService(Service):
             vel_max=lim.v_max, acc_max=lim.a_max, time_mode=self.p.time_mode, lambda_time=self.p.lambda_time,
             waypoint_weight=self.p.waypoint_weight,
         )
+        # stale, duplicate and out-of-order messages never reach the loop (see the planner)
+        self.state_order = StampOrder(on_accept=self._on_state)
+        self.chunk_order = ChunkOrder(config.timing.T_p - 1, state=lambda: self.state_order.newest)
+
+    def _on_state(self, prev: ExecState | None, msg: ExecState) -> None:
+        if prev is not None and (msg.episode, msg.step) < (prev.episode, prev.step):
+            self.chunk_order.reset()  # a newer executor process: its request ids begin again
 
     def process(self, chunk: PlannedChunk, state: ExecState | None) -> tuple[ExecChunk, str]:
         """Refine one chunk; returns the message and an outcome tag for the counters."""
@@ -98,7 +106,13 @@ class RefinerService(Service):
             log.warning("chunk %d not refined: %s", chunk.request_id, exc)
             return self._msg(base, None, chunk.actions, t0, True), "failed"
         samples = traj.sample_steps().astype(np.float32)
-        return self._msg(base, traj, samples, t0, False), "ok" if res.bounds_ok else "bounds_violated"
+        try:
+            return self._msg(base, traj, samples, t0, False), "ok" if res.bounds_ok else "bounds_violated"
+        except ValueError as exc:
+            # an overshooting solution (e.g. a rot6d component beyond the wire bound) must cost this
+            # chunk's refinement, not the service: pass the keypoints through, flagged
+            log.warning("chunk %d: refined trajectory not sendable: %s", chunk.request_id, str(exc).splitlines()[-1])
+            return self._msg(base, None, chunk.actions, t0, True), "unsendable"
 
     @staticmethod
     def _msg(base: dict, traj: Trajectory | None, samples: np.ndarray, t0: float, failed: bool) -> ExecChunk:
@@ -107,9 +121,9 @@ class RefinerService(Service):
                          refine_ms=(time.perf_counter() - t0) * 1e3, refine_failed=failed)
 
     async def run(self, ctx: ServiceContext) -> None:
-        chunks = ctx.transport.subscribe_async(PlannedChunk, maxsize=16)
-        states = ctx.transport.subscribe_async(ExecState)
-        pub = ctx.transport.publisher(ExecChunk)
+        chunks = ctx.transport.subscribe_async(PlannedChunk, maxsize=16, accept=self.chunk_order)
+        states = ctx.transport.subscribe_async(ExecState, accept=self.state_order)
+        pub = ctx.transport.publisher(ExecChunk, block=True)  # a lost chunk costs a whole request cycle
         state: ExecState | None = None
         while not ctx.stopping.is_set():
             chunk = await chunks.get(timeout=0.5)

@@ -22,12 +22,14 @@ from pathlib import Path
 from typing import Literal, Sequence
 
 import numpy as np
+import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.execution import Executor, ExecutorConfig, ExecutorState, Request
-from common.keys import alive_key
+from common.keys import alive_key, alive_pattern, service_of_alive_key
 from common.messages import EpisodeEvent, ExecChunk, ExecState, Obstacle, PolicyRequest, Scene, TrajectoryMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
+from common.transport import ChunkOrder
 
 log = logging.getLogger("lago.robot_sim")
 
@@ -243,9 +245,17 @@ class RobotSimService(Service):
         return not ctx.stopping.is_set()
 
     async def run(self, ctx: ServiceContext) -> None:
-        pubs = {"request": ctx.transport.publisher(PolicyRequest), "state": ctx.transport.publisher(ExecState),
-                "scene": ctx.transport.publisher(Scene), "episode": ctx.transport.publisher(EpisodeEvent)}
-        chunks = ctx.transport.subscribe_async(ExecChunk, maxsize=32)
+        # stepped runs must be reproducible: a dropped exec/state moves the planner's and the
+        # refiner's splice step, so there requests and states wait for a congested route instead
+        stepped = self.p.clock == "stepped"
+        pubs = {"request": ctx.transport.publisher(PolicyRequest, block=stepped),
+                "state": ctx.transport.publisher(ExecState, block=stepped),
+                "scene": ctx.transport.publisher(Scene),
+                # one-shot, at episode boundaries only: never dropped
+                "episode": ctx.transport.publisher(EpisodeEvent, block=True)}
+        # copies and out-of-order chunks are refused before the bounded FIFO, where a burst of them
+        # could evict a fresh chunk (request ids only grow in this process, across episodes)
+        chunks = ctx.transport.subscribe_async(ExecChunk, maxsize=32, accept=ChunkOrder(self.exec_cfg.usable))
         last_req: dict = {}
 
         def on_request(r: Request) -> None:  # control thread
@@ -253,8 +263,33 @@ class RobotSimService(Service):
             pubs["request"].put(last_req["msg"])
 
         ex = Executor(self.robot, self.exec_cfg, on_request=on_request)
+        # A pipeline service that (re)appears has missed the request in flight, or its answer died
+        # with the previous process: send that request again at once instead of waiting for its
+        # deadline (1.5 s at the defaults). Inference is stateless, so the answer is the same.
+        back = threading.Event()
+        pipeline = set(self.p.wait_for)
+
+        def on_alive(sample) -> None:  # Zenoh's thread: only set a flag
+            try:
+                if sample.kind == zenoh.SampleKind.PUT and service_of_alive_key(str(sample.key_expr))[1] in pipeline:
+                    back.set()
+            except ValueError:
+                pass
+
+        alive_sub = ctx.transport.session.liveliness().declare_subscriber(alive_pattern(ctx.transport.robot_id), on_alive)
+        try:
+            await self._serve(ctx, ex, pubs, chunks, last_req, back)
+        finally:
+            try:
+                alive_sub.undeclare()
+            except Exception:  # already gone with the session
+                pass
+
+    async def _serve(self, ctx: ServiceContext, ex: Executor, pubs: dict, chunks, last_req: dict,
+                     back: threading.Event) -> None:
         if not await self._wait_for_services(ctx):
             return
+        back.clear()
         control = asyncio.create_task(asyncio.to_thread(self._control, ctx, ex, pubs))
         try:
             while not control.done():
@@ -276,6 +311,12 @@ class RobotSimService(Service):
                     ctx.latency.add("refine", msg.refine_ms)
                     if "t" in last_req and last_req["msg"].request_id == msg.request_id:
                         ctx.latency.add("request_to_chunk", (time.monotonic() - last_req["t"]) * 1e3)
+                if back.is_set():
+                    back.clear()
+                    if "msg" in last_req and ex.state().in_flight == last_req["msg"].request_id:
+                        last_req["t"] = time.monotonic()
+                        pubs["request"].put(last_req["msg"])
+                        ctx.counters.inc("requests_resent")
                 # stepped mode: an unanswered request is sent again (inference may have restarted)
                 if ex.waiting_for_chunk() and "t" in last_req and time.monotonic() - last_req["t"] > 1.0:
                     last_req["t"] = time.monotonic()

@@ -24,6 +24,8 @@ def test_stepped_rollout_through_all_five_processes(tmp_path):
         assert acc.sum() >= 3
         # every executed chunk came through the planner (it sets the source) and the refiner
         assert set(arrays["b_source"][acc].tolist()) <= {"policy", "planner", "local_filter"}
-        assert arrays["b_refined"][acc].all()
+        # every chunk came through the refiner; one whose solution it could not send (it overshot
+        # the wire bounds) is passed through unrefined and flagged, which must stay rare
+        assert arrays["b_refined"][acc].mean() >= 0.9, arrays["b_refined"][acc]
         assert np.isfinite(arrays["log_cmd"]).all()
     assert (run_dir / "summary.md").exists() and (run_dir / "delta_hist.png").exists()
