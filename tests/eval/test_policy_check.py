@@ -23,4 +23,4 @@ def test_policy_check_reports_open_and_closed_loop(tmp_path):
     out = json.loads(r.stdout)
     ol = out["open_loop"]
     assert ol["windows"] > 0 and ol["pos_err_m"] > 0 and ol["demo_jitter_m"] > 0
-    assert out["closed_loop"] == {"episodes": 1, "sr": 0.0}  # 5 training steps cannot pick a cube
+    assert out["closed_loop"] == {"episodes": 1, "sr": 0.0, "t_a": 8}  # 5 training steps cannot pick a cube
