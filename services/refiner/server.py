@@ -30,8 +30,11 @@ class RefinerParams(BaseModel):
 
     #: minco: refine; bypass: pass the keypoints through as a piecewise-linear trajectory
     mode: Literal["minco", "bypass"] = "minco"
-    #: keypoints refined from the splice step on (the rest of the chunk is dropped)
-    keypoints: int = Field(12, ge=2, le=64)
+    #: keypoints refined from the splice step on (the rest of the chunk is dropped). The default
+    #: keeps the whole chunk: the next request's future-action condition A^c (T_f steps, shifted
+    #: by up to delta_max) is read from this plan, and 12 keypoints left only ~5 steps beyond the
+    #: next request, so conditions shifted by 3 or more were silently absent
+    keypoints: int = Field(16, ge=2, le=64)
     #: "fixed_total" (default): keep the chunk's duration, redistribute it between pieces;
     #: "free": the paper's λ_T·T term, which may compress a slow chunk to half its steps and
     #: leave the executor without a plan before the next chunk arrives (see docs/ARCHITECTURE.md)

@@ -35,6 +35,22 @@ def test_refined_chunk_starts_on_the_committed_state():
     np.testing.assert_allclose(new.evaluate_pva(5.0), prev_traj.evaluate_pva(5.0), atol=1e-9)  # C² splice
 
 
+def test_refined_plan_reaches_far_enough_for_the_next_shifted_condition():
+    # The next request comes T_a - T_d steps later and reads A^c (T_f steps, shifted by up to
+    # delta_max) from this plan: the refined trajectory must cover it, or shifted conditions
+    # silently vanish (the policy then runs unconditioned).
+    cfg = StackConfig()
+    svc = RefinerService(cfg, {})
+    tm = cfg.timing
+    st = ExecState(episode=0, step=0, ee_pos=np.array([0.5, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
+                   committed_start_step=0, committed=np.zeros((0, 10), np.float32), active_chunk=-1, delta_last=-1, t_d=1)
+    msg, _ = svc.process(planned(1, 0), st)
+    traj = msg.trajectory.to_trajectory()
+    t_d, delta_max = 1, 4
+    next_request = tm.T_a - t_d
+    assert traj.t_end >= next_request + delta_max + tm.T_f - 1
+
+
 def test_too_late_chunk_passes_through_flagged():
     svc = RefinerService(StackConfig(), {})
     st = ExecState(episode=0, step=30, ee_pos=np.array([0.5, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
