@@ -40,7 +40,7 @@ import numpy as np
 
 from common.geometry import matrix_to_quat, matrix_to_rot6d, rot6d_to_matrix
 from common.robot import ACTION_DIM, Observation, Robot, RobotState
-from services.robot_sim.arm import FINGER_MAX, HOME_Q, ArmConfig, ArmController
+from services.robot_sim.arm import FINGER_MAX, ArmConfig, ArmController
 from services.robot_sim.tasks import make_task
 from services.robot_sim.tasks.base import TaskEpisode, segment_box_intersects
 
@@ -145,15 +145,7 @@ class IdealArm(TaskEpisode, Robot):
     def reset(self, seed: int) -> Observation:
         """Start a new episode; the same seed gives the simulator's initial object poses."""
         self.seed = int(seed)
-        rng = np.random.default_rng(self.seed)
-        mujoco.mj_resetData(self.model, self.data)
-        # Same draw order as the simulator: arm joints first, then the task's objects.
-        q0 = HOME_Q + rng.uniform(-0.05, 0.05, size=7)
-        self.arm.set_joints(q0, gripper=1.0)
-        mujoco.mj_kinematics(self.model, self.data)
-        self.task.initial_ee = self.arm.ee_pos()
-        self.task.reset(rng)
-        mujoco.mj_kinematics(self.model, self.data)
+        q0 = self.draw_initial_state(self.seed, mujoco.mj_kinematics)
         # graspable bodies and their grasp heights: the scripted expert's (needs the reset poses)
         self._grasp_dz = {}
         for j in self.task.expert_jobs():

@@ -18,7 +18,7 @@ import numpy as np
 
 from common.geometry import rot6d_to_matrix
 from common.robot import ACTION_DIM, Observation, Robot, RobotState
-from services.robot_sim.arm import HOME_Q, ArmConfig, ArmController
+from services.robot_sim.arm import ArmConfig, ArmController
 from services.robot_sim.tasks import make_task
 from services.robot_sim.tasks.base import TaskEpisode
 
@@ -86,14 +86,7 @@ class SimRobot(TaskEpisode, Robot):
     def reset(self, seed: int) -> Observation:
         """Start a new episode; the same seed gives the same initial state."""
         self.seed = int(seed)
-        rng = np.random.default_rng(self.seed)
-        mujoco.mj_resetData(self.model, self.data)
-        q0 = HOME_Q + rng.uniform(-0.05, 0.05, size=7)
-        self.arm.set_joints(q0, gripper=1.0)
-        mujoco.mj_forward(self.model, self.data)
-        self.task.initial_ee = self.arm.ee_pos()
-        self.task.reset(rng)
-        mujoco.mj_forward(self.model, self.data)
+        q0 = self.draw_initial_state(self.seed, mujoco.mj_forward)
         # Let objects settle under gravity with the arm held still.
         self.arm.set_joints(q0, gripper=1.0)
         mujoco.mj_step(self.model, self.data, nstep=50)

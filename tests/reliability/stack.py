@@ -48,6 +48,11 @@ class Record:
         with self.lock:
             return self.states[-1][1] if self.states else None
 
+    def accepted(self) -> int:
+        """Chunks the executor has accepted so far (-1 before the first exec/state)."""
+        st = self.last_state()
+        return -1 if st is None else st.counters.get("chunks_accepted", 0)
+
     def telemetry_since(self, service: str, t0: float) -> list[Telemetry]:
         with self.lock:
             return [m for t, m in self.telemetry[service] if t >= t0]

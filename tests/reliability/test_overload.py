@@ -62,11 +62,7 @@ def test_t_d_rises_with_injected_inference_latency(tmp_path):
     with Stack(tmp_path, clock="realtime", episodes=1, inject_latency_ms=INJECT_MS, name="latency") as s:
         rec = s.rec
 
-        def accepted() -> int:
-            st = rec.last_state()
-            return -1 if st is None else st.counters.get("chunks_accepted", 0)
-
-        assert wait_until(lambda: accepted() >= 6, 90, 0.05), s.log_text()[-3000:]
+        assert wait_until(lambda: rec.accepted() >= 6, 90, 0.05), s.log_text()[-3000:]
         st = rec.last_state()
         deltas = [m.delta_last for _, m in rec.states if m.delta_last >= 0]
         inf = rec.last_telemetry("inference")

@@ -17,11 +17,7 @@ def test_services_reconnect_after_a_router_restart(tmp_path):
     with Stack(tmp_path, clock="realtime", episodes=2, own_router=True, name="router") as s:
         rec = s.rec
 
-        def accepted() -> int:
-            st = rec.last_state()
-            return -1 if st is None else st.counters.get("chunks_accepted", 0)
-
-        assert wait_until(lambda: accepted() >= 3, 90, 0.05), s.log_text()[-3000:]
+        assert wait_until(lambda: rec.accepted() >= 3, 90, 0.05), s.log_text()[-3000:]
         pids = {name: s.pid(name) for name in SERVICES}
         st_kill = rec.last_state()
         s.kill_router()
@@ -31,7 +27,7 @@ def test_services_reconnect_after_a_router_restart(tmp_path):
         s.start_router()
         assert wait_for_port(s.endpoint, 15), "router did not come back"
         t_back = time.monotonic()
-        acc_back = accepted()
+        acc_back = rec.accepted()
 
         def resumed() -> bool:
             st = rec.last_state()

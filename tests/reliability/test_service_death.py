@@ -35,11 +35,7 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
     with Stack(tmp_path, clock="realtime", episodes=2, name=victim) as s:
         rec = s.rec
 
-        def accepted() -> int:
-            st = rec.last_state()
-            return -1 if st is None else st.counters.get("chunks_accepted", 0)
-
-        assert wait_until(lambda: accepted() >= 3, 90, 0.05), "the pipeline did not start:\n" + s.log_text()[-3000:]
+        assert wait_until(lambda: rec.accepted() >= 3, 90, 0.05), "the pipeline did not start:\n" + s.log_text()[-3000:]
         old_pid = s.pid(victim)
         assert old_pid is not None
         st_kill = rec.last_state()
@@ -53,14 +49,14 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
         assert wait_until(lambda: bool(new_incarnation()), 60, 0.02), f"{victim} was not restarted"
         # the first telemetry of the new process: it is up (the model is loaded before it runs)
         t_back = next(t for t, m in rec.telemetry[victim] if t >= t_kill and m.pid != old_pid)
-        acc_back = accepted()
-        assert wait_until(lambda: accepted() > acc_back, 10, 0.01), "the pipeline did not resume"
+        acc_back = rec.accepted()
+        assert wait_until(lambda: rec.accepted() > acc_back, 10, 0.01), "the pipeline did not resume"
         t_resume = next(t for t, m in rec.states_since(t_back) if m.counters.get("chunks_accepted", 0) > acc_back)
         resume_s = t_resume - t_back
         st_resume = rec.last_state()
         assert st_resume.episode == episode, "the episode ended before the pipeline resumed"
         # a few more chunks, then a clean stop (robot_sim writes the episode log)
-        wait_until(lambda: accepted() > acc_back + 2, 5, 0.05)
+        wait_until(lambda: rec.accepted() > acc_back + 2, 5, 0.05)
         assert s.alive("robot_sim")
         s.stop()
         assert not s.alive("robot_sim")

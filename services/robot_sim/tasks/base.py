@@ -22,7 +22,7 @@ import mujoco  # noqa: E402
 import numpy as np
 
 from common.geometry import matrix_to_rot6d, quat_to_matrix
-from services.robot_sim.arm import ArmConfig, arm_xml
+from services.robot_sim.arm import HOME_Q, ArmConfig, arm_xml
 
 EE_KEYS = [("ee_pos", 3), ("ee_rot6d", 6), ("gripper", 1)]
 MAX_OBSTACLES = 2
@@ -278,8 +278,24 @@ def sample_pair(rng: np.random.Generator, lo, hi, dmin: float, dmax: float, trie
 class TaskEpisode:
     """The episode API the robot_sim shell uses, delegated to ``self.task`` (see docs/HARDWARE.md).
 
-    A robot that runs a task supplies ``task``, ``ticks`` and ``control_hz``.
+    A robot that runs a task supplies ``task``, ``ticks`` and ``control_hz`` (and, for
+    :meth:`draw_initial_state`, ``model``, ``data`` and ``arm``).
     """
+
+    def draw_initial_state(self, seed: int, propagate) -> np.ndarray:  # noqa: ANN001
+        """Reset MuJoCo and draw the episode's initial state from ``seed``: the arm's joints
+        first, then the task's objects. Every robot draws in this one order, so a seed means
+        the same objects on the simulator and the ideal arm. ``propagate(model, data)`` updates
+        the derived quantities (``mj_forward`` or ``mj_kinematics``). Returns the arm joints."""
+        rng = np.random.default_rng(int(seed))
+        mujoco.mj_resetData(self.model, self.data)
+        q0 = HOME_Q + rng.uniform(-0.05, 0.05, size=7)
+        self.arm.set_joints(q0, gripper=1.0)
+        propagate(self.model, self.data)
+        self.task.initial_ee = self.arm.ee_pos()
+        self.task.reset(rng)
+        propagate(self.model, self.data)
+        return q0
 
     @property
     def time(self) -> float:
