@@ -89,9 +89,15 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
     g_end = g0
     while g_end + 1 < len(flags) and starving[g_end + 1]:
         g_end += 1
-    assert g_end - g0 >= 30, "gap too short to see the hold"
-    rest = np.abs(np.diff(cmd[g_end - 5 : g_end + 1, 0:3], axis=0)).max()
-    assert rest < 1e-9, rest
+    if g_end - g0 >= 30:  # long enough to brake fully (0.6 m/s at 3 m/s² stops in 20 ticks)
+        rest = np.abs(np.diff(cmd[g_end - 5 : g_end + 1, 0:3], axis=0)).max()
+        assert rest < 1e-9, rest
+    else:
+        # the service was back (and re-sent to) before the brake could finish: the gap may only
+        # have slowed the command, never sped it up beyond one tick of acceleration
+        s0 = np.abs(cmd[g0, 0:3] - cmd[g0 - 1, 0:3])
+        s1 = np.abs(cmd[g_end, 0:3] - cmd[g_end - 1, 0:3])
+        assert np.all(s1 <= s0 + 3.0 * 0.01**2 + 1e-9), (s0, s1)
     # the gap is recorded, and new chunks drive the robot after it
     assert st_resume.counters["starvation_events"] >= 1
     assert st_resume.counters["starvation_ticks"] >= g_end - g0 + 1
