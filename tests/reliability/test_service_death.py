@@ -102,4 +102,10 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
     assert st_resume.counters["starvation_events"] >= 1
     assert st_resume.counters["starvation_ticks"] >= g_end - g0 + 1
     after = chunk[g_end + 1 :]
-    assert after[after >= 0].size and after[after >= 0][0] > chunk[g0 - 1]
+    after = after[after >= 0]
+    assert after.size, "nothing drove the robot after the gap"
+    # the ticks just before the new chunk's effect step interpolate from the old chunk's last
+    # action to the new chunk's first and carry the old chunk's id: at most one step of them
+    bridge = int(np.argmax(after != chunk[g0 - 1])) if np.any(after != chunk[g0 - 1]) else after.size
+    assert bridge < 10, (bridge, after[:20])
+    assert after[bridge] > chunk[g0 - 1]
