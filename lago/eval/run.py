@@ -212,7 +212,29 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--name", help="run name (default: from the settings)")
     p.add_argument("--runs-dir", default=str(ROOT / "runs"))
     p.add_argument("--json", action="store_true", help="print the aggregate metrics as one JSON object")
+    p.add_argument("--param", action="append", default=[], metavar="SERVICE.KEY=VALUE", type=parse_param,
+                   help="override one service parameter, e.g. refiner.time_mode=fixed (YAML value; repeatable)")
     return p
+
+
+SERVICES = ("robot_sim", "inference", "planner", "refiner")
+
+
+def parse_param(text: str) -> tuple[str, str, object]:
+    """``service.key=value`` -> (service, key, value); the value is parsed as YAML."""
+    import yaml
+
+    name, sep, raw = text.partition("=")
+    svc, dot, key = name.strip().partition(".")
+    if not sep or not dot or not key:
+        raise argparse.ArgumentTypeError(f"expected SERVICE.KEY=VALUE, got {text!r}")
+    if svc not in SERVICES:
+        raise argparse.ArgumentTypeError(f"unknown service {svc!r} (one of {', '.join(SERVICES)})")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not valid YAML ({exc})") from None
+    return svc, key, value
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -222,6 +244,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     delay=args.delay, shift=args.shift, episodes=args.episodes, seed=args.seed, obstacles=args.obstacles,
                     guidance=args.guidance, inject_latency_ms=args.inject_latency_ms, device=args.device,
                     record=args.record, name=args.name)
+    for svc, key, value in args.param:
+        spec.extra_params.setdefault(svc, {})[key] = value
     command = "lago eval " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[2:]))
     try:
         agg, _, run_dir = run_eval(spec, Path(args.runs_dir), live=not args.json, command=command)

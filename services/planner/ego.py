@@ -86,6 +86,9 @@ class EgoParams:
     limit_tol: float = 1e-3  # relative tolerance on limits in the final check
     astar: AStarParams = field(default_factory=lambda: AStarParams(max_expansions=6000, heuristic_weight=1.5))
     snap_radius: int = 6  # A* endpoints in occupied cells move to a free cell this close
+    #: a goal closer to an obstacle than the clearance (a grasp next to it) is moved out along
+    #: the distance gradient by at most this much; the policy covers the rest after the hand-back
+    goal_push_max: float = 0.05
 
     def __post_init__(self) -> None:
         for n in ("lambda_s", "lambda_c", "lambda_f", "lambda_b", "ctrl_dt", "check_step", "out_dt"):
@@ -539,6 +542,19 @@ def _validate_vec(x, name: str) -> np.ndarray:
     return a
 
 
+def push_out(scene: Scene, p: np.ndarray, clearance: float, max_push: float, iters: int = 8) -> np.ndarray | None:
+    """The point near ``p`` with at least ``clearance`` to every obstacle, found by stepping along
+    the distance gradient, inside the workspace; None if that takes more than ``max_push``."""
+    q = np.asarray(p, dtype=np.float64).copy()
+    for _ in range(iters):
+        d, grad = scene.distance_gradient(q[None])
+        if d[0] >= clearance - 1e-9:
+            break
+        q = np.clip(q + (clearance - d[0] + 1e-4) * grad[0], scene.lo, scene.hi)
+    ok = float(scene.signed_distance(q)) >= clearance - 1e-6
+    return q if ok and float(np.linalg.norm(q - p)) <= max_push else None
+
+
 def plan(
     start_p: np.ndarray,
     goal: np.ndarray,
@@ -578,7 +594,11 @@ def plan(
 
     d_goal = float(scene.signed_distance(g)) if len(scene) else np.inf
     if d_goal < thr:
-        return fail("goal_blocked", min_clearance=d_goal)
+        g_free = push_out(scene, g, s_f + 0.005, prm.goal_push_max)
+        if g_free is None:
+            return fail("goal_blocked", min_clearance=d_goal)
+        stats["goal_pushed_m"] = float(np.linalg.norm(g_free - g))
+        g = g_free
     d_start = float(scene.signed_distance(p0)) if len(scene) else np.inf
     if d_start < scene.params.r_ee:
         return fail("start_in_collision", min_clearance=d_start)

@@ -130,6 +130,8 @@ class PlannerService(Service):
                                         v_ee=v_s, a_ee=a_s)
                 out = np.concatenate([acts[:i0], res.chunk[: len(acts) - i0]])
                 source, trigger, failed = res.source, res.reason, res.flagged
+                if res.flagged and res.plan_reason:
+                    trigger = f"{res.reason}: {res.plan_reason}"  # the episode log keeps why
         except ValueError as exc:  # bad geometry from a scene or chunk: pass through, flagged
             log.warning("planning failed for chunk %d: %s", chunk.request_id, exc)
             out, source, trigger, failed = acts, "policy", "error", True

@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from services.planner.collision import Scene
-from services.planner.ego import EgoParams, Limits, PlanResult, plan
+from services.planner.ego import EgoParams, Limits, PlanResult, plan, push_out
 
 __all__ = ["TriggerParams", "TriggerOutput", "GoalTrigger", "build_planned_chunk", "needs_planning"]
 
@@ -83,7 +83,13 @@ def needs_planning(scene: Scene, p_ee: np.ndarray, goal: np.ndarray, d_th: float
     p = _vec3(p_ee, "p_ee")
     g = _vec3(goal, "goal")
     d = float(np.linalg.norm(g - p))
-    los_free = scene.line_of_sight(p, g)
+    target = g
+    if len(scene) and float(scene.signed_distance(g)) < scene.params.r_ee:
+        # a goal that touches an obstacle (a grasp beside it) has no free line of sight at all:
+        # test the line to the nearest point clear of it; the policy covers the last centimetres
+        pushed = push_out(scene, g, scene.params.r_ee + 0.005, 0.05)
+        target = g if pushed is None else pushed
+    los_free = scene.line_of_sight(p, target)
     if not los_free:
         return True, "los_blocked", d, False
     if d > d_th:

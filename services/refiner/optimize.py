@@ -110,7 +110,7 @@ class RefineParams:
     max_iter: int = 20                  # L-BFGS iterations per solve
     rel_tol: float = 1e-3               # relative cost decrease over 2 iterations to stop
     tail: str = "free"                  # "free" or "stop"
-    time_mode: str = "free"             # "free" (λ_T ΣT) or "fixed_total" (ΣT = ΣT_init)
+    time_mode: str = "free"             # "free" (λ_T ΣT), "fixed_total" (ΣT = ΣT_init), "fixed" (T = T_init)
     waypoint_weight: float | None = None  # None: hard waypoints; else soft with this weight
     penalty_retries: int = 2
 
@@ -144,8 +144,8 @@ class RefineParams:
                 raise ValueError(f"{name}: must be an int >= 1, got {v!r}")
         if not (isinstance(self.penalty_retries, int) and self.penalty_retries >= 0):
             raise ValueError("penalty_retries: must be an int >= 0")
-        if self.time_mode not in ("free", "fixed_total"):
-            raise ValueError(f"time_mode: must be 'free' or 'fixed_total', got {self.time_mode!r}")
+        if self.time_mode not in ("free", "fixed_total", "fixed"):
+            raise ValueError(f"time_mode: must be 'free', 'fixed_total' or 'fixed', got {self.time_mode!r}")
         if self.tail not in ("free", "stop"):
             raise ValueError(f"tail: must be 'free' or 'stop', got {self.tail!r}")
         if self.waypoint_weight is not None:
@@ -449,9 +449,11 @@ class _Problem:
         # SI scaling of step-time quantities: E_SI = E_step / dt^5, T_SI = dt T_step.
         self.w_energy = params.lambda_energy * ew[self.spl] / dtv ** 5
         self.fixed_total = params.time_mode == "fixed_total"
+        self.fixed = params.time_mode == "fixed"
+        self.t_fixed = np.full(n, float(params.init_duration))  # replaced by refine()
         self.t_total = float(n * params.init_duration)  # replaced by refine() from init_durations
         # A fixed total makes λ_T ΣT a constant: drop it.
-        self.w_time = 0.0 if self.fixed_total else params.lambda_time * dtv
+        self.w_time = 0.0 if (self.fixed_total or self.fixed) else params.lambda_time * dtv
         self.lam_p = params.lambda_penalty
         # Penalty dims: spline dims with any finite limit.
         lo_s, hi_s, vm_s, am_s = lo[self.spl], hi[self.spl], vmax[self.spl], amax[self.spl]
@@ -518,7 +520,13 @@ class _Problem:
     def unpack(self, x):
         """Durations T, the chain-rule map of ∂/∂T to ∂/∂τ, and the waypoints."""
         n = self.n
-        if self.fixed_total:
+        if self.fixed:
+            t = self.t_fixed.copy()
+
+            def chain(g):  # the durations are not decision variables
+                return np.zeros_like(g)
+            self.last_dt_dtau = np.zeros(n)
+        elif self.fixed_total:
             e = np.exp(x[:n] - np.max(x[:n]))
             u = e / np.sum(e)
             r = self.t_total - n * self.t_min
@@ -686,7 +694,12 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     n = prob.n
     if durs is None:
         durs = np.full(n, params.init_duration)
-    if prob.fixed_total:
+    if prob.fixed:
+        if np.any(durs <= 0):
+            raise ValueError("init_durations: must be > 0")
+        prob.t_fixed = np.asarray(durs, dtype=np.float64).copy()
+        x = np.zeros(n)
+    elif prob.fixed_total:
         prob.t_total = float(np.sum(durs))
         if prob.t_total <= n * params.min_duration:
             raise ValueError("init_durations: total must exceed (K-1) * params.min_duration in "
@@ -706,7 +719,14 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     cost = float("nan")
     lam0 = prob.lam_p
     excess = {}
-    for attempt in range(params.penalty_retries + 1):
+    # fixed durations and hard waypoints leave nothing to optimize: the spline is the solve itself
+    attempts = 0 if (prob.fixed and not prob.soft) else params.penalty_retries + 1
+    if attempts == 0:
+        t, c = prob.build(x)
+        excess = _excess(c, t, params, params.check_samples)
+        cost = float(prob.fun(x)[0])
+        converged = True
+    for attempt in range(attempts):
         prob.lam_p = lam0 * (10.0 ** attempt)
         x_new, f_new, nit, conv, msg = lbfgs(prob.fun, x, max_iter=params.max_iter,
                                              rel_tol=params.rel_tol, past=2,

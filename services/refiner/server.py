@@ -35,10 +35,12 @@ class RefinerParams(BaseModel):
     #: by up to delta_max) is read from this plan, and 12 keypoints left only ~5 steps beyond the
     #: next request, so conditions shifted by 3 or more were silently absent
     keypoints: int = Field(16, ge=2, le=64)
-    #: "fixed_total" (default): keep the chunk's duration, redistribute it between pieces;
-    #: "free": the paper's λ_T·T term, which may compress a slow chunk to half its steps and
-    #: leave the executor without a plan before the next chunk arrives (see docs/ARCHITECTURE.md)
-    time_mode: Literal["free", "fixed_total"] = "fixed_total"
+    #: "fixed" (default): one step per piece, so the arm is at action k at step k as in the
+    #: demonstrations, and MINCO only shapes the path (C² at the splice, minimum jerk between);
+    #: "fixed_total": keep the chunk's duration, redistribute it between pieces (retiming cost
+    #: success: see docs/ARCHITECTURE.md); "free": the paper's λ_T·T term, which may compress a
+    #: slow chunk to half its steps and leave the executor without a plan
+    time_mode: Literal["free", "fixed_total", "fixed"] = "fixed"
     lambda_time: float = Field(5000.0, ge=0)
     #: soft waypoint weight (None: hard waypoints)
     waypoint_weight: float | None = Field(None, gt=0)

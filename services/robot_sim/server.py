@@ -189,6 +189,8 @@ class RobotSimService(Service):
             b_committed=np.array([r.committed if r.committed is not None else np.full((self.exec_cfg.T_f, 10), np.nan) for r in b]).reshape(-1, self.exec_cfg.T_f, 10),
             b_new=np.array([r.new for r in b]).reshape(-1, self.exec_cfg.T_f, 10),
             b_source=np.array([str(r.meta.get("source", "")) for r in b]),
+            b_trigger=np.array([str(r.meta.get("trigger", "")) for r in b]),
+            b_goal=np.array([r.goal for r in b]).reshape(-1, 3),
             b_refined=np.array([r.refined for r in b]),
             obstacles=json.dumps(self.robot.obstacles(), default=lambda a: np.asarray(a).tolist()),
         )

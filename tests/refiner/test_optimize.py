@@ -49,7 +49,8 @@ def test_hard_waypoints_met():
 
 
 @pytest.mark.parametrize("params", [RefineParams(), RefineParams(waypoint_weight=1e3),
-                                    RefineParams(time_mode="fixed_total"), RefineParams(tail="stop")])
+                                    RefineParams(time_mode="fixed_total"), RefineParams(time_mode="fixed"),
+                                    RefineParams(tail="stop")])
 def test_c2_continuity_at_the_splice(params):
     kp1, head1 = _chunk(2)
     prev, _ = refine(kp1, head1, params=params, t0=0.0)
@@ -247,6 +248,25 @@ def test_fixed_total_keeps_the_chunk_duration_and_stop_tail_stops():
     traj2, _ = refine(kp, head, params=RefineParams(tail="stop"))
     np.testing.assert_allclose(traj2.evaluate(traj2.t_end, 1), 0.0, atol=1e-9)
     np.testing.assert_allclose(traj2.evaluate(traj2.t_end, 2), 0.0, atol=1e-9)
+
+
+def test_fixed_time_keeps_every_keypoint_on_its_step():
+    kp, head = _chunk(15, noise=0.004)
+    kp[:, 9] = [1, 1, 1, 0, 0, 0, 0, 0]
+    traj, res = refine(kp, head, params=RefineParams(time_mode="fixed"), t0=20.0)
+    assert res.success and res.iterations == 0
+    np.testing.assert_allclose(traj.durations, 1.0)
+    # the action for step 20 + k is where the trajectory is at step 20 + k, gripper included
+    np.testing.assert_allclose(traj.evaluate(20.0 + np.arange(1, 8)), kp[1:], atol=1e-9)
+    # retiming moves where the arm is at each step; fixed time does not
+    moved, _ = refine(kp, head, params=RefineParams(time_mode="fixed_total"), t0=20.0)
+    assert np.abs(moved.evaluate(20.0 + np.arange(1, 8))[:, :3] - kp[1:, :3]).max() > 1e-4
+    # soft waypoints with fixed durations optimize the waypoints only
+    soft, res_s = refine(kp, head, params=RefineParams(time_mode="fixed", waypoint_weight=1e3), t0=20.0)
+    assert res_s.success and res_s.iterations > 0
+    np.testing.assert_allclose(soft.durations, 1.0)
+    with pytest.raises(ValueError, match="time_mode"):
+        RefineParams(time_mode="retimed")
 
 
 def test_gripper_step_stays_in_range():

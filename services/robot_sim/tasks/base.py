@@ -28,7 +28,16 @@ EE_KEYS = [("ee_pos", 3), ("ee_rot6d", 6), ("gripper", 1)]
 MAX_OBSTACLES = 2
 # Obstacle shapes (MuJoCo box half-extents): a pillar across the carry path and a block hanging
 # across the approach path. Sizes are fixed so the collision structures never need rebuilding.
-PILLAR_SIZE = np.array([0.03, 0.08, 0.16])
+# The pillar is 18 cm tall: above the carry height (TCP 11-16 cm with the object below it), so
+# it blocks the policy's path, but below the arm's wrist when the hand is down at a grasp (the
+# wrist is ~20 cm above the TCP). A 32 cm pillar next to the object left no top-down grasp the
+# arm could reach without resting its wrist on the pillar.
+PILLAR_SIZE = np.array([0.03, 0.08, 0.09])
+# Clearance between the pillar and the objects' footprints the placement aims for (the palm is
+# 20 cm wide), and the shortest carry path an obstacle episode draws (the objects are redrawn
+# from the task's own distribution until the pillar fits between them with that clearance).
+PILLAR_CLEARANCE = 0.08
+OBSTACLE_MIN_PATH = 0.30
 BLOCK_SIZE = np.array([0.05, 0.05, 0.04])
 
 
@@ -174,6 +183,13 @@ class Task:
         """Randomize objects and (if enabled) obstacles; the caller runs mj_forward after."""
         self.reset_objects(rng)
         mujoco.mj_kinematics(self.m, self.d)  # object poses below are read from the new state
+        if self.use_obstacles:
+            for _ in range(50):
+                a, b = self.carry_path()
+                if np.linalg.norm(b - a) >= OBSTACLE_MIN_PATH:
+                    break
+                self.reset_objects(rng)
+                mujoco.mj_kinematics(self.m, self.d)
         self._obstacles = []
         if self.use_obstacles:
             self._place_obstacles(rng)
@@ -221,7 +237,7 @@ class Task:
             clear = float(np.min(np.linalg.norm(out, axis=1))) if len(loc) else np.inf
             if clear > best_clear:
                 best, best_clear = c, clear
-            if clear >= 0.05:
+            if clear >= PILLAR_CLEARANCE:
                 break
         c = best
         pos = np.array([c[0], c[1], PILLAR_SIZE[2]])
