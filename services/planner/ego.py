@@ -600,7 +600,10 @@ def plan(
         stats["goal_pushed_m"] = float(np.linalg.norm(g_free - g))
         g = g_free
     d_start = float(scene.signed_distance(p0)) if len(scene) else np.inf
-    if d_start < scene.params.r_ee:
+    # a start closer than r_ee (the hand touching an obstacle, where the policy alone got stuck)
+    # is planned from: the curve only has to move away until it reaches the clearance; only a
+    # start inside an obstacle fails
+    if d_start <= 0.0:
         return fail("start_in_collision", min_clearance=d_start)
 
     T = _initial_duration(p0, v0, a0, g, lim, prm)

@@ -37,6 +37,8 @@ class PlannerParams(BaseModel):
     resolution: float = Field(0.02, gt=0)
     d_th: float = Field(0.15, gt=0)
     replan_goal_tol: float = Field(0.05, ge=0)
+    #: plans end this far above the predicted goal; the policy makes the final descent
+    approach_height: float = Field(0.06, ge=0)
     splice_lead: int = Field(1, ge=0, le=8)
 
 
@@ -70,7 +72,8 @@ class PlannerService(Service):
                                         lo=tuple(config.limits.workspace_lo), hi=tuple(config.limits.workspace_hi))
         self.limits = Limits(v_max=config.limits.v_max, a_max=config.limits.a_max)
         self.trigger = GoalTrigger(TriggerParams(d_th=self.p.d_th, replan_goal_tol=self.p.replan_goal_tol, dt=self.dt,
-                                                 lead_steps=0), limits=self.limits)
+                                                 lead_steps=0, approach_height=self.p.approach_height),
+                                   limits=self.limits)
         self.scene = self._build_scene(None)
         self.scene_id: int | None = None
         self.episode: int | None = None

@@ -38,6 +38,9 @@ class TriggerParams:
     dt: float = 0.1  # action period (s)
     lead_steps: int = 1  # chunk action k targets the plan at t + (k + lead_steps) * dt
     check_step: float = 0.01  # spatial step (m) of the kept-plan collision re-check
+    #: plans end this far above ĝ (a pre-grasp / pre-place point, as in the demonstrations): the
+    #: detour stays off the table, and the policy makes the final descent after the hand-back
+    approach_height: float = 0.06
 
     def __post_init__(self) -> None:
         if not (self.d_th > 0):
@@ -48,6 +51,8 @@ class TriggerParams:
             raise ValueError(f"dt must be positive, got {self.dt}")
         if self.lead_steps < 0:
             raise ValueError(f"lead_steps must be >= 0, got {self.lead_steps}")
+        if not (0.0 <= self.approach_height < self.d_th):
+            raise ValueError(f"approach_height must be in [0, d_th), got {self.approach_height}")
 
 
 @dataclass
@@ -193,8 +198,9 @@ class GoalTrigger:
                 tp_c = min(max(tp, 0.0), self.plan.duration)
                 v_ee = self.plan.velocity_at(tp_c)
                 a_ee = self.plan.acceleration_at(tp_c)
+        g_plan = np.clip(g + np.array([0.0, 0.0, prm.approach_height]), scene.lo, scene.hi)
         res = self._planner(
-            p, g, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self.ego_params
+            p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self.ego_params
         )
         if not res.success:
             self.reset()

@@ -172,6 +172,23 @@ def test_goal_inside_obstacle_fails_clearly():
     assert r.positions.shape == (0, 3)
 
 
+def test_goal_beside_an_obstacle_is_pushed_out_to_the_clearance():
+    # a grasp 6 cm above the box top: inside the 8 cm clearance, outside the box
+    sc = Scene(BOX)
+    goal = np.array([0.5, 0.0, 0.3 + 0.08 + 0.06])
+    r = plan([0.3, 0.0, 0.3], goal, sc)
+    assert r.success, r.reason
+    pushed = r.info["goal_pushed_m"]
+    assert 0.0 < pushed <= EgoParams().goal_push_max
+    np.testing.assert_allclose(r.positions[-1], r.goal, atol=1e-6)
+    assert np.linalg.norm(r.goal - goal) == pytest.approx(pushed)
+    assert sc.signed_distance(r.goal) >= sc.params.clearance
+    assert np.all(sc.signed_distance(r.positions) >= sc.params.r_ee)
+    # deeper than the push limit: still a clear failure
+    assert plan([0.3, 0.0, 0.3], [0.5, 0.0, 0.3 + 0.08 + 0.005], sc, params=EgoParams(goal_push_max=0.02)).reason \
+        == "goal_blocked"
+
+
 def test_start_in_collision_fails_clearly():
     sc = Scene(BOX)
     r = plan([0.5, 0.0, 0.3], [0.7, 0.2, 0.3], sc)

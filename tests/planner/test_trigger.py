@@ -108,3 +108,17 @@ def test_bad_input():
         tr.step(0.0, [0, 0], GOAL, Scene([]), _policy_chunk())
     with pytest.raises(ValueError, match="d_th"):
         TriggerParams(d_th=0)
+
+
+def test_goal_touching_an_obstacle_is_handed_back_once_near():
+    # a grasp 3 cm above the box top: no sphere of radius r_ee reaches it, so the line of sight
+    # is tested to the nearest point clear of the box; near it, the policy takes over
+    from services.planner.trigger import needs_planning
+
+    sc = Scene(BOX)
+    goal = np.array([0.5, 0.0, 0.3 + 0.08 + 0.03])
+    assert not sc.line_of_sight(goal + [0.0, 0.0, 0.1], goal)
+    do_plan, reason, _, los = needs_planning(sc, goal + [0.0, 0.0, 0.1], goal, 0.15)
+    assert not do_plan and reason == "near_goal" and los
+    # from the far side of the box the line is still blocked
+    assert needs_planning(sc, np.array([0.5, 0.0, 0.12]), goal, 0.3)[1] == "los_blocked"
