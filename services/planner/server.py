@@ -39,6 +39,10 @@ class PlannerParams(BaseModel):
     replan_goal_tol: float = Field(0.05, ge=0)
     #: plans end this far above the predicted goal; the policy makes the final descent
     approach_height: float = Field(0.06, ge=0)
+    #: goal mode: chunks the policy drives (near the goal, or where planning failed) still pass
+    #: the local filter with this clearance (the hand's half-width, no margin: a grasp beside an
+    #: obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
+    policy_filter_clearance: float | None = Field(0.04, gt=0)
     splice_lead: int = Field(1, ge=0, le=8)
 
 
@@ -75,6 +79,7 @@ class PlannerService(Service):
                                                  lead_steps=0, approach_height=self.p.approach_height),
                                    limits=self.limits)
         self.scene = self._build_scene(None)
+        self.filter_scene = self._build_filter_scene(None)
         self.scene_id: int | None = None
         self.episode: int | None = None
         # stale, duplicate and out-of-order messages are dropped before they reach the loop: a
@@ -96,9 +101,20 @@ class PlannerService(Service):
                                  lo=tuple(msg.workspace_lo), hi=tuple(msg.workspace_hi))
         return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
 
+    def _build_filter_scene(self, msg: SceneMsg | None):
+        from services.planner.collision import Scene, SceneParams
+
+        if self.p.mode != "goal" or self.p.policy_filter_clearance is None:
+            return None
+        lo, hi = (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
+        params = SceneParams(r_ee=self.p.policy_filter_clearance, s_m=0.0, resolution=self.p.resolution,
+                             lo=tuple(lo), hi=tuple(hi))
+        return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
+
     def set_scene(self, msg: SceneMsg) -> None:
         if msg.scene_id != self.scene_id:
             self.scene = self._build_scene(msg)
+            self.filter_scene = self._build_filter_scene(msg)
             self.scene_id = msg.scene_id
 
     def process(self, chunk: PolicyChunk, state: ExecState | None) -> tuple[PlannedChunk, bool]:
@@ -135,6 +151,11 @@ class PlannerService(Service):
                 source, trigger, failed = res.source, res.reason, res.flagged
                 if res.flagged and res.plan_reason:
                     trigger = f"{res.reason}: {res.plan_reason}"  # the episode log keeps why
+                if res.source == "policy" and self.filter_scene is not None and len(self.filter_scene):
+                    filt = local_filter(out[i0:], p_s, self.filter_scene)
+                    if filt.changed:
+                        out = np.concatenate([acts[:i0], filt.chunk])
+                        source = "local_filter"
         except ValueError as exc:  # bad geometry from a scene or chunk: pass through, flagged
             log.warning("planning failed for chunk %d: %s", chunk.request_id, exc)
             out, source, trigger, failed = acts, "policy", "error", True

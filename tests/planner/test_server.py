@@ -35,11 +35,24 @@ def test_modes_on_a_chunk_through_a_wall(mode, source, clear):
 
 
 def test_goal_inside_obstacle_passes_through_flagged():
-    svc = PlannerService(StackConfig(), {"mode": "goal"})
+    # the paper's goal mode: a failed plan hands the policy chunk through unchanged, flagged
+    svc = PlannerService(StackConfig(), {"mode": "goal", "policy_filter_clearance": None})
     svc.set_scene(WALL)
     msg, failed = svc.process(through_wall(goal=(0.5, 0.0, 0.15)), None)
     assert failed and msg.plan_failed and msg.source == "policy"
     np.testing.assert_array_equal(msg.actions, through_wall().actions)
+
+
+def test_policy_chunks_in_goal_mode_pass_the_filter():
+    # by default the chunk the policy drives is still kept off the obstacle, with the hand's
+    # half-width as clearance; orientation and gripper stay the policy's
+    svc = PlannerService(StackConfig(), {"mode": "goal"})
+    svc.set_scene(WALL)
+    msg, failed = svc.process(through_wall(goal=(0.5, 0.0, 0.15)), None)
+    assert failed and msg.source == "local_filter" and msg.trigger.startswith("plan_failed")
+    d = svc.scene.signed_distance(msg.actions[:, :3].astype(np.float64))
+    assert d.min() >= 0.04 - 1e-3
+    np.testing.assert_array_equal(msg.actions[:, 3:], through_wall().actions[:, 3:])
 
 
 def test_service_plans_over_zenoh(serve):
