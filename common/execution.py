@@ -237,6 +237,9 @@ class Request:
     images: dict[str, np.ndarray]  # camera -> (T_o, H, W, 3) uint8
     future_actions: np.ndarray | None  # A^c, (T_f, 10) float32, or None
     deadline_step: int  # a chunk taking effect after this step is stale
+    #: the step the answer will take effect at when the executor knows it in advance (stepped
+    #: clock: t + d); None in realtime, where it depends on when the answer arrives
+    effect_step: int | None = None
 
 
 @dataclass(frozen=True)
@@ -727,6 +730,7 @@ class Executor:
             images=images,
             future_actions=None if cond is None else cond.astype(np.float32),
             deadline_step=step + cfg.usable,
+            effect_step=step + cfg.stepped_delay if cfg.mode == "stepped" else None,
         )
         aligned = cond if s == 0 else self._committed_slice(step, cfg.T_f)
         self._pending[rid] = _Pending(req, cond, aligned)

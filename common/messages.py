@@ -99,6 +99,9 @@ class PolicyRequest(Message):
     )
     future_actions: Actions | None = None  # A^c_t, (T_f, D_a), absent on the first request
     deadline_step: int = Field(ge=0)
+    #: the step the answer will take effect at, when the executor knows it in advance (stepped
+    #: clock: obs_step + d); None in realtime. The planner and refiner splice there.
+    effect_step: int | None = Field(None, ge=0)
 
     @field_validator("obs")
     @classmethod
@@ -121,6 +124,18 @@ class PolicyChunk(Message):
     variant: str = Field(max_length=32)
     model_id: str = Field(max_length=128)
     inference_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
+    effect_step: int | None = Field(None, ge=0)  # copied from the request
+
+    def splice_step(self, state: "ExecState | None", lead: int) -> int:
+        """The step this chunk will take effect at, as the planner and refiner predict it: the
+        request's ``effect_step`` when the executor announced one (stepped clock: exact, so a
+        stepped run does not depend on which ``exec/state`` a service happened to see), else
+        ``lead`` steps after the newest state; never before ``obs_step``."""
+        if self.effect_step is not None:
+            return max(self.obs_step, self.effect_step)
+        if state is None:
+            return self.obs_step
+        return max(self.obs_step, state.step + lead)
 
 
 Source = Literal["policy", "planner", "local_filter"]

@@ -104,6 +104,15 @@ def stepped(d: int = 0, **kw) -> tuple[Executor, TrackerRobot]:
     return ex, robot
 
 
+def test_stepped_requests_announce_their_effect_step():
+    ex, _ = stepped(d=3)
+    log: list = []
+    drive_stepped(ex, 200, lambda q: tagged_chunk(q.obs_step, q.request_id), log)
+    assert log and all(q.effect_step == q.obs_step + 3 for q, _ in log)
+    # and the chunk took effect exactly there
+    assert all(b.effect_step == b.obs_step + 3 for b in ex.boundaries if b.accepted)
+
+
 def manual_realtime(**kw) -> tuple[Executor, TrackerRobot, ManualTime]:
     mt = ManualTime()
     cfg = ExecutorConfig(mode="realtime", **kw)

@@ -5,8 +5,8 @@ the paper's Local baseline (project colliding actions, short A* detours); ``goal
 goal-directed planning (trigger on a blocked line of sight or a far goal, EGO-style B-spline).
 
 Timing: a chunk answers observation step t but can only take effect after the executor's current
-step, so planning starts from the committed plan's state at the *splice step* (the step after the
-newest ``exec/state``). Actions before the splice step are in the past and kept as the policy
+step, so planning starts from the committed plan's state at the *splice step* (the request's
+announced ``effect_step`` on the stepped clock, else the step after the newest ``exec/state``). Actions before the splice step are in the past and kept as the policy
 made them (the executor drops them). Planning failures pass the policy chunk through, flagged.
 """
 
@@ -129,7 +129,7 @@ class PlannerService(Service):
         acts = np.asarray(chunk.actions, dtype=np.float64)
         if state is not None and state.episode != chunk.episode:
             state = None
-        splice = chunk.obs_step if state is None else max(chunk.obs_step, state.step + self.p.splice_lead)
+        splice = chunk.splice_step(state, self.p.splice_lead)
         i0 = min(splice - chunk.obs_step, len(acts) - 1)
         p_s, v_s, a_s = splice_state(state, splice, self.dt)
         if p_s is None:

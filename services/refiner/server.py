@@ -1,7 +1,8 @@
 """Refiner service: ``chunk/planned`` -> MINCO refinement -> ``chunk/exec``.
 
-The splice step is predicted from the newest ``exec/state``: the chunk can take effect at the
-step after the one the executor is in (never before the chunk's own observation step). The
+The splice step is the request's announced ``effect_step`` (stepped clock), else predicted
+from the newest ``exec/state``: the chunk can take effect at the step after the one the executor
+is in (never before the chunk's own observation step). The
 refinement starts from the committed plan's position, velocity and acceleration at that step, so
 consecutive chunks join C²; the executor starts the trajectory no earlier than its ``t0``.
 A chunk that cannot be refined passes through as its keypoints, flagged and counted.
@@ -98,7 +99,7 @@ class RefinerService(Service):
         if self.p.mode == "bypass":
             traj = Trajectory.from_keypoints(float(chunk.obs_step), acts, "linear")
             return self._msg(base, traj, chunk.actions, t0, False), "bypass"
-        splice = chunk.obs_step if state is None else max(chunk.obs_step, state.step + self.p.splice_lead)
+        splice = chunk.splice_step(state, self.p.splice_lead)
         i0 = splice - chunk.obs_step
         kp = acts[i0 : i0 + self.p.keypoints]
         if len(kp) < 2:

@@ -74,7 +74,8 @@ def state_message(s: ExecutorState) -> ExecState:
 
 def request_message(r: Request) -> PolicyRequest:
     return PolicyRequest(request_id=r.request_id, episode=r.episode, obs_step=r.obs_step, obs=r.observations,
-                         images=dict(r.images), future_actions=r.future_actions, deadline_step=r.deadline_step)
+                         images=dict(r.images), future_actions=r.future_actions, deadline_step=r.deadline_step,
+                         effect_step=r.effect_step)
 
 
 def make_robot(p: RobotSimParams):

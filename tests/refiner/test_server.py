@@ -35,6 +35,28 @@ def test_refined_chunk_starts_on_the_committed_state():
     np.testing.assert_allclose(new.evaluate_pva(5.0), prev_traj.evaluate_pva(5.0), atol=1e-9)  # C² splice
 
 
+def test_announced_effect_step_fixes_the_splice_whatever_state_was_seen():
+    # stepped clock: the executor announces t + d, so the splice does not depend on which
+    # exec/state the refiner happened to have (the source of run-to-run differences before)
+    svc = RefinerService(StackConfig(), {})
+    prev = svc.process(planned(1, 0, 0.01), None)[0].trajectory.to_trajectory()
+    starts = []
+    for seen in (3, 4, 6):
+        st = ExecState(episode=0, step=seen, ee_pos=np.array([0.54, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3),
+                       gripper=1.0, committed_start_step=seen,
+                       committed=prev.evaluate(np.arange(seen, seen + 6.0)).astype(np.float32),
+                       committed_traj=TrajectoryMsg.from_trajectory(prev), active_chunk=1, delta_last=3, t_d=3)
+        chunk = planned(2, 3, 0.012).model_copy(update={"effect_step": 6})
+        msg = svc.process(chunk, st)[0]
+        assert msg.effect_step == 6
+        starts.append(msg.trajectory.to_trajectory())
+    assert all(t.t0 == 6 for t in starts)
+    for t in starts[1:]:
+        np.testing.assert_allclose(t.coeffs, starts[0].coeffs, atol=1e-12)
+    # without the announcement the newest state decides (realtime)
+    assert planned(2, 3).splice_step(st, 1) == 7
+
+
 def test_refined_plan_reaches_far_enough_for_the_next_shifted_condition():
     # The next request comes T_a - T_d steps later and reads A^c (T_f steps, shifted by up to
     # delta_max) from this plan: the refined trajectory must cover it, or shifted conditions
