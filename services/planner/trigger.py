@@ -41,6 +41,10 @@ class TriggerParams:
     #: plans end this far above ĝ (a pre-grasp / pre-place point, as in the demonstrations): the
     #: detour stays off the table, and the policy makes the final descent after the hand-back
     approach_height: float = 0.06
+    #: hold the gripper where it was when the plan started: ĝ is where the next gripper event
+    #: happens, so none belongs on the way there (a policy far from its demonstrations' states
+    #: otherwise opened the gripper mid-carry and dropped the object)
+    hold_gripper: bool = True
 
     def __post_init__(self) -> None:
         if not (self.d_th > 0):
@@ -141,11 +145,21 @@ class GoalTrigger:
         self.plan: PlanResult | None = None
         self.plan_t0: float = 0.0
         self.plan_goal: np.ndarray | None = None
+        self.plan_grip: float | None = None  # the gripper command held while plans drive
 
     def reset(self) -> None:
         self.plan = None
         self.plan_goal = None
         self.plan_t0 = 0.0
+        self.plan_grip = None
+
+    def _chunk_from_plan(self, plan: PlanResult, t_rel: float, pc: np.ndarray) -> np.ndarray:
+        chunk = build_planned_chunk(plan, t_rel, pc, self.params.dt, self.params.lead_steps)
+        if self.params.hold_gripper:
+            if self.plan_grip is None:
+                self.plan_grip = float(pc[0, 9])
+            chunk[:, 9] = self.plan_grip
+        return chunk
 
     def _kept_plan_collides(self, scene: Scene, t_plan: float) -> bool:
         assert self.plan is not None and self.plan.spline is not None
@@ -189,7 +203,7 @@ class GoalTrigger:
             elif self._kept_plan_collides(scene, tp):
                 cause = "plan_collides"
             else:
-                chunk = build_planned_chunk(self.plan, tp, pc, prm.dt, prm.lead_steps)
+                chunk = self._chunk_from_plan(self.plan, tp, pc)
                 return TriggerOutput(
                     "planner", "keep_plan", chunk, d_goal=d, los_free=los, plan=self.plan
                 )
@@ -211,7 +225,7 @@ class GoalTrigger:
         self.plan = res
         self.plan_t0 = float(t)
         self.plan_goal = g.copy()
-        chunk = build_planned_chunk(res, 0.0, pc, prm.dt, prm.lead_steps)
+        chunk = self._chunk_from_plan(res, 0.0, pc)
         return TriggerOutput(
             "planner", reason, chunk, replanned=True, replan_cause=cause, d_goal=d, los_free=los, plan=res
         )

@@ -48,7 +48,8 @@ def test_state_machine_transitions():
     pc = _policy_chunk()
     o = tr.step(0.0, START, GOAL, sc, pc)
     assert (o.source, o.reason, o.replanned, o.replan_cause) == ("planner", "los_blocked", True, "new")
-    assert np.array_equal(o.chunk[:, 3:], pc[:, 3:])
+    assert np.array_equal(o.chunk[:, 3:9], pc[:, 3:9])
+    assert np.all(o.chunk[:, 9] == pc[0, 9])  # the gripper is held while the plan drives
     assert sc.signed_distance(o.chunk[:, :3]).min() >= sc.params.clearance - 1e-9
     first_plan = tr.plan
     # Follow the plan: kept across cycles, no re-plan.
@@ -122,3 +123,21 @@ def test_goal_touching_an_obstacle_is_handed_back_once_near():
     assert not do_plan and reason == "near_goal" and los
     # from the far side of the box the line is still blocked
     assert needs_planning(sc, np.array([0.5, 0.0, 0.12]), goal, 0.3)[1] == "los_blocked"
+
+
+def test_gripper_held_across_kept_plans_and_released_at_the_hand_back():
+    sc = Scene(BOX)
+    tr = GoalTrigger()
+    pc = _policy_chunk()
+    pc[:, 9] = 0.0  # closed on an object
+    o = tr.step(0.0, START, GOAL, sc, pc)
+    opening = _policy_chunk(seed=1)
+    opening[:, 9] = np.linspace(0.0, 1.0, 16)  # the policy starts opening mid-carry
+    o2 = tr.step(0.1, o.chunk[0, :3], GOAL, sc, opening)
+    assert o2.reason == "keep_plan" and np.all(o2.chunk[:, 9] == 0.0)
+    # near the goal the policy has the gripper again
+    o3 = tr.step(o.plan.duration, GOAL - [0.05, 0.0, 0.0], GOAL, sc, opening)
+    assert o3.source == "policy" and np.array_equal(o3.chunk, opening)
+    # and the paper's behaviour (gripper from the policy) is one switch away
+    free = GoalTrigger(TriggerParams(hold_gripper=False))
+    assert np.array_equal(free.step(0.0, START, GOAL, sc, opening).chunk[:, 9], opening[:, 9])
