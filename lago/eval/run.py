@@ -218,6 +218,35 @@ def parser() -> argparse.ArgumentParser:
 
 
 SERVICES = ("robot_sim", "inference", "planner", "refiner")
+#: each service's parameter model, to refuse a bad --param before any process starts (a service
+#: that fails its own validation would only be restarted over and over by the launcher)
+PARAM_MODELS = {
+    "robot_sim": "services.robot_sim.server:RobotSimParams",
+    "inference": "services.inference.server:InferenceParams",
+    "planner": "services.planner.server:PlannerParams",
+    "refiner": "services.refiner.server:RefinerParams",
+}
+
+
+def check_params(extra: dict) -> None:
+    """Raise ValueError naming the key when an override is not a parameter of its service or
+    has a value the service would refuse."""
+    import importlib
+
+    from pydantic import ValidationError
+
+    for svc, params in extra.items():
+        mod, _, cls = PARAM_MODELS[svc].partition(":")
+        model = getattr(importlib.import_module(mod), cls)
+        for key, value in params.items():
+            if key not in model.model_fields:
+                raise ValueError(f"--param {svc}.{key}: {svc} has no parameter {key!r} "
+                                 f"(it has: {', '.join(sorted(model.model_fields))})")
+            try:
+                model.__pydantic_validator__.validate_assignment(model.model_construct(), key, value)
+            except ValidationError as exc:
+                msg = exc.errors()[0].get("msg", str(exc))
+                raise ValueError(f"--param {svc}.{key}={value!r}: {msg}") from None
 
 
 def parse_param(text: str) -> tuple[str, str, object]:
@@ -246,6 +275,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     record=args.record, name=args.name)
     for svc, key, value in args.param:
         spec.extra_params.setdefault(svc, {})[key] = value
+    try:
+        check_params(spec.extra_params)
+    except ValueError as exc:
+        print(f"lago eval: {exc}", file=sys.stderr)
+        return 2
     command = "lago eval " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[2:]))
     try:
         agg, _, run_dir = run_eval(spec, Path(args.runs_dir), live=not args.json, command=command)
