@@ -262,8 +262,18 @@ class RobotSimService(Service):
         last_req: dict = {}
 
         def on_request(r: Request) -> None:  # control thread
-            last_req["msg"], last_req["t"] = request_message(r), time.monotonic()
-            pubs["request"].put(last_req["msg"])
+            try:
+                msg = request_message(r)
+            except ValueError as exc:
+                # an observation the wire refuses (an object thrown out of the scene by an
+                # unstable contact): no request; the episode ends as a failure at its next check
+                ctx.counters.inc("bad_observations")
+                log.error("episode %d step %d: observation not sendable, request dropped: %s", r.episode, r.obs_step,
+                          str(exc).splitlines()[-1])
+                ex.abandon_pending()
+                return
+            last_req["msg"], last_req["t"] = msg, time.monotonic()
+            pubs["request"].put(msg)
 
         ex = Executor(self.robot, self.exec_cfg, on_request=on_request)
         # A pipeline service that (re)appears has missed the request in flight, or its answer died

@@ -202,3 +202,17 @@ def test_box_order_matters(sims):
     sim.task.set_free("blue", [s2[0], s2[1], 0.03])
     _settle(sim, 30)
     assert sim.success() and not sim.failed()
+
+
+def test_an_object_thrown_out_of_the_scene_ends_the_episode_as_a_failure():
+    import mujoco
+
+    sim = SimRobot("pick_place", seed=0, obstacles=True)
+    try:
+        sim.reset(4)
+        assert not sim.failed() and not sim.done()
+        sim.task.set_free("cube", [-1047.0, 3.0, 0.02], [1.0, 0.0, 0.0, 0.0])
+        mujoco.mj_forward(sim.model, sim.data)
+        assert sim.object_lost() and sim.failed() and sim.done() and not sim.success()
+    finally:
+        sim.close()

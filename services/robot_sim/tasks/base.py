@@ -38,6 +38,8 @@ PILLAR_SIZE = np.array([0.03, 0.08, 0.09])
 # from the task's own distribution until the pillar fits between them with that clearance).
 PILLAR_CLEARANCE = 0.08
 OBSTACLE_MIN_PATH = 0.30
+# |task observation| beyond this (m, or unit-vector components) means an object left the scene
+OBJECT_LOST_M = 5.0
 BLOCK_SIZE = np.array([0.05, 0.05, 0.04])
 
 
@@ -326,7 +328,13 @@ class TaskEpisode:
         return bool(self.task.success())
 
     def failed(self) -> bool:
-        return bool(self.task.failed())
+        return bool(self.task.failed()) or self.object_lost()
+
+    def object_lost(self) -> bool:
+        """An object left the scene (non-finite or metres away): an unstable contact, e.g. one
+        squeezed between the fingers and an obstacle, threw it. Unrecoverable."""
+        obs = np.asarray(self.task.task_obs(), dtype=np.float64)
+        return bool(not np.all(np.isfinite(obs)) or np.abs(obs).max() > OBJECT_LOST_M)
 
     def done(self) -> bool:
         """Success, unrecoverable failure, or the time limit reached."""
