@@ -34,10 +34,11 @@ MAX_OBSTACLES = 2
 # arm could reach without resting its wrist on the pillar.
 PILLAR_SIZE = np.array([0.03, 0.08, 0.09])
 # Clearance between the pillar and the objects' footprints the placement aims for (the palm is
-# 20 cm wide), and the shortest carry path an obstacle episode draws (the objects are redrawn
-# from the task's own distribution until the pillar fits between them with that clearance).
-PILLAR_CLEARANCE = 0.08
-OBSTACLE_MIN_PATH = 0.30
+# 20 cm wide: at 8 cm it touched the pillar in grasps across the path), and the shortest carry
+# path an obstacle episode draws (the objects are redrawn from the task's own distribution
+# until the pillar fits between them with that clearance).
+PILLAR_CLEARANCE = 0.11
+OBSTACLE_MIN_PATH = 0.34
 # |task observation| beyond this (m, or unit-vector components) means an object left the scene
 OBJECT_LOST_M = 5.0
 BLOCK_SIZE = np.array([0.05, 0.05, 0.04])
