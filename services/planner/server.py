@@ -32,7 +32,10 @@ class PlannerParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     mode: Literal["none", "local", "goal"] = "goal"
-    r_ee: float = Field(0.05, gt=0)
+    #: the hand as a sphere around the TCP: the palm is 20 cm wide across the fingers, so a
+    #: 5 cm sphere let it hit obstacles the plan was clear of (153 contact onsets in 20 obstacle
+    #: episodes against 57 with 9 cm; docs/ARCHITECTURE.md)
+    r_ee: float = Field(0.09, gt=0)
     s_m: float = Field(0.03, ge=0)
     resolution: float = Field(0.02, gt=0)
     d_th: float = Field(0.15, gt=0)
@@ -40,9 +43,9 @@ class PlannerParams(BaseModel):
     #: plans end this far above the predicted goal; the policy makes the final descent
     approach_height: float = Field(0.06, ge=0)
     #: goal mode: chunks the policy drives (near the goal, or where planning failed) still pass
-    #: the local filter with this clearance (the hand's half-width, no margin: a grasp beside an
-    #: obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
-    policy_filter_clearance: float | None = Field(0.04, gt=0)
+    #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
+    #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
+    policy_filter_clearance: float | None = Field(0.08, gt=0)
     splice_lead: int = Field(1, ge=0, le=8)
 
 

@@ -51,7 +51,7 @@ def test_policy_chunks_in_goal_mode_pass_the_filter():
     msg, failed = svc.process(through_wall(goal=(0.5, 0.0, 0.15)), None)
     assert failed and msg.source == "local_filter" and msg.trigger.startswith("plan_failed")
     d = svc.scene.signed_distance(msg.actions[:, :3].astype(np.float64))
-    assert d.min() >= 0.04 - 1e-3
+    assert d.min() >= svc.p.policy_filter_clearance - 1e-3
     np.testing.assert_array_equal(msg.actions[:, 3:], through_wall().actions[:, 3:])
 
 
