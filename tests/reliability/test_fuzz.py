@@ -261,7 +261,11 @@ def run_episode(tmp_path, name: str, fuzz: dict[str, list[bytes]] | None, seed: 
     is still up, publishing telemetry, while the counts are checked.
     """
     episodes = 1 if fuzz is None else 2
-    with Stack(tmp_path, clock="stepped", episodes=episodes, seed=1000, name=name, stop_with_robot=False) as s:
+    # an episode long enough to fuzz through: with the obstacles and no planner the policy runs
+    # into the pillar and times out (30 s of sim time), where a clean grasp ends in a few seconds
+    extra = {"robot_sim": {"obstacles": True}, "planner": {"mode": "none"}}
+    with Stack(tmp_path, clock="stepped", episodes=episodes, seed=1000, name=name, stop_with_robot=False,
+               extra_params=extra) as s:
         rec = s.rec
         assert wait_until(lambda: rec.last_state() is not None, 90, 0.02), s.log_text()[-3000:]
         pids = {n: s.pid(n) for n in ("robot_sim", "inference", "planner", "refiner")}
@@ -408,7 +412,9 @@ def test_refiner_survives_a_refinement_beyond_the_wire_bounds():
     from common.config import StackConfig
     from services.refiner.server import RefinerService
 
-    svc = RefinerService(StackConfig(), {})
+    # retimed pieces (fixed_total) can overshoot far; with one step per piece these keypoints
+    # stay inside the bound
+    svc = RefinerService(StackConfig(), {"time_mode": "fixed_total"})
     acts = np.tile(np.r_[0.5, 0, 0.3, 1, 0, 0, 0, 1, 0, 0.5], (16, 1)).astype(np.float32)
     # rot6d keypoints anywhere up to the bound: the quintic between them overshoots to about -11
     acts[:, 3:9] = np.random.default_rng(0).uniform(-9.9, 9.9, (16, 6))
