@@ -3,16 +3,18 @@
 Each chunk is a window of 8 consecutive actions (the T_a actions that will be executed) with
 Gaussian noise added, as a policy would produce them. Its start state (p, v, a) is taken from
 the clean actions by backward finite differences at the window's first step, playing the part
-of the committed trajectory. Every chunk is refined with time optimization (default
-``RefineParams``); the benchmark reports refine time percentiles and the fraction of refined
-trajectories within all bounds (box, gripper range, per-axis v/a limits, checked densely).
+of the committed trajectory. Every chunk is refined in the refiner service's ``time_mode``
+(``fixed`` unless ``--time-mode`` says otherwise; ``all`` runs the three modes interleaved on the
+same chunks, so their times compare); the benchmark reports refine time percentiles and the
+fraction of refined trajectories within all bounds (box, gripper range, per-axis v/a limits,
+checked densely).
 
 Without ``--dataset`` the chunks come from synthetic pick-and-place motions: minimum-jerk
 segments between random waypoints in the workspace, with grasp/release pauses and gripper
 steps, sampled at Δt. With ``--dataset PATH`` windows are drawn from ``data/action`` of a zarr
 dataset in the project's layout (within episodes, per ``meta/episode_ends``).
 
-Usage: ``python -m lago.bench.refiner [--chunks 200] [--seed 0] [--dataset PATH] [--json]``.
+Usage: ``lago bench refiner [--chunks 200] [--seed 0] [--dataset PATH] [--time-mode MODE|all] [--json]``.
 """
 
 from __future__ import annotations
@@ -26,8 +28,13 @@ import numpy as np
 
 from common.geometry import matrix_to_rot6d
 from services.refiner.optimize import RefineParams, refine
+from services.refiner.server import RefinerParams
 
-__all__ = ["make_demo", "make_windows", "windows_from_dataset", "run", "main"]
+__all__ = ["make_demo", "make_windows", "windows_from_dataset", "run", "compare_modes", "main"]
+
+TIME_MODES = ("fixed", "fixed_total", "free")
+#: what the refiner service runs unless configured otherwise
+SERVICE_TIME_MODE = RefinerParams.model_fields["time_mode"].default
 
 T_A = 8        # keypoints per chunk
 HISTORY = 2    # preceding steps used for the start state's finite differences
@@ -199,8 +206,34 @@ def run(chunks: np.ndarray | None = None, n: int = 200, seed: int = 0, params: R
         "_mean_iterations": float(np.mean(iters)),
         "_mean_duration_steps": float(np.mean(durs)),
         "_n": int(len(ms)),
+        "_ms": ms,
         "_failures": reasons,
     }
+
+
+def compare_modes(chunks: np.ndarray, seed: int = 0, modes: tuple[str, ...] = TIME_MODES,
+                  rounds: int = 5) -> dict[str, dict]:
+    """Every mode on the same chunks, in ``rounds`` interleaved slices so that a noisy neighbour
+    on the machine slows all of them alike; returns :func:`run`'s figures per mode."""
+    chunks = np.asarray(chunks, dtype=np.float64)
+    slices = np.array_split(np.arange(len(chunks)), min(rounds, len(chunks)))
+    parts: dict[str, list[dict]] = {m: [] for m in modes}
+    for i, idx in enumerate(slices):
+        for m in modes:
+            parts[m].append(run(chunks[idx], n=len(idx), seed=seed + i, params=RefineParams(time_mode=m)))
+    out = {}
+    for m, rs in parts.items():
+        ms = np.concatenate([r["_ms"] for r in rs])
+        n = np.array([r["_n"] for r in rs])
+        out[m] = {
+            "p50_ms": float(np.percentile(ms, 50)),
+            "p95_ms": float(np.percentile(ms, 95)),
+            "bounds_ok_rate": float(np.sum([r["bounds_ok_rate"] * k for r, k in zip(rs, n)]) / n.sum()),
+            "_mean_iterations": float(np.sum([r["_mean_iterations"] * k for r, k in zip(rs, n)]) / n.sum()),
+            "_mean_duration_steps": float(np.sum([r["_mean_duration_steps"] * k for r, k in zip(rs, n)]) / n.sum()),
+            "_n": int(n.sum()),
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -209,15 +242,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed for chunks and noise (default 0)")
     ap.add_argument("--dataset", type=str, default=None,
                     help="zarr dataset to draw action windows from (default: synthetic demos)")
+    ap.add_argument("--time-mode", default=SERVICE_TIME_MODE, choices=[*TIME_MODES, "all"],
+                    help=f"MINCO time handling (default {SERVICE_TIME_MODE!r}, the refiner service's); "
+                         "'all' compares the three on the same chunks")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     args = ap.parse_args(argv)
     if args.chunks < 1:
         ap.error("--chunks must be >= 1")
     chunks = windows_from_dataset(args.dataset, args.chunks, args.seed) if args.dataset else None
-    r = run(chunks, n=args.chunks, seed=args.seed, progress=not args.json)
+    if chunks is None:
+        chunks = make_windows(args.chunks, args.seed)
+    if args.time_mode == "all":
+        res = compare_modes(chunks, seed=args.seed)
+        if args.json:
+            print(json.dumps({m: {k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")} for m, r in res.items()}))
+            return 0
+        print(f"{'time_mode':<13}{'p50 ms':>9}{'p95 ms':>9}{'bounds ok':>11}{'iters':>8}{'steps':>8}")
+        for m, r in res.items():
+            print(f"{m:<13}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['bounds_ok_rate']:>11.3f}"
+                  f"{r['_mean_iterations']:>8.1f}{r['_mean_duration_steps']:>8.2f}")
+        return 0
+    r = run(chunks, n=args.chunks, seed=args.seed, params=RefineParams(time_mode=args.time_mode),
+            progress=not args.json)
     if args.json:
         print(json.dumps({k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")}))
         return 0
+    print(f"time_mode: {args.time_mode}")
     print(f"{'metric':<22}{'value':>10}")
     print(f"{'refine p50 (ms)':<22}{r['p50_ms']:>10.2f}")
     print(f"{'refine p95 (ms)':<22}{r['p95_ms']:>10.2f}")

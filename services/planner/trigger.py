@@ -87,8 +87,13 @@ def _chunk(x, name: str = "policy_chunk") -> np.ndarray:
     return c
 
 
-def needs_planning(scene: Scene, p_ee: np.ndarray, goal: np.ndarray, d_th: float) -> tuple[bool, str, float, bool]:
-    """The paper's trigger test: (plan?, reason, d_t, line of sight free)."""
+def needs_planning(
+    scene: Scene, p_ee: np.ndarray, goal: np.ndarray, d_th: float, push_max: float = EgoParams.goal_push_max
+) -> tuple[bool, str, float, bool]:
+    """The paper's trigger test: (plan?, reason, d_t, line of sight free).
+
+    ``push_max`` is how far a goal inside an obstacle's reach may be pushed out for the test; the
+    planner pushes its goal by the same bound (``EgoParams.goal_push_max``)."""
     p = _vec3(p_ee, "p_ee")
     g = _vec3(goal, "goal")
     d = float(np.linalg.norm(g - p))
@@ -96,7 +101,7 @@ def needs_planning(scene: Scene, p_ee: np.ndarray, goal: np.ndarray, d_th: float
     if len(scene) and float(scene.signed_distance(g)) < scene.params.r_ee:
         # a goal that touches an obstacle (a grasp beside it) has no free line of sight at all:
         # test the line to the nearest point clear of it; the policy covers the last centimetres
-        pushed = push_out(scene, g, scene.params.r_ee + 0.005, 0.05)
+        pushed = push_out(scene, g, scene.params.r_ee + 0.005, push_max)
         target = g if pushed is None else pushed
     los_free = scene.line_of_sight(p, target)
     if not los_free:
@@ -188,7 +193,7 @@ class GoalTrigger:
         g = _vec3(goal, "goal")
         if not np.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
-        do_plan, reason, d, los = needs_planning(scene, p, g, prm.d_th)
+        do_plan, reason, d, los = needs_planning(scene, p, g, prm.d_th, self.ego_params.goal_push_max)
         if not do_plan:
             self.reset()
             return TriggerOutput("policy", reason, pc.copy(), d_goal=d, los_free=los)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from services.planner.collision import Scene
-from services.planner.ego import plan
+from services.planner.ego import EgoParams, plan
 from services.planner.trigger import GoalTrigger, TriggerParams, build_planned_chunk, needs_planning
 
 BOX = [{"kind": "box", "pos": [0.5, 0.0, 0.3], "quat": [1, 0, 0, 0], "size": [0.05, 0.08, 0.08]}]
@@ -123,6 +123,10 @@ def test_goal_touching_an_obstacle_is_handed_back_once_near():
     assert not do_plan and reason == "near_goal" and los
     # from the far side of the box the line is still blocked
     assert needs_planning(sc, np.array([0.5, 0.0, 0.12]), goal, 0.3)[1] == "los_blocked"
+    # the push is bounded by the planner's goal_push_max: with no push allowed the line is blocked
+    assert needs_planning(sc, goal + [0.0, 0.0, 0.1], goal, 0.15, push_max=0.0)[1] == "los_blocked"
+    tr = GoalTrigger(ego_params=EgoParams(goal_push_max=0.0))
+    assert tr.step(0.0, goal + [0.0, 0.0, 0.1], goal, sc, _policy_chunk()).reason != "near_goal"
 
 
 def test_gripper_held_across_kept_plans_and_released_at_the_hand_back():

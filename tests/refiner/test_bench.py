@@ -61,3 +61,18 @@ def test_dataset_windows(tmp_path, capsys):
     assert main(["--json", "--chunks", "4", "--dataset", str(path)]) == 0
     d = json.loads(capsys.readouterr().out.strip())
     assert set(d) == {"p50_ms", "p95_ms", "bounds_ok_rate"}
+
+
+def test_default_mode_is_the_services_and_all_compares_three(capsys):
+    from lago.bench.refiner import SERVICE_TIME_MODE, compare_modes
+    from services.refiner.server import RefinerParams
+
+    assert SERVICE_TIME_MODE == RefinerParams().time_mode
+    res = compare_modes(make_windows(6, seed=5), seed=5, rounds=2)
+    assert set(res) == {"fixed", "fixed_total", "free"}
+    assert all(r["_n"] == 6 and r["p50_ms"] > 0 for r in res.values())
+    # one step per piece: every refined chunk lasts exactly its 7 pieces
+    assert res["fixed"]["_mean_duration_steps"] == 7.0
+    assert main(["--json", "--chunks", "4", "--time-mode", "all"]) == 0
+    d = json.loads(capsys.readouterr().out.strip())
+    assert set(d) == {"fixed", "fixed_total", "free"}
