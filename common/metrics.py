@@ -49,6 +49,7 @@ __all__ = [
     "con",
     "con_pos",
     "isj",
+    "path_shape",
     "delta_histogram",
     "latency_percentiles",
     "action_scale_from_normalizer",
@@ -200,6 +201,31 @@ def isj(positions, dt: float) -> float:
         return 0.0
     j = np.diff(p, n=3, axis=0) / dt**3
     return float(np.sum(j * j) * dt)
+
+
+def path_shape(positions, stride: int = 10, min_move: float = 0.005, align_cos: float = 0.95) -> dict:
+    """Length and axis alignment of a path (the long-range study's keyboard style).
+
+    ``positions``: (M, 3) samples. The path is cut into displacements ``stride`` samples apart;
+    those shorter than ``min_move`` (m) are pauses and count for neither figure. A displacement is
+    axis-aligned when one coordinate carries at least ``align_cos`` of its length (within ~18°
+    of an axis for 0.95). Returns ``length_m`` (sum of the moving displacements) and
+    ``aligned_frac`` (their length-weighted aligned share; NaN for a path that never moves).
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"positions: expected shape (M, 3), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("positions: non-finite sample")
+    if stride < 1 or not (0 < align_cos <= 1) or min_move < 0:
+        raise ValueError("stride must be >= 1, align_cos in (0, 1], min_move >= 0")
+    d = np.diff(p[::stride], axis=0)
+    n = np.linalg.norm(d, axis=1)
+    moving = n >= max(min_move, 1e-12)
+    if not np.any(moving):
+        return {"length_m": 0.0, "aligned_frac": float("nan")}
+    aligned = np.max(np.abs(d[moving]), axis=1) >= align_cos * n[moving]
+    return {"length_m": float(n[moving].sum()), "aligned_frac": float(n[moving][aligned].sum() / n[moving].sum())}
 
 
 # ----------------------------------------------------------------------------- δ, latency

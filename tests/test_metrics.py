@@ -254,3 +254,21 @@ def test_load_run_roundtrip(tmp_path):
     assert m["con_pos_m"] == pytest.approx(2 * 0.02)
     with pytest.raises(ValueError, match="episode"):
         M.load_episode(tmp_path, 7)
+
+
+def test_path_shape_tells_a_staircase_from_a_diagonal():
+    from common.metrics import path_shape
+
+    t = np.linspace(0.0, 1.0, 101)[:, None]
+    z = 0.0 * t
+    stair = np.concatenate([np.c_[0.3 * t, z, z], np.c_[0.3 + z, 0.2 * t, z]])
+    s = path_shape(stair)
+    assert s["aligned_frac"] == 1.0 and abs(s["length_m"] - 0.5) < 0.01
+    d = path_shape(np.c_[0.3 * t, 0.2 * t, z])
+    assert d["aligned_frac"] == 0.0 and abs(d["length_m"] - np.hypot(0.3, 0.2)) < 1e-9
+    # pauses count for neither figure; a path that never moves has no alignment
+    paused = np.concatenate([np.repeat(stair[:1], 50, axis=0), stair])
+    assert path_shape(paused) == pytest.approx(s, abs=0.01)
+    assert np.isnan(path_shape(np.zeros((30, 3)))["aligned_frac"])
+    with pytest.raises(ValueError, match="positions"):
+        path_shape(np.zeros((5, 2)))

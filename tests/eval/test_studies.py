@@ -98,3 +98,27 @@ def test_reports_put_the_papers_numbers_beside_ours(settings, tmp_path):
 def test_cli_rejects_unknown_task():
     with pytest.raises(SystemExit):
         cli.main(["q3", "--tasks", "juggling", "--report-only"])
+
+
+def test_long_range_report_measures_the_paths(settings, tmp_path):
+    import numpy as np
+
+    pts = S.long_points(settings)
+    t = np.linspace(0.0, 1.0, 200)[:, None]
+    z = 0.0 * t
+    shapes = {"none": np.concatenate([np.c_[0.3 * t, z, z], np.c_[0.3 + z, 0.2 * t, z]]),  # keyboard staircase
+              "goal": np.c_[0.3 * t, 0.2 * t, z]}  # direct
+    for p in pts:
+        p.run_dir = tmp_path / "runs" / p.name
+        ep = p.run_dir / "episodes"
+        ep.mkdir(parents=True)
+        for i, outcome in enumerate(("success", "timeout")):
+            np.savez(ep / f"episode_{i:04d}.npz", log_ee_pos=shapes[p.keys["planner"]] + i)
+            (ep / f"episode_{i:04d}.json").write_text(json.dumps({"outcome": outcome}))
+        p.result = {"episodes": 2, "sr": 0.5, "atr_s": 20.0, "isj": 1e4}
+    assert S.path_figures(pts[0]) == {"n": 1, "length_m": pytest.approx(0.5, abs=0.01), "aligned_frac": 1.0}
+    assert S.path_figures(pts[1])["aligned_frac"] == 0.0
+    text = S.write_report("long", pts, "lago study long", out_dir=tmp_path / "rep").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| none |"))
+    assert row.endswith("| 1.000 |") and "long_paths.png" in text
+    assert (tmp_path / "rep" / "long_paths.png").stat().st_size > 1000

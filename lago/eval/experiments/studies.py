@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 from lago.eval.experiments import paper
 from lago.eval.run import ROOT, EvalSpec
 
@@ -36,6 +37,7 @@ class Point:
     result: dict | None = None
     note: str = ""
     wall_s: float = 0.0
+    run_dir: Path | None = None  # where its episodes are, once run or found cached
 
     @property
     def name(self) -> str:
@@ -164,6 +166,7 @@ def run_points(points: list[Point], runs_dir: Path = RUNS, rerun: bool = False,
         pt.spec.name = pt.name
         d = runs_dir / pt.study
         summary = d / pt.name / "summary.json"
+        pt.run_dir = d / pt.name
         ck = Path(pt.spec.checkpoint)
         if not (ck / "config.json").exists() and not (ck / "latest.json").exists():
             pt.note = f"not run: no checkpoint at {ck.relative_to(ROOT) if ck.is_relative_to(ROOT) else ck}"
@@ -291,14 +294,73 @@ def report_q3(points: list[Point], cli: str) -> str:
     return "\n".join(lines + _commands(points))
 
 
+def episode_paths(pt: Point | None, successes_only: bool = True) -> list[np.ndarray]:
+    """The executed end-effector paths (M, 3) of a point's episodes (successful ones by default)."""
+    from common.metrics import load_run
+
+    if pt is None or pt.run_dir is None or not (pt.run_dir / "episodes").is_dir():
+        return []
+    return [np.asarray(a["log_ee_pos"], dtype=np.float64) for a, summ in load_run(pt.run_dir / "episodes")
+            if len(a.get("log_ee_pos", ())) > 1 and (not successes_only or summ.get("outcome") == "success")]
+
+
+def path_figures(pt: Point | None) -> dict:
+    """Mean path length and axis-aligned share over a point's successful episodes."""
+    from common.metrics import path_shape
+
+    shapes = [path_shape(p) for p in episode_paths(pt)]
+    if not shapes:
+        return {"n": 0, "length_m": None, "aligned_frac": None}
+    return {"n": len(shapes), "length_m": float(np.mean([s["length_m"] for s in shapes])),
+            "aligned_frac": float(np.nanmean([s["aligned_frac"] for s in shapes]))}
+
+
 def report_long(points: list[Point], cli: str) -> str:
     lines = _header("long", "Long-range motion: keyboard demonstrations, with and without goal planning", points, cli)
-    lines += ["| planner | SR | ATR s | ISJ |", "|---|---|---|---|"]
+    lines += ["| planner | SR | ATR s | ISJ | path length m | axis-aligned share of the path |",
+              "|---|---|---|---|---|---|"]
     for planner in ("none", "goal"):
         pt = _find(points, planner=planner)
-        lines.append(f"| {planner} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'isj')} |")
-    lines += ["", f"Paper: {paper.LONG_RANGE_CLAIM}", ""]
+        f = path_figures(pt)
+        lines.append(f"| {planner} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'isj')} | "
+                     f"{_fmt(f['length_m'])} | {_fmt(f['aligned_frac'])} |")
+    lines += ["", "Path figures are means over the successful episodes (`common.metrics.path_shape`: 0.1 s "
+              "displacements of the executed end effector, pauses under 5 mm left out; a displacement is "
+              "axis-aligned when one axis carries ≥ 95 % of it). `long_paths.png` overlays the paths.",
+              "", f"Paper: {paper.LONG_RANGE_CLAIM}", ""]
     return "\n".join(lines + _commands(points))
+
+
+def plot_long_paths(points: list[Point], path: Path, per_point: int = 4) -> bool:
+    """Top and side views of the first successful episodes' paths, one colour per planner."""
+    groups = [(p.keys.get("planner", p.label), episode_paths(p)[:per_point]) for p in points]
+    if not any(paths for _, paths in groups):
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
+    for (name, paths), colour in zip(groups, ("tab:orange", "tab:blue", "tab:green")):
+        for i, p in enumerate(paths):
+            kw = {"label": f"planner {name}"} if i == 0 else {}
+            axes[0].plot(p[:, 0], p[:, 1], color=colour, lw=1, alpha=0.8, **kw)
+            axes[1].plot(p[:, 0], p[:, 2], color=colour, lw=1, alpha=0.8)
+    for ax, (xl, yl) in zip(axes, (("x [m]", "y [m]"), ("x [m]", "z [m]"))):
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("top view")
+    axes[1].set_title("side view")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"Executed end-effector paths, first {per_point} successful episodes per planner")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
 
 
 REPORTERS = {"q1": report_q1, "q2": report_q2, "q3": report_q3, "long": report_long}
@@ -354,6 +416,8 @@ def write_report(study: str, points: list[Point], cli: str, out_dir: Path = REPO
     png = out_dir / f"{study}.png"
     if plot(study, points, png):
         text += f"\n![{study}]({png.name})\n"
+    if study == "long" and plot_long_paths(points, out_dir / "long_paths.png"):
+        text += "\n![paths](long_paths.png)\n"
     path = out_dir / f"{study}.md"
     path.write_text(text)
     data = [{"label": p.label, "keys": p.keys, "command": eval_command(p.spec), "result": p.result, "note": p.note,
