@@ -178,6 +178,13 @@ class ExecState(Message):
     committed_start_step: int = Field(ge=0)
     committed: Actions  # committed actions for steps committed_start_step, ...
     committed_traj: TrajectoryMsg | None = None  # the refined trajectory being followed, if any
+    #: the executor's command stream now: position (m), velocity (m/s), acceleration (m/s²).
+    #: Where nothing is committed (before an episode's first chunk) a new chunk starts here, at
+    #: the hold the executor commands, not at the measured pose, which settles from tick to tick
+    #: and would make the start depend on which state a service happened to see
+    cmd_pos: Vec3 | None = None
+    cmd_vel: Vec3 | None = None
+    cmd_acc: Vec3 | None = None
     active_chunk: int = Field(ge=-1)
     delta_last: int = Field(ge=-1)
     t_d: int = Field(ge=0)
@@ -205,6 +212,28 @@ class ExecState(Message):
             pva[1] = c[i] - c[i - 1]
         if i >= 2:
             pva[2] = c[i] - 2 * c[i - 1] + c[i - 2]
+        return pva
+
+    def splice_pva(self, step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
+        """(3, 10) start state in step time for a chunk that takes effect at ``step``.
+
+        The committed plan there (:meth:`committed_pva`); where nothing is committed, the
+        position, velocity and acceleration of the executor's command stream (a hold at the
+        episode's start) and ``fallback``'s other dimensions; from a producer that sends no
+        command stream, the measured end effector. The planner and the refiner both start here.
+        """
+        pva = self.committed_pva(step)
+        if pva is not None:
+            return pva
+        pva = np.zeros((3, len(fallback)))
+        pva[0] = fallback
+        if self.cmd_pos is not None:
+            pva[0, :3] = self.cmd_pos
+            pva[1, :3] = np.zeros(3) if self.cmd_vel is None else np.asarray(self.cmd_vel) * dt  # m/s -> m/step
+            pva[2, :3] = np.zeros(3) if self.cmd_acc is None else np.asarray(self.cmd_acc) * dt**2
+        else:
+            pva[0, :3] = self.ee_pos
+            pva[1, :3] = np.asarray(self.ee_vel) * dt
         return pva
 
 

@@ -50,12 +50,11 @@ class PlannerParams(BaseModel):
 
 
 def splice_state(state: ExecState | None, step: int, dt: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
-    """Committed position, velocity (m/s) and acceleration (m/s²) at ``step``, from ``exec/state``."""
+    """Position, velocity (m/s) and acceleration (m/s²) where the chunk takes effect, from
+    ``exec/state`` (:meth:`ExecState.splice_pva`: the committed plan, else the command stream)."""
     if state is None:
         return None, np.zeros(3), np.zeros(3)
-    pva = state.committed_pva(step)
-    if pva is None:  # nothing committed there: the measured end effector
-        return np.asarray(state.ee_pos, dtype=np.float64), np.asarray(state.ee_vel, dtype=np.float64), np.zeros(3)
+    pva = state.splice_pva(step, np.zeros(3), dt)
     return pva[0, :3], pva[1, :3] / dt, pva[2, :3] / dt**2
 
 

@@ -50,15 +50,12 @@ class RefinerParams(BaseModel):
 
 
 def start_state(state: ExecState | None, step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
-    """(3, D) position, velocity, acceleration in step time of the committed plan at ``step``."""
-    pva = state.committed_pva(step) if state is not None else None
-    if pva is not None:
-        return pva
+    """(3, D) position, velocity, acceleration in step time where the chunk takes effect
+    (:meth:`ExecState.splice_pva`); at rest at ``fallback`` without any state."""
+    if state is not None:
+        return state.splice_pva(step, fallback, dt)
     pva = np.zeros((3, fallback.shape[0]))
     pva[0] = fallback
-    if state is not None:  # nothing committed there: start from the measured end effector
-        pva[0, :3] = state.ee_pos
-        pva[1, :3] = np.asarray(state.ee_vel) * dt  # m/s -> m/step
     return pva
 
 
@@ -99,6 +96,8 @@ class RefinerService(Service):
         if self.p.mode == "bypass":
             traj = Trajectory.from_keypoints(float(chunk.obs_step), acts, "linear")
             return self._msg(base, traj, chunk.actions, t0, False), "bypass"
+        if state is not None and state.episode != chunk.episode:
+            state = None  # the previous episode's plan and pose say nothing about this one
         splice = chunk.splice_step(state, self.p.splice_lead)
         i0 = splice - chunk.obs_step
         kp = acts[i0 : i0 + self.p.keypoints]

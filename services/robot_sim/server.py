@@ -67,6 +67,8 @@ def state_message(s: ExecutorState) -> ExecState:
         ee_acc=np.asarray(s.ee_acc, np.float64), gripper=float(np.clip(s.gripper, 0.0, 1.0)),
         committed_start_step=s.committed_start_step, committed=np.asarray(s.committed, np.float32).reshape(-1, 10)[:64],
         committed_traj=None if s.committed_traj is None else TrajectoryMsg.from_trajectory(s.committed_traj),
+        cmd_pos=np.asarray(s.cmd_pos, np.float64), cmd_vel=np.asarray(s.cmd_vel, np.float64),
+        cmd_acc=np.asarray(s.cmd_acc, np.float64),
         active_chunk=s.active_chunk, delta_last=s.delta_last, t_d=s.t_d, delta_hist=hist,
         counters={k: int(v) for k, v in list(s.counters.items())[:64]},
     )

@@ -57,6 +57,26 @@ def test_announced_effect_step_fixes_the_splice_whatever_state_was_seen():
     assert planned(2, 3).splice_step(st, 1) == 7
 
 
+def test_first_chunk_starts_at_the_commanded_hold_whatever_state_was_seen():
+    # before an episode's first chunk nothing is committed: the chunk starts at the executor's
+    # hold command, not at the measured pose, which settles between the states a service may see
+    svc = RefinerService(StackConfig(), {})
+    hold = np.array([0.5, 0.0, 0.2])
+    starts = []
+    for seen, settle in ((0, 0.0), (2, 3e-4)):
+        st = ExecState(episode=1, step=seen, ee_pos=hold + settle, ee_vel=np.full(3, settle), ee_acc=np.zeros(3),
+                       gripper=1.0, committed_start_step=seen, committed=np.zeros((0, 10), np.float32),
+                       active_chunk=-1, delta_last=-1, t_d=3, cmd_pos=hold, cmd_vel=np.zeros(3), cmd_acc=np.zeros(3))
+        chunk = planned(1, 0, 0.01).model_copy(update={"episode": 1, "effect_step": 3})
+        starts.append(svc.process(chunk, st)[0].trajectory.to_trajectory())
+    np.testing.assert_allclose(starts[0].evaluate_pva(3.0)[:, :3], [hold, np.zeros(3), np.zeros(3)], atol=1e-12)
+    np.testing.assert_array_equal(starts[0].coeffs, starts[1].coeffs)
+    # a state of the previous episode is not used: its pose says nothing about this one
+    old = st.model_copy(update={"episode": 0, "cmd_pos": np.array([0.3, 0.3, 0.3])})
+    chunk = planned(1, 0, 0.01).model_copy(update={"episode": 1, "effect_step": 3})
+    assert not np.allclose(svc.process(chunk, old)[0].trajectory.to_trajectory().evaluate(3.0)[:3], [0.3, 0.3, 0.3])
+
+
 def test_refined_plan_reaches_far_enough_for_the_next_shifted_condition():
     # The next request comes T_a - T_d steps later and reads A^c (T_f steps, shifted by up to
     # delta_max) from this plan: the refined trajectory must cover it, or shifted conditions
