@@ -140,6 +140,9 @@ class RobotSimService(Service):
         pubs["episode"].put(EpisodeEvent(event="start", episode=ep, task=self.p.task, seed=seed))
         scene = self._scene(scene_id=ep + 1)
         pubs["scene"].put(scene)
+        # the episode's state before its first request: the planner and the refiner start the
+        # first chunk at this hold, and must not be left with the last episode's state, or none
+        pubs["state"].put(state_message(ex.state()))
         R = self.exec_cfg.ticks_per_step
         frames = [] if self.p.record and hasattr(self.robot, "data") else None
         t_start = time.monotonic()
