@@ -137,8 +137,9 @@ class RefinerService(Service):
                 state = newest
             if chunk is None:
                 continue
-            if state is not None and state.episode != chunk.episode:
-                state = None  # the state of another episode says nothing about this chunk
+            # process() ignores a state of another episode; ``state`` itself is kept: a late
+            # chunk of the last episode must not drop the new episode's state, which may be the
+            # only one before its first chunk arrives (that chunk then started off the hold)
             msg, outcome = self.process(chunk, state)
             ctx.counters.inc(f"refine_{outcome}")
             if msg.refine_failed:

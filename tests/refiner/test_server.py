@@ -113,3 +113,26 @@ def test_service_refines_over_zenoh_and_survives_garbage(serve):
     assert got[0].request_id == 5 and got[0].trajectory is not None and not got[0].refine_failed
     assert wait_until(lambda: sp.counter("rejected/chunk/planned") == 3, 5)
     assert sp.proc.poll() is None
+
+
+def test_a_late_chunk_of_the_last_episode_keeps_the_new_episodes_state(serve):
+    # the executor's last request of an episode can be answered after the next episode began;
+    # refining that late chunk must not make the service forget the new episode's state (the
+    # only one before its first chunk: the executor waits for that chunk), or the first chunk
+    # starts off the hold
+    sp = serve("refiner", {"refiner": {"params": {"mode": "minco"}}})
+    got: list[ExecChunk] = []
+    sp.probe.subscribe(ExecChunk, got.append)
+    chunk_pub = sp.probe.publisher(PlannedChunk)
+    state_pub = sp.probe.publisher(ExecState)
+    hold = np.array([0.45, 0.05, 0.25])
+    st = ExecState(episode=1, step=0, ee_pos=hold + 0.01, ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
+                   committed_start_step=0, committed=np.zeros((0, 10), np.float32), active_chunk=-1, delta_last=-1,
+                   t_d=3, cmd_pos=hold, cmd_vel=np.zeros(3), cmd_acc=np.zeros(3))
+    late = planned(7, 100).model_copy(update={"effect_step": 103})
+    # the late chunk goes first; the state is sent until it arrives ahead of that chunk's answer
+    assert wait_until(lambda: (state_pub.put(st), chunk_pub.put(late), len(got) >= 1)[2], 15)
+    first = planned(8, 0).model_copy(update={"episode": 1, "effect_step": 3})
+    assert wait_until(lambda: (chunk_pub.put(first), any(m.episode == 1 for m in got))[1], 15)
+    msg = next(m for m in got if m.episode == 1)
+    np.testing.assert_allclose(msg.trajectory.to_trajectory().evaluate(3.0)[:3], hold, atol=1e-9)
