@@ -42,6 +42,7 @@ from __future__ import annotations
 import collections
 import math
 import threading
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -240,6 +241,8 @@ class Request:
     #: the step the answer will take effect at when the executor knows it in advance (stepped
     #: clock: t + d); None in realtime, where it depends on when the answer arrives
     effect_step: int | None = None
+    #: with ``effect_step``: (3, 10) value, velocity, acceleration of the plan there (step time)
+    effect_pva: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -732,6 +735,8 @@ class Executor:
             deadline_step=step + cfg.usable,
             effect_step=step + cfg.stepped_delay if cfg.mode == "stepped" else None,
         )
+        if req.effect_step is not None:
+            req = dataclasses.replace(req, effect_pva=self._pva_at(req.effect_step))
         aligned = cond if s == 0 else self._committed_slice(step, cfg.T_f)
         self._pending[rid] = _Pending(req, cond, aligned)
         while len(self._pending) > cfg.keep_requests:
@@ -768,6 +773,33 @@ class Executor:
             out = list(self._requests_out)
             self._requests_out.clear()
             return out
+
+    def _pva_at(self, step: int) -> np.ndarray:
+        """(3, 10) value, velocity, acceleration in step time of the plan at ``step``: the rule of
+        ``ExecState.committed_pva`` then ``splice_pva`` (active trajectory, else differences of
+        the committed actions, else the command stream), on the executor's float64 plan."""
+        for sp in reversed(self._spans):
+            if sp.chunk == self._active_chunk:
+                if sp.traj.t0 - 1e-9 <= step <= sp.traj.t_end + 1e-9:
+                    return sp.traj.evaluate_pva(float(step))
+                break
+        pva = np.zeros((3, ACTION_DIM))
+        c0 = self._values.get(step)
+        if c0 is not None:
+            c1, c2 = self._values.get(step - 1), self._values.get(step - 2)
+            pva[0] = c0
+            if c1 is not None:
+                pva[1] = c0 - c1
+                if c2 is not None:
+                    pva[2] = c0 - 2 * c1 + c2
+            return pva
+        dt = self._h * self._R  # seconds per action step: m/s -> m/step
+        if self._cmd is None:
+            return pva
+        pva[0] = self._cmd
+        pva[1, :3] = self._cmd_v * dt
+        pva[2, :3] = self._cmd_a * dt * dt
+        return pva
 
     # ------------------------------------------------------------------ plan
     def _committed_slice(self, start: int, length: int) -> np.ndarray | None:

@@ -30,6 +30,8 @@ IMAGE_MAX_ELEMENTS = 4 * 256 * 256 * 3
 
 Actions = Array("float32", (None, ACTION_DIM), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX, max_elements=64 * ACTION_DIM)
 Vec3 = Array("float64", (3,), lo=-1e3, hi=1e3)
+#: (p, v, a) of an action in step time, rows: value, per-step velocity, per-step² acceleration
+StartPVA = Array("float64", (3, ACTION_DIM), lo=-1e3, hi=1e3)
 Goal = Array("float32", (3,), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX)
 
 
@@ -102,6 +104,10 @@ class PolicyRequest(Message):
     #: the step the answer will take effect at, when the executor knows it in advance (stepped
     #: clock: obs_step + d); None in realtime. The planner and refiner splice there.
     effect_step: int | None = Field(None, ge=0)
+    #: with ``effect_step``: the committed plan's (p, v, a) there in step time, (3, D_a), or the
+    #: hold where nothing is committed. Only this request is in flight, so nothing else can
+    #: change the plan there before the answer: the start of the answer is known exactly
+    effect_pva: StartPVA | None = None
 
     @field_validator("obs")
     @classmethod
@@ -125,6 +131,7 @@ class PolicyChunk(Message):
     model_id: str = Field(max_length=128)
     inference_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
     effect_step: int | None = Field(None, ge=0)  # copied from the request
+    effect_pva: StartPVA | None = None  # copied from the request
 
     def splice_step(self, state: "ExecState | None", lead: int) -> int:
         """The step this chunk will take effect at, as the planner and refiner predict it: the
@@ -136,6 +143,19 @@ class PolicyChunk(Message):
         if state is None:
             return self.obs_step
         return max(self.obs_step, state.step + lead)
+
+    def start_pva(self, state: "ExecState | None", step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
+        """(3, D_a) position, velocity and acceleration in step time where this chunk starts at
+        ``step``: the request's announced ``effect_pva`` when ``step`` is its ``effect_step``
+        (stepped clock: exact whatever state a service has seen), else ``state``'s
+        :meth:`ExecState.splice_pva`, else at rest at ``fallback``."""
+        if self.effect_pva is not None and self.effect_step is not None and step == self.effect_step:
+            return np.array(self.effect_pva, dtype=np.float64)
+        if state is not None and state.episode == self.episode:
+            return state.splice_pva(step, fallback, dt)
+        pva = np.zeros((3, len(fallback)))
+        pva[0] = fallback
+        return pva
 
 
 Source = Literal["policy", "planner", "local_filter"]

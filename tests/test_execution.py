@@ -113,6 +113,28 @@ def test_stepped_requests_announce_their_effect_step():
     assert all(b.effect_step == b.obs_step + 3 for b in ex.boundaries if b.accepted)
 
 
+def test_stepped_requests_announce_the_plan_state_at_their_effect_step():
+    # only one request is in flight, so the plan at t + d is known when the request leaves:
+    # the planner and refiner start there whatever exec/state they have seen
+    ex, robot = stepped(d=3)
+    hold = ex.state().cmd_pos.copy()
+    log: list = []
+    drive_stepped(ex, 200, lambda q: tagged_chunk(q.obs_step, q.request_id), log)
+    first = log[0][0]
+    np.testing.assert_allclose(first.effect_pva[0, :3], hold)  # nothing committed yet: the hold
+    np.testing.assert_array_equal(first.effect_pva[1:, :3], 0.0)
+    for (prev, _), (q, _) in zip(log, log[1:]):
+        e = q.effect_step
+        plan = tagged_chunk(prev.obs_step, prev.request_id)  # what is committed at e
+        np.testing.assert_allclose(q.effect_pva[0], plan[e - prev.obs_step])
+        np.testing.assert_allclose(q.effect_pva[1, 0], 0.001, atol=1e-12)  # x advances 1 mm per step
+        np.testing.assert_allclose(q.effect_pva[2], 0.0, atol=1e-12)
+    # realtime requests cannot know their effect step, so announce nothing
+    ex_rt, _, _ = manual_realtime()
+    res = ex_rt.tick()
+    assert res.request is not None and res.request.effect_step is None and res.request.effect_pva is None
+
+
 def manual_realtime(**kw) -> tuple[Executor, TrackerRobot, ManualTime]:
     mt = ManualTime()
     cfg = ExecutorConfig(mode="realtime", **kw)

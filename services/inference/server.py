@@ -80,7 +80,7 @@ class InferenceService(Service):
         ms = (time.perf_counter() - t0) * 1e3
         return PolicyChunk(request_id=req.request_id, episode=req.episode, obs_step=req.obs_step, actions=actions,
                            goal=goal, variant=self.policy.variant, model_id=self.policy.model_id[:128], inference_ms=ms,
-                           effect_step=req.effect_step)
+                           effect_step=req.effect_step, effect_pva=req.effect_pva)
 
     async def run(self, ctx: ServiceContext) -> None:
         # a replayed or reordered request must not displace the newest one (latest-only slot)

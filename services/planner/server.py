@@ -49,12 +49,13 @@ class PlannerParams(BaseModel):
     splice_lead: int = Field(1, ge=0, le=8)
 
 
-def splice_state(state: ExecState | None, step: int, dt: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
-    """Position, velocity (m/s) and acceleration (m/s²) where the chunk takes effect, from
-    ``exec/state`` (:meth:`ExecState.splice_pva`: the committed plan, else the command stream)."""
-    if state is None:
+def splice_state(chunk: PolicyChunk, state: ExecState | None, step: int, dt: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """Position, velocity (m/s) and acceleration (m/s²) where the chunk takes effect
+    (:meth:`PolicyChunk.start_pva`: announced by the request, else from ``exec/state``); no
+    position without either."""
+    if state is None and chunk.effect_pva is None:
         return None, np.zeros(3), np.zeros(3)
-    pva = state.splice_pva(step, np.zeros(3), dt)
+    pva = chunk.start_pva(state, step, np.zeros(3), dt)
     return pva[0, :3], pva[1, :3] / dt, pva[2, :3] / dt**2
 
 
@@ -133,7 +134,7 @@ class PlannerService(Service):
             state = None
         splice = chunk.splice_step(state, self.p.splice_lead)
         i0 = min(splice - chunk.obs_step, len(acts) - 1)
-        p_s, v_s, a_s = splice_state(state, splice, self.dt)
+        p_s, v_s, a_s = splice_state(chunk, state, splice, self.dt)
         if p_s is None:
             p_s = acts[i0, :3]
         source, trigger, failed, out = "policy", self.p.mode, False, acts

@@ -49,16 +49,6 @@ class RefinerParams(BaseModel):
     splice_lead: int = Field(1, ge=0, le=8)
 
 
-def start_state(state: ExecState | None, step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
-    """(3, D) position, velocity, acceleration in step time where the chunk takes effect
-    (:meth:`ExecState.splice_pva`); at rest at ``fallback`` without any state."""
-    if state is not None:
-        return state.splice_pva(step, fallback, dt)
-    pva = np.zeros((3, fallback.shape[0]))
-    pva[0] = fallback
-    return pva
-
-
 class RefinerService(Service):
     """MINCO spatial-temporal refinement of every executed chunk."""
 
@@ -104,7 +94,8 @@ class RefinerService(Service):
         if len(kp) < 2:
             return self._msg(base, None, chunk.actions, t0, True), "too_late"
         try:
-            traj, res = refine(kp, start_state(state, splice, kp[0], self.config.timing.dt), self.refine_params, t0=float(splice))
+            start = chunk.start_pva(state, splice, kp[0], self.config.timing.dt)
+            traj, res = refine(kp, start, self.refine_params, t0=float(splice))
             if not res.success:
                 raise ValueError(res.reason or "optimizer failed")
         except ValueError as exc:

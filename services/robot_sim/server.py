@@ -77,7 +77,7 @@ def state_message(s: ExecutorState) -> ExecState:
 def request_message(r: Request) -> PolicyRequest:
     return PolicyRequest(request_id=r.request_id, episode=r.episode, obs_step=r.obs_step, obs=r.observations,
                          images=dict(r.images), future_actions=r.future_actions, deadline_step=r.deadline_step,
-                         effect_step=r.effect_step)
+                         effect_step=r.effect_step, effect_pva=r.effect_pva)
 
 
 def make_robot(p: RobotSimParams):

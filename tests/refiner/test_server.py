@@ -77,6 +77,21 @@ def test_first_chunk_starts_at_the_commanded_hold_whatever_state_was_seen():
     assert not np.allclose(svc.process(chunk, old)[0].trajectory.to_trajectory().evaluate(3.0)[:3], [0.3, 0.3, 0.3])
 
 
+def test_announced_start_wins_over_any_state():
+    svc = RefinerService(StackConfig(), {})
+    pva = np.zeros((3, 10))
+    pva[0, :3] = [0.52, 0.01, 0.21]
+    pva[1, 0] = 0.004  # m/step
+    pva[0, 3] = pva[0, 7] = pva[0, 9] = 1.0
+    chunk = planned(4, 3, 0.01).model_copy(update={"effect_step": 6, "effect_pva": pva})
+    stale = ExecState(episode=0, step=1, ee_pos=np.array([0.3, 0.2, 0.1]), ee_vel=np.zeros(3), ee_acc=np.zeros(3),
+                      gripper=1.0, committed_start_step=1, committed=np.zeros((0, 10), np.float32), active_chunk=-1,
+                      delta_last=-1, t_d=3)
+    for st in (None, stale):
+        tr = svc.process(chunk, st)[0].trajectory.to_trajectory()
+        np.testing.assert_allclose(tr.evaluate_pva(6.0)[:2, :3], pva[:2, :3], atol=1e-9)
+
+
 def test_refined_plan_reaches_far_enough_for_the_next_shifted_condition():
     # The next request comes T_a - T_d steps later and reads A^c (T_f steps, shifted by up to
     # delta_max) from this plan: the refined trajectory must cover it, or shifted conditions
