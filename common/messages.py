@@ -30,6 +30,8 @@ IMAGE_MAX_ELEMENTS = 4 * 256 * 256 * 3
 
 Actions = Array("float32", (None, ACTION_DIM), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX, max_elements=64 * ACTION_DIM)
 Vec3 = Array("float64", (3,), lo=-1e3, hi=1e3)
+#: (p, v, a) of an action in step time, rows: value, per-step velocity, per-step² acceleration
+StartPVA = Array("float64", (3, ACTION_DIM), lo=-1e3, hi=1e3)
 Goal = Array("float32", (3,), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX)
 
 
@@ -102,6 +104,10 @@ class PolicyRequest(Message):
     #: the step the answer will take effect at, when the executor knows it in advance (stepped
     #: clock: obs_step + d); None in realtime. The planner and refiner splice there.
     effect_step: int | None = Field(None, ge=0)
+    #: with ``effect_step``: the committed plan's (p, v, a) there in step time, (3, D_a), or the
+    #: hold where nothing is committed. Only this request is in flight, so nothing else can
+    #: change the plan there before the answer: the start of the answer is known exactly
+    effect_pva: StartPVA | None = None
 
     @field_validator("obs")
     @classmethod
@@ -125,6 +131,7 @@ class PolicyChunk(Message):
     model_id: str = Field(max_length=128)
     inference_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
     effect_step: int | None = Field(None, ge=0)  # copied from the request
+    effect_pva: StartPVA | None = None  # copied from the request
 
     def splice_step(self, state: "ExecState | None", lead: int) -> int:
         """The step this chunk will take effect at, as the planner and refiner predict it: the
@@ -136,6 +143,19 @@ class PolicyChunk(Message):
         if state is None:
             return self.obs_step
         return max(self.obs_step, state.step + lead)
+
+    def start_pva(self, state: "ExecState | None", step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
+        """(3, D_a) position, velocity and acceleration in step time where this chunk starts at
+        ``step``: the request's announced ``effect_pva`` when ``step`` is its ``effect_step``
+        (stepped clock: exact whatever state a service has seen), else ``state``'s
+        :meth:`ExecState.splice_pva`, else at rest at ``fallback``."""
+        if self.effect_pva is not None and self.effect_step is not None and step == self.effect_step:
+            return np.array(self.effect_pva, dtype=np.float64)
+        if state is not None and state.episode == self.episode:
+            return state.splice_pva(step, fallback, dt)
+        pva = np.zeros((3, len(fallback)))
+        pva[0] = fallback
+        return pva
 
 
 Source = Literal["policy", "planner", "local_filter"]
@@ -178,6 +198,13 @@ class ExecState(Message):
     committed_start_step: int = Field(ge=0)
     committed: Actions  # committed actions for steps committed_start_step, ...
     committed_traj: TrajectoryMsg | None = None  # the refined trajectory being followed, if any
+    #: the executor's command stream now: position (m), velocity (m/s), acceleration (m/s²).
+    #: Where nothing is committed (before an episode's first chunk) a new chunk starts here, at
+    #: the hold the executor commands, not at the measured pose, which settles from tick to tick
+    #: and would make the start depend on which state a service happened to see
+    cmd_pos: Vec3 | None = None
+    cmd_vel: Vec3 | None = None
+    cmd_acc: Vec3 | None = None
     active_chunk: int = Field(ge=-1)
     delta_last: int = Field(ge=-1)
     t_d: int = Field(ge=0)
@@ -205,6 +232,28 @@ class ExecState(Message):
             pva[1] = c[i] - c[i - 1]
         if i >= 2:
             pva[2] = c[i] - 2 * c[i - 1] + c[i - 2]
+        return pva
+
+    def splice_pva(self, step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
+        """(3, 10) start state in step time for a chunk that takes effect at ``step``.
+
+        The committed plan there (:meth:`committed_pva`); where nothing is committed, the
+        position, velocity and acceleration of the executor's command stream (a hold at the
+        episode's start) and ``fallback``'s other dimensions; from a producer that sends no
+        command stream, the measured end effector. The planner and the refiner both start here.
+        """
+        pva = self.committed_pva(step)
+        if pva is not None:
+            return pva
+        pva = np.zeros((3, len(fallback)))
+        pva[0] = fallback
+        if self.cmd_pos is not None:
+            pva[0, :3] = self.cmd_pos
+            pva[1, :3] = np.zeros(3) if self.cmd_vel is None else np.asarray(self.cmd_vel) * dt  # m/s -> m/step
+            pva[2, :3] = np.zeros(3) if self.cmd_acc is None else np.asarray(self.cmd_acc) * dt**2
+        else:
+            pva[0, :3] = self.ee_pos
+            pva[1, :3] = np.asarray(self.ee_vel) * dt
         return pva
 
 

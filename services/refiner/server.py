@@ -49,19 +49,6 @@ class RefinerParams(BaseModel):
     splice_lead: int = Field(1, ge=0, le=8)
 
 
-def start_state(state: ExecState | None, step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
-    """(3, D) position, velocity, acceleration in step time of the committed plan at ``step``."""
-    pva = state.committed_pva(step) if state is not None else None
-    if pva is not None:
-        return pva
-    pva = np.zeros((3, fallback.shape[0]))
-    pva[0] = fallback
-    if state is not None:  # nothing committed there: start from the measured end effector
-        pva[0, :3] = state.ee_pos
-        pva[1, :3] = np.asarray(state.ee_vel) * dt  # m/s -> m/step
-    return pva
-
-
 class RefinerService(Service):
     """MINCO spatial-temporal refinement of every executed chunk."""
 
@@ -99,13 +86,16 @@ class RefinerService(Service):
         if self.p.mode == "bypass":
             traj = Trajectory.from_keypoints(float(chunk.obs_step), acts, "linear")
             return self._msg(base, traj, chunk.actions, t0, False), "bypass"
+        if state is not None and state.episode != chunk.episode:
+            state = None  # the previous episode's plan and pose say nothing about this one
         splice = chunk.splice_step(state, self.p.splice_lead)
         i0 = splice - chunk.obs_step
         kp = acts[i0 : i0 + self.p.keypoints]
         if len(kp) < 2:
             return self._msg(base, None, chunk.actions, t0, True), "too_late"
         try:
-            traj, res = refine(kp, start_state(state, splice, kp[0], self.config.timing.dt), self.refine_params, t0=float(splice))
+            start = chunk.start_pva(state, splice, kp[0], self.config.timing.dt)
+            traj, res = refine(kp, start, self.refine_params, t0=float(splice))
             if not res.success:
                 raise ValueError(res.reason or "optimizer failed")
         except ValueError as exc:
@@ -138,8 +128,9 @@ class RefinerService(Service):
                 state = newest
             if chunk is None:
                 continue
-            if state is not None and state.episode != chunk.episode:
-                state = None  # the state of another episode says nothing about this chunk
+            # process() ignores a state of another episode; ``state`` itself is kept: a late
+            # chunk of the last episode must not drop the new episode's state, which may be the
+            # only one before its first chunk arrives (that chunk then started off the hold)
             msg, outcome = self.process(chunk, state)
             ctx.counters.inc(f"refine_{outcome}")
             if msg.refine_failed:

@@ -67,6 +67,8 @@ def state_message(s: ExecutorState) -> ExecState:
         ee_acc=np.asarray(s.ee_acc, np.float64), gripper=float(np.clip(s.gripper, 0.0, 1.0)),
         committed_start_step=s.committed_start_step, committed=np.asarray(s.committed, np.float32).reshape(-1, 10)[:64],
         committed_traj=None if s.committed_traj is None else TrajectoryMsg.from_trajectory(s.committed_traj),
+        cmd_pos=np.asarray(s.cmd_pos, np.float64), cmd_vel=np.asarray(s.cmd_vel, np.float64),
+        cmd_acc=np.asarray(s.cmd_acc, np.float64),
         active_chunk=s.active_chunk, delta_last=s.delta_last, t_d=s.t_d, delta_hist=hist,
         counters={k: int(v) for k, v in list(s.counters.items())[:64]},
     )
@@ -75,7 +77,7 @@ def state_message(s: ExecutorState) -> ExecState:
 def request_message(r: Request) -> PolicyRequest:
     return PolicyRequest(request_id=r.request_id, episode=r.episode, obs_step=r.obs_step, obs=r.observations,
                          images=dict(r.images), future_actions=r.future_actions, deadline_step=r.deadline_step,
-                         effect_step=r.effect_step)
+                         effect_step=r.effect_step, effect_pva=r.effect_pva)
 
 
 def make_robot(p: RobotSimParams):
@@ -138,6 +140,9 @@ class RobotSimService(Service):
         pubs["episode"].put(EpisodeEvent(event="start", episode=ep, task=self.p.task, seed=seed))
         scene = self._scene(scene_id=ep + 1)
         pubs["scene"].put(scene)
+        # the episode's state before its first request: the planner and the refiner start the
+        # first chunk at this hold, and must not be left with the last episode's state, or none
+        pubs["state"].put(state_message(ex.state()))
         R = self.exec_cfg.ticks_per_step
         frames = [] if self.p.record and hasattr(self.robot, "data") else None
         t_start = time.monotonic()

@@ -57,6 +57,41 @@ def test_announced_effect_step_fixes_the_splice_whatever_state_was_seen():
     assert planned(2, 3).splice_step(st, 1) == 7
 
 
+def test_first_chunk_starts_at_the_commanded_hold_whatever_state_was_seen():
+    # before an episode's first chunk nothing is committed: the chunk starts at the executor's
+    # hold command, not at the measured pose, which settles between the states a service may see
+    svc = RefinerService(StackConfig(), {})
+    hold = np.array([0.5, 0.0, 0.2])
+    starts = []
+    for seen, settle in ((0, 0.0), (2, 3e-4)):
+        st = ExecState(episode=1, step=seen, ee_pos=hold + settle, ee_vel=np.full(3, settle), ee_acc=np.zeros(3),
+                       gripper=1.0, committed_start_step=seen, committed=np.zeros((0, 10), np.float32),
+                       active_chunk=-1, delta_last=-1, t_d=3, cmd_pos=hold, cmd_vel=np.zeros(3), cmd_acc=np.zeros(3))
+        chunk = planned(1, 0, 0.01).model_copy(update={"episode": 1, "effect_step": 3})
+        starts.append(svc.process(chunk, st)[0].trajectory.to_trajectory())
+    np.testing.assert_allclose(starts[0].evaluate_pva(3.0)[:, :3], [hold, np.zeros(3), np.zeros(3)], atol=1e-12)
+    np.testing.assert_array_equal(starts[0].coeffs, starts[1].coeffs)
+    # a state of the previous episode is not used: its pose says nothing about this one
+    old = st.model_copy(update={"episode": 0, "cmd_pos": np.array([0.3, 0.3, 0.3])})
+    chunk = planned(1, 0, 0.01).model_copy(update={"episode": 1, "effect_step": 3})
+    assert not np.allclose(svc.process(chunk, old)[0].trajectory.to_trajectory().evaluate(3.0)[:3], [0.3, 0.3, 0.3])
+
+
+def test_announced_start_wins_over_any_state():
+    svc = RefinerService(StackConfig(), {})
+    pva = np.zeros((3, 10))
+    pva[0, :3] = [0.52, 0.01, 0.21]
+    pva[1, 0] = 0.004  # m/step
+    pva[0, 3] = pva[0, 7] = pva[0, 9] = 1.0
+    chunk = planned(4, 3, 0.01).model_copy(update={"effect_step": 6, "effect_pva": pva})
+    stale = ExecState(episode=0, step=1, ee_pos=np.array([0.3, 0.2, 0.1]), ee_vel=np.zeros(3), ee_acc=np.zeros(3),
+                      gripper=1.0, committed_start_step=1, committed=np.zeros((0, 10), np.float32), active_chunk=-1,
+                      delta_last=-1, t_d=3)
+    for st in (None, stale):
+        tr = svc.process(chunk, st)[0].trajectory.to_trajectory()
+        np.testing.assert_allclose(tr.evaluate_pva(6.0)[:2, :3], pva[:2, :3], atol=1e-9)
+
+
 def test_refined_plan_reaches_far_enough_for_the_next_shifted_condition():
     # The next request comes T_a - T_d steps later and reads A^c (T_f steps, shifted by up to
     # delta_max) from this plan: the refined trajectory must cover it, or shifted conditions
@@ -93,3 +128,26 @@ def test_service_refines_over_zenoh_and_survives_garbage(serve):
     assert got[0].request_id == 5 and got[0].trajectory is not None and not got[0].refine_failed
     assert wait_until(lambda: sp.counter("rejected/chunk/planned") == 3, 5)
     assert sp.proc.poll() is None
+
+
+def test_a_late_chunk_of_the_last_episode_keeps_the_new_episodes_state(serve):
+    # the executor's last request of an episode can be answered after the next episode began;
+    # refining that late chunk must not make the service forget the new episode's state (the
+    # only one before its first chunk: the executor waits for that chunk), or the first chunk
+    # starts off the hold
+    sp = serve("refiner", {"refiner": {"params": {"mode": "minco"}}})
+    got: list[ExecChunk] = []
+    sp.probe.subscribe(ExecChunk, got.append)
+    chunk_pub = sp.probe.publisher(PlannedChunk)
+    state_pub = sp.probe.publisher(ExecState)
+    hold = np.array([0.45, 0.05, 0.25])
+    st = ExecState(episode=1, step=0, ee_pos=hold + 0.01, ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
+                   committed_start_step=0, committed=np.zeros((0, 10), np.float32), active_chunk=-1, delta_last=-1,
+                   t_d=3, cmd_pos=hold, cmd_vel=np.zeros(3), cmd_acc=np.zeros(3))
+    late = planned(7, 100).model_copy(update={"effect_step": 103})
+    # the late chunk goes first; the state is sent until it arrives ahead of that chunk's answer
+    assert wait_until(lambda: (state_pub.put(st), chunk_pub.put(late), len(got) >= 1)[2], 15)
+    first = planned(8, 0).model_copy(update={"episode": 1, "effect_step": 3})
+    assert wait_until(lambda: (chunk_pub.put(first), any(m.episode == 1 for m in got))[1], 15)
+    msg = next(m for m in got if m.episode == 1)
+    np.testing.assert_allclose(msg.trajectory.to_trajectory().evaluate(3.0)[:3], hold, atol=1e-9)
