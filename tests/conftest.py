@@ -11,9 +11,16 @@ from pathlib import Path
 from typing import Callable
 
 import pytest
+from hypothesis import settings
 
 ROOT = Path(__file__).resolve().parent.parent
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# property tests draw the same examples on every run (a failure reproduces, CI does not flake);
+# LAGO_HYPOTHESIS=explore draws new ones, to search for cases the fixed draw misses
+settings.register_profile("fixed", derandomize=True, database=None)
+settings.register_profile("explore")
+settings.load_profile("fixed" if os.environ.get("LAGO_HYPOTHESIS") != "explore" else "explore")
 
 
 def free_port() -> int:
