@@ -118,13 +118,16 @@ def test_async_bridge_latest_only_and_bounded_fifo(router, client):
             spub.put(state(0))
             if await latest.get(timeout=0.05) is not None:
                 break
+        await asyncio.sleep(0.1)  # stragglers of the route probe land before the count starts
+        base = client.counters.get("rx/exec/state")
         for i in range(1, 51):
             spub.put(state(i))
         for i in range(10):
             cpub.put(chunk(i))
         # let the callback thread hand everything over without consuming
         deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and client.counters.get("rx/chunk/policy") < 10:
+        while time.monotonic() < deadline and (client.counters.get("rx/chunk/policy") < 10
+                                                or client.counters.get("rx/exec/state") < base + 50):
             await asyncio.sleep(0.01)
         await asyncio.sleep(0.05)
         s = await latest.get(timeout=2)

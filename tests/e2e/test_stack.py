@@ -1,8 +1,9 @@
 """The whole stack as five processes over Zenoh: a short stepped rollout with the shipped checkpoint.
 
-The shipped checkpoint is not yet trained well enough to succeed reliably (see BENCHMARKS.md),
-so this checks the pipeline: episodes finish, every executed chunk went through the planner and
-the refiner, commands stay finite, and the report is written.
+The shipped checkpoint succeeds in most stepped episodes (README), and a stepped run is
+reproducible, so three episodes must hold at least one success. Beyond that the test checks the
+pipeline: episodes finish, every executed chunk went through the planner and the refiner,
+commands stay finite, and the report is written.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ from lago.eval.run import DEFAULT_CHECKPOINT, EvalSpec, run_eval
 
 def test_stepped_rollout_through_all_five_processes(tmp_path):
     spec = EvalSpec(task="pick_place", checkpoint=str(DEFAULT_CHECKPOINT), planner="goal", refiner="on", clock="stepped",
-                    delay=1, episodes=2, seed=1000, name="e2e")
+                    delay=1, episodes=3, seed=1000, name="e2e")
     agg, per_ep, run_dir = run_eval(spec, tmp_path, live=False)
-    assert agg["episodes"] == 2
+    assert agg["episodes"] == 3
+    assert any(e["outcome"] == "success" for e in per_ep), [e["outcome"] for e in per_ep]
     assert all(e["outcome"] in ("success", "failure", "timeout") for e in per_ep), [e["outcome"] for e in per_ep]
     for arrays, summary in load_run(run_dir / "episodes"):
         acc = arrays["b_accepted"].astype(bool)
