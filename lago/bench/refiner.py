@@ -35,6 +35,7 @@ __all__ = ["make_demo", "make_windows", "windows_from_dataset", "run", "compare_
 TIME_MODES = ("fixed", "fixed_total", "free")
 #: what the refiner service runs unless configured otherwise
 SERVICE_TIME_MODE = RefinerParams.model_fields["time_mode"].default
+SERVICE_WAYPOINT_WEIGHT = RefinerParams.model_fields["waypoint_weight"].default
 
 T_A = 8        # keypoints per chunk
 HISTORY = 2    # preceding steps used for the start state's finite differences
@@ -212,7 +213,7 @@ def run(chunks: np.ndarray | None = None, n: int = 200, seed: int = 0, params: R
 
 
 def compare_modes(chunks: np.ndarray, seed: int = 0, modes: tuple[str, ...] = TIME_MODES,
-                  rounds: int = 5) -> dict[str, dict]:
+                  rounds: int = 5, waypoint_weight: float | None = None) -> dict[str, dict]:
     """Every mode on the same chunks, in ``rounds`` interleaved slices so that a noisy neighbour
     on the machine slows all of them alike; returns :func:`run`'s figures per mode."""
     chunks = np.asarray(chunks, dtype=np.float64)
@@ -220,7 +221,8 @@ def compare_modes(chunks: np.ndarray, seed: int = 0, modes: tuple[str, ...] = TI
     parts: dict[str, list[dict]] = {m: [] for m in modes}
     for i, idx in enumerate(slices):
         for m in modes:
-            parts[m].append(run(chunks[idx], n=len(idx), seed=seed + i, params=RefineParams(time_mode=m)))
+            prm = RefineParams(time_mode=m, waypoint_weight=waypoint_weight)
+            parts[m].append(run(chunks[idx], n=len(idx), seed=seed + i, params=prm))
     out = {}
     for m, rs in parts.items():
         ms = np.concatenate([r["_ms"] for r in rs])
@@ -245,15 +247,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--time-mode", default=SERVICE_TIME_MODE, choices=[*TIME_MODES, "all"],
                     help=f"MINCO time handling (default {SERVICE_TIME_MODE!r}, the refiner service's); "
                          "'all' compares the three on the same chunks")
+    ap.add_argument("--waypoint-weight", type=float, default=SERVICE_WAYPOINT_WEIGHT,
+                    help=f"soft waypoint weight (default {SERVICE_WAYPOINT_WEIGHT:g}, the refiner service's); "
+                         "0: hard waypoints")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     args = ap.parse_args(argv)
+    ww = args.waypoint_weight if args.waypoint_weight and args.waypoint_weight > 0 else None
     if args.chunks < 1:
         ap.error("--chunks must be >= 1")
     chunks = windows_from_dataset(args.dataset, args.chunks, args.seed) if args.dataset else None
     if chunks is None:
         chunks = make_windows(args.chunks, args.seed)
     if args.time_mode == "all":
-        res = compare_modes(chunks, seed=args.seed)
+        res = compare_modes(chunks, seed=args.seed, waypoint_weight=ww)
         if args.json:
             print(json.dumps({m: {k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")} for m, r in res.items()}))
             return 0
@@ -262,12 +268,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{m:<13}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['bounds_ok_rate']:>11.3f}"
                   f"{r['_mean_iterations']:>8.1f}{r['_mean_duration_steps']:>8.2f}")
         return 0
-    r = run(chunks, n=args.chunks, seed=args.seed, params=RefineParams(time_mode=args.time_mode),
+    r = run(chunks, n=args.chunks, seed=args.seed, params=RefineParams(time_mode=args.time_mode, waypoint_weight=ww),
             progress=not args.json)
     if args.json:
         print(json.dumps({k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")}))
         return 0
-    print(f"time_mode: {args.time_mode}")
+    print(f"time_mode: {args.time_mode}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'}")
     print(f"{'metric':<22}{'value':>10}")
     print(f"{'refine p50 (ms)':<22}{r['p50_ms']:>10.2f}")
     print(f"{'refine p95 (ms)':<22}{r['p95_ms']:>10.2f}")

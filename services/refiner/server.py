@@ -43,8 +43,13 @@ class RefinerParams(BaseModel):
     #: slow chunk to half its steps and leave the executor without a plan
     time_mode: Literal["free", "fixed_total", "fixed"] = "fixed"
     lambda_time: float = Field(5000.0, ge=0)
-    #: soft waypoint weight (None: hard waypoints)
-    waypoint_weight: float | None = Field(None, gt=0)
+    #: soft waypoints: the trajectory may pass the policy's actions within about a millimetre
+    #: (weight w on Σ‖q_i − a_i‖², SI units) instead of through them; None: hard waypoints.
+    #: Hard waypoints one step apart, with the start bound C² to the plan being replaced, made
+    #: the spline ring after every splice: at δ = 3 the executor clamped acceleration on two
+    #: thirds of the ticks and success halved (0.40 against 0.95 with 1e7, 20 episodes;
+    #: reports/studies/README.md)
+    waypoint_weight: float | None = Field(1e7, gt=0)
     #: steps between the newest exec/state and the step a chunk can take effect at
     splice_lead: int = Field(1, ge=0, le=8)
 
