@@ -40,9 +40,9 @@ Thread model: one control thread calls :meth:`tick` (or :meth:`run`); other thre
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import threading
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -56,7 +56,7 @@ from common.clock import (
     ticks_per_step,
 )
 from common.robot import ACTION_DIM, Observation, Robot, RobotState
-from common.trajectory import Trajectory
+from common.trajectory import Trajectory, command_pva, plan_pva
 
 __all__ = [
     "ExecutorConfig",
@@ -775,31 +775,16 @@ class Executor:
             return out
 
     def _pva_at(self, step: int) -> np.ndarray:
-        """(3, 10) value, velocity, acceleration in step time of the plan at ``step``: the rule of
-        ``ExecState.committed_pva`` then ``splice_pva`` (active trajectory, else differences of
-        the committed actions, else the command stream), on the executor's float64 plan."""
-        for sp in reversed(self._spans):
-            if sp.chunk == self._active_chunk:
-                if sp.traj.t0 - 1e-9 <= step <= sp.traj.t_end + 1e-9:
-                    return sp.traj.evaluate_pva(float(step))
-                break
-        pva = np.zeros((3, ACTION_DIM))
-        c0 = self._values.get(step)
-        if c0 is not None:
-            c1, c2 = self._values.get(step - 1), self._values.get(step - 2)
-            pva[0] = c0
-            if c1 is not None:
-                pva[1] = c0 - c1
-                if c2 is not None:
-                    pva[2] = c0 - 2 * c1 + c2
+        """(3, 10) value, velocity, acceleration in step time of the plan at ``step``: the active
+        chunk's trajectory or committed actions (``plan_pva``, the rule ``ExecState`` applies),
+        else the command stream (the hold before the first chunk)."""
+        tr = next((sp.traj for sp in reversed(self._spans) if sp.chunk == self._active_chunk), None)
+        pva = plan_pva(step, tr, self._values.get)
+        if pva is not None:
             return pva
-        dt = self._h * self._R  # seconds per action step: m/s -> m/step
         if self._cmd is None:
-            return pva
-        pva[0] = self._cmd
-        pva[1, :3] = self._cmd_v * dt
-        pva[2, :3] = self._cmd_a * dt * dt
-        return pva
+            return np.zeros((3, ACTION_DIM))
+        return command_pva(self._cmd, self._cmd[0:3], self._cmd_v, self._cmd_a, self._h * self._R)
 
     # ------------------------------------------------------------------ plan
     def _committed_slice(self, start: int, length: int) -> np.ndarray | None:

@@ -218,21 +218,12 @@ class ExecState(Message):
         committed actions; None when nothing is committed there. The planner and the refiner
         both start from this state so that a new chunk joins the plan it replaces.
         """
-        if self.committed_traj is not None:
-            tr = self.committed_traj.to_trajectory()
-            if tr.t0 - 1e-9 <= step <= tr.t_end + 1e-9:
-                return tr.evaluate_pva(float(step))
+        from common.trajectory import plan_pva
+
         c = np.asarray(self.committed, dtype=np.float64)
-        i = step - self.committed_start_step
-        if not 0 <= i < len(c):
-            return None
-        pva = np.zeros((3, c.shape[1]))
-        pva[0] = c[i]
-        if i >= 1:
-            pva[1] = c[i] - c[i - 1]
-        if i >= 2:
-            pva[2] = c[i] - 2 * c[i - 1] + c[i - 2]
-        return pva
+        start = self.committed_start_step
+        tr = None if self.committed_traj is None else self.committed_traj.to_trajectory()
+        return plan_pva(step, tr, lambda k: c[k - start] if 0 <= k - start < len(c) else None)
 
     def splice_pva(self, step: int, fallback: np.ndarray, dt: float) -> np.ndarray:
         """(3, 10) start state in step time for a chunk that takes effect at ``step``.
@@ -242,19 +233,16 @@ class ExecState(Message):
         episode's start) and ``fallback``'s other dimensions; from a producer that sends no
         command stream, the measured end effector. The planner and the refiner both start here.
         """
+        from common.trajectory import command_pva
+
         pva = self.committed_pva(step)
         if pva is not None:
             return pva
-        pva = np.zeros((3, len(fallback)))
-        pva[0] = fallback
         if self.cmd_pos is not None:
-            pva[0, :3] = self.cmd_pos
-            pva[1, :3] = np.zeros(3) if self.cmd_vel is None else np.asarray(self.cmd_vel) * dt  # m/s -> m/step
-            pva[2, :3] = np.zeros(3) if self.cmd_acc is None else np.asarray(self.cmd_acc) * dt**2
-        else:
-            pva[0, :3] = self.ee_pos
-            pva[1, :3] = np.asarray(self.ee_vel) * dt
-        return pva
+            zero = np.zeros(3)
+            return command_pva(fallback, self.cmd_pos, zero if self.cmd_vel is None else self.cmd_vel,
+                               zero if self.cmd_acc is None else self.cmd_acc, dt)
+        return command_pva(fallback, self.ee_pos, self.ee_vel, np.zeros(3), dt)
 
 
 # --------------------------------------------------------------------------- world and bookkeeping

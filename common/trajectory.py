@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
-__all__ = ["Trajectory", "N_COEFFS"]
+__all__ = ["Trajectory", "N_COEFFS", "plan_pva", "command_pva"]
 
 N_COEFFS = 6  # quintic pieces: powers 0..5
 
@@ -221,6 +222,43 @@ class Trajectory:
         )
 
     __hash__ = None  # mutable-free but array-valued: not hashable
+
+
+def plan_pva(step: int, traj: "Trajectory | None", value_at: Callable[[int], np.ndarray | None]) -> np.ndarray | None:
+    """(3, D) value, velocity and acceleration in step time of a committed plan at ``step``.
+
+    From ``traj`` when it covers ``step``, else by backward differences of the committed values
+    (``value_at(k)``: the action committed for step k, or None); None when nothing is committed
+    at ``step``. The executor (announcing a request's start) and ``ExecState`` (a service's view
+    of the plan) both use this rule, so a chunk starts where the executor will be.
+    """
+    if traj is not None and traj.t0 - 1e-9 <= step <= traj.t_end + 1e-9:
+        return traj.evaluate_pva(float(step))
+    c0 = value_at(step)
+    if c0 is None:
+        return None
+    c0 = np.asarray(c0, dtype=np.float64)
+    pva = np.zeros((3, c0.shape[0]))
+    pva[0] = c0
+    c1 = value_at(step - 1)
+    if c1 is not None:
+        pva[1] = c0 - c1
+        c2 = value_at(step - 2)
+        if c2 is not None:
+            pva[2] = c0 - 2 * np.asarray(c1, dtype=np.float64) + c2
+    return pva
+
+
+def command_pva(base: np.ndarray, pos, vel, acc, dt: float) -> np.ndarray:
+    """(3, D) start state at a commanded (or measured) end effector: ``base`` for every dim,
+    its position replaced by ``pos``, velocity (m/s) and acceleration (m/s²) converted to step
+    time with the step period ``dt``."""
+    pva = np.zeros((3, len(base)))
+    pva[0] = base
+    pva[0, :3] = pos
+    pva[1, :3] = np.asarray(vel, dtype=np.float64) * dt
+    pva[2, :3] = np.asarray(acc, dtype=np.float64) * dt * dt
+    return pva
 
 
 def _natural_cubic_second_derivatives(y: np.ndarray) -> np.ndarray:

@@ -149,3 +149,22 @@ def test_other_errors():
         Trajectory.from_dict({"t0": 0.0, "durations": np.ones(1)})
     with pytest.raises(ValueError, match="rate_hz"):
         tr.sample(0.0)
+
+
+def test_plan_pva_from_the_trajectory_else_the_committed_values():
+    from common.trajectory import command_pva, plan_pva
+
+    kp = np.zeros((4, 10))
+    kp[:, 0] = [0.1, 0.2, 0.4, 0.7]
+    tr = Trajectory.from_keypoints(5.0, kp, "linear")
+    np.testing.assert_allclose(plan_pva(6, tr, lambda k: None), tr.evaluate_pva(6.0))
+    values = {k: kp[k - 5] for k in range(5, 9)}
+    # beyond the trajectory: backward differences of what is committed, as far back as it goes
+    pva = plan_pva(7, None, values.get)
+    np.testing.assert_allclose(pva[:, 0], [0.4, 0.2, 0.1])
+    np.testing.assert_allclose(plan_pva(5, None, values.get)[:, 0], [0.1, 0.0, 0.0])
+    assert plan_pva(9, tr, values.get) is None  # nothing committed there
+    base = np.arange(10.0)
+    c = command_pva(base, [1.0, 2.0, 3.0], [0.5, 0.0, 0.0], [2.0, 0.0, 0.0], 0.1)
+    np.testing.assert_allclose(c[0], np.r_[1.0, 2.0, 3.0, base[3:]])
+    np.testing.assert_allclose(c[1:, 0], [0.05, 0.02])

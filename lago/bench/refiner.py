@@ -227,14 +227,9 @@ def compare_modes(chunks: np.ndarray, seed: int = 0, modes: tuple[str, ...] = TI
     for m, rs in parts.items():
         ms = np.concatenate([r["_ms"] for r in rs])
         n = np.array([r["_n"] for r in rs])
-        out[m] = {
-            "p50_ms": float(np.percentile(ms, 50)),
-            "p95_ms": float(np.percentile(ms, 95)),
-            "bounds_ok_rate": float(np.sum([r["bounds_ok_rate"] * k for r, k in zip(rs, n)]) / n.sum()),
-            "_mean_iterations": float(np.sum([r["_mean_iterations"] * k for r, k in zip(rs, n)]) / n.sum()),
-            "_mean_duration_steps": float(np.sum([r["_mean_duration_steps"] * k for r, k in zip(rs, n)]) / n.sum()),
-            "_n": int(n.sum()),
-        }
+        out[m] = {"p50_ms": float(np.percentile(ms, 50)), "p95_ms": float(np.percentile(ms, 95)), "_n": int(n.sum())}
+        for key in ("bounds_ok_rate", "_mean_iterations", "_mean_duration_steps"):  # slice means, weighted by size
+            out[m][key] = float(np.average([r[key] for r in rs], weights=n))
     return out
 
 

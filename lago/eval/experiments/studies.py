@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
 from lago.eval.experiments import paper
 from lago.eval.run import ROOT, EvalSpec
 
