@@ -85,11 +85,13 @@ def test_reports_put_the_papers_numbers_beside_ours(settings, tmp_path):
     for p in pts:
         if p.keys["task"] == "pick_place":
             p.result = {"episodes": 7, "sr": 0.25, "atr_s": 10.0, "con": 0.5, "con_pos_m": 0.05, "isj": 2e5,
-                        "isj_action": 30.0, "collisions": 0.0, "starvation": 0.0, "stale": 0.0}
+                        "isj_action": 30.0, "collisions": 0.0, "starvation": 0.0, "stale": 0.0,
+                        "outcomes": {"success": 2, "failure": 1, "timeout": 4, "aborted": 0}}
     path = S.write_report("q2", pts, "lago study q2 --episodes 7", out_dir=tmp_path)
     text = path.read_text()
     row = next(line for line in text.splitlines() if line.startswith("| pick_place | dp |"))
     assert "0.250" in row and "2.00e+05" in row and str(paper.TABLE_I["pick_place"]["dp"][0]) in row
+    assert "| 0.050 |" in row and "| ok 2, fail 1, time 4 |" in row
     assert (tmp_path / "q2.png").stat().st_size > 1000
     assert "| box_organizing | lago_no_refiner |" in text and "0.041" in text
     assert json.loads((tmp_path / "q2.json").read_text())[0]["command"].startswith("lago eval")

@@ -219,6 +219,16 @@ def _r(pt: Point | None, key: str) -> str:
     return _fmt(pt.result.get(key))
 
 
+def _outcomes(pt: Point | None) -> str:
+    """How the episodes ended, e.g. "ok 1, fail 5, time 14" (fail: the task's own failure, such as a
+    spill; time: the time limit)."""
+    out = (pt.result or {}).get("outcomes") if pt is not None else None
+    if not out:
+        return "—"
+    short = {"success": "ok", "failure": "fail", "timeout": "time", "aborted": "abort"}
+    return ", ".join(f"{short.get(k, k)} {int(v)}" for k, v in out.items() if int(v))
+
+
 def _find(points: list[Point], **keys) -> Point | None:
     for p in points:
         if all(p.keys.get(k) == v for k, v in keys.items()):
@@ -262,8 +272,9 @@ def report_q1(points: list[Point], cli: str) -> str:
 
 def report_q2(points: list[Point], cli: str) -> str:
     lines = _header("q2", "Q2: smoothness, DP against LAGO (planner off)", points, cli)
-    lines += ["| task | method | SR | ATR s | CON | ISJ (100 Hz) | ISJ (10 Hz) | paper SR | paper ATR | paper CON | paper ISJ |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| task | method | SR | ATR s | CON | CON pos m | ISJ (100 Hz) | ISJ (10 Hz) | outcomes | paper SR | paper ATR "
+              "| paper CON | paper ISJ |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for task in sorted({p.keys["task"] for p in points}, key=TASKS.index):
         for method in ("dp", "lago", "lago_no_refiner"):
             pt = _find(points, task=task, method=method)
@@ -274,22 +285,25 @@ def report_q2(points: list[Point], cli: str) -> str:
                 ref_cells = ["—"] * 4
             else:
                 ref_cells = [_fmt(ref[0], 2), _fmt(ref[1], 2), _fmt(ref[2], 4), _fmt(ref[3], 2)]
-            lines.append(f"| {task} | {method} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'con')} | {_r(pt, 'isj')} | "
-                         f"{_r(pt, 'isj_action')} | " + " | ".join(ref_cells) + " |")
+            lines.append(f"| {task} | {method} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'con')} | "
+                         f"{_r(pt, 'con_pos_m')} | {_r(pt, 'isj')} | {_r(pt, 'isj_action')} | {_outcomes(pt)} | "
+                         + " | ".join(ref_cells) + " |")
     lines += ["", "The paper's figures are from real robots (Table I); its units for CON and ISJ are not stated. "
-              "Ours: CON on normalized actions; ISJ of the commanded end-effector position in m²/s⁵, at the "
+              "Ours: CON on normalized actions (each task's own action normalizer, so CON is comparable "
+              "between methods of one task, not between tasks), CON pos on the position dims in metres; ISJ of the commanded end-effector position in m²/s⁵, at the "
               "100 Hz control rate and, for scale, of the executed actions at the 10 Hz action rate.", ""]
     return "\n".join(lines + _commands(points))
 
 
 def report_q3(points: list[Point], cli: str) -> str:
     lines = _header("q3", "Q3: unseen obstacles", points, cli)
-    lines += ["| task | planner | SR | collisions (contact onsets, total) | paper SR |", "|---|---|---|---|---|"]
+    lines += ["| task | planner | SR | collisions (contact onsets, total) | outcomes | paper SR |", "|---|---|---|---|---|---|"]
     for task in sorted({p.keys["task"] for p in points}, key=TASKS.index):
         for planner in ("none", "local", "goal"):
             pt = _find(points, task=task, planner=planner)
             ref = paper.TABLE_II.get(task, {}).get(planner)
-            lines.append(f"| {task} | {planner} | {_r(pt, 'sr')} | {_r(pt, 'collisions')} | {_fmt(ref, 2) if ref is not None else '—'} |")
+            lines.append(f"| {task} | {planner} | {_r(pt, 'sr')} | {_r(pt, 'collisions')} | {_outcomes(pt)} | "
+                         f"{_fmt(ref, 2) if ref is not None else '—'} |")
     lines += ["", "Paper: Table II (real robot; no pick-and-place column). `none` = No-Avoid, `local` = Local, "
               "`goal` = Goal-Directed.", ""]
     return "\n".join(lines + _commands(points))
