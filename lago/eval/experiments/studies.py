@@ -290,8 +290,9 @@ def report_q2(points: list[Point], cli: str) -> str:
                          + " | ".join(ref_cells) + " |")
     lines += ["", "The paper's figures are from real robots (Table I); its units for CON and ISJ are not stated. "
               "Ours: CON on normalized actions (each task's own action normalizer, so CON is comparable "
-              "between methods of one task, not between tasks), CON pos on the position dims in metres; ISJ of the commanded end-effector position in m²/s⁵, at the "
-              "100 Hz control rate and, for scale, of the executed actions at the 10 Hz action rate.", ""]
+              "between methods of one task, not between tasks), CON pos on the position dims in metres; "
+              "ISJ of the commanded end-effector position in m²/s⁵, at the 100 Hz control rate and, for "
+              "scale, of the executed actions at the 10 Hz action rate.", ""]
     return "\n".join(lines + _commands(points))
 
 
