@@ -55,7 +55,7 @@ def stack_commands(cfg: StackConfig, config_path: str | None, only: Sequence[str
 
 
 class Child:
-    def __init__(self, spec: ProcSpec, out: IO[str], color: int):
+    def __init__(self, spec: ProcSpec, out: IO[str], color: int, backoff: float = 0.5):
         self.spec = spec
         self.out = out
         self.color = color
@@ -63,7 +63,7 @@ class Child:
         self.restarts = 0
         self.started_at = 0.0
         self.next_start = 0.0
-        self.backoff = 0.5
+        self.backoff = backoff
         self.finished = False  # exited 0 on its own: not restarted
 
     def start(self) -> None:
@@ -123,8 +123,13 @@ class Launcher:
     """Runs a set of processes, restarting crashed ones, until asked to stop."""
 
     def __init__(self, specs: list[ProcSpec], router_listen: list[str] | None = None, out: IO[str] | None = None,
-                 max_backoff: float = 10.0, exit_with: str | None = None):
-        self.children = [Child(s, out or sys.stdout, 1 + i % 6) for i, s in enumerate(specs)]
+                 max_backoff: float = 10.0, exit_with: str | None = None, min_backoff: float = 0.5):
+        # min_backoff: the wait before the first restart of a crashed process (it doubles per crash
+        # up to max_backoff and is forgotten after 30 s of health)
+        if not (0.0 < min_backoff <= max_backoff):
+            raise ValueError(f"need 0 < min_backoff <= max_backoff, got {min_backoff} and {max_backoff}")
+        self.min_backoff = min_backoff
+        self.children = [Child(s, out or sys.stdout, 1 + i % 6, min_backoff) for i, s in enumerate(specs)]
         self.router_listen = router_listen or []
         self.max_backoff = max_backoff
         self.exit_with = exit_with
@@ -161,7 +166,7 @@ class Launcher:
         for c in self.children:
             if c.finished or c.alive():
                 if c.alive() and now - c.started_at > 30.0:
-                    c.backoff = 0.5  # healthy for a while: forget earlier crashes
+                    c.backoff = self.min_backoff  # healthy for a while: forget earlier crashes
                 continue
             if c.proc is not None and c.next_start == 0.0:
                 rc = c.proc.returncode

@@ -79,7 +79,7 @@ class Stack:
 
     def __init__(self, tmp: Path, *, clock: str = "realtime", episodes: int = 1, seed: int = 1000, delay: int = 0,
                  inject_latency_ms: float = 0.0, own_router: bool = False, extra_params: dict | None = None,
-                 probe: bool = True, name: str = "stack", stop_with_robot: bool = True):
+                 probe: bool = True, name: str = "stack", stop_with_robot: bool = True, restart_backoff: float = 0.5):
         self.dir = Path(tmp) / name
         self.dir.mkdir(parents=True, exist_ok=True)
         self.log_dir = self.dir / "episodes"
@@ -102,7 +102,7 @@ class Stack:
         specs = stack_commands(self.cfg, str(self.cfg_path), router=False if own_router else None)
         # stop_with_robot=False keeps the other services (and their telemetry) up after the episodes
         self.launcher = Launcher(specs, router_listen=self.cfg.router.listen, out=self._out,
-                                 exit_with="robot_sim" if stop_with_robot else None)
+                                 exit_with="robot_sim" if stop_with_robot else None, min_backoff=restart_backoff)
         self._thread: threading.Thread | None = None
         self._all_pids: set[int] = set()
 

@@ -32,7 +32,10 @@ def check_command_limits(cmd: np.ndarray) -> None:
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("victim", ["inference", "planner", "refiner"])
 def test_killed_service_brakes_then_resumes(tmp_path, victim):
-    with Stack(tmp_path, clock="realtime", episodes=2, name=victim) as s:
+    # the first restart waits 2 s: longer than the committed runway (T_p = 16 steps at 10 Hz, at
+    # most 1.6 s), so the executor must run out of plan whatever the machine's speed (a service
+    # back within the runway leaves no gap to test)
+    with Stack(tmp_path, clock="realtime", episodes=2, name=victim, restart_backoff=2.0) as s:
         rec = s.rec
 
         assert wait_until(lambda: rec.accepted() >= 3, 90, 0.05), "the pipeline did not start:\n" + s.log_text()[-3000:]
