@@ -42,6 +42,8 @@ class PlannerParams(BaseModel):
     replan_goal_tol: float = Field(0.05, ge=0)
     #: plans end this far above the predicted goal; the policy makes the final descent
     approach_height: float = Field(0.06, ge=0)
+    #: hand back to the policy only once the plan has come to rest (TriggerParams.finish_plan)
+    finish_plan: bool = False
     #: goal mode: chunks the policy drives (near the goal, or where planning failed) still pass
     #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
     #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
@@ -79,7 +81,8 @@ class PlannerService(Service):
                                         lo=tuple(config.limits.workspace_lo), hi=tuple(config.limits.workspace_hi))
         self.limits = Limits(v_max=config.limits.v_max, a_max=config.limits.a_max)
         self.trigger = GoalTrigger(TriggerParams(d_th=self.p.d_th, replan_goal_tol=self.p.replan_goal_tol, dt=self.dt,
-                                                 lead_steps=0, approach_height=self.p.approach_height),
+                                                 lead_steps=0, approach_height=self.p.approach_height,
+                                                 finish_plan=self.p.finish_plan),
                                    limits=self.limits)
         self.scene = self._build_scene(None)
         self.filter_scene = self._build_filter_scene(None)

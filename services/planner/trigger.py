@@ -9,6 +9,9 @@ is t = k * Δt), the end-effector position, the predicted goal
 * otherwise plans toward ĝ_t (reason ``"los_blocked"`` or ``"far_goal"``) and returns a T_p-step
   chunk whose positions follow the planned trajectory while orientation (rot6d) and gripper come
   from the policy chunk (``source="planner"``);
+* with ``finish_plan``, keeps driving a plan that reached d_th until it has come to rest at its
+  end (reason ``"finish_plan"``), so the policy takes over from a standstill above ĝ_t instead of
+  from the middle of a fast approach;
 * keeps that plan across cycles (receding horizon, reason ``"keep_plan"``) and re-plans only when
   ĝ_t moved by more than ``replan_goal_tol``, the remaining part of the kept plan now collides
   (the scene changed), or the plan has run out while the goal is still not handed back;
@@ -45,6 +48,9 @@ class TriggerParams:
     #: happens, so none belongs on the way there (a policy far from its demonstrations' states
     #: otherwise opened the gripper mid-carry and dropped the object)
     hold_gripper: bool = True
+    #: hand back only once the plan has come to rest at its end (still subject to the goal and
+    #: collision checks of a kept plan); False: the paper's rule, hand back as soon as d < d_th
+    finish_plan: bool = False
 
     def __post_init__(self) -> None:
         if not (self.d_th > 0):
@@ -62,7 +68,7 @@ class TriggerParams:
 @dataclass
 class TriggerOutput:
     source: str  # "policy" | "planner"
-    reason: str  # "near_goal" | "los_blocked" | "far_goal" | "keep_plan" | "plan_failed"
+    reason: str  # "near_goal" | "los_blocked" | "far_goal" | "keep_plan" | "finish_plan" | "plan_failed"
     chunk: np.ndarray  # (T_p, 10)
     flagged: bool = False  # True when planning was needed but failed (policy chunk passed through)
     replanned: bool = False
@@ -176,6 +182,17 @@ class GoalTrigger:
             return False
         return bool(np.any(scene.signed_distance(x) < scene.params.clearance - 1e-6))
 
+    def _plan_unfinished(self, t: float, goal: np.ndarray, scene: Scene) -> bool:
+        """A kept plan, not yet at its end, still aimed at ``goal`` and still collision-free."""
+        if self.plan is None or self.plan_goal is None:
+            return False
+        tp = t - self.plan_t0
+        if tp >= self.plan.duration:
+            return False
+        if float(np.linalg.norm(goal - self.plan_goal)) > self.params.replan_goal_tol:
+            return False
+        return not self._kept_plan_collides(scene, tp)
+
     def step(
         self,
         t: float,
@@ -194,6 +211,12 @@ class GoalTrigger:
         if not np.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
         do_plan, reason, d, los = needs_planning(scene, p, g, prm.d_th, self.ego_params.goal_push_max)
+        if not do_plan and prm.finish_plan and self._plan_unfinished(t, g, scene):
+            tp = t - self.plan_t0
+            return TriggerOutput(
+                "planner", "finish_plan", self._chunk_from_plan(self.plan, tp, pc), d_goal=d, los_free=los,
+                plan=self.plan,
+            )
         if not do_plan:
             self.reset()
             return TriggerOutput("policy", reason, pc.copy(), d_goal=d, los_free=los)

@@ -30,7 +30,10 @@ def test_grids_cover_the_papers_studies(settings):
     assert len(q3) == 12 and all(p.spec.obstacles for p in q3)
     assert {p.spec.planner for p in q3} == {"none", "local", "goal"}
     long = S.long_points(settings)
-    assert [p.spec.planner for p in long] == ["none", "goal"] and "keyboard" in long[0].spec.checkpoint
+    assert [p.spec.planner for p in long] == ["none", "goal", "goal"] and "keyboard" in long[0].spec.checkpoint
+    assert [p.spec.extra_params for p in long] == [{}, {}, {"planner": {"finish_plan": True}}]
+    # the hand-back variant is its own command (and cache entry), which reproduces it
+    assert S.eval_command(long[2].spec) == S.eval_command(long[1].spec) + " --param planner.finish_plan=true"
     assert all(p.spec.episodes == 7 for p in q1 + q2 + q3 + long)
 
 
@@ -115,7 +118,7 @@ def test_long_range_report_measures_the_paths(settings, tmp_path):
         ep = p.run_dir / "episodes"
         ep.mkdir(parents=True)
         for i, outcome in enumerate(("success", "timeout")):
-            np.savez(ep / f"episode_{i:04d}.npz", log_ee_pos=shapes[p.keys["planner"]] + i)
+            np.savez(ep / f"episode_{i:04d}.npz", log_ee_pos=shapes[p.spec.planner] + i)
             (ep / f"episode_{i:04d}.json").write_text(json.dumps({"outcome": outcome}))
         p.result = {"episodes": 2, "sr": 0.5, "atr_s": 20.0, "isj": 1e4}
     assert S.path_figures(pts[0]) == {"n": 1, "length_m": pytest.approx(0.5, abs=0.01), "aligned_frac": 1.0}
@@ -123,4 +126,5 @@ def test_long_range_report_measures_the_paths(settings, tmp_path):
     text = S.write_report("long", pts, "lago study long", out_dir=tmp_path / "rep").read_text()
     row = next(line for line in text.splitlines() if line.startswith("| none |"))
     assert row.endswith("| 1.000 |") and "long_paths.png" in text
+    assert sum(line.startswith("| goal |") for line in text.splitlines()) == 2  # both hand-back rules
     assert (tmp_path / "rep" / "long_paths.png").stat().st_size > 1000

@@ -145,3 +145,33 @@ def test_gripper_held_across_kept_plans_and_released_at_the_hand_back():
     # and the paper's behaviour (gripper from the policy) is one switch away
     free = GoalTrigger(TriggerParams(hold_gripper=False))
     assert np.array_equal(free.step(0.0, START, GOAL, sc, opening).chunk[:, 9], opening[:, 9])
+
+
+def test_finish_plan_keeps_driving_until_the_plan_rests():
+    """finish_plan: inside d_th the plan keeps the hand until its end, then the policy takes over;
+    without it the hand-back comes as soon as the hand is within d_th."""
+    pc = _policy_chunk()
+    for finish in (False, True):
+        tr = GoalTrigger(TriggerParams(approach_height=0.0, finish_plan=finish))
+        o = tr.step(0.0, START, GOAL, Scene([]), pc)
+        assert o.source == "planner"
+        dur = tr.plan.duration
+        # the first time along the plan where the hand is within d_th of the goal, well before the end
+        ts = np.linspace(0.0, dur, 400)
+        t_in = ts[np.argmax(np.linalg.norm(tr.plan.position_at(ts) - GOAL, axis=1) < 0.15)]
+        assert t_in < dur - 0.2
+        o2 = tr.step(t_in, tr.plan.position_at(t_in), GOAL, Scene([]), pc)
+        if not finish:
+            assert (o2.source, o2.reason) == ("policy", "near_goal")
+            continue
+        assert (o2.source, o2.reason, o2.replanned) == ("planner", "finish_plan", False)
+        assert np.allclose(o2.chunk[:, :3], tr.plan.position_at(t_in + 0.1 * np.arange(1, 17)))
+        # a goal that moved beyond the tolerance ends the plan at once (the policy's goal wins)
+        moved = GoalTrigger(TriggerParams(approach_height=0.0, finish_plan=True))
+        moved.step(0.0, START, GOAL, Scene([]), pc)
+        p_in = moved.plan.position_at(t_in)
+        o_m = moved.step(t_in, p_in, p_in + [0.05, 0.03, 0.0], Scene([]), pc)
+        assert (o_m.source, o_m.reason) == ("policy", "near_goal")
+        # at the plan's end: hand back
+        o3 = tr.step(dur, tr.plan.position_at(dur), GOAL, Scene([]), pc)
+        assert (o3.source, o3.reason) == ("policy", "near_goal") and tr.plan is None

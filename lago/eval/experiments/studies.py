@@ -112,11 +112,23 @@ def q3_points(s: StudySettings) -> list[Point]:
     return pts
 
 
+#: the long-range study's rows: (label, planner, hand-back rule, planner parameters)
+LONG_ROWS = (("keyboard none", "none", "–", {}),
+             ("keyboard goal", "goal", "d_th", {}),
+             # the policy takes over from rest above ĝ instead of mid-approach (TriggerParams.finish_plan)
+             ("keyboard goal at-rest", "goal", "at rest", {"finish_plan": True}))
+
+
 def long_points(s: StudySettings) -> list[Point]:
-    """Long range: a policy trained on keyboard demonstrations, with and without goal planning."""
+    """Long range: a policy trained on keyboard demonstrations, without goal planning, with it
+    (the paper's hand-back at d_th), and with the hand-back once the plan has come to rest."""
     ck = str(checkpoint_path(s, "pick_place", "la_cfg", demos="keyboard"))
-    return [Point("long", f"keyboard {p}", {"planner": p}, _spec(s, task="pick_place", checkpoint=ck, planner=p))
-            for p in ("none", "goal")]
+    pts = []
+    for label, planner, handback, params in LONG_ROWS:
+        spec = _spec(s, task="pick_place", checkpoint=ck, planner=planner,
+                     extra_params={"planner": dict(params)} if params else {})
+        pts.append(Point("long", label, {"planner": planner, "handback": handback}, spec))
+    return pts
 
 
 POINTS: dict[str, Callable[[StudySettings], list[Point]]] = {"q1": q1_points, "q2": q2_points, "q3": q3_points,
@@ -137,6 +149,8 @@ def eval_command(spec: EvalSpec) -> str:
         args.append("--obstacles")
     if spec.guidance != 1.0:
         args += ["--guidance", str(spec.guidance)]
+    for svc, params in sorted(spec.extra_params.items()):
+        args += [a for k, v in sorted(params.items()) for a in ("--param", f"{svc}.{k}={json.dumps(v)}")]
     return " ".join(shlex.quote(a) for a in args)
 
 
@@ -333,14 +347,17 @@ def path_figures(pt: Point | None) -> dict:
 
 def report_long(points: list[Point], cli: str) -> str:
     lines = _header("long", "Long-range motion: keyboard demonstrations, with and without goal planning", points, cli)
-    lines += ["| planner | SR | ATR s | ISJ | path length m | axis-aligned share of the path |",
-              "|---|---|---|---|---|---|"]
-    for planner in ("none", "goal"):
-        pt = _find(points, planner=planner)
+    lines += ["| planner | hand-back | SR | outcomes | ATR s | ISJ | path length m | axis-aligned share of the path |",
+              "|---|---|---|---|---|---|---|---|"]
+    for _, planner, handback, _ in LONG_ROWS:
+        pt = _find(points, planner=planner, handback=handback)
         f = path_figures(pt)
-        lines.append(f"| {planner} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'isj')} | "
-                     f"{_fmt(f['length_m'])} | {_fmt(f['aligned_frac'])} |")
-    lines += ["", "Path figures are means over the successful episodes (`common.metrics.path_shape`: 0.1 s "
+        lines.append(f"| {planner} | {handback} | {_r(pt, 'sr')} | {_outcomes(pt)} | {_r(pt, 'atr_s')} | "
+                     f"{_r(pt, 'isj')} | {_fmt(f['length_m'])} | {_fmt(f['aligned_frac'])} |")
+    lines += ["", "Hand-back: `d_th`, the paper's rule (the policy takes over as soon as ĝ is within d_th "
+              "with a free line of sight, mid-approach); `at rest`, the plan keeps the hand until it has "
+              "come to rest above ĝ (`--param planner.finish_plan=true`).",
+              "", "Path figures are means over the successful episodes (`common.metrics.path_shape`: 0.1 s "
               "displacements of the executed end effector, pauses under 5 mm left out; a displacement is "
               "axis-aligned when one axis carries ≥ 95 % of it). `long_paths.png` overlays the paths.",
               "", f"Paper: {paper.LONG_RANGE_CLAIM}", ""]
@@ -349,7 +366,7 @@ def report_long(points: list[Point], cli: str) -> str:
 
 def plot_long_paths(points: list[Point], path: Path, per_point: int = 4) -> bool:
     """Top and side views of the first successful episodes' paths, one colour per planner."""
-    groups = [(p.keys.get("planner", p.label), episode_paths(p)[:per_point]) for p in points]
+    groups = [(p.label.removeprefix("keyboard "), episode_paths(p)[:per_point]) for p in points]
     if not any(paths for _, paths in groups):
         return False
     import matplotlib
