@@ -131,6 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bad:
         p.error(f"unknown task(s) {bad}; choose from {list(TASKS)}")
     command = "lago study " + " ".join(shlex.quote(x) for x in argv)
+    report_command = "lago study " + " ".join(shlex.quote(x) for x in argv if x not in ("--report-only", "--rerun"))
     ckroot = Path(a.checkpoints).resolve()
     if a.what == "train":
         jobs = []
@@ -156,7 +157,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_points(points, rerun=False, progress=lambda m: None, cached_only=True)
         else:
             run_points(points, rerun=a.rerun, progress=lambda m: print(m, file=sys.stderr))
-        path = write_report(study, points, command)
+        # the command that reproduces the report: --report-only and --rerun choose which points
+        # run now, not what they are (every point's own command is in the report too)
+        path = write_report(study, points, report_command)
         print(f"{study}: {path.relative_to(ROOT)}")
     return 0
 
