@@ -55,7 +55,7 @@ def stack_commands(cfg: StackConfig, config_path: str | None, only: Sequence[str
 
 
 class Child:
-    def __init__(self, spec: ProcSpec, out: IO[str], color: int, backoff: float = 0.5):
+    def __init__(self, spec: ProcSpec, out: IO[str], color: int, backoff: float):
         self.spec = spec
         self.out = out
         self.color = color

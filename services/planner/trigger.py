@@ -182,16 +182,17 @@ class GoalTrigger:
             return False
         return bool(np.any(scene.signed_distance(x) < scene.params.clearance - 1e-6))
 
-    def _plan_unfinished(self, t: float, goal: np.ndarray, scene: Scene) -> bool:
-        """A kept plan, not yet at its end, still aimed at ``goal`` and still collision-free."""
-        if self.plan is None or self.plan_goal is None:
-            return False
-        tp = t - self.plan_t0
-        if tp >= self.plan.duration:
-            return False
+    def _kept_plan_cause(self, tp: float, goal: np.ndarray, scene: Scene, expired: bool) -> str:
+        """Why the kept plan can no longer drive at plan time ``tp`` ("goal_moved",
+        "plan_expired", "plan_collides"), or "" when it still can."""
+        assert self.plan is not None and self.plan_goal is not None
         if float(np.linalg.norm(goal - self.plan_goal)) > self.params.replan_goal_tol:
-            return False
-        return not self._kept_plan_collides(scene, tp)
+            return "goal_moved"
+        if expired:
+            return "plan_expired"
+        if self._kept_plan_collides(scene, tp):
+            return "plan_collides"
+        return ""
 
     def step(
         self,
@@ -211,12 +212,13 @@ class GoalTrigger:
         if not np.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
         do_plan, reason, d, los = needs_planning(scene, p, g, prm.d_th, self.ego_params.goal_push_max)
-        if not do_plan and prm.finish_plan and self._plan_unfinished(t, g, scene):
+        if not do_plan and prm.finish_plan and self.plan is not None:
             tp = t - self.plan_t0
-            return TriggerOutput(
-                "planner", "finish_plan", self._chunk_from_plan(self.plan, tp, pc), d_goal=d, los_free=los,
-                plan=self.plan,
-            )
+            if not self._kept_plan_cause(tp, g, scene, expired=tp >= self.plan.duration):
+                return TriggerOutput(
+                    "planner", "finish_plan", self._chunk_from_plan(self.plan, tp, pc), d_goal=d, los_free=los,
+                    plan=self.plan,
+                )
         if not do_plan:
             self.reset()
             return TriggerOutput("policy", reason, pc.copy(), d_goal=d, los_free=los)
@@ -224,13 +226,8 @@ class GoalTrigger:
         cause = "new"
         if self.plan is not None and self.plan_goal is not None:
             tp = (t - self.plan_t0)
-            if float(np.linalg.norm(g - self.plan_goal)) > prm.replan_goal_tol:
-                cause = "goal_moved"
-            elif tp > self.plan.duration + prm.dt:
-                cause = "plan_expired"
-            elif self._kept_plan_collides(scene, tp):
-                cause = "plan_collides"
-            else:
+            cause = self._kept_plan_cause(tp, g, scene, expired=tp > self.plan.duration + prm.dt)
+            if not cause:
                 chunk = self._chunk_from_plan(self.plan, tp, pc)
                 return TriggerOutput(
                     "planner", "keep_plan", chunk, d_goal=d, los_free=los, plan=self.plan

@@ -128,3 +128,8 @@ def test_long_range_report_measures_the_paths(settings, tmp_path):
     assert row.endswith("| 1.000 |") and "long_paths.png" in text
     assert sum(line.startswith("| goal |") for line in text.splitlines()) == 2  # both hand-back rules
     assert (tmp_path / "rep" / "long_paths.png").stat().st_size > 1000
+
+
+def test_reports_name_the_command_that_reproduces_them():
+    assert cli.reproducing_command(["q2", "--episodes", "20", "--report-only"]) == "lago study q2 --episodes 20"
+    assert cli.reproducing_command(["q1", "--rerun", "--tasks", "a b"]) == "lago study q1 --tasks 'a b'"

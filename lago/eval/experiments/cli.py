@@ -51,6 +51,12 @@ def _machine() -> str:
     return f"{platform.node()}: {os.cpu_count()} CPU cores, {gpu}"
 
 
+def reproducing_command(argv: Sequence[str]) -> str:
+    """The ``lago study`` command a report names: without ``--report-only`` and ``--rerun``, which
+    choose which points run now, not what they are (each point's own command is in the report)."""
+    return "lago study " + " ".join(shlex.quote(x) for x in argv if x not in ("--report-only", "--rerun"))
+
+
 def train_all(tasks: Sequence[str], variants: Sequence[str], demos: str, steps: int, lr: float, batch: int,
               device: str, threads: int | None, n_demos: int, checkpoints: Path) -> list[dict]:
     """Collect and train what is missing; returns one timing record per dataset and per run."""
@@ -131,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bad:
         p.error(f"unknown task(s) {bad}; choose from {list(TASKS)}")
     command = "lago study " + " ".join(shlex.quote(x) for x in argv)
-    report_command = "lago study " + " ".join(shlex.quote(x) for x in argv if x not in ("--report-only", "--rerun"))
+    report_command = reproducing_command(argv)
     ckroot = Path(a.checkpoints).resolve()
     if a.what == "train":
         jobs = []
@@ -157,8 +163,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_points(points, rerun=False, progress=lambda m: None, cached_only=True)
         else:
             run_points(points, rerun=a.rerun, progress=lambda m: print(m, file=sys.stderr))
-        # the command that reproduces the report: --report-only and --rerun choose which points
-        # run now, not what they are (every point's own command is in the report too)
         path = write_report(study, points, report_command)
         print(f"{study}: {path.relative_to(ROOT)}")
     return 0
