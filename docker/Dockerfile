@@ -34,11 +34,14 @@ WORKDIR /app
 # torch first, in its own layer: it is by far the largest download and changes least
 RUN pip install --index-url "${TORCH_INDEX}" "${TORCH_SPEC}"
 
+# Every other dependency at the version in the lock, then the package itself without resolving
+COPY requirements.lock ./
+RUN pip install -r requirements.lock
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY services ./services
 COPY lago ./lago
-RUN pip install .
+RUN pip install --no-deps . && pip check
 
 # Stack files and zenoh configs are read from the working directory at run time
 # (docker-compose.yml mounts checkpoints/, certs/ and runs/ next to them).
