@@ -2,7 +2,7 @@
 #
 #   docker compose build                     # one image (CPU torch), see docker/Dockerfile
 #   docker compose up -d                     # router, robot_sim, inference, planner, refiner
-#   docker compose ps                        # health: `lago status --service NAME`
+#   docker compose ps                        # health: `lago status --service NAME` (router too)
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up -d   # inference on a GPU
 #
 # Each `command` is `lago` + the argv that lago.launcher.stack_commands() yields for
@@ -48,8 +48,9 @@ services:
     ports:
       - "${DOCKER_LAGO_PORT:-7447}:7447"
     healthcheck:
-      # the router has no liveliness token of its own: it is healthy when its port accepts
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"]
+      # the router has no liveliness token of its own: `lago status` lists it as alive when its
+      # client session reaches the router (tests/deploy/test_status.py runs these commands)
+      test: ["CMD", "lago", "status", "--service", "router", "--config", "config/compose.yaml"]
       <<: *health
       start_period: 10s
 

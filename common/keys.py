@@ -2,6 +2,10 @@
 
 One key chunk per identifier, so ``*`` matches one robot id or service; ids that could contain a
 ``/`` or a wildcard are refused instead of being silently mangled.
+
+Two kinds of key: a concrete key (:func:`topic_key`: what is published on; no wildcard allowed)
+and a subscription pattern (:func:`topic_pattern`: whole-chunk wildcards ``*`` and ``**`` only,
+every other chunk an identifier), so a wildcard can never slip into a published key.
 """
 
 from __future__ import annotations
@@ -26,6 +30,33 @@ def topic_key(robot_id: str, topic: str) -> str:
     return f"{PREFIX}/{robot_id}/{topic}"
 
 
+WILDCARDS = ("*", "**")
+
+
+def topic_pattern(robot_id: str, pattern: str) -> str:
+    """Key expression matching topics, e.g. ``topic_pattern("r1", "telemetry/*")``.
+
+    ``robot_id`` is an id or ``*``; each ``/``-separated chunk of ``pattern`` is ``*`` (one chunk),
+    ``**`` (any number of chunks) or an identifier. Partial wildcards (``tele*``), Zenoh's ``$*``
+    and ``?``/``#`` are refused, so the pattern means what it reads as.
+    """
+    if robot_id != "*":
+        check_id("robot id", robot_id)
+    chunks = (pattern or "").split("/")
+    for c in chunks:
+        if c not in WILDCARDS and not _ID.match(c):
+            raise ValueError(f"bad topic pattern {pattern!r}: chunk {c!r} must be '*', '**' or 1-64 characters "
+                             "of [A-Za-z0-9_.-]")
+    if any(a == b == "**" for a, b in zip(chunks, chunks[1:])):
+        raise ValueError(f"bad topic pattern {pattern!r}: '**/**' is not a canonical key expression")
+    return f"{PREFIX}/{robot_id}/{pattern}"
+
+
+def telemetry_pattern(robot_id: str) -> str:
+    """Every service's telemetry topic of one robot (or of every robot, ``"*"``)."""
+    return topic_pattern(robot_id, "telemetry/*")
+
+
 def telemetry_key(robot_id: str, service: str) -> str:
     return topic_key(robot_id, f"telemetry/{check_id('service', service)}")
 
@@ -36,7 +67,8 @@ def alive_key(robot_id: str, service: str) -> str:
 
 
 def alive_pattern(robot_id: str = "*") -> str:
-    return f"{PREFIX}/{robot_id}/alive/*"
+    """Every liveliness token of one robot (or of every robot, ``"*"``)."""
+    return topic_pattern(robot_id, "alive/*")
 
 
 def service_of_alive_key(key: str) -> tuple[str, str]:

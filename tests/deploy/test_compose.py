@@ -72,10 +72,10 @@ def test_healthchecks_restart_and_router_dependency(compose):
     for name, svc in compose["services"].items():
         assert svc["restart"] == "unless-stopped", name
         test = svc["healthcheck"]["test"]
-        if name == "router":
-            assert test[0] == "CMD" and "7447" in " ".join(test)
-            continue
+        # the command tests/deploy/test_status.py runs against a live stack
         assert test == ["CMD", "lago", "status", "--service", name, "--config", COMPOSE_CONFIG], name
+        if name == "router":
+            continue
         assert svc["depends_on"]["router"]["condition"] == "service_healthy", name
         assert svc["environment"]["LAGO_CONFIG"] == COMPOSE_CONFIG
     assert compose["services"]["router"]["ports"], "the router must publish 7447 for a remote inference host"
