@@ -61,8 +61,49 @@ def full_demo(args: argparse.Namespace) -> int:
         print("\nlago demo: interrupted; the stack was stopped", file=sys.stderr)
         return 130
     print_table(agg)
-    print(f"plots and summary: {out}/  video: {spec.record or 'off'}")
+    for line in report_lines(out, spec.record, spec.episodes):
+        print(line)
     return 0
+
+
+def video_paths(record: str | Path | None, episodes: int) -> list[Path]:
+    """The videos robot_sim writes for ``record`` (its ``_write_video`` rule): the path itself
+    for a one-episode run, else ``<stem>_000<suffix>``, ``<stem>_001<suffix>``, ... per episode."""
+    if not record:
+        return []
+    path = Path(record)
+    if episodes == 1:
+        return [path]
+    return [path.with_name(f"{path.stem}_{ep:03d}{path.suffix}") for ep in range(episodes)]
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory when it lies below it (as ``make demo`` runs)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def report_lines(run_dir: Path, record: str | Path | None, episodes: int) -> list[str]:
+    """What the demo prints after the table: the files of the run that exist, and what is missing."""
+    run_dir = Path(run_dir)
+    lines = []
+    summary = run_dir / "summary.md"
+    lines.append(f"summary: {_shown(summary)}" if summary.exists() else f"summary: not written (see {_shown(run_dir / 'stack.log')})")
+    plots = sorted(run_dir.glob("*.png"))
+    if plots:
+        lines.append("plots: " + ", ".join(_shown(q) for q in plots))
+    if not record:
+        lines.append("video: off")
+        return lines
+    videos = video_paths(record, episodes)
+    there = [v for v in videos if v.exists()]
+    if there:
+        lines.append("video: " + ", ".join(_shown(v) for v in there))
+    if len(there) < len(videos):
+        lines.append(f"video: {len(videos) - len(there)} of {len(videos)} not written (see {_shown(run_dir / 'stack.log')})")
+    return lines
 
 
 def transport_demo(args: argparse.Namespace) -> int:
