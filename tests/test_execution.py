@@ -774,5 +774,7 @@ def test_bench_cli_smoke(capsys):
 
     assert main(["--seconds", "0.5", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"rate_hz", "p50_period_err_ms", "p99_period_err_ms", "realtime_factor"}
+    assert set(out) == {"rate_hz", "p50_period_err_ms", "p99_period_err_ms", "realtime_factor", "config"}
     assert 80.0 < out["rate_hz"] < 120.0 and out["realtime_factor"] > 0.5
+    # robot_sim's executor: the stack's timing and limits, robot_sim's rt_priority
+    assert out["config"]["executor"]["control_hz"] == 100.0 and out["config"]["executor"]["rt_priority"] == 10

@@ -5,6 +5,11 @@ first-order lag: the bench measures the loop and the clock, not physics) while a
 subprocess loads another core, and feeds it a new plain chunk every 0.8 s. Reports the achieved
 rate and the error of every control period against its nominal length.
 
+The executor is configured as robot_sim configures it: ``ExecutorConfig.from_stack`` on the
+stack file's timing and limits, with robot_sim's ``rt_priority`` (``--config``, ``--param
+robot_sim.rt_priority=0`` or ``--rt-priority`` select others); the JSON output lists them under
+``config``.
+
     lago bench executor --seconds 60 --json
 """
 
@@ -83,9 +88,29 @@ def _circle_chunk(t: int, T_p: int, dt: float) -> np.ndarray:
     return a
 
 
-def run_bench(seconds: float = 60.0, spin_ms: float = 1.0, load: bool = True, feed_s: float = 0.8,
-              rt_priority: int = 10, progress: bool = True) -> dict:
-    cfg = ExecutorConfig(mode="realtime", spin_s=spin_ms * 1e-3, rt_priority=rt_priority)
+def deployed_config(stack=None, **overrides) -> ExecutorConfig:
+    """The realtime executor robot_sim runs for the stack config ``stack`` (default: the one the
+    service loads): ``ExecutorConfig.from_stack`` with robot_sim's ``rt_priority``."""
+    from common.config import load_config
+    from lago.bench.deployed import service_params
+    from services.robot_sim.server import RobotSimParams
+
+    stack = stack if stack is not None else load_config()
+    p = service_params(stack, "robot_sim", RobotSimParams)
+    return ExecutorConfig.from_stack(stack.timing, stack.limits, **{"mode": "realtime", "rt_priority": p.rt_priority,
+                                                                  **overrides})
+
+
+def run_bench(seconds: float = 60.0, spin_ms: float | None = None, load: bool = True, feed_s: float = 0.8,
+              rt_priority: int | None = None, progress: bool = True, cfg: ExecutorConfig | None = None) -> dict:
+    """``cfg``: the executor's config (default :func:`deployed_config`); ``spin_ms`` and
+    ``rt_priority`` override it where given."""
+    over = {k: v for k, v in (("spin_s", None if spin_ms is None else spin_ms * 1e-3), ("rt_priority", rt_priority))
+            if v is not None}
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, **over) if cfg is not None else deployed_config(**over)
+    rt_priority = cfg.rt_priority
     robot = LagRobot(cfg.control_hz)
     ex = Executor(robot, cfg)
     n_total = int(round(seconds * cfg.control_hz))
@@ -151,6 +176,7 @@ def run_bench(seconds: float = 60.0, spin_ms: float = 1.0, load: bool = True, fe
             "t_d": ex.t_d,
             "sched_fifo": fifo,
         },
+        "_config": cfg,
     }
 
 
@@ -160,24 +186,35 @@ def main(argv: list[str] | None = None) -> int:
         description="Time the executor's realtime control loop (100 Hz) under CPU load on another core.",
     )
     ap.add_argument("--seconds", type=float, default=60.0, help="how long to run the loop (default 60)")
-    ap.add_argument("--spin-ms", type=float, default=1.0,
-                    help="spin this long before each deadline instead of sleeping (0 = plain sleep; default 1)")
-    ap.add_argument("--rt-priority", type=int, default=10,
-                    help="SCHED_FIFO priority of the control thread (1..99; 0 = ordinary scheduler; default 10)")
+    ap.add_argument("--spin-ms", type=float, default=None,
+                    help="spin this long before each deadline instead of sleeping (0 = plain sleep; "
+                         "default: the executor's, 1)")
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="SCHED_FIFO priority of the control thread (1..99; 0 = ordinary scheduler; "
+                         "default: the stack's robot_sim rt_priority)")
     ap.add_argument("--no-load", action="store_true", help="do not start the busy subprocess")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    from lago.bench.deployed import add_config_args, config_source, describe, stack_from_args
+
+    add_config_args(ap, "robot_sim")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         ap.error("--seconds must be > 0")
-    if not (math.isfinite(args.spin_ms) and args.spin_ms >= 0):
+    if args.spin_ms is not None and not (math.isfinite(args.spin_ms) and args.spin_ms >= 0):
         ap.error("--spin-ms must be >= 0")
-    if not 0 <= args.rt_priority <= 99:
+    if args.rt_priority is not None and not 0 <= args.rt_priority <= 99:
         ap.error("--rt-priority must be in [0, 99]")
+    try:
+        cfg = deployed_config(stack_from_args(args))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"lago bench executor: {exc}", file=sys.stderr)
+        return 2
     res = run_bench(args.seconds, args.spin_ms, load=not args.no_load, rt_priority=args.rt_priority,
-                    progress=not args.json)
+                    progress=not args.json, cfg=cfg)
     extra = res.pop("_extra")
+    config = {"stack": config_source(args), "executor": describe(res.pop("_config"))}
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps({**res, "config": config}))
     else:
         for k, v in {**res, **extra}.items():
             print(f"{k:>20}: {v:.3f}" if isinstance(v, float) else f"{k:>20}: {v}")

@@ -1,17 +1,23 @@
 """Per-chunk inference latency of DP vs LA-CFG (w = 1, batched w != 1, naive two-forward CFG).
 
-All four cases use randomly initialized networks of the same size (``--down-dims``) on the same
-machine in the same run. Iterations are interleaved (case order rotated every round) so that a
+All four cases use randomly initialized networks of the deployed policy's architecture (the model
+config of the stack file's ``services.inference.params.checkpoint``, resolved as the inference
+service resolves it; ``--down-dims`` overrides the widths) with the service's torch threads,
+device and DDIM step count, on the same machine in the same run. ``deployed_case`` names the
+case the service runs (``la_cfg_w1_ms`` at the stack's guidance 1, else the batched CFG one, at
+the stack's guidance). ``--config`` and ``--param inference.KEY=VALUE`` select another stack. Iterations are interleaved (case order rotated every round) so that a
 noisy, shared machine penalizes every case alike; the figure reported is the median.
 
 ``lago bench inference --json`` prints one JSON object with the keys ``dp_ms``,
 ``la_cfg_w1_ms``, ``la_cfg_batched_ms``, ``naive_cfg_ms``, ``ratio_w1``, ``ratio_batched``
-(against ``dp_ms``), ``params_m`` (la_cfg network, millions) and ``down_dims``.
+(against ``dp_ms``), ``params_m`` (la_cfg network, millions), ``down_dims``, ``deployed_case`` and
+``config`` (the parameters used).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -27,9 +33,32 @@ from services.inference.policy import Policy
 __all__ = ["run", "main"]
 
 
-def _policy(variant: str, down_dims, obs_dim: int, action_dim: int, seed: int, device: str) -> Policy:
+def deployed_params(cfg=None):
+    """(InferenceParams, the checkpoint's ModelConfig, its DDIM step count) of the stack config
+    ``cfg`` (default: the one the service loads), resolved as the inference service resolves them."""
+    from common.config import load_config
+    from lago.bench.deployed import service_params
+    from services.inference.policy import _resolve_checkpoint
+    from services.inference.server import InferenceParams, checkpoint_path
+
+    cfg = cfg if cfg is not None else load_config()
+    p = service_params(cfg, "inference", InferenceParams)
+    ck = checkpoint_path(p)
+    if not ck.exists():
+        raise FileNotFoundError(f"checkpoint {ck} does not exist (services.inference.params.checkpoint)")
+    meta = json.loads((_resolve_checkpoint(ck) / "config.json").read_text())
+    steps = p.num_steps or int(meta.get("num_inference_steps", 8))
+    return p.model_copy(update={"checkpoint": str(ck)}), ModelConfig.from_json(meta["model"]), steps
+
+
+def _policy(variant: str, down_dims, obs_dim: int, action_dim: int, seed: int, device: str,
+            model: ModelConfig | None = None, num_steps: int = 8) -> Policy:
     torch.manual_seed(seed)
-    net = PolicyNet(ModelConfig(variant=variant, obs_dim=obs_dim, action_dim=action_dim, down_dims=tuple(down_dims)))
+    if model is not None:
+        mc = dataclasses.replace(model, variant=variant, down_dims=tuple(down_dims))
+    else:
+        mc = ModelConfig(variant=variant, obs_dim=obs_dim, action_dim=action_dim, down_dims=tuple(down_dims))
+    net = PolicyNet(mc)
     norm = Normalizer.fit(
         {
             "obs": np.stack([-np.ones(obs_dim), np.ones(obs_dim)]),
@@ -37,7 +66,7 @@ def _policy(variant: str, down_dims, obs_dim: int, action_dim: int, seed: int, d
             "goal": np.stack([-np.ones(3), np.ones(3)]),
         }
     )
-    return Policy(net, norm, device=device, model_id=f"bench-{variant}")
+    return Policy(net, norm, num_inference_steps=num_steps, device=device, model_id=f"bench-{variant}")
 
 
 def run(
@@ -51,14 +80,23 @@ def run(
     device: str = "cpu",
     seed: int = 0,
     progress: bool = False,
+    model: ModelConfig | None = None,
+    num_steps: int = 8,
 ) -> dict:
-    """Median per-chunk latency (ms) of each case; see the module docstring for the keys."""
+    """Median per-chunk latency (ms) of each case; see the module docstring for the keys.
+
+    ``model``: the architecture (obs/action dims, cameras...) to build, with ``down_dims``; None: a
+    low-dim network of ``obs_dim``/``action_dim``. ``num_steps``: DDIM steps per chunk."""
+    if model is not None:
+        obs_dim, action_dim = model.obs_dim, model.action_dim
+        if model.cameras:
+            raise ValueError("image checkpoints are not benchmarked here (low-dim policies only)")
     if iters < 1 or warmup < 0:
         raise ValueError("iters must be >= 1 and warmup >= 0")
     if threads:
         torch.set_num_threads(int(threads))
-    dp = _policy("dp", down_dims, obs_dim, action_dim, seed, device)
-    la = _policy("la_cfg", down_dims, obs_dim, action_dim, seed, device)
+    dp = _policy("dp", down_dims, obs_dim, action_dim, seed, device, model, num_steps)
+    la = _policy("la_cfg", down_dims, obs_dim, action_dim, seed, device, model, num_steps)
     rng = np.random.default_rng(seed)
     obs = rng.uniform(-1, 1, (dp.n_obs_steps, obs_dim)).astype(np.float32)
     fut = rng.uniform(-1, 1, (la.n_future_steps, action_dim)).astype(np.float32)
@@ -99,28 +137,41 @@ def run(
     out["threads"] = torch.get_num_threads()
     out["device"] = str(la.device)
     out["w"] = w
+    out["num_steps"] = num_steps
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lago.bench.deployed import add_config_args, config_source, describe, stack_from_args
+
     p = argparse.ArgumentParser(
         prog="lago bench inference",
-        description="Per-chunk latency (8-step DDIM) of dp vs la_cfg (w=1, batched CFG, naive CFG).",
+        description="Per-chunk latency (DDIM) of dp vs la_cfg (w=1, batched CFG, naive CFG) at the deployed "
+                    "policy's size, threads and device.",
     )
-    p.add_argument("--down-dims", default="64,128,256", help="U-Net widths, e.g. 64,128,256")
+    p.add_argument("--down-dims", default=None, help="U-Net widths, e.g. 64,128,256 (default: the deployed checkpoint's)")
     p.add_argument("--iters", type=int, default=30, help="timed iterations per case (after warmup)")
     p.add_argument("--warmup", type=int, default=5)
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    p.add_argument("--w", type=float, default=1.5, help="guidance scale for the CFG cases")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the stack's inference threads)")
+    p.add_argument("--w", type=float, default=None,
+                   help="guidance scale of the CFG cases (default: the stack's guidance, or 1.5 where that is 1)")
+    p.add_argument("--device", default=None, help="default: the stack's inference device (auto: CUDA when present)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    add_config_args(p, "inference")
     a = p.parse_args(argv)
     try:
-        dims = tuple(int(x) for x in a.down_dims.split(",") if x.strip())
-        res = run(dims, a.iters, a.warmup, a.threads, w=a.w, device=a.device, progress=not a.json)
-    except ValueError as e:
+        ip, model, steps = deployed_params(stack_from_args(a))
+        dims = tuple(int(x) for x in a.down_dims.split(",") if x.strip()) if a.down_dims else tuple(model.down_dims)
+        w = a.w if a.w is not None else (ip.guidance if ip.guidance != 1.0 else 1.5)
+        threads = a.threads if a.threads is not None else ip.threads
+        device = a.device or ip.device
+        res = run(dims, a.iters, a.warmup, threads, w=w, device=device, progress=not a.json, model=model, num_steps=steps)
+    except (ValueError, FileNotFoundError) as e:
         print(f"lago bench inference: error: {e}", file=sys.stderr)
         return 2
+    res["deployed_case"] = "la_cfg_w1_ms" if ip.guidance == 1.0 else ("la_cfg_batched_ms" if w == ip.guidance else None)
+    res["config"] = {"stack": config_source(a), "inference": describe(ip), "obs_dim": model.obs_dim,
+                     "action_dim": model.action_dim, "checkpoint_down_dims": list(model.down_dims)}
     if a.json:
         print(json.dumps(res))
     else:

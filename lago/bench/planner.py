@@ -5,7 +5,12 @@ line between them. A plan counts as a success when, sampled finely and checked i
 the planner's own check, it keeps r_ee + s_m clearance from every obstacle, stays within the
 per-axis velocity/acceleration limits, starts at the start and ends within 1 cm of the goal.
 
-Usage: ``python -m lago.bench.planner [--scenes 100] [--seed 0] [--json]``.
+The planner is the deployed one: scene geometry (r_ee, s_m, grid resolution, workspace), limits
+and EGO parameters come from the stack file's ``services.planner.params`` through the function
+the planner service uses (``services.planner.server.algorithm_params``); ``--config`` and
+``--param planner.KEY=VALUE`` select others. The JSON output lists them under ``config``.
+
+Usage: ``lago bench planner [--scenes 100] [--seed 0] [--config FILE] [--param planner.r_ee=0.05] [--json]``.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import numpy as np
 
 from services.planner.astar import astar_world
 from services.planner.collision import Scene, SceneParams
-from services.planner.ego import EgoParams, Limits, plan
+from services.planner.ego import Limits, plan
 
 __all__ = ["make_scenes", "verify_plan", "run", "main"]
 
@@ -113,13 +118,30 @@ def verify_plan(res, scene: Scene, start: np.ndarray, goal: np.ndarray, limits: 
     return out
 
 
-def run(n_scenes: int = 100, seed: int = 0, progress: bool = False) -> dict:
-    """Plan every scene; returns p50/p95 plan time (ms), success rate and the LOS check's p50 (us)."""
+def deployed_params(cfg=None):
+    """(PlannerParams, PlannerAlgoParams) of the stack config ``cfg`` (default: the one the
+    service loads), built as the planner service builds them."""
+    from common.config import load_config
+    from lago.bench.deployed import service_params
+    from services.planner.server import PlannerParams, algorithm_params
+
+    cfg = cfg if cfg is not None else load_config()
+    p = service_params(cfg, "planner", PlannerParams)
+    return p, algorithm_params(cfg, p)
+
+
+def run(n_scenes: int = 100, seed: int = 0, progress: bool = False, algo=None) -> dict:
+    """Plan every scene; returns p50/p95 plan time (ms), success rate and the LOS check's p50 (us).
+
+    ``algo``: a ``services.planner.server.PlannerAlgoParams`` (default: the deployed planner's).
+    """
     if n_scenes < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
-    problems = make_scenes(n_scenes, seed)
-    limits = Limits()
-    eparams = EgoParams()
+    if algo is None:
+        algo = deployed_params()[1]
+    problems = make_scenes(n_scenes, seed, algo.scene)
+    limits = algo.limits
+    eparams = algo.ego
     times, cpu_times, los_times, oks = [], [], [], []
     reasons: dict[str, int] = {}
     it = problems
@@ -128,7 +150,7 @@ def run(n_scenes: int = 100, seed: int = 0, progress: bool = False) -> dict:
 
         it = tqdm(problems, desc="planner bench", file=sys.stderr)
     for prob in it:
-        scene = Scene(prob["obstacles"])  # built once per scene, as at the 1 Hz scene update
+        scene = Scene(prob["obstacles"], algo.scene)  # built once per scene, as at the 1 Hz scene update
         for _ in range(5):
             t0 = time.perf_counter()
             scene.segment_collides(prob["start"], prob["goal"])
@@ -160,11 +182,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", type=int, default=100, help="number of random scenes (default 100)")
     ap.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    from lago.bench.deployed import add_config_args, config_source, describe, stack_from_args
+
+    add_config_args(ap, "planner")
     args = ap.parse_args(argv)
-    r = run(args.scenes, args.seed, progress=not args.json)
+    if args.scenes < 1:
+        ap.error("--scenes must be >= 1")
+    try:
+        p, algo = deployed_params(stack_from_args(args))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"lago bench planner: {exc}", file=sys.stderr)
+        return 2
+    if p.mode != "goal":
+        print(f"note: the stack's planner runs mode {p.mode!r}; this bench times goal-directed planning "
+              "(EGO) with its parameters", file=sys.stderr)
+    config = {"stack": config_source(args), "planner": describe(p), "scene": describe(algo.scene),
+              "limits": describe(algo.limits)}
+    r = run(args.scenes, args.seed, progress=not args.json, algo=algo)
     if args.json:
-        print(json.dumps({k: r[k] for k in ("p50_ms", "p95_ms", "success_rate", "los_p50_us")}))
+        print(json.dumps({**{k: r[k] for k in ("p50_ms", "p95_ms", "success_rate", "los_p50_us")},
+                          "cpu_p50_ms": r["_cpu_p50_ms"], "scenes": args.scenes, "seed": args.seed,
+                          "r_ee": algo.scene.r_ee, "config": config}))
         return 0
+    print(f"planner: r_ee {algo.scene.r_ee:g} m, s_m {algo.scene.s_m:g} m, grid {algo.scene.resolution:g} m, "
+          f"v_max {algo.limits.v_max:g} m/s, a_max {algo.limits.a_max:g} m/s^2 (from {config['stack']})")
     print(f"{'metric':<16}{'value':>12}")
     print(f"{'plan p50 (ms)':<16}{r['p50_ms']:>12.2f}")
     print(f"{'plan p95 (ms)':<16}{r['p95_ms']:>12.2f}")

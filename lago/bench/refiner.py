@@ -1,25 +1,31 @@
 """Refiner benchmark: MINCO refine time and bound satisfaction on demonstration-like chunks.
 
-Each chunk is a window of 8 consecutive actions (the T_a actions that will be executed) with
-Gaussian noise added, as a policy would produce them. Its start state (p, v, a) is taken from
-the clean actions by backward finite differences at the window's first step, playing the part
-of the committed trajectory. Every chunk is refined in the refiner service's ``time_mode``
-(``fixed`` unless ``--time-mode`` says otherwise; ``all`` runs the three modes interleaved on the
-same chunks, so their times compare); the benchmark reports refine time percentiles and the
-fraction of refined trajectories within all bounds (box, gripper range, per-axis v/a limits,
-checked densely).
+Each chunk is a window of consecutive actions with Gaussian noise added, as a policy would
+produce them: as many keypoints as the deployed refiner refines (its ``keypoints``, at most the
+T_p − splice_lead actions left from the splice step: 15 with the shipped stack). Its start state
+(p, v, a) is taken from the clean actions by backward finite differences at the window's first
+step, playing the part of the committed trajectory. The refiner is the deployed one: time mode,
+waypoint weight, λ_T, limits and workspace come from the stack file's ``services.refiner.params``
+through the function the refiner service uses (``services.refiner.server.refine_params``);
+``--config``, ``--param refiner.KEY=VALUE``, ``--time-mode`` and ``--waypoint-weight`` select
+others (``--time-mode all`` runs the three modes interleaved on the same chunks, so their times
+compare). The benchmark reports refine time percentiles and the fraction of refined
+trajectories within all bounds (box, gripper range, per-axis v/a limits, checked densely); the
+JSON output lists the parameters under ``config``.
 
 Without ``--dataset`` the chunks come from synthetic pick-and-place motions: minimum-jerk
 segments between random waypoints in the workspace, with grasp/release pauses and gripper
 steps, sampled at Δt. With ``--dataset PATH`` windows are drawn from ``data/action`` of a zarr
 dataset in the project's layout (within episodes, per ``meta/episode_ends``).
 
-Usage: ``lago bench refiner [--chunks 200] [--seed 0] [--dataset PATH] [--time-mode MODE|all] [--json]``.
+Usage: ``lago bench refiner [--chunks 200] [--seed 0] [--dataset PATH] [--time-mode MODE|all] [--config FILE]
+[--param refiner.KEY=VALUE] [--json]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -28,16 +34,15 @@ import numpy as np
 
 from common.geometry import matrix_to_rot6d
 from services.refiner.optimize import RefineParams, refine
-from services.refiner.server import RefinerParams
+from services.refiner.server import RefinerParams, refine_params
 
-__all__ = ["make_demo", "make_windows", "windows_from_dataset", "run", "compare_modes", "main"]
+__all__ = ["make_demo", "make_windows", "windows_from_dataset", "run", "compare_modes", "deployed_params", "main"]
 
 TIME_MODES = ("fixed", "fixed_total", "free")
-#: what the refiner service runs unless configured otherwise
+#: the refiner params model's default (a stack file may set another: see deployed_params)
 SERVICE_TIME_MODE = RefinerParams.model_fields["time_mode"].default
-SERVICE_WAYPOINT_WEIGHT = RefinerParams.model_fields["waypoint_weight"].default
 
-T_A = 8        # keypoints per chunk
+T_A = 8        # keypoints per chunk in the library functions' default (the deployed count: deployed_params)
 HISTORY = 2    # preceding steps used for the start state's finite differences
 WINDOW = HISTORY + T_A
 POS_SIGMA = 0.002   # m
@@ -103,38 +108,56 @@ def make_demo(rng: np.random.Generator, dt: float = 0.1) -> np.ndarray:
     return np.concatenate([p, _yaw_rot6d(yaw), gr[:, None]], axis=1)
 
 
-def make_windows(n: int, seed: int = 0) -> np.ndarray:
-    """``n`` clean windows (n, 2 + 8, 10) from synthetic demonstrations."""
+def deployed_params(cfg=None) -> tuple[RefinerParams, RefineParams, int]:
+    """(the service's RefinerParams, the RefineParams it refines with, keypoints per chunk) of the
+    stack config ``cfg`` (default: the one the service loads), built as the refiner builds them."""
+    from common.config import load_config
+    from lago.bench.deployed import service_params
+
+    cfg = cfg if cfg is not None else load_config()
+    p = service_params(cfg, "refiner", RefinerParams)
+    # the service refines p.keypoints actions from the splice step, which is at least splice_lead
+    # steps into the T_p-step chunk
+    keypoints = max(2, min(p.keypoints, cfg.timing.T_p - p.splice_lead))
+    return p, refine_params(cfg, p), keypoints
+
+
+def make_windows(n: int, seed: int = 0, keypoints: int = T_A) -> np.ndarray:
+    """``n`` clean windows (n, 2 + keypoints, 10) from synthetic demonstrations."""
     rng = np.random.default_rng(seed)
+    window = HISTORY + keypoints
     out = []
     while len(out) < n:
         demo = make_demo(rng)
-        n_win = max(1, demo.shape[0] // WINDOW)
+        if demo.shape[0] < window:
+            continue
+        n_win = max(1, demo.shape[0] // window)
         for _ in range(n_win):
-            s = int(rng.integers(0, demo.shape[0] - WINDOW + 1))
-            out.append(demo[s: s + WINDOW])
+            s = int(rng.integers(0, demo.shape[0] - window + 1))
+            out.append(demo[s: s + window])
             if len(out) == n:
                 break
     return np.stack(out)
 
 
-def windows_from_dataset(path: str, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` windows (n, 2 + 8, 10) of consecutive actions from a zarr dataset."""
+def windows_from_dataset(path: str, n: int, seed: int = 0, keypoints: int = T_A) -> np.ndarray:
+    """``n`` windows (n, 2 + keypoints, 10) of consecutive actions from a zarr dataset."""
     import zarr
 
+    window = HISTORY + keypoints
     root = zarr.open_group(path, mode="r")
     actions = np.asarray(root["data/action"][:], dtype=np.float64)
     ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
     starts = np.concatenate([[0], ends[:-1]])
-    valid = [(s, e) for s, e in zip(starts, ends) if e - s >= WINDOW]
+    valid = [(s, e) for s, e in zip(starts, ends) if e - s >= window]
     if not valid:
-        raise ValueError(f"dataset: no episode in {path} has {WINDOW} steps")
+        raise ValueError(f"dataset: no episode in {path} has {window} steps")
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
         s, e = valid[int(rng.integers(len(valid)))]
-        k = int(rng.integers(s, e - WINDOW + 1))
-        out.append(actions[k: k + WINDOW])
+        k = int(rng.integers(s, e - window + 1))
+        out.append(actions[k: k + window])
     return np.stack(out)
 
 
@@ -163,16 +186,19 @@ def run(chunks: np.ndarray | None = None, n: int = 200, seed: int = 0, params: R
         progress: bool = False) -> dict:
     """Refine ``n`` chunks; returns ``p50_ms``, ``p95_ms``, ``bounds_ok_rate`` (plus ``_``-prefixed extras).
 
-    ``chunks``: optional (M, 2 + 8, D) windows of consecutive clean actions (two history steps
-    for the start state, then the 8 executed actions); noise is added here. Default: synthetic
-    pick-and-place windows.
+    ``chunks``: optional (M, 2 + K, D) windows of consecutive clean actions (two history steps
+    for the start state, then the K keypoints refined); noise is added here. Default: synthetic
+    pick-and-place windows of the deployed refiner's keypoint count. ``params``: default the
+    deployed refiner's (:func:`deployed_params`).
     """
-    if chunks is None:
-        chunks = make_windows(n, seed)
+    if chunks is None or params is None:
+        _, deployed, keypoints = deployed_params()
+        params = params or deployed
+        if chunks is None:
+            chunks = make_windows(n, seed, keypoints)
     chunks = np.asarray(chunks, dtype=np.float64)
-    if chunks.ndim != 3 or chunks.shape[1] != WINDOW:
-        raise ValueError(f"chunks: expected shape (M, {WINDOW}, D), got {chunks.shape}")
-    params = params or RefineParams()
+    if chunks.ndim != 3 or chunks.shape[1] < HISTORY + 2:
+        raise ValueError(f"chunks: expected shape (M, {HISTORY} + keypoints >= 2, D), got {chunks.shape}")
     rng = np.random.default_rng(seed + 1)
     problems = [_chunk_problem(w, rng) for w in chunks]
     refine(*problems[0], params=params)  # warm caches and imports outside the timing
@@ -213,15 +239,17 @@ def run(chunks: np.ndarray | None = None, n: int = 200, seed: int = 0, params: R
 
 
 def compare_modes(chunks: np.ndarray, seed: int = 0, modes: tuple[str, ...] = TIME_MODES,
-                  rounds: int = 5, waypoint_weight: float | None = None) -> dict[str, dict]:
+                  rounds: int = 5, waypoint_weight: float | None = None, base: RefineParams | None = None) -> dict[str, dict]:
     """Every mode on the same chunks, in ``rounds`` interleaved slices so that a noisy neighbour
-    on the machine slows all of them alike; returns :func:`run`'s figures per mode."""
+    on the machine slows all of them alike; returns :func:`run`'s figures per mode. ``base``: the
+    other parameters (default: the deployed refiner's), with ``waypoint_weight``."""
+    base = base if base is not None else deployed_params()[1]
     chunks = np.asarray(chunks, dtype=np.float64)
     slices = np.array_split(np.arange(len(chunks)), min(rounds, len(chunks)))
     parts: dict[str, list[dict]] = {m: [] for m in modes}
     for i, idx in enumerate(slices):
         for m in modes:
-            prm = RefineParams(time_mode=m, waypoint_weight=waypoint_weight)
+            prm = dataclasses.replace(base, time_mode=m, waypoint_weight=waypoint_weight)
             parts[m].append(run(chunks[idx], n=len(idx), seed=seed + i, params=prm))
     out = {}
     for m, rs in parts.items():
@@ -234,41 +262,62 @@ def compare_modes(chunks: np.ndarray, seed: int = 0, modes: tuple[str, ...] = TI
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lago.bench.deployed import add_config_args, config_source, describe, stack_from_args
+
     ap = argparse.ArgumentParser(prog="lago bench refiner", description=__doc__.split("\n\n")[0])
     ap.add_argument("--chunks", type=int, default=200, help="number of chunks (default 200)")
     ap.add_argument("--seed", type=int, default=0, help="seed for chunks and noise (default 0)")
     ap.add_argument("--dataset", type=str, default=None,
                     help="zarr dataset to draw action windows from (default: synthetic demos)")
-    ap.add_argument("--time-mode", default=SERVICE_TIME_MODE, choices=[*TIME_MODES, "all"],
-                    help=f"MINCO time handling (default {SERVICE_TIME_MODE!r}, the refiner service's); "
+    ap.add_argument("--time-mode", default=None, choices=[*TIME_MODES, "all"],
+                    help="MINCO time handling (default: the stack's refiner time_mode); "
                          "'all' compares the three on the same chunks")
-    ap.add_argument("--waypoint-weight", type=float, default=SERVICE_WAYPOINT_WEIGHT,
-                    help=f"soft waypoint weight (default {SERVICE_WAYPOINT_WEIGHT:g}, the refiner service's); "
-                         "0: hard waypoints")
+    ap.add_argument("--waypoint-weight", type=float, default=None,
+                    help="soft waypoint weight (default: the stack's refiner waypoint_weight); 0: hard waypoints")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    add_config_args(ap, "refiner")
     args = ap.parse_args(argv)
-    ww = args.waypoint_weight if args.waypoint_weight and args.waypoint_weight > 0 else None
     if args.chunks < 1:
         ap.error("--chunks must be >= 1")
-    chunks = windows_from_dataset(args.dataset, args.chunks, args.seed) if args.dataset else None
+    try:
+        p, params, keypoints = deployed_params(stack_from_args(args))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"lago bench refiner: {exc}", file=sys.stderr)
+        return 2
+    if p.mode != "minco":
+        print(f"lago bench refiner: the stack's refiner runs mode {p.mode!r} (no refinement to time); "
+              "pass --param refiner.mode=minco", file=sys.stderr)
+        return 2
+    if args.waypoint_weight is not None:
+        params = dataclasses.replace(params, waypoint_weight=args.waypoint_weight if args.waypoint_weight > 0 else None)
+    if args.time_mode not in (None, "all"):
+        params = dataclasses.replace(params, time_mode=args.time_mode)
+    ww = params.waypoint_weight
+    chunks = windows_from_dataset(args.dataset, args.chunks, args.seed, keypoints) if args.dataset else None
     if chunks is None:
-        chunks = make_windows(args.chunks, args.seed)
+        chunks = make_windows(args.chunks, args.seed, keypoints)
+    config = {"stack": config_source(args), "refiner": describe(p), "keypoints": keypoints,
+              "refine": {k: describe(getattr(params, k)) for k in ("time_mode", "waypoint_weight", "lambda_time", "dt",
+                                                                 "vel_max", "acc_max", "pos_lo", "pos_hi")}}
     if args.time_mode == "all":
-        res = compare_modes(chunks, seed=args.seed, waypoint_weight=ww)
+        res = compare_modes(chunks, seed=args.seed, waypoint_weight=ww, base=params)
         if args.json:
-            print(json.dumps({m: {k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")} for m, r in res.items()}))
+            out = {m: {k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")} for m, r in res.items()}
+            print(json.dumps({**out, "config": config}))
             return 0
+        print(f"keypoints: {keypoints}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'} (from {config['stack']})")
         print(f"{'time_mode':<13}{'p50 ms':>9}{'p95 ms':>9}{'bounds ok':>11}{'iters':>8}{'steps':>8}")
         for m, r in res.items():
             print(f"{m:<13}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['bounds_ok_rate']:>11.3f}"
                   f"{r['_mean_iterations']:>8.1f}{r['_mean_duration_steps']:>8.2f}")
         return 0
-    r = run(chunks, n=args.chunks, seed=args.seed, params=RefineParams(time_mode=args.time_mode, waypoint_weight=ww),
-            progress=not args.json)
+    r = run(chunks, n=args.chunks, seed=args.seed, params=params, progress=not args.json)
     if args.json:
-        print(json.dumps({k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")}))
+        print(json.dumps({**{k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")}, "cpu_p50_ms": r["_cpu_p50_ms"],
+                          "chunks": args.chunks, "config": config}))
         return 0
-    print(f"time_mode: {args.time_mode}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'}")
+    print(f"time_mode: {params.time_mode}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'}, "
+          f"keypoints: {keypoints} (from {config['stack']})")
     print(f"{'metric':<22}{'value':>10}")
     print(f"{'refine p50 (ms)':<22}{r['p50_ms']:>10.2f}")
     print(f"{'refine p95 (ms)':<22}{r['p95_ms']:>10.2f}")

@@ -7,6 +7,11 @@ path publishes a ``chunk/policy`` message (16x10 float32 actions plus header) th
 path publishes the same number of bytes with ``session.put``. Typed and raw messages alternate,
 so both see the same machine load. One-way latency uses the host's monotonic clock (shared by
 processes on one Linux host). Throughput: a burst of typed messages, counted at the receiver.
+
+The sessions are the deployed ones: the stack file's ``zenoh`` settings and robot id (only the
+endpoints are the benchmark's own loopback router), and the chunk publisher's congestion control
+is the inference service's (BLOCK; the raw path uses the same). ``--config`` selects another
+stack file; the JSON output lists what was used under ``config``.
 """
 
 from __future__ import annotations
@@ -62,7 +67,8 @@ def _unvalidated_decode(data, cls):  # noqa: ANN001, ANN202
     return cls.model_construct(**obj)
 
 
-def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.Queue, mode: str = "full") -> None:
+def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.Queue, mode: str = "full",
+              zenoh_cfg: dict | None = None, robot_id: str = "bench") -> None:
     import common.transport as ct
     from common.config import ZenohConfig
     from common.messages import PolicyChunk
@@ -78,7 +84,8 @@ def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.
     raw_lat: list[float] = []
     burst = {"n": 0, "t0": 0.0, "t1": 0.0}
     done = threading.Event()
-    t = Transport(ZenohConfig(connect=[endpoint]), robot_id="bench", service="bench_rx")
+    zc = ZenohConfig(**(zenoh_cfg or {})).model_copy(update={"mode": "client", "connect": [endpoint], "listen": []})
+    t = Transport(zc, robot_id=robot_id, service="bench_rx")
 
     def on_typed(msg: PolicyChunk) -> None:
         now = time.monotonic_ns()
@@ -112,16 +119,22 @@ def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.
         t.close()
 
 
-def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = "full") -> dict:
+def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = "full", stack=None) -> dict:
     """Run the benchmark; returns the JSON dict described in the module docstring.
 
     ``mode``: "full" (the benchmark), "breakdown" (also time encode and decode where they run:
     adds ``encode_p50_us`` and ``decode_p50_us``) or "floor" (the receiver skips validation: the
     lower bound any validating codec is measured against; not a figure of the real path).
+    ``stack``: the StackConfig whose zenoh settings and robot id are used (default: the one the
+    services load).
     """
+    from common.config import load_config
+
+    stack = stack if stack is not None else load_config()
+    zc_dump = stack.zenoh.model_dump()
+    block = True  # services.inference.server publishes chunk/policy with BLOCK congestion control
     import common.transport as ct
     from common.codec import encode
-    from common.config import ZenohConfig
     from common.messages import PolicyChunk
     from common.transport import Transport
 
@@ -131,7 +144,7 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ctx = mp.get_context("spawn")
     ready, out = ctx.Event(), ctx.Queue()
-    rx = ctx.Process(target=_receiver, args=(endpoint, n, burst, ready, out, mode), daemon=True)
+    rx = ctx.Process(target=_receiver, args=(endpoint, n, burst, ready, out, mode, zc_dump, stack.robot_id), daemon=True)
     encode_ns: list[int] = []
     plain_encode = ct.encode
     if mode == "breakdown":
@@ -142,12 +155,16 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
         if not wait_for_port(endpoint, 10.0):
             raise RuntimeError("router did not start")
         rx.start()
-        tx = Transport(ZenohConfig(connect=[endpoint]), robot_id="bench", service="bench_tx")
+        zc = stack.zenoh.model_copy(update={"mode": "client", "connect": [endpoint], "listen": []})
+        tx = Transport(zc, robot_id=stack.robot_id, service="bench_tx")
         try:
             if not ready.wait(30.0):
                 raise RuntimeError("receiver did not start")
-            pub = tx.publisher(PolicyChunk)
-            raw_pub = tx.session.declare_publisher(tx.key(RAW_TOPIC), express=True)
+            import zenoh
+
+            pub = tx.publisher(PolicyChunk, block=block)
+            cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+            raw_pub = tx.session.declare_publisher(tx.key(RAW_TOPIC), express=True, congestion_control=cc)
             msg = _chunk()
             size = len(encode(msg))
             filler = bytes(size - 8)
@@ -198,6 +215,8 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
         "burst_received": int(res["burst_n"]),
         "burst_sent": burst,
         "mode": mode,
+        "config": {"robot_id": stack.robot_id, "zenoh": {k: v for k, v in zc_dump.items() if k not in ("connect", "listen")},
+                   "chunk_congestion": "block" if block else "drop", "express": True},
     }
     if mode == "breakdown":
         out_d["encode_p50_us"] = float(np.percentile(encode_ns[:n], 50) / 1e3) if encode_ns else float("nan")
@@ -216,8 +235,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     g.add_argument("--breakdown", action="store_true", help="also time encode (sender) and decode (receiver) in place")
     g.add_argument("--floor", action="store_true",
                    help="diagnostic: the receiver parses without validating (the floor a validating codec can reach)")
+    p.add_argument("--config", help="stack config whose zenoh settings are used (default: $LAGO_CONFIG or "
+                                    "config/stack.yaml, as the services load it)")
     args = p.parse_args(argv)
-    r = run(args.n, args.burst, args.rate, "breakdown" if args.breakdown else "floor" if args.floor else "full")
+    from common.config import load_config
+
+    try:
+        stack = load_config(args.config)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"lago bench transport: {exc}", file=sys.stderr)
+        return 2
+    r = run(args.n, args.burst, args.rate, "breakdown" if args.breakdown else "floor" if args.floor else "full", stack=stack)
+    r["config"]["stack"] = args.config or os.environ.get("LAGO_CONFIG") or "config/stack.yaml"
     if args.json:
         print(json.dumps(r))
     else:

@@ -40,6 +40,15 @@ class InferenceParams(BaseModel):
     threads: int = Field(2, ge=1)
 
 
+def checkpoint_path(p: InferenceParams) -> Path:
+    """The checkpoint the service loads: a relative path that does not exist from the working
+    directory is taken relative to the repository (as stack files write it)."""
+    ck = Path(p.checkpoint)
+    if not ck.is_absolute() and not ck.exists() and (ROOT / ck).exists():
+        ck = ROOT / ck
+    return ck
+
+
 class InferenceService(Service):
     """Diffusion policy inference (LA-CFG + goal head)."""
 
@@ -59,9 +68,7 @@ class InferenceService(Service):
         from services.inference.policy import Policy
 
         torch.set_num_threads(self.p.threads)
-        ck = Path(self.p.checkpoint)
-        if not ck.is_absolute() and not ck.exists() and (ROOT / ck).exists():
-            ck = ROOT / ck  # relative paths in stack files are relative to the repository
+        ck = checkpoint_path(self.p)
         self.p = self.p.model_copy(update={"checkpoint": str(ck)})
         if not ck.exists():
             raise FileNotFoundError(f"checkpoint {self.p.checkpoint} does not exist (train one with `lago train`)")

@@ -16,7 +16,7 @@ import argparse
 import asyncio
 import logging
 import time
-from typing import Literal, Sequence
+from typing import TYPE_CHECKING, Literal, NamedTuple, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -24,6 +24,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.messages import ExecState, PlannedChunk, PolicyChunk, Scene as SceneMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
 from common.transport import ChunkOrder, StampOrder
+
+if TYPE_CHECKING:
+    from services.planner.collision import SceneParams
+    from services.planner.ego import EgoParams, Limits
+    from services.planner.trigger import TriggerParams
 
 log = logging.getLogger("lago.planner")
 
@@ -51,6 +56,30 @@ class PlannerParams(BaseModel):
     splice_lead: int = Field(1, ge=0, le=8)
 
 
+class PlannerAlgoParams(NamedTuple):
+    """The algorithm parameters the planner service runs with (see :func:`algorithm_params`)."""
+
+    scene: "SceneParams"
+    limits: "Limits"
+    trigger: "TriggerParams"
+    ego: "EgoParams"
+
+
+def algorithm_params(config, p: PlannerParams) -> PlannerAlgoParams:
+    """Collision scene, limits, trigger and EGO parameters from the stack config and the service's
+    params (the service and ``lago bench planner`` both call this)."""
+    from services.planner.collision import SceneParams
+    from services.planner.ego import EgoParams, Limits
+    from services.planner.trigger import TriggerParams
+
+    scene = SceneParams(r_ee=p.r_ee, s_m=p.s_m, resolution=p.resolution,
+                        lo=tuple(config.limits.workspace_lo), hi=tuple(config.limits.workspace_hi))
+    limits = Limits(v_max=config.limits.v_max, a_max=config.limits.a_max)
+    trigger = TriggerParams(d_th=p.d_th, replan_goal_tol=p.replan_goal_tol, dt=config.timing.dt, lead_steps=0,
+                            approach_height=p.approach_height, finish_plan=p.finish_plan)
+    return PlannerAlgoParams(scene, limits, trigger, EgoParams())
+
+
 def splice_state(chunk: PolicyChunk, state: ExecState | None, step: int, dt: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
     """Position, velocity (m/s) and acceleration (m/s²) where the chunk takes effect
     (:meth:`PolicyChunk.start_pva`: announced by the request, else from ``exec/state``); no
@@ -72,18 +101,13 @@ class PlannerService(Service):
         if args is not None and getattr(args, "mode", None):
             self.params["mode"] = args.mode
         self.p = PlannerParams(**self.params)
-        from services.planner.collision import SceneParams
-        from services.planner.ego import Limits
-        from services.planner.trigger import GoalTrigger, TriggerParams
+        from services.planner.trigger import GoalTrigger
 
         self.dt = config.timing.dt
-        self.scene_params = SceneParams(r_ee=self.p.r_ee, s_m=self.p.s_m, resolution=self.p.resolution,
-                                        lo=tuple(config.limits.workspace_lo), hi=tuple(config.limits.workspace_hi))
-        self.limits = Limits(v_max=config.limits.v_max, a_max=config.limits.a_max)
-        self.trigger = GoalTrigger(TriggerParams(d_th=self.p.d_th, replan_goal_tol=self.p.replan_goal_tol, dt=self.dt,
-                                                 lead_steps=0, approach_height=self.p.approach_height,
-                                                 finish_plan=self.p.finish_plan),
-                                   limits=self.limits)
+        algo = algorithm_params(config, self.p)
+        self.scene_params = algo.scene
+        self.limits = algo.limits
+        self.trigger = GoalTrigger(algo.trigger, limits=self.limits, ego_params=algo.ego)
         self.scene = self._build_scene(None)
         self.filter_scene = self._build_filter_scene(None)
         self.scene_id: int | None = None

@@ -54,6 +54,19 @@ class RefinerParams(BaseModel):
     splice_lead: int = Field(1, ge=0, le=8)
 
 
+def refine_params(config, p: RefinerParams):
+    """The MINCO parameters (``services.refiner.optimize.RefineParams``) from the stack config and
+    the service's params (the service and ``lago bench refiner`` both call this)."""
+    from services.refiner.optimize import RefineParams
+
+    lim = config.limits
+    return RefineParams(
+        dt=config.timing.dt, pos_lo=tuple(lim.workspace_lo), pos_hi=tuple(lim.workspace_hi),
+        vel_max=lim.v_max, acc_max=lim.a_max, time_mode=p.time_mode, lambda_time=p.lambda_time,
+        waypoint_weight=p.waypoint_weight,
+    )
+
+
 class RefinerService(Service):
     """MINCO spatial-temporal refinement of every executed chunk."""
 
@@ -65,14 +78,7 @@ class RefinerService(Service):
         if args is not None and getattr(args, "mode", None):
             self.params["mode"] = args.mode
         self.p = RefinerParams(**self.params)
-        from services.refiner.optimize import RefineParams
-
-        lim = config.limits
-        self.refine_params = RefineParams(
-            dt=config.timing.dt, pos_lo=tuple(lim.workspace_lo), pos_hi=tuple(lim.workspace_hi),
-            vel_max=lim.v_max, acc_max=lim.a_max, time_mode=self.p.time_mode, lambda_time=self.p.lambda_time,
-            waypoint_weight=self.p.waypoint_weight,
-        )
+        self.refine_params = refine_params(config, self.p)
         # stale, duplicate and out-of-order messages never reach the loop (see the planner)
         self.state_order = StampOrder(on_accept=self._on_state)
         self.chunk_order = ChunkOrder(config.timing.T_p - 1, state=lambda: self.state_order.newest)

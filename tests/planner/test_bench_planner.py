@@ -23,7 +23,23 @@ def test_run_keys():
     assert 0.0 <= r["success_rate"] <= 1.0
 
 
-def test_main_json(capsys):
+def test_main_json_measures_the_deployed_planner(capsys, monkeypatch):
+    from common.config import load_config
+    from services.planner.server import PlannerParams
+
+    monkeypatch.delenv("LAGO_CONFIG", raising=False)
+    deployed = PlannerParams(**load_config(env={}).service("planner").params)
     assert main(["--json", "--scenes", "2", "--seed", "5"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"p50_ms", "p95_ms", "success_rate", "los_p50_us"}
+    assert {"p50_ms", "p95_ms", "success_rate", "los_p50_us", "r_ee", "config"} <= set(out)
+    # the stack file's planner, not the library default SceneParams.r_ee = 0.05
+    assert out["r_ee"] == deployed.r_ee == out["config"]["scene"]["r_ee"] == 0.09
+    assert out["config"]["planner"] == deployed.model_dump()
+    assert out["config"]["scene"]["lo"] == list(load_config(env={}).limits.workspace_lo)
+    assert main(["--json", "--scenes", "2", "--param", "planner.r_ee=0.05"]) == 0
+    assert json.loads(capsys.readouterr().out)["config"]["scene"]["r_ee"] == 0.05
+
+
+def test_main_refuses_a_bad_param(capsys):
+    assert main(["--json", "--scenes", "1", "--param", "planner.r_eee=0.05"]) == 2
+    assert "no parameter 'r_eee'" in capsys.readouterr().err

@@ -37,7 +37,7 @@ def test_main_json_prints_exactly_one_object(capsys):
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1
     d = json.loads(out[0])
-    assert set(d) == {"p50_ms", "p95_ms", "bounds_ok_rate"}
+    assert {"p50_ms", "p95_ms", "bounds_ok_rate", "config"} <= set(d)
 
 
 def test_dataset_windows(tmp_path, capsys):
@@ -60,7 +60,7 @@ def test_dataset_windows(tmp_path, capsys):
         assert np.searchsorted(ends, start, side="right") == np.searchsorted(ends, last, side="right")
     assert main(["--json", "--chunks", "4", "--dataset", str(path)]) == 0
     d = json.loads(capsys.readouterr().out.strip())
-    assert set(d) == {"p50_ms", "p95_ms", "bounds_ok_rate"}
+    assert {"p50_ms", "p95_ms", "bounds_ok_rate", "config"} <= set(d)
 
 
 def test_default_mode_is_the_services_and_all_compares_three(capsys):
@@ -75,4 +75,30 @@ def test_default_mode_is_the_services_and_all_compares_three(capsys):
     assert res["fixed"]["_mean_duration_steps"] == 7.0
     assert main(["--json", "--chunks", "4", "--time-mode", "all"]) == 0
     d = json.loads(capsys.readouterr().out.strip())
-    assert set(d) == {"fixed", "fixed_total", "free"}
+    assert set(d) == {"fixed", "fixed_total", "free", "config"}
+
+
+def test_default_is_the_deployed_refiner(capsys, monkeypatch):
+    """Time mode, waypoint weight, limits and keypoint count come from the stack file's refiner,
+    through the function the service uses; --param selects others."""
+    from common.config import load_config
+    from lago.bench.refiner import deployed_params
+    from services.refiner.server import RefinerParams, RefinerService
+
+    monkeypatch.delenv("LAGO_CONFIG", raising=False)
+    cfg = load_config(env={})
+    svc = RefinerService(cfg)
+    p, params, keypoints = deployed_params(cfg)
+    assert p == svc.p and params == svc.refine_params
+    assert keypoints == min(p.keypoints, cfg.timing.T_p - p.splice_lead) == 15
+    assert main(["--json", "--chunks", "3"]) == 0
+    d = json.loads(capsys.readouterr().out.strip())
+    assert d["config"]["refiner"] == RefinerParams(**cfg.service("refiner").params).model_dump()
+    assert d["config"]["keypoints"] == 15
+    assert d["config"]["refine"]["time_mode"] == p.time_mode
+    assert d["config"]["refine"]["pos_lo"] == list(cfg.limits.workspace_lo)
+    assert main(["--json", "--chunks", "3", "--param", "refiner.keypoints=8", "--param", "refiner.time_mode=free"]) == 0
+    d = json.loads(capsys.readouterr().out.strip())
+    assert d["config"]["keypoints"] == 8 and d["config"]["refine"]["time_mode"] == "free"
+    assert main(["--json", "--chunks", "3", "--param", "refiner.mode=bypass"]) == 2
+    assert "bypass" in capsys.readouterr().err
