@@ -107,6 +107,7 @@ _CLAMP_MASK = (
 )
 
 _EPS = 1e-9
+_MIN_DT = 1e-6  # s: the shortest interval the limits are computed over (two commands at one instant)
 _COUNTER_NAMES = (
     "ticks",
     "requests",
@@ -152,7 +153,6 @@ class ExecutorConfig:
     stepped_delay: int = 0  # stepped mode: the chunk for step t takes effect at t + d
     forced_shift: int = 0  # A^c taken from steps t+s .. t+s+T_f-1 (experiments)
     action_abs_max: float = 10.0  # a chunk value beyond this is rejected (the wire bound)
-    max_lag_ticks: int = 10  # realtime: further behind than this, the loop skips ticks to catch up
     spin_s: float = 1e-3  # realtime clock: spin this long before each deadline instead of sleeping
     rt_priority: int = 0  # realtime: run() puts its thread under SCHED_FIFO at this priority (0 = off)
     keep_requests: int = 64  # answered/abandoned request ids remembered (duplicates, late answers)
@@ -194,8 +194,6 @@ class ExecutorConfig:
             raise ValueError(f"stepped_delay: must be in [0, usable_len = {u}], got {self.stepped_delay}")
         if self.forced_shift < 0 or self.forced_shift + self.T_f > self.T_p:
             raise ValueError(f"forced_shift: must be in [0, T_p - T_f], got {self.forced_shift}")
-        if self.max_lag_ticks < 1:
-            raise ValueError(f"max_lag_ticks: must be >= 1, got {self.max_lag_ticks}")
         if not (math.isfinite(self.spin_s) and self.spin_s >= 0):
             raise ValueError(f"spin_s: must be finite and >= 0, got {self.spin_s}")
         if not 0 <= self.rt_priority <= 99:
@@ -420,6 +418,9 @@ class Executor:
         self._cmd_a = np.zeros(3)
         self._spliced_this_tick = False
         self._last_committed_id = -1
+        self._n_prev_cmd = -1  # tick of the previous command (-1: the start hold)
+        self._t_prev_cmd = 0.0  # clock time of the previous command, s since the episode start
+        self._resynced = False  # the loop skipped ticks before the next one (a stall)
 
     def start_episode(self, episode: int) -> None:
         """Reset plan, statistics, counters and logs; restart the clock (step 0 = now).
@@ -436,6 +437,7 @@ class Executor:
             self._cmd = cmd
             self._state = st
             self.clock.start()
+            self._t_prev_cmd = self.clock.now()
             self._arrived.notify_all()
 
     def _initial_command(self, st: RobotState) -> np.ndarray:
@@ -631,20 +633,29 @@ class Executor:
             self._update_meas_acc(st)
             flags = 0
             if self.cfg.mode == "realtime":
-                late = self.clock.now() - self.clock.tick_time(n)
-                if late > self._h:
+                # the command's time: the limits hold over the real time since the previous one
+                t_cmd = self.clock.now()
+                dt = max(t_cmd - self._t_prev_cmd, _MIN_DT)
+                late = t_cmd - self.clock.tick_time(n)
+                if self._resynced or late > self._h:
                     flags |= FLAG_LATE
-                    self._counters["late_ticks"] += 1
+                    if not self._resynced:
+                        self._counters["late_ticks"] += 1
+                self._resynced = False
+            else:
+                t_cmd = self.clock.now()
+                dt = self._h
             if self._spliced_this_tick:
                 flags |= FLAG_SPLICE
                 self._spliced_this_tick = False
-            cmd, f2, chunk = self._command_at(tau)
+            cmd, f2, chunk = self._command_at(tau, n, dt)
+            self._n_prev_cmd = n
+            self._t_prev_cmd = t_cmd
             flags |= f2
             if flags & _CLAMP_MASK:
                 self._counters["clamps"] += 1
             self._active_chunk = chunk
-            t_now = self.clock.now()
-            self._log.t.append(t_now)
+            self._log.t.append(t_cmd)
             self._log.tau.append(tau)
             self._log.step.append(step)
             self._log.cmd.append(cmd)
@@ -663,9 +674,12 @@ class Executor:
     ) -> int:
         """Run the loop for ``n_ticks`` ticks (or until ``stop`` is set); returns ticks run.
 
-        Realtime: each tick waits for its due time (hybrid sleep); a loop more than
-        ``max_lag_ticks`` behind skips the missed ticks (the plan is followed from "now"; the
-        limits still hold because they are applied per tick). With ``rt_priority > 0`` the
+        Realtime: each tick waits for its due time (hybrid sleep). A loop that is more than one
+        period behind (a stall) never replays the missed ticks: it resynchronises to the tick due
+        now and follows the plan from there. Two commands are never less than half a period
+        apart, and every command is limited over the real time since the previous one
+        (``|Δp| <= v_max·Δt``, ``|Δv| <= a_max·Δt``), so a late loop cannot send a burst. With
+        ``rt_priority > 0`` the
         calling thread runs under SCHED_FIFO for the duration of the call (where permitted; see
         :attr:`sched_fifo`). Stepped: never sleeps; while waiting for a chunk it blocks on
         :meth:`wait_for_chunk` in ``wait_timeout`` slices so ``stop`` is honoured.
@@ -678,8 +692,7 @@ class Executor:
         try:
             while (n_ticks is None or done < n_ticks) and not (stop is not None and stop.is_set()):
                 if self.cfg.mode == "realtime":
-                    self._resync_if_behind()
-                    self.clock.wait_tick(self._n)
+                    self.clock.wait_until(self._resync_if_behind())
                 res = self.tick()
                 if res.advanced:
                     done += 1
@@ -693,15 +706,24 @@ class Executor:
     #: whether the last :meth:`run` ran under SCHED_FIFO
     sched_fifo: bool = False
 
-    def _resync_if_behind(self) -> None:
+    def _resync_if_behind(self) -> float:
+        """Catch-up rule; returns when the next tick may run (s since the episode start).
+
+        A tick may run at its due time, and no sooner than half a period after the previous
+        command. A next tick that is overdue by a period or more at that time is skipped, with
+        every tick missed since, to the tick due then: missed ticks are never replayed. The first
+        tick run in a step does that step's start work (observation, trigger) even when the
+        step's first ticks were skipped."""
         with self._lock:
-            now_tick = int(math.floor(self.clock.now() / self._h))
+            earliest = max(self.clock.now(), self._t_prev_cmd + 0.5 * self._h)
+            now_tick = int(math.floor(earliest / self._h))
             behind = now_tick - self._n
-            if behind > self.cfg.max_lag_ticks:
-                # Land on the tick due now; the first tick run in a step does that step's start
-                # work (observation, trigger) even when the step's first ticks were skipped.
+            if behind > 0:
                 self._counters["skipped_ticks"] += behind
+                self._counters["late_ticks"] += 1  # one stall
+                self._resynced = True
                 self._n = now_tick
+            return max(self.clock.tick_time(self._n), self._t_prev_cmd + 0.5 * self._h)
 
     # ------------------------------------------------------------------ requests
     def _check_lost(self, step: int) -> None:
@@ -917,9 +939,11 @@ class Executor:
             return None, -1
         return a + (b - a) * f, self._value_chunk.get(k, -1)
 
-    def _plan_value_and_previous(self, tau: float):
-        """(value at τ, chunk, value one tick earlier or None): one evaluation for a trajectory."""
-        step_h = 1.0 / self._R
+    def _plan_value_and_previous(self, tau: float, back: float | None = None):
+        """(value at τ, chunk, value ``back`` earlier or None): one evaluation for a trajectory.
+
+        ``back`` is in step time, one tick by default (the previous command's tick)."""
+        step_h = 1.0 / self._R if back is None else back
         for sp in reversed(self._spans):
             if sp.start - _EPS <= tau and (tau < sp.end or (sp.closed and tau <= sp.end + _EPS)):
                 t1 = min(max(tau, sp.start), sp.end)
@@ -942,13 +966,16 @@ class Executor:
             return None if v is None else np.array(v, dtype=np.float64)
 
     # ------------------------------------------------------------------ command
-    def _command_at(self, tau: float) -> tuple[np.ndarray, int, int]:
+    def _command_at(self, tau: float, n: int, dt: float) -> tuple[np.ndarray, int, int]:
+        """The command for tick ``n`` (step time ``tau``), ``dt`` s after the previous command."""
         cfg = self.cfg
         flags = 0
         prev = self._cmd
         p0 = prev[0:3]
         v0 = self._cmd_v
-        target, chunk, self._prev_value = self._plan_value_and_previous(tau)
+        k_back = n - self._n_prev_cmd if self._n_prev_cmd >= 0 else 1  # ticks since the last command
+        back = None if k_back == 1 else k_back / self._R
+        target, chunk, self._prev_value = self._plan_value_and_previous(tau, back)
         anchor = None
         if target is not None and not np.all(np.isfinite(target)):
             flags |= FLAG_NONFINITE
@@ -973,18 +1000,19 @@ class Executor:
             if np.any(clipped != p_des):
                 flags |= FLAG_CLAMP_WORKSPACE
             p_des = clipped
-            # where the plan was one tick ago (its own motion this tick); ahead of the plan's
-            # start, extrapolate back from its next tick
+            # where the plan was at the previous command's tick (its own motion since); ahead of
+            # the plan's start, extrapolate back from its next tick
             step_h = 1.0 / self._R
             prv = self._prev_value
             if prv is None:
-                prv, _ = self._plan_value(tau - step_h)
+                prv, _ = self._plan_value(tau - (step_h if back is None else back))
             if prv is not None and np.all(np.isfinite(prv[0:3])):
                 anchor = np.clip(prv[0:3], self._lo, self._hi)
             else:
                 nxt, _ = self._plan_value(tau + step_h)
                 if nxt is not None and np.all(np.isfinite(nxt[0:3])):
-                    anchor = 2.0 * p_des - np.clip(nxt[0:3], self._lo, self._hi)
+                    nxt_c = np.clip(nxt[0:3], self._lo, self._hi)
+                    anchor = 2.0 * p_des - nxt_c if back is None else p_des + k_back * (p_des - nxt_c)
                 else:
                     anchor = p_des
             rot, ok = _orthonormal_rot6d(target[3:9])
@@ -995,7 +1023,7 @@ class Executor:
             if not 0.0 <= grip <= 1.0:
                 flags |= FLAG_CLAMP_GRIPPER
                 grip = min(max(grip, 0.0), 1.0)
-        p, v, f3 = self._limit(p0, v0, p_des, anchor)
+        p, v, f3 = self._limit(p0, v0, p_des, anchor, dt)
         flags |= f3
         cmd = np.empty(ACTION_DIM)
         cmd[0:3] = p
@@ -1005,27 +1033,31 @@ class Executor:
             flags |= FLAG_NONFINITE
             cmd = prev.copy()
             v = np.zeros(3)
-        self._cmd_a = (v - v0) / self._h
+        self._cmd_a = (v - v0) / dt
         self._cmd_v = v
         self._cmd = cmd
         return cmd, flags, chunk
 
     def _limit(
-        self, p0: np.ndarray, v0: np.ndarray, p_des: np.ndarray | None, anchor: np.ndarray | None
+        self, p0: np.ndarray, v0: np.ndarray, p_des: np.ndarray | None, anchor: np.ndarray | None,
+        dt: float | None = None,
     ) -> tuple[np.ndarray, np.ndarray, int]:
         """Next commanded position under the per-axis limits; returns (p, v, flags).
 
-        ``p_des`` is the plan now, ``anchor`` the plan one tick ago. Tracking law: feed forward the
-        plan's own motion (p_des - anchor) and close the previous error (p0 - anchor) no faster
-        than a braking curve allows, so a command on the plan stays exactly on it and a jump is
-        approached without overshoot. Hard bounds, per
-        axis: |a| <= a_max, |v| <= v_max, and a braking envelope at each workspace face
-        (v·h + v²/(2·a_max) <= distance to the face), which keeps a stop inside the box always
-        possible, so the box is never left and no face forces a deceleration above a_max.
+        ``p_des`` is the plan now, ``anchor`` the plan at the previous command's tick, ``dt`` the
+        time since the previous command (s; the control period on the stepped clock, the real
+        time on the realtime clock). The command moves as p = p0 + v·dt. Tracking law: feed forward
+        the plan's own motion (p_des - anchor) and close the previous error (p0 - anchor) no
+        faster than a braking curve allows, so a command on the plan stays exactly on it and a
+        jump is approached without overshoot. Hard bounds, per axis: |v - v0| <= a_max·dt,
+        |v| <= v_max, and a braking envelope at each workspace face
+        (v·dt + v²/(2·a_max) <= distance to the face), which keeps a stop inside the box always
+        possible whatever the later periods are, so the box is never left and no face forces a
+        deceleration above a_max. ``p_des`` None brakes to a hold.
         """
         # Scalar per-axis arithmetic: on 3-vectors plain floats are several times faster than numpy.
         cfg = self.cfg
-        h = self._h
+        h = self._h if dt is None else dt
         a = cfg.a_max
         vm = cfg.v_max
         ah = a * h

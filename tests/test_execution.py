@@ -182,15 +182,26 @@ def drive_manual(ex: Executor, n_ticks: int, latency_s, make_chunk, log: list | 
                 due.append((now + lat, res.request))
 
 
-def check_limits(cmds: np.ndarray, start: np.ndarray, cfg: ExecutorConfig) -> None:
+def check_limits(cmds: np.ndarray, start: np.ndarray, cfg: ExecutorConfig, times: np.ndarray | None = None,
+                 t_start: float = 0.0) -> None:
+    """Box, per-axis |v| <= v_max and |Δv| <= a_max·Δt between consecutive commands, gripper in
+    [0, 1], orthonormal rot6d, all finite. ``times``: when each command was sent (s, the same
+    clock as ``t_start``, the start hold at rest); without it, one control period apart."""
     h = 1.0 / cfg.control_hz
     assert np.all(np.isfinite(cmds))
     p = np.vstack([start, cmds[:, 0:3]])
     assert np.all(p[1:] >= LO - 1e-12) and np.all(p[1:] <= HI + 1e-12)
-    v = np.vstack([np.zeros(3), np.diff(p, axis=0) / h])
-    assert np.max(np.abs(v)) <= cfg.v_max * (1 + 1e-9)
-    acc = np.diff(v, axis=0) / h
-    assert np.max(np.abs(acc)) <= cfg.a_max * (1 + 1e-6) + 1e-6
+    if times is None:
+        dt = np.full(len(cmds), h)
+    else:
+        # the executor computes over at least 1 µs (two commands at one instant of a fake clock)
+        dt = np.maximum(np.diff(np.r_[t_start, np.asarray(times, dtype=np.float64)]), 1e-6)
+        assert np.all(dt > 0), "commands out of time order"
+    dp = np.diff(p, axis=0)
+    assert np.all(np.abs(dp) <= cfg.v_max * dt[:, None] * (1 + 1e-9) + 1e-12), np.max(np.abs(dp) / dt[:, None])
+    v = np.vstack([np.zeros(3), dp / dt[:, None]])
+    dv = np.diff(v, axis=0)
+    assert np.all(np.abs(dv) <= cfg.a_max * dt[:, None] * (1 + 1e-6) + 1e-9), np.max(np.abs(dv) / dt[:, None])
     assert np.all(cmds[:, 9] >= 0.0) and np.all(cmds[:, 9] <= 1.0)
     R = rot6d_to_matrix(cmds[:, 3:9])
     np.testing.assert_allclose(cmds[:, 3:6], R[:, :, 0], atol=1e-9)
@@ -719,13 +730,13 @@ def test_initial_wait_is_not_starvation():
 
 
 def test_realtime_loop_skips_when_far_behind():
-    ex, robot, mt = manual_realtime(max_lag_ticks=5)
+    ex, robot, mt = manual_realtime()
     ex.run(n_ticks=3)
     mt.advance(0.5)  # the loop stalled for 50 ticks
     ex.run(n_ticks=1)
     c = ex.counters
     assert c["skipped_ticks"] >= 45 and ex.next_tick >= 50
-    assert c["late_ticks"] == 0 or c["late_ticks"] == 1
+    assert c["late_ticks"] == 1  # one stall
 
 
 # =========================================================================== config and state

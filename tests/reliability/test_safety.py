@@ -57,7 +57,7 @@ def absurd_chunk(rng: np.random.Generator, kind: str, t: int) -> tuple[np.ndarra
 def test_commands_stay_safe_for_any_chunk_sequence_at_any_arrival(seed, kinds, latencies, stall_every):
     rng = np.random.default_rng(seed)
     mt = ManualTime()
-    cfg = ExecutorConfig(mode="realtime", max_lag_ticks=5)
+    cfg = ExecutorConfig(mode="realtime")
     clock = RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
     robot = TrackerRobot()
     ex = Executor(robot, cfg, clock=clock)
@@ -91,6 +91,7 @@ def test_commands_stay_safe_for_any_chunk_sequence_at_any_arrival(seed, kinds, l
     assert len(cmds) > 100
     # check_limits: box, |v| <= 0.6 m/s and |a| <= 3 m/s² per axis between consecutive commands,
     # gripper in [0, 1], orthonormal rot6d, all finite
-    check_limits(cmds, START, ex.cfg)
+    # ... in wall time: over the (fake) time between consecutive commands, stalls included
+    check_limits(cmds, START, ex.cfg, times=ex.executed_log()["t"])
     c = ex.counters
     assert c["ticks"] == len(cmds)

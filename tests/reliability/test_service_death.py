@@ -19,12 +19,15 @@ V_MAX, A_MAX, H = 0.6, 3.0, 0.01
 TOL = 1e-6
 
 
-def check_command_limits(cmd: np.ndarray) -> None:
-    """Per-tick command steps within v_max·h and their changes within a_max·h² (per axis)."""
+def check_command_limits(cmd: np.ndarray, t: np.ndarray) -> None:
+    """Per axis, over the wall-clock time between commands: |Δp| <= v_max·Δt, |Δv| <= a_max·Δt."""
     p = cmd[:, 0:3]
+    dt = np.diff(t)
+    assert np.all(dt >= 0.5 * H - 1e-6), dt.min()  # no catch-up burst
     dp = np.diff(p, axis=0)
-    assert np.abs(dp).max() <= V_MAX * H + TOL, np.abs(dp).max()
-    assert np.abs(np.diff(dp, axis=0)).max() <= A_MAX * H * H + TOL
+    assert np.all(np.abs(dp) <= V_MAX * dt[:, None] + TOL), np.max(np.abs(dp) / dt[:, None])
+    v = dp / dt[:, None]
+    assert np.all(np.abs(np.diff(v, axis=0)) <= A_MAX * dt[1:, None] + TOL / H)
     assert np.isfinite(cmd).all()
     assert (cmd[:, 9] >= 0).all() and (cmd[:, 9] <= 1).all()
 
@@ -72,7 +75,7 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
     # every executed step is in the log, in order, ten ticks each
     assert np.array_equal(np.unique(step), np.arange(step.max() + 1))
     assert np.all(np.diff(tau) > 0)
-    check_command_limits(cmd)
+    check_command_limits(cmd, log["log_t"])
 
     # the gap: starving ticks after the kill
     starving = (flags & FLAG_STARVING) != 0
