@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("lago.eval.run:main", "evaluate a checkpoint through the multi-process stack"),
     "study": ("lago.eval.experiments.cli:main", "train for and run the paper's studies (Q1-Q3, long range)"),
     "soak": ("lago.soak:main", "run the stack in realtime for a while: RSS, starvation, loop period"),
-    "bench": ("lago.cli:bench", "benchmarks: transport, executor, planner, refiner, inference"),
+    "bench": ("lago.cli:bench", "benchmarks: transport, executor, planner, refiner, inference, pipeline"),
 }
 
 BENCHES = {
@@ -30,6 +30,7 @@ BENCHES = {
     "planner": "lago.bench.planner:main",
     "refiner": "lago.bench.refiner:main",
     "inference": "lago.bench.inference:main",
+    "pipeline": "lago.bench.pipeline:main",
 }
 
 
@@ -75,7 +76,9 @@ def serve(argv: Sequence[str] | None = None) -> int:
 def bench(argv: Sequence[str] | None = None) -> int:
     argv = list(argv or [])
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHES:
-        print("usage: lago bench {" + ",".join(BENCHES) + "} [--json] [options]")
+        print("usage: lago bench {" + ",".join(BENCHES) + "} [--json] [--config FILE] [--param SERVICE.KEY=VALUE] "
+              "[options]\n\nEach measures the stack file's deployed configuration unless told otherwise; "
+              "lago bench NAME --help for each.")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     return int(_load(BENCHES[argv[0]])(argv[1:]) or 0)
 
