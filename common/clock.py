@@ -79,6 +79,10 @@ class StepClock:
         """Block until tick ``n`` is due; return the lateness in seconds (>= 0)."""
         raise NotImplementedError
 
+    def monotonic(self) -> float:
+        """The wall clock behind this clock, in seconds (for timing calls, not for steps)."""
+        raise NotImplementedError
+
 
 class RealtimeClock(StepClock):
     """Monotonic wall clock; step k starts at t0 + k·dt."""
@@ -108,6 +112,9 @@ class RealtimeClock(StepClock):
     def now(self) -> float:
         return self._time() - self._t0
 
+    def monotonic(self) -> float:
+        return self._time()
+
     def wait_until(self, t: float) -> float:
         """Block until ``t`` seconds after start (hybrid sleep); return the lateness."""
         target = self._t0 + t
@@ -129,9 +136,14 @@ class SteppedClock(StepClock):
 
     mode = "stepped"
 
-    def __init__(self, dt: float = 0.1, control_hz: float = 100.0) -> None:
+    def __init__(self, dt: float = 0.1, control_hz: float = 100.0, *,
+                 time_fn: Callable[[], float] = time.perf_counter) -> None:
         super().__init__(dt, control_hz)
         self._now = 0.0
+        self._time = time_fn  # wall time, for timing calls only: steps never read it
+
+    def monotonic(self) -> float:
+        return self._time()
 
     def start(self) -> None:
         self._now = 0.0
@@ -165,13 +177,15 @@ class ManualTime:
 
 
 def make_clock(mode: str, dt: float = 0.1, control_hz: float = 100.0, **kwargs) -> StepClock:
-    """``"realtime"`` -> :class:`RealtimeClock` (kwargs: spin_s, time_fn, sleep_fn); ``"stepped"``."""
+    """``"realtime"`` -> :class:`RealtimeClock` (kwargs: spin_s, time_fn, sleep_fn); ``"stepped"``
+    -> :class:`SteppedClock` (kwargs: time_fn, the wall clock for timing calls)."""
     if mode == "realtime":
         return RealtimeClock(dt, control_hz, **kwargs)
     if mode == "stepped":
-        if kwargs:
-            raise ValueError(f"mode: 'stepped' takes no clock options, got {sorted(kwargs)}")
-        return SteppedClock(dt, control_hz)
+        extra = sorted(set(kwargs) - {"time_fn"})
+        if extra:
+            raise ValueError(f"mode: 'stepped' takes no clock options but time_fn, got {extra}")
+        return SteppedClock(dt, control_hz, **kwargs)
     raise ValueError(f"mode: must be 'realtime' or 'stepped', got {mode!r}")
 
 

@@ -86,6 +86,21 @@ class LimitsConfig(_Strict):
     a_max: float = Field(3.0, gt=0)  # m/s^2 per axis
 
 
+class WatchdogConfig(_Strict):
+    """The executor's driver watchdog (docs/HARDWARE.md): every driver call is timed.
+
+    ``read_state``, ``command`` and, on hardware, ``advance`` must return within ``budget_ms``;
+    ``observe`` is timed and reported but not held to it (cameras). A call over the budget is
+    logged (a warning at most once a second) and counted. ``policy``: ``degrade`` keeps running;
+    ``abort`` stops the episode as a driver fault once ``abort_after`` consecutive ticks had a
+    call over the budget (realtime clock only: the stepped clock pauses the world).
+    """
+
+    budget_ms: float = Field(5.0, gt=0)
+    policy: Literal["degrade", "abort"] = "abort"
+    abort_after: int = Field(3, ge=1)
+
+
 class ServiceSpec(_Strict):
     """One process of the stack."""
 
@@ -103,6 +118,7 @@ class StackConfig(_Strict):
     router: RouterConfig = Field(default_factory=RouterConfig)
     timing: TimingConfig = Field(default_factory=TimingConfig)
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
+    watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
     #: what ``lago up`` launches, in this order (the router first, when ``launch_router``)
     launch_router: bool = True
     services: dict[str, ServiceSpec] = Field(default_factory=dict)

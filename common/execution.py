@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import math
 import threading
 from dataclasses import dataclass, field
@@ -48,6 +49,7 @@ from typing import Callable
 
 import numpy as np
 
+from common.config import WatchdogConfig
 from common.clock import (
     StepClock,
     make_clock,
@@ -76,7 +78,16 @@ __all__ = [
     "FLAG_LATE",
     "FLAG_NONFINITE",
     "FLAG_SPLICE",
+    "FLAG_FAULT",
+    "DriverFault",
+    "DriverFaultError",
+    "DRIVER_CALLS",
 ]
+
+log = logging.getLogger("lago.executor")
+
+#: the Robot calls the executor makes, each timed by the watchdog
+DRIVER_CALLS = ("read_state", "observe", "command", "advance")
 
 # Per-tick log flags (bit mask).
 FLAG_CLAMP_WORKSPACE = 1 << 0  # the plan's target lay outside the workspace box
@@ -89,6 +100,7 @@ FLAG_NO_PLAN = 1 << 6  # the plan has not started yet (first chunk pending, or e
 FLAG_LATE = 1 << 7  # realtime: the tick started more than one period late
 FLAG_NONFINITE = 1 << 8  # the plan produced a non-finite value: previous command held
 FLAG_SPLICE = 1 << 9  # a chunk was committed on this tick
+FLAG_FAULT = 1 << 10  # a driver fault is latched: a stop command from the command stream alone
 
 FLAG_NAMES = {
     FLAG_CLAMP_WORKSPACE: "clamp_workspace",
@@ -101,6 +113,7 @@ FLAG_NAMES = {
     FLAG_LATE: "late",
     FLAG_NONFINITE: "nonfinite",
     FLAG_SPLICE: "splice",
+    FLAG_FAULT: "fault",
 }
 _CLAMP_MASK = (
     FLAG_CLAMP_WORKSPACE | FLAG_CLAMP_VEL | FLAG_CLAMP_ACC | FLAG_CLAMP_GRIPPER | FLAG_ROT_FALLBACK | FLAG_NONFINITE
@@ -125,7 +138,10 @@ _COUNTER_NAMES = (
     "late_ticks",
     "skipped_ticks",
     "wait_polls",
+    "driver_over_budget",
+    "driver_faults",
 )
+_WATCHDOG = WatchdogConfig()  # the defaults live in the stack config model
 
 
 # =========================================================================== configuration
@@ -156,6 +172,9 @@ class ExecutorConfig:
     spin_s: float = 1e-3  # realtime clock: spin this long before each deadline instead of sleeping
     rt_priority: int = 0  # realtime: run() puts its thread under SCHED_FIFO at this priority (0 = off)
     keep_requests: int = 64  # answered/abandoned request ids remembered (duplicates, late answers)
+    driver_budget_ms: float = _WATCHDOG.budget_ms  # watchdog: a driver call's budget
+    watchdog_policy: str = _WATCHDOG.policy  # "degrade" | "abort"
+    watchdog_abort_after: int = _WATCHDOG.abort_after  # consecutive over-budget ticks before "abort"
 
     def __post_init__(self) -> None:
         ticks_per_step(self.dt, self.control_hz)  # raises ValueError naming dt / control_hz
@@ -198,6 +217,12 @@ class ExecutorConfig:
             raise ValueError(f"spin_s: must be finite and >= 0, got {self.spin_s}")
         if not 0 <= self.rt_priority <= 99:
             raise ValueError(f"rt_priority: must be in [0, 99], got {self.rt_priority}")
+        if not (math.isfinite(self.driver_budget_ms) and self.driver_budget_ms > 0):
+            raise ValueError(f"driver_budget_ms: must be finite and > 0, got {self.driver_budget_ms!r}")
+        if self.watchdog_policy not in ("degrade", "abort"):
+            raise ValueError(f"watchdog_policy: must be 'degrade' or 'abort', got {self.watchdog_policy!r}")
+        if not isinstance(self.watchdog_abort_after, (int, np.integer)) or self.watchdog_abort_after < 1:
+            raise ValueError(f"watchdog_abort_after: must be an integer >= 1, got {self.watchdog_abort_after!r}")
 
     @property
     def usable(self) -> int:
@@ -209,8 +234,8 @@ class ExecutorConfig:
         return ticks_per_step(self.dt, self.control_hz)
 
     @classmethod
-    def from_stack(cls, timing, limits, **overrides) -> "ExecutorConfig":
-        """Build from ``common.config`` TimingConfig/LimitsConfig-like objects (attributes)."""
+    def from_stack(cls, timing, limits, watchdog=None, **overrides) -> "ExecutorConfig":
+        """Build from ``common.config`` TimingConfig/LimitsConfig/WatchdogConfig-like objects."""
         kw = {name: getattr(timing, name) for name in ("dt", "control_hz", "T_p", "T_o", "T_a", "T_f")}
         kw.update(
             workspace_lo=tuple(limits.workspace_lo),
@@ -218,6 +243,9 @@ class ExecutorConfig:
             v_max=float(limits.v_max),
             a_max=float(limits.a_max),
         )
+        if watchdog is not None:
+            kw.update(driver_budget_ms=float(watchdog.budget_ms), watchdog_policy=str(watchdog.policy),
+                      watchdog_abort_after=int(watchdog.abort_after))
         kw.update(overrides)
         return cls(**kw)
 
@@ -241,6 +269,29 @@ class Request:
     effect_step: int | None = None
     #: with ``effect_step``: (3, 10) value, velocity, acceleration of the plan there (step time)
     effect_pva: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class DriverFault:
+    """A latched driver fault: the call that failed, how, and where in the episode."""
+
+    call: str  # one of DRIVER_CALLS
+    kind: str  # "raised" | "nonfinite" | "over_budget"
+    reason: str  # one line for logs and the episode's end event; names the call
+    episode: int
+    tick: int  # the tick that was running
+    step_time: float
+
+
+class DriverFaultError(RuntimeError):
+    """Raised by :meth:`Executor.start_episode` while a fault is latched (or when the start read fails)."""
+
+    def __init__(self, fault: DriverFault):
+        super().__init__(fault.reason)
+        self.fault = fault
+
+
+_FAILED = object()  # a driver call that raised
 
 
 @dataclass(frozen=True)
@@ -286,6 +337,7 @@ class ExecutorState:
     waiting: bool  # stepped mode: the loop is held until the pending chunk arrives
     in_flight: int  # request id awaiting an answer, -1 if none
     counters: dict[str, int]
+    fault: DriverFault | None = None  # the latched driver fault, if any
 
 
 @dataclass(frozen=True)
@@ -380,6 +432,18 @@ class Executor:
         self._next_request_id = 0
         self._episode_first_id = 0
         self._episode = -1
+        # driver watchdog and fault latch: kept across episodes (a fault outlives its episode)
+        self._budget_s = cfg.driver_budget_ms / 1e3
+        self._budgeted = {"read_state", "command"} | (set() if robot.is_simulated else {"advance"})
+        self._call_s: dict[str, collections.deque] = {c: collections.deque(maxlen=1000) for c in DRIVER_CALLS}
+        self._new_ms: dict[str, list[float]] = {c: [] for c in DRIVER_CALLS}
+        self._over_by_call = {c: 0 for c in DRIVER_CALLS}
+        self._tick_over: tuple[str, float] | None = None  # the slowest over-budget call of this tick
+        self._over_streak = 0
+        self._last_warn = -math.inf
+        self._fault: DriverFault | None = None
+        self._stop_cmds = False  # the stop after a fault still commands (the driver accepts commands)
+        self._stopped = False  # the stop after a fault is complete
         self._init_episode_state(episode=0)
 
     # ------------------------------------------------------------------ episode
@@ -426,13 +490,23 @@ class Executor:
         """Reset plan, statistics, counters and logs; restart the clock (step 0 = now).
 
         The command stream starts at rest at the robot's current pose (position clipped into the
-        workspace). Answers to requests of earlier episodes are rejected as old.
+        workspace). Answers to requests of earlier episodes are rejected as old. Raises
+        :class:`DriverFaultError` while a fault is latched (see :meth:`clear_fault`), and latches
+        one when the start state cannot be read or is not finite (nothing is commanded then).
         """
         if not isinstance(episode, (int, np.integer)) or episode < 0:
             raise ValueError(f"episode: must be an integer >= 0, got {episode!r}")
         with self._lock:
+            if self._fault is not None:
+                raise DriverFaultError(self._fault)
             self._init_episode_state(int(episode))
-            st = self.robot.read_state()
+            st = self._call("read_state", self.robot.read_state)
+            if st is not _FAILED and not _finite_state(st):
+                self._latch("read_state", "nonfinite", f"read_state() returned a non-finite state at the start: {_describe(st)}")
+            if self._fault is not None:
+                self._stop_cmds = False
+                self._stopped = True
+                raise DriverFaultError(self._fault)
             cmd = self._initial_command(st)
             self._cmd = cmd
             self._state = st
@@ -592,10 +666,33 @@ class Executor:
 
     # ------------------------------------------------------------------ the tick
     def tick(self) -> TickResult:
-        """Run one control tick (does not wait for its due time; :meth:`run` does)."""
+        """Run one control tick (does not wait for its due time; :meth:`run` does).
+
+        With a fault latched, the tick is a stop tick (see :meth:`_tick_stop`): from the command
+        stream alone, never from the plan or a measurement."""
         with self._lock:
             if self._cmd is None:
                 raise RuntimeError("start_episode() must be called before tick()")
+            self._tick_over = None
+            result = self._tick_plan() if self._fault is None else None
+            if self._fault is not None:  # latched before this tick, or by observe/read_state in it
+                result = self._tick_stop()
+        if result.advanced:
+            if self._call("command", self.robot.command, result.command) is not _FAILED:
+                self._call("advance", self.robot.advance)
+        with self._lock:
+            self._watchdog_tick()
+            if self._fault is not None and not self._stopped and not np.any(self._cmd_v):
+                self._stopped = True  # at rest: the last command sent is the hold
+                log.warning("episode %d: stopped after the driver fault (%s)", self._episode, self._fault.reason)
+            faulted = self._fault is not None
+        if result.request is not None and self.on_request is not None and not faulted:
+            self.on_request(result.request)
+        return result
+
+    def _tick_plan(self) -> TickResult | None:
+        """A normal tick up to the command (None: a driver fault was latched on the way)."""
+        with self._lock:
             n = self._n
             R = self._R
             if self.cfg.mode == "stepped":
@@ -607,7 +704,10 @@ class Executor:
             # realtime loop skipped ticks to catch up)
             if self._prepared_step != step:
                 self._prepared_step = step
-                self._obs.append((step, self.robot.observe()))
+                obs = self._call("observe", self.robot.observe)
+                if obs is _FAILED:
+                    return None
+                self._obs.append((step, obs))
                 self._check_lost(step)
                 self._apply_arrivals(step, tau)
                 request = self._maybe_request(step)
@@ -616,19 +716,18 @@ class Executor:
                 self._apply_arrivals(step, tau)
             if self._waiting_locked(n):
                 self._counters["wait_polls"] += 1
-                result = TickResult(False, n, tau, request, None)
-            else:
-                result = self._tick_command(n, step, tau, request)
-        if result.advanced:
-            self.robot.command(result.command)
-            self.robot.advance()
-        if request is not None and self.on_request is not None:
-            self.on_request(request)
-        return result
+                return TickResult(False, n, tau, request, None)
+            return self._tick_command(n, step, tau, request)
 
-    def _tick_command(self, n: int, step: int, tau: float, request: Request | None) -> TickResult:
+    def _tick_command(self, n: int, step: int, tau: float, request: Request | None) -> TickResult | None:
         with self._lock:  # re-entrant; held by tick()
-            st = self.robot.read_state()
+            st = self._call("read_state", self.robot.read_state)
+            if st is _FAILED:
+                return None
+            if not _finite_state(st):
+                # never command from it: the stop runs from the command stream alone
+                self._latch("read_state", "nonfinite", f"read_state() returned a non-finite state: {_describe(st)}")
+                return None
             self._state = st
             self._update_meas_acc(st)
             flags = 0
@@ -683,6 +782,9 @@ class Executor:
         calling thread runs under SCHED_FIFO for the duration of the call (where permitted; see
         :attr:`sched_fifo`). Stepped: never sleeps; while waiting for a chunk it blocks on
         :meth:`wait_for_chunk` in ``wait_timeout`` slices so ``stop`` is honoured.
+
+        After a driver fault the ticks are stop ticks; the call returns early once the stop is
+        complete (:attr:`stopped`), whatever ``n_ticks`` says.
         """
         done = 0
         fifo = False
@@ -691,6 +793,8 @@ class Executor:
         self.sched_fifo = fifo
         try:
             while (n_ticks is None or done < n_ticks) and not (stop is not None and stop.is_set()):
+                if self._fault is not None and self._stopped:
+                    break  # latched and at rest: nothing more to run until the fault is cleared
                 if self.cfg.mode == "realtime":
                     self.clock.wait_until(self._resync_if_behind())
                 res = self.tick()
@@ -724,6 +828,160 @@ class Executor:
                 self._resynced = True
                 self._n = now_tick
             return max(self.clock.tick_time(self._n), self._t_prev_cmd + 0.5 * self._h)
+
+    # ------------------------------------------------------------------ driver calls, watchdog, faults
+    def _call(self, name: str, fn, *args):
+        """Call the driver, timed; an exception latches a fault and returns ``_FAILED``."""
+        t0 = self.clock.monotonic()
+        try:
+            out = fn(*args)
+        except Exception as exc:  # any driver error: stop safely, never crash the loop
+            self._record(name, self.clock.monotonic() - t0)
+            with self._lock:
+                if self._fault is None:
+                    self._latch(name, "raised", f"{name}() raised {type(exc).__name__}: {exc}")
+                else:
+                    log.error("episode %d: %s() raised %s during the stop: %s", self._episode, name,
+                              type(exc).__name__, exc)
+                if name in ("command", "advance"):
+                    # the driver no longer takes commands: what it last accepted is the hold
+                    self._stop_cmds = False
+                    self._stopped = True
+            return _FAILED
+        self._record(name, self.clock.monotonic() - t0)
+        return out
+
+    def _record(self, name: str, seconds: float) -> None:
+        with self._lock:
+            ms = seconds * 1e3
+            self._call_s[name].append(seconds)
+            new = self._new_ms[name]
+            if len(new) < 4096:
+                new.append(ms)
+            if name in self._budgeted and seconds > self._budget_s:
+                self._counters["driver_over_budget"] += 1
+                self._over_by_call[name] += 1
+                if self._tick_over is None or ms > self._tick_over[1]:
+                    self._tick_over = (name, ms)
+                now = self.clock.monotonic()
+                if now - self._last_warn >= 1.0:
+                    self._last_warn = now
+                    log.warning("driver watchdog: %s() took %.1f ms, over the %.1f ms budget (%d calls over it so far; "
+                                "policy %s)", name, ms, self.cfg.driver_budget_ms, sum(self._over_by_call.values()),
+                                self.cfg.watchdog_policy)
+
+    def _watchdog_tick(self) -> None:
+        over = self._tick_over
+        self._over_streak = self._over_streak + 1 if over is not None else 0
+        cfg = self.cfg
+        if (over is not None and self._fault is None and cfg.watchdog_policy == "abort" and cfg.mode == "realtime"
+                and self._over_streak >= cfg.watchdog_abort_after):
+            self._latch(over[0], "over_budget",
+                        f"watchdog: {over[0]}() took {over[1]:.1f} ms, over the {cfg.driver_budget_ms:g} ms budget, on "
+                        f"{self._over_streak} consecutive ticks")
+
+    def _latch(self, call: str, kind: str, reason: str) -> None:
+        """Latch a fault: drop the plan, stop using measurements, start the stop."""
+        if self._fault is not None:
+            return
+        self._fault = DriverFault(call=call, kind=kind, reason=reason, episode=self._episode, tick=self._n,
+                                  step_time=self._n / self._R)
+        self._counters["driver_faults"] += 1
+        log.error("episode %d tick %d: driver fault, stopping: %s", self._episode, self._n, reason)
+        self._values.clear()
+        self._value_chunk.clear()
+        self._spans = []
+        self._inbox = []
+        self._requests_out.clear()
+        if self._in_flight >= 0:
+            self._pending[self._in_flight].abandoned = True
+            self._in_flight = -1
+        # a driver whose state cannot be read still takes commands: brake within the limits;
+        # one whose command() raised does not: the last command it accepted is the hold
+        self._stop_cmds = call != "command" and not (call == "advance" and kind == "raised")
+        self._stopped = self._cmd is None or not self._stop_cmds
+        self._arrived.notify_all()
+
+    def _tick_stop(self) -> TickResult:
+        """One tick of the stop after a fault: brake to rest within the limits, from the command
+        stream alone (no plan, no measurement); nothing once at rest or when commands fail."""
+        n = self._n
+        tau = n / self._R
+        if self._stopped or not self._stop_cmds:
+            self._stopped = True
+            return TickResult(False, n, tau, None, None)
+        t_cmd = self.clock.now()
+        dt = max(t_cmd - self._t_prev_cmd, _MIN_DT) if self.cfg.mode == "realtime" else self._h
+        v0 = self._cmd_v
+        p, v, _ = self._limit(self._cmd[0:3], v0, None, None, dt)
+        cmd = self._cmd.copy()
+        cmd[0:3] = p
+        self._cmd_a = (v - v0) / dt
+        self._cmd_v = v
+        self._cmd = cmd
+        self._n_prev_cmd = n
+        self._t_prev_cmd = t_cmd
+        self._active_chunk = -1
+        last = self._state.ee_pos if self._state is not None else cmd[0:3]
+        lg = self._log
+        lg.t.append(t_cmd)
+        lg.tau.append(tau)
+        lg.step.append(n // self._R)
+        lg.cmd.append(cmd)
+        lg.ee_pos.append(np.array(last, dtype=np.float64))  # the last finite measurement
+        lg.chunk.append(-1)
+        lg.flags.append(FLAG_FAULT)
+        self._counters["ticks"] += 1
+        self._n = n + 1
+        return TickResult(True, n, tau, None, cmd.copy())
+
+    @property
+    def fault(self) -> DriverFault | None:
+        """The latched driver fault, or None."""
+        with self._lock:
+            return self._fault
+
+    @property
+    def stopped(self) -> bool:
+        """True once the stop after a latched fault is complete (the robot is commanded at rest)."""
+        with self._lock:
+            return self._fault is not None and self._stopped
+
+    def clear_fault(self) -> DriverFault | None:
+        """Clear a latched fault (an operator's decision); returns it, or None if none was latched.
+
+        Only once the stop is complete; the next :meth:`start_episode` may run after this."""
+        with self._lock:
+            f = self._fault
+            if f is None:
+                return None
+            if not self._stopped:
+                raise RuntimeError("clear_fault: the stop after the fault is still running")
+            self._fault = None
+            self._stopped = False
+            self._stop_cmds = False
+            self._over_streak = 0
+            log.warning("driver fault cleared: %s", f.reason)
+            return f
+
+    def driver_timing(self) -> dict[str, dict[str, float]]:
+        """Per driver call over its last 1000 calls: ``n``, ``p50_ms``, ``p99_ms``, ``max_ms``, and
+        ``over_budget`` (calls over the budget since the executor was made)."""
+        with self._lock:
+            out = {}
+            for c, d in self._call_s.items():
+                a = np.asarray(d, dtype=np.float64) * 1e3
+                p50, p99 = (np.percentile(a, [50, 99]) if a.size else (0.0, 0.0))
+                out[c] = {"n": float(a.size), "p50_ms": float(p50), "p99_ms": float(p99),
+                          "max_ms": float(a.max()) if a.size else 0.0, "over_budget": float(self._over_by_call[c])}
+            return out
+
+    def pop_driver_samples(self) -> dict[str, list[float]]:
+        """Durations (ms) of the driver calls since the last call, per call (for telemetry)."""
+        with self._lock:
+            out = {c: v for c, v in self._new_ms.items() if v}
+            self._new_ms = {c: [] for c in DRIVER_CALLS}
+            return out
 
     # ------------------------------------------------------------------ requests
     def _check_lost(self, step: int) -> None:
@@ -1153,6 +1411,7 @@ class Executor:
                 waiting=self._waiting_locked(self._n),
                 in_flight=self._in_flight,
                 counters=dict(self._counters),
+                fault=self._fault,
             )
 
     @property
@@ -1198,6 +1457,27 @@ class Executor:
                 "chunk": np.asarray(lg.chunk, dtype=np.int64),
                 "flags": np.asarray(lg.flags, dtype=np.int64),
             }
+
+
+def _finite_state(st) -> bool:
+    """A usable measurement: the RobotState fields with the right shapes, all finite."""
+    try:
+        pos = np.asarray(st.ee_pos, dtype=np.float64)
+        r6 = np.asarray(st.ee_rot6d, dtype=np.float64)
+        vel = np.asarray(st.ee_vel, dtype=np.float64)
+        g = float(st.gripper)
+    except (AttributeError, TypeError, ValueError):
+        return False
+    return (pos.shape == (3,) and r6.shape == (6,) and vel.shape == (3,) and bool(np.all(np.isfinite(pos)))
+            and bool(np.all(np.isfinite(r6))) and bool(np.all(np.isfinite(vel))) and math.isfinite(g))
+
+
+def _describe(st) -> str:
+    try:
+        return (f"ee_pos={np.asarray(st.ee_pos).tolist()} ee_vel={np.asarray(st.ee_vel).tolist()} "
+                f"gripper={st.gripper!r}")[:200]
+    except Exception:  # noqa: BLE001 - only for the message
+        return repr(st)[:200]
 
 
 def _orthonormal_rot6d(r6: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -70,7 +70,8 @@ def run_with_stalls(seed: int, p_stall: float, max_stall: float, n_ticks: int = 
             if rng.random() < p_stall:
                 # short jitters and long stalls, both
                 stalls[call][i] = float(rng.uniform(0, max_stall if rng.random() < 0.5 else 0.012))
-    cfg = ExecutorConfig(mode="realtime")
+    # the watchdog only counts here: slow calls are what this test is about (faults: test_faults.py)
+    cfg = ExecutorConfig(mode="realtime", watchdog_policy="degrade")
     clock = RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
     robot = StallingRobot(mt, stalls)
     ex = Executor(robot, cfg, clock=clock)
@@ -95,7 +96,7 @@ def test_limits_hold_in_wall_time_under_stalls(seed, p_stall, max_stall):
     ex, robot, t_start = run_with_stalls(seed, p_stall, max_stall)
     cmds = np.array(robot.commands)
     times = np.array(robot.times)
-    assert len(cmds) == 600
+    assert len(cmds) == 600 and ex.fault is None
     # the bounds over the time the driver saw between commands
     check_limits(cmds, START, ex.cfg, times=times, t_start=t_start)
     # no burst: consecutive commands at least half a period apart
