@@ -31,7 +31,14 @@ import functools
 import numpy as np
 from scipy.linalg.lapack import dgbtrf, dgbtrs
 
-__all__ = ["MincoS3", "energy", "energy_grad", "energy_and_grad", "TAIL_MODES"]
+__all__ = ["MincoS3", "SingularSystemError", "energy", "energy_grad", "energy_and_grad", "TAIL_MODES"]
+
+
+class SingularSystemError(ValueError):
+    """M(T) could not be factorized (a zero pivot), e.g. for durations spanning many orders of
+    magnitude. A ValueError, so callers that validate durations keep working; the optimizer
+    catches this class alone and treats the trial point as infeasible."""
+
 
 TAIL_MODES = ("free", "fixed")
 _KL = 6
@@ -210,7 +217,7 @@ class MincoS3:
         basis = self._deriv_basis(durations)
         lu, piv, info = dgbtrf(self._fill(basis), _KL, _KU, overwrite_ab=1)
         if info != 0:
-            raise ValueError(f"durations: MINCO system is singular (LAPACK info {info})")
+            raise SingularSystemError(f"durations: MINCO system is singular (LAPACK info {info})")
         c, info = dgbtrs(lu, _KL, _KU, b, piv, trans=0)
         self._lu, self._piv = lu, piv
         self._basis = basis

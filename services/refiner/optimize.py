@@ -20,9 +20,14 @@ Choices, and why:
   natural minimum-jerk end conditions jerk = snap = 0. The next chunk splices in before the end
   of this one, so forcing a stop there would only slow the motion down. ``tail="stop"`` forces
   zero end velocity and acceleration.
-- **Durations.** T_i = T_min + φ(τ_i) with GCOPTER's C² map φ: ℝ → ℝ>0 (notes B5); the
-  optimizer works on τ. T_min (default 0.5 steps) keeps durations away from 0: without it a pause
-  (repeated keypoints, zero energy) would be squeezed towards zero time by λ_T.
+- **Durations.** T_i = T_min + h(φ(τ_i)) with GCOPTER's C² map φ: ℝ → ℝ>0 (notes B5) and the
+  saturation h(u) = uU/(u + U), U = T_max − T_min, so T_i ∈ (T_min, T_max) for every τ; the
+  optimizer works on τ. h(u) ≈ u while u ≪ U, so in the usual range this is GCOPTER's map.
+  T_min (default 0.5 steps) keeps durations away from 0: without it a pause (repeated
+  keypoints, zero energy) would be squeezed towards zero time by λ_T. T_max
+  (:func:`duration_bounds`: a few times what the longest piece needs at the v/a limits, at least
+  ``max_duration``) keeps every trial point of the line search well conditioned: unbounded, a
+  long step once drove durations to 1e8 steps, where M(T) is numerically singular.
   ``time_mode="fixed_total"`` instead keeps ΣT equal to the initial total (K−1 steps by default)
   and only redistributes it, T = T_min + (ΣT − N·T_min)·softmax(τ); then λ_T plays no part and
   the refined chunk ends on the step the executor expects.
@@ -34,7 +39,13 @@ Choices, and why:
   violation well inside the 3 % (v, a) and 2 mm (box) margins.
 - **Repeated keypoints** are legal (a robot that pauses) and give a valid trajectory: the linear
   system M(T) is non-singular for any T > 0 whatever the waypoints are, and T_min prevents the
-  time collapse. Zero or negative durations and NaN/Inf input raise ``ValueError``.
+  time collapse. Zero, negative or over-the-cap (``max_duration_cap``) initial durations and
+  NaN/Inf input raise ``ValueError``.
+- **Never raises on valid input.** A trial point where M(T) is singular in floating point or
+  the cost or gradient is not finite counts as +inf for the line search (a rejected step). If no
+  finite solution is left, :func:`refine` returns ``success=False`` with a reason and a
+  fallback trajectory: rest-to-rest quintics through the keypoints from the start state (finite,
+  C² at the splice); the service then passes the keypoints through, flagged.
 - **Penalties** J_P: workspace box on position, gripper range, per-axis velocity and acceleration
   limits on position; each violation is normalized (by ``pos_scale``, v_max, a_max), cubed (C²,
   the paper's k = 3), and integrated over each piece with κ+1 trapezoid-weighted samples (notes
@@ -50,7 +61,9 @@ Choices, and why:
 Solver. A small L-BFGS (:func:`lbfgs`, LBFGS-Lite's structure: Lewis-Overton line search,
 cautious updates) with a diagonal preconditioner from the per-piece energies, stopping on a
 relative decrease below ``rel_tol`` (1e-3) over 2 iterations or at ``max_iter``; ~8 iterations and
-~11 evaluations per chunk on the benchmark, whose costs end within ~0.3 % of a tight solve.
+~11 evaluations per chunk on the benchmark, whose costs end within ~0.3 % of a tight solve. Each
+line search's first trial moves no variable by more than ``max_move`` (2 in τ): the diagonal
+preconditioner ignores the limit penalty, and on a too-fast chunk its step was 1e4 in τ.
 
 Softened waypoints (``waypoint_weight`` set): the waypoints q_1..q_{K-1} become decision
 variables with the extra cost w Σ‖q_i − a_i‖² (SI units). The refined trajectory then no longer
@@ -73,10 +86,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.trajectory import Trajectory
-from services.refiner.minco import MincoS3, energy, energy_and_grad
+from services.refiner.minco import MincoS3, SingularSystemError, energy, energy_and_grad
 
 __all__ = ["RefineParams", "RefineResult", "refine", "lbfgs", "time_map", "time_map_inverse",
-           "check_bounds"]
+           "bounded_time_map", "bounded_time_map_inverse", "duration_bounds", "check_bounds"]
 
 DEFAULT_POS_LO = (0.25, -0.45, 0.02)
 DEFAULT_POS_HI = (0.80, 0.45, 0.60)
@@ -107,7 +120,18 @@ class RefineParams:
     check_samples: int = 32             # samples per piece for the final bounds check
     init_duration: float = 1.0          # steps, initial guess for every piece
     min_duration: float = 0.5           # steps, T_min of the duration map
+    # T_max of the duration map (steps) = clip(slack × the longest piece's need at the v/a
+    # limits, max_duration, max_duration_cap); see duration_bounds(). 8 steps is far above the
+    # free-mode optimum of noisy chunks (T* grows as the keypoint noise^(1/3): ~1 step at 2 mm),
+    # 3× leaves room for the spline's overshoot over a rest-to-rest piece, and the cap stays
+    # below the wire's 1e3-step bound on piece durations while keeping M(T) well conditioned.
+    max_duration: float = 8.0
+    max_duration_slack: float = 3.0
+    max_duration_cap: float = 500.0
     max_iter: int = 20                  # L-BFGS iterations per solve
+    # ∞-norm cap on each line search's first trial step in the optimizer's variables (τ, and
+    # waypoints in m): 2 in τ moves a one-step piece to at most ~3.5 steps or down to ~0.6
+    max_move: float = 2.0
     rel_tol: float = 1e-3               # relative cost decrease over 2 iterations to stop
     tail: str = "free"                  # "free" or "stop"
     time_mode: str = "free"             # "free" (λ_T ΣT), "fixed_total" (ΣT = ΣT_init), "fixed" (T = T_init)
@@ -116,7 +140,8 @@ class RefineParams:
 
     def __post_init__(self) -> None:
         pos_floats = ("lambda_penalty", "dt", "vel_max", "acc_max", "pos_scale", "init_duration",
-                      "min_duration")
+                      "min_duration", "max_duration", "max_duration_slack", "max_duration_cap",
+                      "max_move")
         for name in pos_floats:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -129,6 +154,8 @@ class RefineParams:
             raise ValueError(f"margin: must be < 0.5, got {self.margin}")
         if self.min_duration > self.init_duration:
             raise ValueError("min_duration: must not exceed init_duration")
+        if not self.init_duration < self.max_duration <= self.max_duration_cap:
+            raise ValueError("max_duration: need init_duration < max_duration <= max_duration_cap")
         lo = np.asarray(self.pos_lo, dtype=float)
         hi = np.asarray(self.pos_hi, dtype=float)
         if lo.shape != (len(self.pos_dims),) or hi.shape != lo.shape:
@@ -193,8 +220,12 @@ class RefineResult:
     """Outcome of :func:`refine`.
 
     success: the optimizer finished (converged or reached its iteration cap) with a finite result.
-    bounds_ok: the final trajectory meets every limit at dense samples (SI excess <= 1e-9).
+        False: no finite solution was found; the trajectory is then the rest-to-rest fallback
+        through the keypoints (see the module docstring), finite but not optimized.
+    bounds_ok: the returned trajectory meets every limit at dense samples (SI excess <= 1e-9).
     reason: empty when success and bounds_ok; otherwise what went wrong.
+    duration_bounds: (lo, hi) in steps that every piece duration lies in: (T_min, T_max) in
+        ``free`` mode, (T_min, ΣT − (N−1)·T_min) in ``fixed_total``, the given ones in ``fixed``.
     """
 
     success: bool
@@ -207,6 +238,7 @@ class RefineResult:
     start_gap: float                    # ‖keypoints[0] - start position‖ over pos_dims (m)
     max_excess: dict = field(default_factory=dict)  # SI excess per limit kind (0 when met)
     converged: bool = False
+    duration_bounds: tuple = (0.0, math.inf)
 
 
 # ----------------------------------------------------------------------------- time map
@@ -228,6 +260,61 @@ def time_map_inverse(t: np.ndarray) -> np.ndarray:
     t = np.asarray(t, dtype=np.float64)
     return np.where(t > 1.0, np.sqrt(np.maximum(2.0 * t - 1.0, 0.0)) - 1.0,
                     1.0 - np.sqrt(np.maximum(2.0 / t - 1.0, 0.0)))
+
+
+def bounded_time_map(tau: np.ndarray, t_min: float, t_max: float):
+    """T = t_min + h(φ(τ)) ∈ (t_min, t_max) and dT/dτ, with φ = :func:`time_map` and
+    h(u) = uU/(u + U), U = t_max − t_min: C² (φ is, h is smooth on u > 0), ≈ t_min + φ(τ) while
+    φ ≪ U, and flat only polynomially (dT/dτ ~ 4U²/τ³) towards t_max, so the optimizer can
+    still come back from there."""
+    span = t_max - t_min
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        u, du = time_map(tau)  # |τ| beyond ~1e154 overflows to u = inf (T = t_max) or u = 0
+        w = span / (u + span)  # h(u) = u·w, h'(u) = w²
+        return t_min + np.where(np.isinf(u), span, u * w), w * w * du
+
+
+def bounded_time_map_inverse(t: np.ndarray, t_min: float, t_max: float) -> np.ndarray:
+    """τ with ``bounded_time_map(τ) = t``; t is first clipped just inside (t_min, t_max)."""
+    span = t_max - t_min
+    eps = min(1e-3, 0.25 * span)
+    h = np.clip(np.asarray(t, dtype=np.float64) - t_min, eps, span - eps)
+    return time_map_inverse(h * span / (span - h))
+
+
+# Peak |velocity| and |acceleration| of a rest-to-rest quintic (smoothstep) over distance d in
+# time T are 15/8·d/T and 10/√3·d/T²: the durations at which a piece just meets the limits.
+_R2R_VEL = 15.0 / 8.0
+_R2R_ACC = 10.0 / math.sqrt(3.0)
+
+
+def duration_bounds(keypoints, params: RefineParams, start=None) -> tuple[float, float]:
+    """(T_min, T_max) in steps for the pieces of a free-time refinement of ``keypoints``.
+
+    T_max = clip(slack · max_i T_need,i, max_duration, max_duration_cap), where T_need,i is the
+    duration at which piece i, taken rest-to-rest, just meets the v/a limits on its largest
+    axis move. Longer pieces than a few times that only ever cost λ_T, so they are never the
+    optimum; bounding them keeps M(T) well conditioned at every trial point. ``start``: the
+    start position that replaces keypoint 0 (default keypoint 0).
+    """
+    kp = np.asarray(keypoints, dtype=np.float64)
+    pts = kp.copy()
+    if start is not None:
+        pts[0] = np.asarray(start, dtype=np.float64)
+    _, _, vmax, amax = params.limits(kp.shape[1])
+    lim = np.isfinite(vmax) | np.isfinite(amax)
+    need = 0.0
+    if lim.any():
+        with np.errstate(over="ignore", invalid="ignore"):
+            # largest per-piece move on each limited axis (step units); x/inf = 0 where only
+            # one of the two limits is set
+            d = np.max(np.abs(np.diff(pts[:, lim], axis=0)), axis=0)
+            need = max(float(np.max(_R2R_VEL * d / vmax[lim])),
+                       float(np.max(np.sqrt(_R2R_ACC * d / amax[lim]))))
+    if not math.isfinite(need):  # moves too large to represent: the cap decides
+        need = math.inf
+    t_max = min(max(params.max_duration, params.max_duration_slack * need), params.max_duration_cap)
+    return float(params.min_duration), float(t_max)
 
 
 # -------------------------------------------------------------------- rest-to-rest pieces
@@ -256,7 +343,8 @@ def _rest_to_rest(head: np.ndarray, q: np.ndarray, durations: np.ndarray) -> np.
 
 # ----------------------------------------------------------------------------- L-BFGS
 def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float = 1e-6,
-          past: int = 3, max_ls: int = 16, g_tol: float = 1e-10, precond=None):
+          past: int = 3, max_ls: int = 16, g_tol: float = 1e-10, precond=None,
+          max_move: float = math.inf):
     """Minimize ``fun(x) -> (f, grad)`` by L-BFGS with a Lewis-Overton weak-Wolfe line search.
 
     The structure follows LBFGS-Lite as GCOPTER uses it (notes B8): bracketing/bisecting line
@@ -266,6 +354,11 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
 
     ``precond()``, if given, returns the inverse of a diagonal Hessian estimate at the point of
     the last accepted evaluation; it replaces the scalar initial Hessian sᵀy/yᵀy.
+
+    ``max_move`` caps the first trial of each line search at that ∞-norm of the step. A
+    diagonal estimate that misses a stiff term can propose a step orders of magnitude too long;
+    bisecting back from it costs evaluations and can strand the search on a plateau of the
+    variable map. Expanding beyond the cap (weak-Wolfe doubling) is still allowed.
 
     Returns (x, f, iterations, converged, message).
     """
@@ -292,18 +385,24 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
     restarted = False
     while it < max_iter:
         gd = float(g @ d)
-        if gd >= 0.0:  # not a descent direction (numerical trouble): restart from steepest descent
+        if not gd < 0.0:  # not a descent direction (or NaN): restart from steepest descent
             s_hist.clear(); y_hist.clear(); rho_hist.clear()
             d = -g
             gd = -float(g @ g)
             step = 1.0 / math.sqrt(-gd)
+        dmax = float(np.max(np.abs(d)))
+        if step * dmax > max_move:
+            step = max_move / dmax
         lo, hi = 0.0, math.inf
         accepted = False
         best = None  # best Armijo-satisfying trial, used if the curvature test never passes
         for _ in range(max_ls):
             x_new = x + step * d
             f_new, g_new = fun(x_new)
-            if not math.isfinite(f_new) or f_new > f + c1 * step * gd:
+            # A non-finite cost or gradient (e.g. a singular system at the trial point) rejects
+            # the step like an Armijo failure: the search bisects back towards x.
+            if (not math.isfinite(f_new) or not np.all(np.isfinite(g_new))
+                    or f_new > f + c1 * step * gd):
                 hi = step
             elif float(g_new @ d) < c2 * gd:
                 lo = step
@@ -507,6 +606,7 @@ class _Problem:
         self.soft = params.waypoint_weight is not None
         self.w_q = float(params.waypoint_weight) if self.soft else 0.0
         self.t_min = params.min_duration
+        self.t_max = duration_bounds(keypoints, params, head[0])[1]
         self.b_fixed = self.minco.rhs(self.head_s, self.q_fixed, self.tail_va)
         self.n_eval = 0
         if self.soft:
@@ -518,14 +618,17 @@ class _Problem:
             self.q_curv = 2.0 * energy(cu, np.ones(n))  # (N,)
 
     def unpack(self, x):
-        """Durations T, the chain-rule map of ∂/∂T to ∂/∂τ, and the waypoints."""
+        """Durations T, the chain-rule map of ∂/∂T to ∂/∂τ, and the waypoints.
+
+        Also leaves dT/dτ in ``unpack_dt_dtau`` for the preconditioner.
+        """
         n = self.n
         if self.fixed:
             t = self.t_fixed.copy()
 
             def chain(g):  # the durations are not decision variables
                 return np.zeros_like(g)
-            self.last_dt_dtau = np.zeros(n)
+            self.unpack_dt_dtau = np.zeros(n)
         elif self.fixed_total:
             e = np.exp(x[:n] - np.max(x[:n]))
             u = e / np.sum(e)
@@ -534,14 +637,13 @@ class _Problem:
 
             def chain(g):  # dT_i/dτ_j = r u_i (δ_ij − u_j)
                 return r * u * (g - float(g @ u))
-            self.last_dt_dtau = r * u
+            self.unpack_dt_dtau = r * u
         else:
-            t, dtdtau = time_map(x[:n])
-            t = t + self.t_min
+            t, dtdtau = bounded_time_map(x[:n], self.t_min, self.t_max)
 
             def chain(g):
                 return g * dtdtau
-            self.last_dt_dtau = dtdtau
+            self.unpack_dt_dtau = dtdtau
         q = x[n:].reshape(n, len(self.spl)) if self.soft else self.q_fixed
         return t, chain, q
 
@@ -582,9 +684,26 @@ class _Problem:
         return cost, grad_c, grad_t
 
     def fun(self, x):
+        """(cost, gradient) at x; (inf, NaN) where x is infeasible: a singular or non-finite
+        solve, or a non-finite cost or gradient. The line search rejects such a step."""
         self.n_eval += 1
+        try:
+            cost, grad, hdiag, t, dtdtau = self._fun(x)
+        except SingularSystemError:
+            return math.inf, np.full_like(x, np.nan)
+        # Squared norms are finite only if every entry is (a norm past 1e154 is rejected too:
+        # no sane point has one); cheaper than np.isfinite on each array.
+        if not (math.isfinite(cost) and math.isfinite(float(grad @ grad))
+                and math.isfinite(float(hdiag @ hdiag)) and math.isfinite(float(dtdtau @ dtdtau))):
+            return math.inf, np.full_like(x, np.nan)
+        # kept only for finite points, so precond() never sees a rejected trial's values
+        self.last_hdiag_t, self.last_t, self.last_dt_dtau = hdiag, t, dtdtau
+        return cost, grad
+
+    def _fun(self, x):
         n = self.n
         t, chain, q = self.unpack(x)
+        dtdtau = self.unpack_dt_dtau
         if self.soft:
             c = self.minco.solve_rhs(t, self.minco.rhs(self.head_s, q, self.tail_va))
         else:
@@ -595,8 +714,7 @@ class _Problem:
         # T^-5 along its own duration, so ∂²E/∂T² ≈ 30 E / T². Twice that is used: coupling
         # between neighbouring pieces stiffens the problem, and with the doubled estimate the
         # unit step passes the line search more often (fewer evaluations on the benchmark).
-        self.last_hdiag_t = 60.0 * e_piece / (t * t)
-        self.last_t = t
+        hdiag = 60.0 * e_piece / (t * t)
         gt += self.w_time
         if self.pd_sel is not None:
             cp, gcp, gtp = self.penalty(c[:, :, self.pd_sel], t)
@@ -606,17 +724,16 @@ class _Problem:
                 gt += self.lam_p * gtp
         gq, gT, _ = self.minco.propagate_grad(gc, gt)
         if not self.soft:
-            return cost, chain(gT)
+            return cost, chain(gT), hdiag, t, dtdtau
         grad = np.empty_like(x)
         grad[:n] = chain(gT)
-        if self.soft:
-            dq = q - self.q_fixed
-            cost += self.w_q * float(np.sum(dq * dq))
-            grad[n:] = (gq + 2.0 * self.w_q * dq).ravel()
-        return cost, grad
+        dq = q - self.q_fixed
+        cost += self.w_q * float(np.sum(dq * dq))
+        grad[n:] = (gq + 2.0 * self.w_q * dq).ravel()
+        return cost, grad, hdiag, t, dtdtau
 
     def precond(self) -> np.ndarray:
-        """Inverse diagonal Hessian estimate at the last evaluated point."""
+        """Inverse diagonal Hessian estimate at the last evaluated point with a finite cost."""
         h = self.last_hdiag_t * self.last_dt_dtau ** 2
         h_floor = 1e-3 * max(float(np.max(h)), 1e-12) + 1e-12
         h = 1.0 / np.maximum(h, h_floor)
@@ -637,7 +754,7 @@ class _Problem:
         return t, c
 
 
-def _validate(keypoints, start_pva, t0, init_durations):
+def _validate(keypoints, start_pva, t0, init_durations, max_duration):
     kp = np.asarray(keypoints, dtype=np.float64) if keypoints is not None else None
     if kp is None or kp.ndim != 2:
         raise ValueError(f"keypoints: expected a (K, D) array, got shape {None if kp is None else kp.shape}")
@@ -670,8 +787,9 @@ def _validate(keypoints, start_pva, t0, init_durations):
             raise ValueError(f"init_durations: expected shape ({kp.shape[0] - 1},), got {durs.shape}")
         if not np.all(np.isfinite(durs)):
             raise ValueError("init_durations: contains NaN or Inf")
-        if np.any(durs <= 0):
-            raise ValueError("init_durations: every duration must be > 0")
+        if np.any(durs <= 0) or np.any(durs > max_duration):
+            raise ValueError(f"init_durations: every duration must be > 0 and <= "
+                             f"params.max_duration_cap ({max_duration:g} steps)")
     return kp, head, t0f, durs
 
 
@@ -689,66 +807,82 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     params = RefineParams() if params is None else params
     if not isinstance(params, RefineParams):
         raise ValueError(f"params: expected RefineParams, got {type(params).__name__}")
-    kp, head, t0f, durs = _validate(keypoints, start_pva, t0, init_durations)
+    kp, head, t0f, durs = _validate(keypoints, start_pva, t0, init_durations, params.max_duration_cap)
     prob = _Problem(kp, head, params)
     n = prob.n
     if durs is None:
         durs = np.full(n, params.init_duration)
     if prob.fixed:
-        if np.any(durs <= 0):
-            raise ValueError("init_durations: must be > 0")
-        prob.t_fixed = np.asarray(durs, dtype=np.float64).copy()
+        prob.t_fixed = durs.copy()
         x = np.zeros(n)
+        bounds = (float(durs.min()), float(durs.max()))
     elif prob.fixed_total:
         prob.t_total = float(np.sum(durs))
         if prob.t_total <= n * params.min_duration:
             raise ValueError("init_durations: total must exceed (K-1) * params.min_duration in "
                              "fixed_total mode")
         x = np.log(np.maximum(durs - params.min_duration, 1e-9))
+        bounds = (params.min_duration, prob.t_total - (n - 1) * params.min_duration)
     else:
-        x = time_map_inverse(np.maximum(durs - params.min_duration, 1e-3))
+        x = bounded_time_map_inverse(durs, prob.t_min, prob.t_max)
+        bounds = (prob.t_min, prob.t_max)
     if prob.soft:
         x = np.concatenate([x, prob.q_fixed.ravel()])
+    with np.errstate(all="ignore"):
+        t_init = prob.unpack(x)[0]  # the fallback's durations: the initial guess, within bounds
     pdims = [d for d in params.pos_dims if d < kp.shape[1]]
     start_gap = float(np.linalg.norm(kp[0, pdims] - head[0, pdims])) if pdims else 0.0
 
     iterations = 0
-    success = True
     converged = False
     reason = ""
     cost = float("nan")
     lam0 = prob.lam_p
-    excess = {}
+    t = c = None  # the best finite solution so far
+    excess = None  # of (t, c)
     # fixed durations and hard waypoints leave nothing to optimize: the spline is the solve itself
     attempts = 0 if (prob.fixed and not prob.soft) else params.penalty_retries + 1
     if attempts == 0:
-        t, c = prob.build(x)
-        excess = _excess(c, t, params, params.check_samples)
-        cost = float(prob.fun(x)[0])
-        converged = True
+        with np.errstate(all="ignore"):
+            f0 = prob.fun(x)[0]
+            built = _build_finite(prob, x) if math.isfinite(f0) else None
+        if built is None:
+            reason = "MINCO system singular or non-finite at the given durations"
+        else:
+            t, c = built
+            cost = float(f0)
+            converged = True
     for attempt in range(attempts):
         prob.lam_p = lam0 * (10.0 ** attempt)
-        x_new, f_new, nit, conv, msg = lbfgs(prob.fun, x, max_iter=params.max_iter,
-                                             rel_tol=params.rel_tol, past=2,
-                                             precond=prob.precond)
+        # overflow at a trial point shows up as a non-finite cost, which fun() rejects
+        with np.errstate(all="ignore"):
+            x_new, f_new, nit, conv, msg = lbfgs(prob.fun, x, max_iter=params.max_iter,
+                                                 rel_tol=params.rel_tol, past=2,
+                                                 precond=prob.precond, max_move=params.max_move)
         iterations += nit
+        built = None
         if np.all(np.isfinite(x_new)) and math.isfinite(f_new):
-            x = x_new
-            cost = f_new
-            converged = conv
-            success = True
-            reason = ""
-        else:
-            success = False
-            reason = f"optimizer returned a non-finite result ({msg})"
+            with np.errstate(all="ignore"):
+                built = _build_finite(prob, x_new)
+        if built is None:
+            # keep the previous attempt's solution, if any (it is flagged by bounds_ok)
+            if t is None:
+                reason = f"optimizer found no finite solution ({msg})"
             break
-        t, c = prob.build(x)
-        excess = _excess(c, t, params, params.check_samples)
+        x, cost, converged = x_new, f_new, conv
+        t, c = built
+        with np.errstate(all="ignore"):
+            excess = _excess(c, t, params, params.check_samples)
         if all(v <= 1e-9 for v in excess.values()):
             break
+    success = t is not None
     if not success:
-        t, c = prob.build(x)
-        excess = _excess(c, t, params, params.check_samples)
+        t, c = t_init, _fallback_coeffs(head, kp, t_init)
+        reason += "; the trajectory is the rest-to-rest fallback through the keypoints"
+        excess = None
+    if excess is None:
+        with np.errstate(all="ignore"):
+            excess = _excess(c, t, params, params.check_samples)
     traj = Trajectory(t0=t0f, durations=t, coeffs=np.transpose(c, (0, 2, 1)))
     bounds_ok = all(v <= 1e-9 for v in excess.values())
     if success and not bounds_ok:
@@ -756,7 +890,34 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     return traj, RefineResult(success=success, bounds_ok=bounds_ok, iterations=iterations,
                               evaluations=prob.n_eval, cost=cost, reason=reason,
                               durations=np.array(traj.durations), start_gap=start_gap,
-                              max_excess=excess, converged=converged)
+                              max_excess=excess, converged=converged,
+                              duration_bounds=(float(bounds[0]), float(bounds[1])))
+
+
+def _build_finite(prob: "_Problem", x):
+    """prob.build(x), or None where the solve is singular or its result not finite."""
+    try:
+        t, c = prob.build(x)
+    except SingularSystemError:
+        return None
+    cf = c.ravel()
+    # t comes from the bounded map or is given; a squared norm is finite iff every entry is
+    # (or the coefficients exceed 1e154, which is no trajectory either)
+    if not (math.isfinite(float(t @ t)) and float(t.min()) > 0 and math.isfinite(float(cf @ cf))):
+        return None
+    return t, c
+
+
+def _fallback_coeffs(head, kp, t) -> np.ndarray:
+    """(N, 6, D) rest-to-rest quintics through keypoints 1.. from the start state: finite and C²
+    at the splice without any solve; piecewise constant if even that overflows."""
+    with np.errstate(all="ignore"):
+        c = _rest_to_rest(head, kp[1:], t)
+    if np.all(np.isfinite(c)):
+        return c
+    c = np.zeros_like(c)
+    c[:, 0] = np.vstack([head[0:1], kp[1:-1]])
+    return c
 
 
 def _infeasibility_reason(kp, head, params, excess, soft) -> str:
