@@ -275,7 +275,7 @@ class Request:
 class DriverFault:
     """A latched driver fault: the call that failed, how, and where in the episode."""
 
-    call: str  # one of DRIVER_CALLS
+    call: str  # one of DRIVER_CALLS, or an episode-API call reported by the shell ("reset", "done")
     kind: str  # "raised" | "nonfinite" | "over_budget"
     reason: str  # one line for logs and the episode's end event; names the call
     episode: int
@@ -898,7 +898,7 @@ class Executor:
             self._in_flight = -1
         # a driver whose state cannot be read still takes commands: brake within the limits;
         # one whose command() raised does not: the last command it accepted is the hold
-        self._stop_cmds = call != "command" and not (call == "advance" and kind == "raised")
+        self._stop_cmds = not (kind == "raised" and call in ("command", "advance"))
         self._stopped = self._cmd is None or not self._stop_cmds
         self._arrived.notify_all()
 
@@ -934,6 +934,17 @@ class Executor:
         self._counters["ticks"] += 1
         self._n = n + 1
         return TickResult(True, n, tau, None, cmd.copy())
+
+    def report_fault(self, call: str, kind: str, reason: str) -> None:
+        """Latch a fault found outside the tick (the shell's episode API: ``reset``, ``done``).
+
+        A failed ``reset`` leaves nothing to brake (no command is sent); any other call is
+        followed by the stop, as for a fault inside a tick."""
+        with self._lock:
+            self._latch(call, kind, reason)
+            if call == "reset":
+                self._stop_cmds = False
+                self._stopped = True
 
     @property
     def fault(self) -> DriverFault | None:

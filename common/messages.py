@@ -302,6 +302,30 @@ class EpisodeEvent(Message):
     seed: int
     outcome: Literal["success", "failure", "timeout", "aborted"] | None = None
     metrics: dict[str, float] = Field(default_factory=dict, max_length=64)
+    #: why an episode was aborted (a driver fault names the driver call), else None
+    reason: str | None = Field(None, max_length=300)
+
+
+class FaultStatus(Message):
+    """robot_sim -> operators: the executor's driver-fault latch; on change and at 1 Hz while latched."""
+
+    TOPIC: ClassVar[str] = "fault"
+    LATEST_ONLY: ClassVar[bool] = True
+
+    latched: bool
+    call: str | None = Field(None, max_length=32)  # the driver call that failed ("read_state", ...)
+    kind: str | None = Field(None, max_length=32)  # "raised", "nonfinite", "over_budget", "exited"
+    reason: str = Field("", max_length=300)
+    episode: int = Field(-1, ge=-1)  # the episode it happened in, -1 unknown
+
+
+class ClearFault(Message):
+    """operator -> robot_sim: clear a latched driver fault (``lago clear-fault``)."""
+
+    TOPIC: ClassVar[str] = "control/clear_fault"
+
+    operator: str = Field(min_length=1, max_length=64)
+    note: str = Field("", max_length=256)
 
 
 class LatencyStats(BaseModel):
@@ -328,5 +352,7 @@ class Telemetry(Message):
 
 #: topic name -> message type, for tools that subscribe by name
 TOPICS: dict[str, type[Message]] = {
-    m.TOPIC: m for m in (PolicyRequest, PolicyChunk, PlannedChunk, ExecChunk, ExecState, Scene, EpisodeEvent, Telemetry)
+    m.TOPIC: m
+    for m in (PolicyRequest, PolicyChunk, PlannedChunk, ExecChunk, ExecState, Scene, EpisodeEvent, Telemetry, FaultStatus,
+              ClearFault)
 }

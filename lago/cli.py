@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("lago.launcher:main", "start the router and the stack's services (restarts crashed ones)"),
     "router": ("lago.router:main", "run a Zenoh router (a Python session in router mode)"),
     "status": ("lago.status:main", "list live services and their telemetry"),
+    "clear-fault": ("lago.launcher:clear_fault_main", "clear the robot's latched driver fault (an operator's step)"),
     "serve": ("lago.cli:serve", "run one service in the foreground: lago serve NAME [--config FILE] ..."),
     "demo": ("lago.demo_job:main", "the main job: run the demo stack end to end"),
     "collect": ("services.robot_sim.collect:main", "record scripted demonstrations into a zarr dataset"),

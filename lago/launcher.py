@@ -266,6 +266,71 @@ def open_probe(cfg: StackConfig, name: str, launcher: Launcher, timeout_s: float
         return None
 
 
+def clear_fault(cfg: StackConfig, operator: str, note: str = "", timeout_s: float = 10.0,
+                out: IO[str] | None = None) -> int:
+    """Ask robot_sim to clear its latched driver fault; 0 once it reports the latch clear.
+
+    Returns 0 (cleared, or nothing was latched), 1 (no answer from robot_sim within
+    ``timeout_s``). The answer is robot_sim's ``FaultStatus``; it starts its next episode (and
+    resets the robot) right after.
+    """
+    from common.messages import ClearFault, FaultStatus
+
+    out = out or sys.stdout
+    seen: list[FaultStatus] = []
+    lock = threading.Lock()
+
+    def on_status(m: FaultStatus) -> None:  # Zenoh's thread: only record
+        with lock:
+            seen.append(m)
+
+    with Transport(cfg, service="operator") as tr:
+        tr.subscribe(FaultStatus, on_status)
+        pub = tr.publisher(ClearFault, block=True)
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
+        was_latched = False
+        sent_at = None
+        while time.monotonic() < deadline:
+            with lock:
+                latest = seen[-1] if seen else None
+            if latest is not None and latest.latched and not was_latched:
+                was_latched = True
+                out.write(f"latched fault (episode {latest.episode}, {latest.call or latest.kind}): {latest.reason}\n")
+            if latest is not None and not latest.latched and sent_at is not None:
+                out.write("fault cleared\n" if was_latched else "no fault latched\n")
+                return 0
+            # robot_sim publishes a latched fault every second: look before asking (1.5 s), then
+            # ask, and again each second until it answers
+            now = time.monotonic()
+            if (was_latched or now - t0 > 1.5) and (sent_at is None or now - sent_at > 1.0):
+                pub.put(ClearFault(operator=operator, note=note))
+                sent_at = now
+            time.sleep(0.05)
+    out.write(f"no answer from robot_sim within {timeout_s:.0f} s (is it running with this config?)\n")
+    return 1
+
+
+def clear_fault_main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="lago clear-fault",
+        description="Clear the robot's latched driver fault after checking the robot and its surroundings. "
+        "robot_sim then starts its next episode, which resets the robot (moves it to the start pose).",
+    )
+    p.add_argument("--config", help="stack config (default: $LAGO_CONFIG or config/stack.yaml)")
+    p.add_argument("--operator", default=os.environ.get("USER", "operator"), help="who clears it (logged)")
+    p.add_argument("--note", default="", help="a note for the log")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for robot_sim's answer")
+    args = p.parse_args(argv)
+    setup_logging("clear-fault")
+    try:
+        cfg = load_config(args.config or os.environ.get("LAGO_CONFIG"))
+    except (ValueError, FileNotFoundError) as exc:
+        log.error("%s", exc)
+        return 2
+    return clear_fault(cfg, args.operator, args.note, args.timeout)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="lago up",

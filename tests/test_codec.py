@@ -11,8 +11,8 @@ from hypothesis.extra.numpy import arrays
 
 from common.codec import DecodeError, decode, encode
 from common.messages import (
-    TOPICS, EpisodeEvent, ExecChunk, ExecState, LatencyStats, Obstacle, PlannedChunk, PolicyChunk,
-    PolicyRequest, Scene, Telemetry, TrajectoryMsg,
+    TOPICS, ClearFault, EpisodeEvent, ExecChunk, ExecState, FaultStatus, LatencyStats, Obstacle, PlannedChunk,
+    PolicyChunk, PolicyRequest, Scene, Telemetry, TrajectoryMsg,
 )
 
 f32 = st.floats(-5, 5, width=32, allow_nan=False)
@@ -63,8 +63,11 @@ STRATEGIES = {
                          counters=st.dictionaries(name, st.integers(0, 10**9), max_size=4)),
     Scene: st.builds(Scene, scene_id=ints, obstacles=st.lists(obstacle, max_size=4), workspace_lo=vec3, workspace_hi=vec3),
     EpisodeEvent: st.builds(EpisodeEvent, event=st.sampled_from(["start", "end"]), episode=ints, task=name,
-                            seed=st.integers(-100, 100), outcome=st.none() | st.sampled_from(["success", "failure"]),
-                            metrics=st.dictionaries(name, f64, max_size=4)),
+                            seed=st.integers(-100, 100), outcome=st.none() | st.sampled_from(["success", "aborted"]),
+                            metrics=st.dictionaries(name, f64, max_size=4), reason=st.none() | st.text(max_size=300)),
+    FaultStatus: st.builds(FaultStatus, latched=st.booleans(), call=st.none() | name, kind=st.none() | name,
+                           reason=st.text(max_size=300), episode=st.integers(-1, 100)),
+    ClearFault: st.builds(ClearFault, operator=name, note=st.text(max_size=256)),
     Telemetry: st.builds(Telemetry, service=name, pid=ints, uptime_s=st.floats(0, 1e5), counters=st.dictionaries(name, ints, max_size=4),
                          gauges=st.dictionaries(name, f64, max_size=3),
                          latency=st.dictionaries(name, st.builds(LatencyStats, n=ints, p50_ms=st.floats(0, 10),

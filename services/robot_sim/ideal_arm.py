@@ -32,6 +32,9 @@ from __future__ import annotations
 
 import collections
 import os
+import threading
+import time
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -213,9 +216,12 @@ class IdealArm(TaskEpisode, Robot):
         # the command sent latency_ticks ticks ago takes effect now
         if len(self._queue) > self.latency_ticks:
             self._target = self._queue.popleft()
-        a = self._target
-        k_pos = 1.0 if self.tracking_tau_s == 0 else 1.0 - np.exp(-self.h / self.tracking_tau_s)
-        k_grip = 1.0 if self.gripper_tau_s == 0 else 1.0 - np.exp(-self.h / self.gripper_tau_s)
+        self._integrate(self._target, self.h)
+
+    def _integrate(self, a: np.ndarray, h: float) -> None:
+        """Move the kinematic model by ``h`` seconds toward the target ``a`` (one model tick)."""
+        k_pos = 1.0 if self.tracking_tau_s == 0 else 1.0 - np.exp(-h / self.tracking_tau_s)
+        k_grip = 1.0 if self.gripper_tau_s == 0 else 1.0 - np.exp(-h / self.gripper_tau_s)
         prev = self._pos.copy()
         self._pos = self._pos + k_pos * (a[:3] - self._pos)
         R_cmd = rot6d_to_matrix(a[3:9])
@@ -223,7 +229,7 @@ class IdealArm(TaskEpisode, Robot):
         u, _, vt = np.linalg.svd(self._R)  # keep it a rotation despite rounding
         self._R = u @ vt
         self._grip = float(self._grip + k_grip * (float(np.clip(a[9], 0.0, 1.0)) - self._grip))
-        self._vel = (self._pos - prev) / self.h
+        self._vel = (self._pos - prev) / h
         self._update_grasp()
         moved = self._held is not None or self._dropped
         if moved:
@@ -309,4 +315,129 @@ class IdealArm(TaskEpisode, Robot):
             self._renderer = None
 
 
-__all__ = ["IdealArm"]
+class ServoArm(IdealArm):
+    """The ideal arm run like hardware: its own servo thread, ``is_simulated = False``.
+
+    The same kinematic model as :class:`IdealArm`, integrated by a thread at ``servo_hz`` against
+    the wall clock, whatever the executor does. :meth:`command` only stamps and queues the target
+    (it returns at once); a target takes effect ``command_latency_s`` after it arrived.
+    :meth:`read_state` returns the servo's latest sample; :meth:`advance` returns at once (the
+    executor's realtime clock sleeps to the next tick). ``meas_noise_m`` adds Gaussian noise to
+    the measured position. Episode time is the wall time since :meth:`reset`.
+
+    :meth:`reset` places the arm at the task's start pose (the pose the simulator starts in) and
+    restarts the servo from rest there: a kinematic model can be put anywhere, a real driver must
+    move there with its own motion generator before it returns.
+
+    ``record_commands``: a path; every command received, with its arrival time
+    (``time.perf_counter``), is written there as npz (``t``, ``cmd``) by :meth:`close`, for
+    measuring the commanded motion against the wall clock.
+    """
+
+    def __init__(self, task_name: str, seed: int = 0, servo_hz: float = 500.0, meas_noise_m: float = 0.0,
+                 record_commands: str | None = None, **kw):
+        if not (np.isfinite(servo_hz) and servo_hz > 0):
+            raise ValueError(f"servo_hz must be > 0, got {servo_hz!r}")
+        if not (np.isfinite(meas_noise_m) and meas_noise_m >= 0):
+            raise ValueError(f"meas_noise_m must be finite and >= 0, got {meas_noise_m!r}")
+        self.servo_hz = float(servo_hz)
+        self.meas_noise_m = float(meas_noise_m)
+        self.record_commands = record_commands
+        self._lock = threading.RLock()
+        self._stop_servo = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._received: list[tuple[float, np.ndarray]] = []
+        self._rng = np.random.default_rng(seed)
+        self._closed = False
+        super().__init__(task_name, seed=seed, **kw)
+        self._thread = threading.Thread(target=self._servo, name="servo", daemon=True)
+        self._thread.start()
+
+    @property
+    def is_simulated(self) -> bool:
+        return False  # the servo thread moves the arm in wall time
+
+    def reset(self, seed: int) -> Observation:
+        with self._lock:
+            self._pending: collections.deque = collections.deque()  # (arrival time, target)
+            self._servo_ticks = 0  # the episode's time starts now
+            return super().reset(seed)
+
+    @property
+    def time(self) -> float:
+        with self._lock:
+            return self._servo_ticks / self.servo_hz
+
+    def read_state(self) -> RobotState:
+        with self._lock:
+            st = super().read_state()
+        if self.meas_noise_m > 0:
+            st = RobotState(st.ee_pos + self._rng.normal(0.0, self.meas_noise_m, 3), st.ee_rot6d, st.ee_vel, st.gripper)
+        return st
+
+    def observe(self) -> Observation:
+        with self._lock:
+            return super().observe()
+
+    def command(self, action: np.ndarray) -> None:
+        t = time.perf_counter()
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("action contains non-finite values")
+        if np.linalg.norm(a[3:6]) < 1e-6 or np.linalg.norm(a[6:9]) < 1e-6:
+            raise ValueError("action rot6d columns must be non-zero")
+        with self._lock:
+            self._pending.append((t, a.copy()))
+            if self.record_commands:
+                self._received.append((t, a.copy()))
+
+    def advance(self) -> None:
+        return  # the world moves by itself
+
+    def success(self) -> bool:
+        with self._lock:
+            return super().success()
+
+    def failed(self) -> bool:
+        with self._lock:
+            return super().failed()
+
+    def done(self) -> bool:
+        with self._lock:
+            return super().done()
+
+    def _servo(self) -> None:
+        h = 1.0 / self.servo_hz
+        nxt = time.perf_counter()
+        while not self._stop_servo.is_set():
+            nxt += h
+            delay = nxt - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -h:
+                nxt = time.perf_counter()  # a stalled servo does not replay its missed periods
+            now = time.perf_counter()
+            with self._lock:
+                while self._pending and self._pending[0][0] <= now - self.command_latency_s:
+                    self._target = self._pending.popleft()[1]
+                self._integrate(self._target, h)
+                self._servo_ticks += 1
+
+    def close(self) -> None:
+        """Stop the servo, write the command record; safe to call more than once."""
+        self._stop_servo.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        with self._lock:
+            if self.record_commands and not self._closed and self._received:
+                path = Path(self.record_commands)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(path, t=np.array([t for t, _ in self._received]),
+                                    cmd=np.stack([a for _, a in self._received]))
+            self._closed = True
+        super().close()
+
+
+__all__ = ["IdealArm", "ServoArm"]

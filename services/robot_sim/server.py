@@ -8,6 +8,14 @@ is published again every second (inference may have started late or restarted), 
 whose chunk never comes is aborted after ``chunk_timeout_s``.
 
 A hardware driver reuses this shell: ``params.driver`` selects the ``Robot`` implementation.
+
+Driver faults (docs/HARDWARE.md): when the executor latches one (a driver call raised, a
+non-finite state, the watchdog), the episode ends ``aborted`` with the reason, after the
+executor's controlled stop. On a simulated driver the next episode starts as usual. On a
+non-simulated one the latch is written to ``fault_file`` and the service starts no episode (no
+``reset``) until an operator clears it with a ``ClearFault`` message (``lago clear-fault``); the
+file also marks a running episode, so a process that died mid-episode and was restarted stays
+latched too. ``FaultStatus`` on ``fault`` says where the latch stands.
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -25,9 +34,10 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.execution import Executor, ExecutorConfig, ExecutorState, Request
+from common.execution import DriverFaultError, Executor, ExecutorConfig, ExecutorState, Request
 from common.keys import alive_key, alive_pattern, service_of_alive_key
-from common.messages import EpisodeEvent, ExecChunk, ExecState, Obstacle, PolicyRequest, Scene, TrajectoryMsg
+from common.messages import (ClearFault, EpisodeEvent, ExecChunk, ExecState, FaultStatus, Obstacle, PolicyRequest, Scene,
+                             TrajectoryMsg)
 from common.service import Service, ServiceContext, run_service, service_argparser
 from common.transport import ChunkOrder
 
@@ -38,7 +48,8 @@ class RobotSimParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     #: the Robot under the executor: "sim" (MuJoCo), "ideal" (kinematic ideal arm with command
-    #: latency and tracking lag), or "package.module:Class" for a hardware driver
+    #: latency and tracking lag), "servo" (the ideal arm on its own servo thread, run like
+    #: hardware), or "package.module:Class" for a hardware driver
     driver: str = "sim"
     driver_params: dict = Field(default_factory=dict)
     task: str = "pick_place"
@@ -58,6 +69,9 @@ class RobotSimParams(BaseModel):
     log_dir: str | None = None  # per-episode logs (JSON summary + npz arrays)
     record: str | None = None  # mp4 of camera ext0
     viewer: bool = False
+    #: non-simulated drivers: the fault latch (and running-episode marker) persisted across
+    #: restarts of this service; {robot_id} is replaced
+    fault_file: str = "~/.lago/{robot_id}/fault.json"
 
 
 def state_message(s: ExecutorState) -> ExecState:
@@ -91,11 +105,15 @@ def make_robot(p: RobotSimParams):
         from services.robot_sim.ideal_arm import IdealArm
 
         return IdealArm(p.task, **kw)
+    if p.driver == "servo":
+        from services.robot_sim.ideal_arm import ServoArm
+
+        return ServoArm(p.task, **kw)
     import importlib
 
     mod, _, cls = p.driver.partition(":")
     if not cls:
-        raise ValueError(f"driver {p.driver!r}: expected 'sim', 'ideal' or 'package.module:Class'")
+        raise ValueError(f"driver {p.driver!r}: expected 'sim', 'ideal', 'servo' or 'package.module:Class'")
     return getattr(importlib.import_module(mod), cls)(p.task, **kw)
 
 
@@ -121,11 +139,72 @@ class RobotSimService(Service):
         self.p = RobotSimParams(**self.params)
         self.robot = make_robot(self.p)
         self.exec_cfg = ExecutorConfig.from_stack(
-            config.timing, config.limits, mode=self.p.clock, stepped_delay=self.p.delay, forced_shift=self.p.shift,
-            rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
+            config.timing, config.limits, config.watchdog, mode=self.p.clock, stepped_delay=self.p.delay,
+            forced_shift=self.p.shift, rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
         )
         self.stop = threading.Event()
         self.results: list[dict] = []
+        self.hardware = not self.robot.is_simulated
+        self.fault_path = Path(os.path.expanduser(self.p.fault_file.format(robot_id=config.robot_id)))
+        self.latched: dict | None = None  # the fault an operator must clear before the next episode
+        self.clear_request = threading.Event()
+        self.clear_by: str = ""
+        if self.hardware and self.fault_path.exists():
+            self.latched = self._read_latch()
+            log.error("driver fault latched from before this process started: %s; no episode starts until "
+                      "`lago clear-fault`", self.latched["reason"])
+
+    # ------------------------------------------------------------------ fault latch
+    def _read_latch(self) -> dict:
+        try:
+            rec = json.loads(self.fault_path.read_text())
+        except (OSError, ValueError) as exc:
+            rec = {"state": "fault", "reason": f"unreadable fault file {self.fault_path}: {exc}"}
+        if rec.get("state") == "running":
+            ep = int(rec.get("episode", -1))
+            rec = {"state": "fault", "call": None, "kind": "exited", "episode": ep,
+                   "reason": f"robot_sim exited during episode {ep} without a controlled stop"}
+        rec.setdefault("reason", "driver fault")
+        return rec
+
+    def _write_latch(self, rec: dict) -> None:
+        self.fault_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.fault_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(rec))
+        os.replace(tmp, self.fault_path)  # never a half-written latch
+
+    def _fault_status(self) -> FaultStatus:
+        f = self.latched
+        if f is None:
+            return FaultStatus(latched=False)
+        return FaultStatus(latched=True, call=f.get("call"), kind=f.get("kind"), reason=str(f.get("reason", ""))[:300],
+                           episode=max(int(f.get("episode", -1)), -1))
+
+    def _wait_for_clear(self, ctx: ServiceContext, ex: Executor, pubs: dict) -> bool:
+        """While a fault is latched: publish it at 1 Hz and wait for an operator; False on stop."""
+        if self.latched is None:
+            return not self.stop.is_set()
+        self.clear_request.clear()
+        while not self.stop.is_set():
+            ctx.gauges["fault_latched"] = 1.0
+            pubs["fault"].put(self._fault_status())
+            if self.clear_request.wait(1.0):
+                break
+        if self.stop.is_set():
+            return False
+        if ex.fault is not None:
+            while not ex.stopped and not self.stop.is_set():  # never clear during the stop itself
+                ex.run(n_ticks=1)
+            ex.clear_fault()
+        log.warning("fault cleared by %s: %s", self.clear_by or "an operator", self.latched.get("reason"))
+        self.latched = None
+        try:
+            self.fault_path.unlink()
+        except FileNotFoundError:
+            pass
+        ctx.gauges["fault_latched"] = 0.0
+        pubs["fault"].put(self._fault_status())
+        return True
 
     # ------------------------------------------------------------------ control thread
     def _scene(self, scene_id: int) -> Scene:
@@ -135,9 +214,22 @@ class RobotSimService(Service):
 
     def _episode(self, ctx: ServiceContext, ex: Executor, ep: int, pubs: dict) -> dict:
         seed = self.p.seed + ep
-        self.robot.reset(seed)
-        ex.start_episode(ep)
+        if self.hardware:  # a process that dies from here on leaves the robot latched
+            self._write_latch({"state": "running", "episode": ep, "pid": os.getpid()})
+        reason = None
+        try:
+            self.robot.reset(seed)
+        except Exception as exc:  # the driver could not reach the start pose: a fault like any other
+            reason = f"reset() raised {type(exc).__name__}: {exc}"
+            ex.report_fault("reset", "raised", reason)
+        if reason is None:
+            try:
+                ex.start_episode(ep)
+            except DriverFaultError as exc:
+                reason = str(exc)
         pubs["episode"].put(EpisodeEvent(event="start", episode=ep, task=self.p.task, seed=seed))
+        if reason is not None:
+            return self._end_aborted(ctx, ex, ep, seed, pubs, reason, time.monotonic())
         scene = self._scene(scene_id=ep + 1)
         pubs["scene"].put(scene)
         # the episode's state before its first request: the planner and the refiner start the
@@ -147,9 +239,26 @@ class RobotSimService(Service):
         frames = [] if self.p.record and hasattr(self.robot, "data") else None
         t_start = time.monotonic()
         aborted = False
-        while not self.robot.done() and not self.stop.is_set():
+        over_seen = 0
+        while not self.stop.is_set():
+            try:
+                if self.robot.done():
+                    break
+            except Exception as exc:  # the episode API is the driver too
+                ex.report_fault("done", "raised", f"done() raised {type(exc).__name__}: {exc}")
             t_wait = time.monotonic()
             ex.run(n_ticks=R, stop=self.stop)
+            for call, ms in ex.pop_driver_samples().items():
+                for m in ms:
+                    ctx.latency.add(f"driver_{call}", m)
+            over = ex.counters.get("driver_over_budget", 0)
+            if over > over_seen:
+                ctx.counters.inc("driver_over_budget", over - over_seen)
+                over_seen = over
+            if ex.fault is not None:
+                while not ex.stopped and not self.stop.is_set():
+                    ex.run(n_ticks=R, stop=self.stop)  # the controlled stop, to rest
+                return self._end_aborted(ctx, ex, ep, seed, pubs, ex.fault.reason, t_start)
             st = ex.state()
             pubs["state"].put(state_message(st))
             if st.step % 10 == 0:
@@ -164,22 +273,70 @@ class RobotSimService(Service):
                 break
             ctx.gauges["step"] = st.step
             ctx.gauges["delta_last"] = st.delta_last
-        outcome = "aborted" if aborted or self.stop.is_set() else (
+        reason = None
+        if aborted:
+            reason = f"no chunk for {self.p.chunk_timeout_s:.0f} s"
+        elif self.stop.is_set():
+            reason = "stopped"
+        outcome = "aborted" if reason else (
             "success" if self.robot.success() else ("failure" if self.robot.failed() else "timeout"))
+        if self.hardware:
+            try:
+                self.fault_path.unlink()  # a clean end: no longer running
+            except FileNotFoundError:
+                pass
+        return self._finish(ex, ep, seed, pubs, outcome, reason, t_start, frames)
+
+    def _end_aborted(self, ctx: ServiceContext, ex: Executor, ep: int, seed: int, pubs: dict, reason: str,
+                     t_start: float) -> dict:
+        """A driver fault ended the episode: latch it (hardware) or clear it (simulation), report it."""
+        f = ex.fault
+        rec = {"state": "fault", "call": None if f is None else f.call, "kind": None if f is None else f.kind,
+               "episode": ep, "reason": reason}
+        ctx.counters.inc("driver_faults")
+        if self.hardware:
+            self._write_latch(rec)
+            self.latched = rec
+            pubs["fault"].put(self._fault_status())
+            log.error("episode %d aborted by a driver fault: %s. The robot is stopped and the fault latched: no "
+                      "episode starts until `lago clear-fault`", ep, reason)
+        else:
+            log.error("episode %d aborted by a driver fault: %s (simulated robot: the next episode starts)", ep, reason)
+            if f is not None:
+                while not ex.stopped and not self.stop.is_set():
+                    ex.run(n_ticks=1)
+                ex.clear_fault()
+        return self._finish(ex, ep, seed, pubs, "aborted", reason, t_start, None)
+
+    def _finish(self, ex: Executor, ep: int, seed: int, pubs: dict, outcome: str, reason: str | None, t_start: float,
+                frames) -> dict:
         c = ex.counters
+        try:
+            t_ep, collisions = float(self.robot.time), float(self.robot.collisions)
+        except Exception:  # a broken driver must not hide the episode's end
+            t_ep, collisions = float("nan"), float("nan")
         metrics = {
-            "time_s": float(self.robot.time), "steps": float(ex.state().step), "collisions": float(self.robot.collisions),
+            "time_s": t_ep, "steps": float(ex.state().step), "collisions": collisions,
             "starvation": float(c.get("starvation_events", 0)), "stale": float(c.get("chunks_stale", 0)),
             "chunks": float(c.get("chunks_accepted", 0)), "wall_s": time.monotonic() - t_start,
+            "driver_over_budget": float(c.get("driver_over_budget", 0)),
         }
-        pubs["episode"].put(EpisodeEvent(event="end", episode=ep, task=self.p.task, seed=seed, outcome=outcome, metrics=metrics))
+        metrics = {k: v for k, v in metrics.items() if np.isfinite(v)}
+        pubs["episode"].put(EpisodeEvent(event="end", episode=ep, task=self.p.task, seed=seed, outcome=outcome,
+                                         metrics=metrics, reason=None if reason is None else reason[:300]))
         result = {"episode": ep, "seed": seed, "task": self.p.task, "outcome": outcome, **metrics}
+        if reason is not None:
+            result["reason"] = reason
         if self.p.log_dir:
-            self._write_log(ex, result)
+            try:
+                self._write_log(ex, result)
+            except Exception as exc:  # e.g. a broken driver's obstacles(): keep the end event
+                log.error("episode %d: could not write the episode log: %s", ep, exc)
         if frames:
             self._write_video(frames, ep)
-        log.info("episode %d (seed %d): %s in %.1f s sim, %d chunks, %d starvation, %d stale, %d collisions", ep, seed,
-                 outcome, metrics["time_s"], metrics["chunks"], metrics["starvation"], metrics["stale"], metrics["collisions"])
+        log.info("episode %d (seed %d): %s%s in %.1f s, %d chunks, %d starvation, %d stale, %d collisions", ep, seed,
+                 outcome, f" ({reason})" if reason else "", metrics.get("time_s", float("nan")), metrics["chunks"],
+                 metrics["starvation"], metrics["stale"], metrics.get("collisions", float("nan")))
         return result
 
     def _write_log(self, ex: Executor, result: dict) -> None:
@@ -225,6 +382,8 @@ class RobotSimService(Service):
         ep = 0
         try:
             while not self.stop.is_set() and (self.p.episodes == 0 or ep < self.p.episodes):
+                if not self._wait_for_clear(ctx, ex, pubs):  # a latched fault: an operator decides
+                    break
                 self.results.append(self._episode(ctx, ex, ep, pubs))
                 ep += 1
         finally:
@@ -260,10 +419,12 @@ class RobotSimService(Service):
                 "state": ctx.transport.publisher(ExecState, block=stepped),
                 "scene": ctx.transport.publisher(Scene),
                 # one-shot, at episode boundaries only: never dropped
-                "episode": ctx.transport.publisher(EpisodeEvent, block=True)}
+                "episode": ctx.transport.publisher(EpisodeEvent, block=True),
+                "fault": ctx.transport.publisher(FaultStatus, block=True)}
         # copies and out-of-order chunks are refused before the bounded FIFO, where a burst of them
         # could evict a fresh chunk (request ids only grow in this process, across episodes)
         chunks = ctx.transport.subscribe_async(ExecChunk, maxsize=32, accept=ChunkOrder(self.exec_cfg.usable))
+        self.clears = ctx.transport.subscribe_async(ClearFault, maxsize=4)
         last_req: dict = {}
 
         def on_request(r: Request) -> None:  # control thread
@@ -311,6 +472,13 @@ class RobotSimService(Service):
         control = asyncio.create_task(asyncio.to_thread(self._control, ctx, ex, pubs))
         try:
             while not control.done():
+                clear = self.clears.get_nowait()
+                if clear is not None:
+                    if self.latched is not None:
+                        self.clear_by = clear.operator
+                        self.clear_request.set()
+                    else:
+                        pubs["fault"].put(self._fault_status())  # nothing latched: say so
                 msg = await chunks.get(timeout=0.2)
                 if msg is not None:
                     traj = None
