@@ -330,8 +330,8 @@ class ServoArm(IdealArm):
     move there with its own motion generator before it returns.
 
     ``record_commands``: a path; every command received, with its arrival time
-    (``time.perf_counter``), is written there as npz (``t``, ``cmd``) by :meth:`close`, for
-    measuring the commanded motion against the wall clock.
+    (``time.perf_counter``) and the number of resets before it, is written there as npz (``t``,
+    ``cmd``, ``reset``) by :meth:`close`, for measuring the commanded motion against the wall clock.
     """
 
     def __init__(self, task_name: str, seed: int = 0, servo_hz: float = 500.0, meas_noise_m: float = 0.0,
@@ -346,7 +346,8 @@ class ServoArm(IdealArm):
         self._lock = threading.RLock()
         self._stop_servo = threading.Event()
         self._thread: threading.Thread | None = None
-        self._received: list[tuple[float, np.ndarray]] = []
+        self._received: list[tuple[float, np.ndarray, int]] = []
+        self._resets = -1  # episodes since construction (the constructor's reset is -> 0)
         self._rng = np.random.default_rng(seed)
         self._closed = False
         super().__init__(task_name, seed=seed, **kw)
@@ -361,6 +362,7 @@ class ServoArm(IdealArm):
         with self._lock:
             self._pending: collections.deque = collections.deque()  # (arrival time, target)
             self._servo_ticks = 0  # the episode's time starts now
+            self._resets += 1
             return super().reset(seed)
 
     @property
@@ -391,7 +393,7 @@ class ServoArm(IdealArm):
         with self._lock:
             self._pending.append((t, a.copy()))
             if self.record_commands:
-                self._received.append((t, a.copy()))
+                self._received.append((t, a.copy(), self._resets))
 
     def advance(self) -> None:
         return  # the world moves by itself
@@ -434,8 +436,9 @@ class ServoArm(IdealArm):
             if self.record_commands and not self._closed and self._received:
                 path = Path(self.record_commands)
                 path.parent.mkdir(parents=True, exist_ok=True)
-                np.savez_compressed(path, t=np.array([t for t, _ in self._received]),
-                                    cmd=np.stack([a for _, a in self._received]))
+                np.savez_compressed(path, t=np.array([r[0] for r in self._received]),
+                                    cmd=np.stack([r[1] for r in self._received]),
+                                    reset=np.array([r[2] for r in self._received]))
             self._closed = True
         super().close()
 

@@ -30,15 +30,10 @@ class FaultyServoArm(ServoArm):
         self.faults = list(faults)
         self.fault_after_s = float(fault_after_s)
         self.slow_s = float(slow_s)
-        self._resets = 0
         super().__init__(task_name, **kw)
 
-    def reset(self, seed: int):
-        self._resets += 1  # the first reset is the constructor's, not an episode
-        return super().reset(seed)
-
     def _active(self, name: str) -> bool:
-        ep = self._resets - 2
+        ep = self._resets - 1  # resets so far; the constructor's (0) is not an episode
         f = self.faults[ep] if 0 <= ep < len(self.faults) else "none"
         return f.startswith(name) and self.time >= self.fault_after_s and f or False
 
