@@ -45,12 +45,21 @@ def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
     return {"pos_err_m": float(np.mean(errs)), "jitter_m": float(np.mean(jit)), "demo_jitter_m": demo_jit, "windows": len(errs)}
 
 
-def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8) -> dict:
+def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8, progress: bool = False) -> dict:
+    """Synchronous rollouts; besides the success rate, how far the normalized observations the
+    policy saw left the training range [-1, 1]: per observation component, the largest |x_n|
+    over all rollouts, and the fraction of steps with any |x_n| > 1.1."""
     from services.robot_sim.sim import SimRobot
 
     sim = SimRobot(task, seed=seed)
     ticks = int(round(sim.control_hz * 0.1))
-    outcomes = []
+    keys = [(str(k), int(n)) for k, n in sim.obs_keys]
+    outcomes, seen = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc=f"closed loop {task}", file=sys.stderr, dynamic_ncols=True)
     try:
         for ep in range(episodes):
             sim.reset(seed + ep)
@@ -68,9 +77,25 @@ def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8
                     if sim.done():
                         break
             outcomes.append(bool(sim.success()))
+            seen.append(np.abs(policy.normalizer.normalize("obs", np.asarray(hist, np.float32))))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(sr=f"{np.mean(outcomes):.2f}")
     finally:
+        if bar is not None:
+            bar.close()
         sim.close()
-    return {"episodes": episodes, "sr": float(np.mean(outcomes)) if outcomes else float("nan")}
+    out = {"episodes": episodes, "sr": float(np.mean(outcomes)) if outcomes else float("nan"),
+           "successes": int(np.sum(outcomes))}
+    if seen:
+        allv = np.concatenate(seen)
+        out["obs_out_of_range_frac"] = round(float(np.mean(allv.max(axis=1) > 1.1)), 4)
+        i, worst = 0, {}
+        for k, n in keys:
+            worst[k] = round(float(allv[:, i:i + n].max()), 2)
+            i += n
+        out["obs_max_abs_norm"] = worst
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -82,6 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--windows", type=int, default=30)
     p.add_argument("--t-a", type=int, default=8, help="closed loop: actions executed per chunk (default 8)")
     p.add_argument("--seed", type=int, default=1000, help="closed loop: seed of the first episode")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     import torch
 
@@ -104,7 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not 1 <= args.t_a <= policy.cfg.horizon:
             print(f"--t-a must be in 1..{policy.cfg.horizon}", file=sys.stderr)
             return 2
-        out["closed_loop"] = closed_loop(policy, task, args.episodes, seed=args.seed, T_a=args.t_a)
+        out["closed_loop"] = closed_loop(policy, task, args.episodes, seed=args.seed, T_a=args.t_a,
+                                         progress=not args.no_progress)
         out["closed_loop"]["t_a"] = args.t_a
     print(json.dumps(out))
     return 0

@@ -18,6 +18,12 @@ Window for current observation step t of an episode of length L (local indices):
 Normalization: per-dimension min-max to [-1, 1] (DP's "limits" mode) for obs, action and goal,
 fitted on the training episodes. A dimension whose range is below 1e-4 is only recentred
 (scale 1), as DP does, so constant dims neither blow up nor get clipped.
+
+Mode ``rot_identity`` (the paper's Appendix A.1 and DP's robomimic datasets) leaves the rot6d
+components of observation and action unscaled: they are unit-vector entries, already in
+[-1, 1]. Min-max scaling them turns a component that barely moves in the demonstrations (an
+upright cup's tilt entries span a few 1e-3) into a feature scaled by several hundred, so a
+tilt the demonstrations never show reads as a huge, out-of-range observation.
 """
 
 from __future__ import annotations
@@ -29,9 +35,23 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS"]
+__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS", "NORM_MODES", "rotation_dims"]
 
 RANGE_EPS = 1e-4
+NORM_MODES = ("limits", "rot_identity")
+# rot6d entries of the 10-D action [pos(3), rot6d(6), gripper(1)]
+ACTION_ROT_DIMS = tuple(range(3, 9))
+
+
+def rotation_dims(obs_keys) -> list[int]:
+    """Indices of the rot6d components in an observation laid out by ``obs_keys``
+    (``[(name, size), ...]``, the dataset's ``obs_keys`` attribute)."""
+    dims, i = [], 0
+    for name, n in obs_keys:
+        if str(name).endswith("rot6d"):
+            dims += list(range(i, i + int(n)))
+        i += int(n)
+    return dims
 
 
 @dataclass
@@ -47,7 +67,7 @@ class Normalizer:
         self.params: dict[str, _Affine] = dict(params or {})
 
     @staticmethod
-    def _fit_one(x: np.ndarray) -> _Affine:
+    def _fit_one(x: np.ndarray, identity: Sequence[int] = ()) -> _Affine:
         x = np.asarray(x, dtype=np.float64).reshape(-1, x.shape[-1])
         if x.shape[0] == 0:
             raise ValueError("cannot fit a normalizer on an empty array")
@@ -56,11 +76,15 @@ class Normalizer:
         const = rng < RANGE_EPS
         scale = np.where(const, 1.0, 2.0 / np.where(const, 1.0, rng))
         offset = np.where(const, -(lo + hi) / 2.0, -1.0 - scale * lo)
+        idx = list(identity)
+        scale[idx], offset[idx] = 1.0, 0.0
         return _Affine(scale.astype(np.float32), offset.astype(np.float32))
 
     @classmethod
-    def fit(cls, arrays: dict[str, np.ndarray]) -> "Normalizer":
-        return cls({k: cls._fit_one(v) for k, v in arrays.items()})
+    def fit(cls, arrays: dict[str, np.ndarray], identity: dict[str, Sequence[int]] | None = None) -> "Normalizer":
+        """Min-max per dimension; the dimensions listed in ``identity[key]`` are left as they are."""
+        identity = identity or {}
+        return cls({k: cls._fit_one(v, identity.get(k, ())) for k, v in arrays.items()})
 
     def __contains__(self, key: str) -> bool:
         return key in self.params
@@ -151,6 +175,9 @@ class ReplayDataset:
         self.n_obs_steps, self.horizon = n_obs_steps, horizon
         self.n_action_steps, self.n_future_steps, self.delta_max = n_action_steps, n_future_steps, delta_max
         ep_ids = range(len(ends)) if episodes is None else list(episodes)
+        bad = [e for e in ep_ids if not 0 <= int(e) < len(ends)]
+        if bad:
+            raise ValueError(f"episodes: {path} has {len(ends)} episodes; no episode {bad[0]}")
         t_list, s_list, e_list = [], [], []
         for ei in ep_ids:
             s, e = int(starts[ei]), int(ends[ei])
@@ -181,11 +208,19 @@ class ReplayDataset:
     def __len__(self) -> int:
         return int(self.idx_t.shape[0])
 
-    def fit_normalizer(self) -> Normalizer:
+    def fit_normalizer(self, mode: str = "limits") -> Normalizer:
+        """Fit on the training episodes; ``mode`` is one of NORM_MODES (module docstring)."""
+        if mode not in NORM_MODES:
+            raise ValueError(f"norm: expected one of {NORM_MODES}, got {mode!r}")
         rows = np.concatenate(
             [np.arange(self.episode_starts[e], self.episode_ends[e]) for e in self.train_episodes]
         )
-        return Normalizer.fit({"obs": self.obs[rows], "action": self.action[rows], "goal": self.goal[rows]})
+        identity = {}
+        if mode == "rot_identity":
+            if "obs_keys" not in self.attrs:
+                raise ValueError("norm: rot_identity needs the dataset's obs_keys attribute")
+            identity = {"obs": rotation_dims(self.attrs["obs_keys"]), "action": list(ACTION_ROT_DIMS)}
+        return Normalizer.fit({"obs": self.obs[rows], "action": self.action[rows], "goal": self.goal[rows]}, identity)
 
     def get_batch(self, idx: np.ndarray, normalizer: Normalizer | None = None) -> dict[str, np.ndarray]:
         """Windows for dataset indices ``idx`` (B,). Keys: obs (B,T_o,D_o), action (B,T_p,D_a),

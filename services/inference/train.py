@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .dataset import Normalizer, ReplayDataset
+from .dataset import NORM_MODES, Normalizer, ReplayDataset
 from .diffusion import DDPMSchedule
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 from .variants import TrainSpec, compute_loss, get_variant
@@ -78,6 +78,11 @@ class TrainConfig:
     resume: bool = False
     stop_after: int | None = None  # end this run early at this step (checkpointed); resume later
     progress: bool = True
+    # Normalization mode (services.inference.dataset.NORM_MODES); saved with the checkpoint's
+    # normalizer, so a checkpoint keeps whatever it was trained with.
+    norm: str = "limits"
+    # Train on the first N demonstrations only (None: all); the overfit diagnostic uses it.
+    train_episodes: int | None = None
 
     def __post_init__(self) -> None:
         get_variant(self.variant)
@@ -90,6 +95,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.data:
             raise ValueError("data: a dataset path is required")
+        if self.norm not in NORM_MODES:
+            raise ValueError(f"norm: expected one of {NORM_MODES}, got {self.norm!r}")
+        if self.train_episodes is not None and self.train_episodes < 1:
+            raise ValueError(f"train_episodes must be >= 1, got {self.train_episodes}")
 
     @property
     def out_dir(self) -> Path:
@@ -245,7 +254,8 @@ def train(config: TrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     ds = ReplayDataset(
-        cfg.data, cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps, cfg.n_future_steps, cfg.delta_max, cfg.cameras
+        cfg.data, cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps, cfg.n_future_steps, cfg.delta_max, cfg.cameras,
+        episodes=None if cfg.train_episodes is None else range(cfg.train_episodes),
     )
     task_attr = ds.attrs.get("task")
     if task_attr is not None and str(task_attr) != cfg.task:
@@ -266,7 +276,7 @@ def train(config: TrainConfig) -> Path:
                 raise ValueError(f"cameras: image sizes differ between cameras: {sorted(shapes)}")
             hw = shapes.pop()
         model_cfg = build_model_config(cfg, ds.obs_dim, ds.action_dim, hw)
-        normalizer = ds.fit_normalizer()
+        normalizer = ds.fit_normalizer(cfg.norm)
     net = PolicyNet(model_cfg).to(device)
     ema = EMA(net, cfg.ema_power, cfg.ema_max)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
@@ -363,6 +373,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--delta-max", type=int, default=4, help="la_cfg: delta ~ uniform{0..delta_max}")
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--norm", choices=NORM_MODES, default=TrainConfig.norm,
+                   help="normalization: limits (min-max per dimension) or rot_identity (rot6d left unscaled)")
+    p.add_argument("--train-episodes", type=int, default=None,
+                   help="train on the first N demonstrations only (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object with the result on stdout")
     a = p.parse_args(argv)
@@ -373,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
             task=a.task, variant=a.variant, data=a.data, out=a.out, steps=a.steps, batch=a.batch, lr=a.lr,
             down_dims=a.down_dims, cameras=a.cameras, p_drop=a.p_drop, lambda_goal=a.lambda_goal,
             delta_max=a.delta_max, ckpt_every=a.ckpt_every, seed=a.seed, device=a.device, resume=a.resume,
-            progress=not a.no_progress,
+            progress=not a.no_progress, norm=a.norm, train_episodes=a.train_episodes,
         )
         path = train(cfg)
     except ValueError as e:

@@ -124,9 +124,12 @@ def test_dockerfile_and_dockerignore():
     assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
     assert 'ARG TORCH_SPEC="torch==2.13.0"' in text
     assert re.search(r'^ARG TORCH_INDEX="https://download\.pytorch\.org/whl/cpu"', text, re.M)
-    assert re.search(r"^RUN pip install \.$", text, re.M)
-    # torch is installed from the chosen index before the package, so `pip install .` keeps it
-    assert text.index('"${TORCH_SPEC}"') < text.index("RUN pip install .")
+    # torch from the chosen index first, then every other dependency from the lock, then the
+    # package without resolving (so nothing replaces the chosen torch build)
+    assert re.search(r"^RUN pip install -r requirements\.lock$", text, re.M)
+    assert re.search(r"^RUN pip install --no-deps \. && pip check$", text, re.M)
+    assert text.index('"${TORCH_SPEC}"') < text.index("RUN pip install -r requirements.lock") < text.index(
+        "RUN pip install --no-deps .")
     ignored = (ROOT / ".dockerignore").read_text().split()
     for entry in (".venv", "certs", "*.pem", "data", "runs", ".git"):
         assert entry in ignored, entry

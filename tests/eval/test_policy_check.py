@@ -23,4 +23,8 @@ def test_policy_check_reports_open_and_closed_loop(tmp_path):
     out = json.loads(r.stdout)
     ol = out["open_loop"]
     assert ol["windows"] > 0 and ol["pos_err_m"] > 0 and ol["demo_jitter_m"] > 0
-    assert out["closed_loop"] == {"episodes": 1, "sr": 0.0, "t_a": 8}  # 5 training steps cannot pick a cube
+    cl = out["closed_loop"]
+    assert (cl["episodes"], cl["sr"], cl["t_a"]) == (1, 0.0, 8)  # 5 training steps cannot pick a cube
+    # what the policy saw, against the training range, per observation component
+    assert set(cl["obs_max_abs_norm"]) == {"ee_pos", "ee_rot6d", "gripper", "cube_pos", "cube_rot6d", "pad_pos"}
+    assert 0.0 <= cl["obs_out_of_range_frac"] <= 1.0

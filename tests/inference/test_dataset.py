@@ -135,3 +135,29 @@ def test_bad_inputs(tmp_path, ds_path):
         TrainSpec(p_drop=1.5)
     with pytest.raises(ValueError, match="variant"):
         get_variant("bogus")
+
+
+def test_rot_identity_leaves_rot6d_unscaled_and_scales_the_rest(ds_path, raw):
+    from services.inference.dataset import rotation_dims
+
+    ds = ReplayDataset(ds_path)
+    rot = rotation_dims(ds.attrs["obs_keys"])
+    assert rot, "the synthetic observation has rot6d components"
+    n = ds.fit_normalizer("rot_identity")
+    o = n.normalize("obs", raw["obs"])
+    np.testing.assert_array_equal(o[:, rot], raw["obs"][:, rot])
+    a = n.normalize("action", raw["action"])
+    np.testing.assert_array_equal(a[:, 3:9], raw["action"][:, 3:9])
+    rest = [i for i in range(raw["obs"].shape[1]) if i not in rot]
+    varying = [i for i in rest if np.ptp(raw["obs"][:, i]) > 1e-4]
+    assert varying
+    np.testing.assert_allclose(o[:, varying].min(0), -1, atol=1e-5)
+    np.testing.assert_allclose(o[:, varying].max(0), 1, atol=1e-5)
+    np.testing.assert_allclose(n.unnormalize("obs", o), raw["obs"], atol=1e-5)
+    with pytest.raises(ValueError, match="norm"):
+        ds.fit_normalizer("zscore")
+
+
+def test_episode_selection_out_of_range_is_a_clear_error(ds_path):
+    with pytest.raises(ValueError, match="no episode"):
+        ReplayDataset(ds_path, episodes=[E])
