@@ -485,6 +485,8 @@ class Executor:
         self._n_prev_cmd = -1  # tick of the previous command (-1: the start hold)
         self._t_prev_cmd = 0.0  # clock time of the previous command, s since the episode start
         self._resynced = False  # the loop skipped ticks before the next one (a stall)
+        self._t_sent = 0.0  # realtime: when the previous command was handed to the driver
+        self._p_sent: np.ndarray | None = None  # and its position
 
     def start_episode(self, episode: int) -> None:
         """Reset plan, statistics, counters and logs; restart the clock (step 0 = now).
@@ -511,7 +513,8 @@ class Executor:
             self._cmd = cmd
             self._state = st
             self.clock.start()
-            self._t_prev_cmd = self.clock.now()
+            self._t_prev_cmd = self._t_sent = self.clock.now()
+            self._p_sent = cmd[0:3].copy()
             self._arrived.notify_all()
 
     def _initial_command(self, st: RobotState) -> np.ndarray:
@@ -678,6 +681,22 @@ class Executor:
             if self._fault is not None:  # latched before this tick, or by observe/read_state in it
                 result = self._tick_stop()
         if result.advanced:
+            if self.cfg.mode == "realtime":
+                # the command leaves now: the next one is limited over the time since this instant,
+                # so a delay between computing and sending (preemption) cannot shorten the next
+                # interval as the driver sees it
+                with self._lock:
+                    t_send = self.clock.now()
+                    dt_true = t_send - self._t_sent
+                    if self._p_sent is not None and dt_true > 0 and t_send > self._t_prev_cmd:
+                        # the interval the driver saw was longer than the one the limits used:
+                        # the command stream's velocity is what it moved over that interval
+                        v_prev = self._cmd_v - self._cmd_a * (self._t_prev_cmd - self._t_sent)
+                        self._cmd_v = (result.command[0:3] - self._p_sent) / dt_true
+                        self._cmd_a = (self._cmd_v - v_prev) / dt_true
+                    self._t_prev_cmd = self._t_sent = t_send
+                    self._p_sent = result.command[0:3].copy()
+                    self._log.t[-1] = t_send
             if self._call("command", self.robot.command, result.command) is not _FAILED:
                 self._call("advance", self.robot.advance)
         with self._lock:
@@ -1450,7 +1469,8 @@ class Executor:
     def executed_log(self) -> dict[str, np.ndarray]:
         """The per-tick log of the episode as arrays.
 
-        ``t`` (M,) s since episode start (measured in realtime, nominal in stepped), ``tau`` (M,)
+        ``t`` (M,) s since episode start when the command was sent (measured in realtime, nominal in
+        stepped), ``tau`` (M,)
         step time, ``step`` (M,) int, ``cmd`` (M, 10) the command sent, ``ee_pos`` (M, 3) the
         measured end-effector position at the tick (before the command), ``chunk`` (M,) int
         request id of the chunk that produced the command (-1: hold), ``flags`` (M,) int bit mask

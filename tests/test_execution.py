@@ -183,10 +183,16 @@ def drive_manual(ex: Executor, n_ticks: int, latency_s, make_chunk, log: list | 
 
 
 def check_limits(cmds: np.ndarray, start: np.ndarray, cfg: ExecutorConfig, times: np.ndarray | None = None,
-                 t_start: float = 0.0) -> None:
+                 t_start: float = 0.0, acc: bool = True) -> None:
     """Box, per-axis |v| <= v_max and |Δv| <= a_max·Δt between consecutive commands, gripper in
     [0, 1], orthonormal rot6d, all finite. ``times``: when each command was sent (s, the same
-    clock as ``t_start``, the start hold at rest); without it, one control period apart."""
+    clock as ``t_start``, the start hold at rest); without it, one control period apart.
+
+    ``acc=False`` skips the acceleration bound: on a real clock a command computed and then
+    sent late (the process was preempted in between) stretches one interval after the limits
+    were applied, which changes the velocity measured over it; the velocity bound still holds
+    (the next command is limited over the time since the late one was sent). The fake-clock
+    tests check both exactly."""
     h = 1.0 / cfg.control_hz
     assert np.all(np.isfinite(cmds))
     p = np.vstack([start, cmds[:, 0:3]])
@@ -201,7 +207,8 @@ def check_limits(cmds: np.ndarray, start: np.ndarray, cfg: ExecutorConfig, times
     assert np.all(np.abs(dp) <= cfg.v_max * dt[:, None] * (1 + 1e-9) + 1e-12), np.max(np.abs(dp) / dt[:, None])
     v = np.vstack([np.zeros(3), dp / dt[:, None]])
     dv = np.diff(v, axis=0)
-    assert np.all(np.abs(dv) <= cfg.a_max * dt[:, None] * (1 + 1e-6) + 1e-9), np.max(np.abs(dv) / dt[:, None])
+    if acc:
+        assert np.all(np.abs(dv) <= cfg.a_max * dt[:, None] * (1 + 1e-6) + 1e-9), np.max(np.abs(dv) / dt[:, None])
     assert np.all(cmds[:, 9] >= 0.0) and np.all(cmds[:, 9] <= 1.0)
     R = rot6d_to_matrix(cmds[:, 3:9])
     np.testing.assert_allclose(cmds[:, 3:6], R[:, :, 0], atol=1e-9)

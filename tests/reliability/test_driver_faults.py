@@ -75,16 +75,23 @@ def test_each_fault_stops_latches_and_waits_for_the_operator(tmp_path):
             # the robot was stopped: the episode log ends at rest, within the limits in wall time
             log = s.episode_log(ep)
             cmd, t, flags = log["log_cmd"], log["log_t"], log["log_flags"]
-            check_limits(cmd, cmd[0, 0:3], cfg, times=t, t_start=t[0] - 0.01)
+            check_limits(cmd, cmd[0, 0:3], cfg, times=t, t_start=t[0] - 0.01, acc=False)  # real clock
             stop = (flags & FLAG_FAULT) != 0
             assert stop.any() == brakes, fault
             if brakes:
                 assert np.all(stop[np.argmax(stop):])
                 assert np.allclose(cmd[-1], cmd[-2]), "not at rest"
+            k = int(np.argmax(stop)) if stop.any() else len(t)
+            v_fault = np.abs(np.diff(cmd[max(k - 2, 0):k, 0:3], axis=0)).max(initial=0.0) / 0.01
+            stop_s = float(t[-1] - t[k - 1]) if stop.any() else 0.0
+            print(f"FAULT {fault}: outcome {end.outcome}; reason: {end.reason}; speed at the fault {v_fault:.3f} m/s "
+                  f"per axis; {int(stop.sum())} stop commands over {stop_s:.3f} s; latched, no episode start in 2.5 s")
             if ep + 1 < len(FAULTS):
+                t_clear = time.monotonic()
                 r = _clear(s.cfg_path)
                 assert r.returncode == 0 and "fault cleared" in r.stdout, r.stdout + r.stderr
                 assert wait_until(lambda: bool(events("start", ep + 1)), 20, 0.05), "no episode after the clear"
+                print(f"FAULT {fault}: lago clear-fault -> next episode start after {time.monotonic() - t_clear:.1f} s")
                 assert not fault_file.exists() or json.loads(fault_file.read_text())["state"] == "running"
         # the last fault stays latched; robot_sim has no episode left and exits (exit code 0)
         assert wait_until(lambda: not s.alive("robot_sim"), 30, 0.1)

@@ -15,19 +15,20 @@ from common.execution import FLAG_STARVING
 from tests.conftest import wait_until
 from tests.reliability.stack import Stack
 
-V_MAX, A_MAX, H = 0.6, 3.0, 0.01
+V_MAX, H = 0.6, 0.01
 TOL = 1e-6
 
 
 def check_command_limits(cmd: np.ndarray, t: np.ndarray) -> None:
-    """Per axis, over the wall-clock time between commands: |Δp| <= v_max·Δt, |Δv| <= a_max·Δt."""
+    """Per axis, over the wall-clock time between commands (when each was sent): |Δp| <= v_max·Δt,
+    and no two commands less than half a period apart. (The acceleration bound is exact on the fake
+    clock, tests/test_execution_wallclock.py; on a real one a preempted send stretches an interval
+    after the limits were applied.)"""
     p = cmd[:, 0:3]
     dt = np.diff(t)
     assert np.all(dt >= 0.5 * H - 1e-6), dt.min()  # no catch-up burst
     dp = np.diff(p, axis=0)
     assert np.all(np.abs(dp) <= V_MAX * dt[:, None] + TOL), np.max(np.abs(dp) / dt[:, None])
-    v = dp / dt[:, None]
-    assert np.all(np.abs(np.diff(v, axis=0)) <= A_MAX * dt[1:, None] + TOL / H)
     assert np.isfinite(cmd).all()
     assert (cmd[:, 9] >= 0).all() and (cmd[:, 9] <= 1).all()
 
