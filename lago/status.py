@@ -111,4 +111,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         if name == ROUTER and s.get("zid"):
             ctr = f"zid {s['zid']}"
         print(f"{name:<14} {'yes' if s['alive'] else 'no':<6} {up:>8}  {ctr}{' | ' + lat if lat else ''}")
+        wd = watchdog_line(t)
+        if wd:
+            print(f"{'':<14} {'':<6} {'':>8}  {wd}")
     return 0
+
+
+def watchdog_line(tele: dict) -> str:
+    """The executor's driver watchdog from robot_sim's telemetry: per driver call p50/p99, the
+    over-budget count, and a latched fault; "" for a service without one."""
+    lat = {k[len("driver_"):]: v for k, v in (tele.get("latency") or {}).items() if k.startswith("driver_")}
+    if not lat:
+        return ""
+    calls = ", ".join(f"{c} {v['p50_ms']:.2f}/{v['p99_ms']:.2f}ms" for c, v in sorted(lat.items()))
+    over = (tele.get("counters") or {}).get("driver_over_budget", 0)
+    latched = (tele.get("gauges") or {}).get("fault_latched", 0.0) > 0
+    return f"driver watchdog (p50/p99): {calls}; over budget {over}" + ("; FAULT LATCHED (lago clear-fault)" if latched else "")

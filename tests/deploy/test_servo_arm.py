@@ -73,6 +73,7 @@ def test_realtime_episode_through_the_full_stack(tmp_path):
         ends = lambda: [m for _, m in s.rec.episodes if m.event == "end"]  # noqa: E731
         assert wait_until(lambda: bool(ends()), 150, 0.1), s.log_text()[-3000:]
         end: EpisodeEvent = ends()[0]
+        tele = [m for _, m in s.rec.telemetry["robot_sim"] if "driver_command" in m.latency]
         assert wait_until(lambda: not s.alive("robot_sim"), 30, 0.1)
         log = s.episode_log(0)
     assert end.outcome in ("success", "failure", "timeout"), (end.outcome, end.reason)
@@ -81,6 +82,15 @@ def test_realtime_episode_through_the_full_stack(tmp_path):
     check_limits(log["log_cmd"], log["log_cmd"][0, 0:3], cfg, times=log["log_t"], t_start=log["log_t"][0] - 0.01,
                  acc=False)  # real clock
     assert not (tmp_path / "fault.json").exists()  # a clean end leaves no latch
+    # the watchdog's figures reach telemetry (and lago status)
+    from lago.status import watchdog_line
+
+    assert tele, "no driver timings in robot_sim's telemetry"
+    lat = tele[-1].latency
+    assert {"driver_read_state", "driver_command", "driver_observe", "driver_advance"} <= set(lat)
+    assert 0 <= lat["driver_command"].p50_ms <= lat["driver_command"].p99_ms
+    line = watchdog_line(tele[-1].model_dump(mode="json"))
+    assert line.startswith("driver watchdog (p50/p99): advance ") and "over budget" in line and "LATCHED" not in line
     with np.load(rec) as z:
         t, cmd = z["t"], z["cmd"]
     assert len(t) == len(log["log_t"])  # every command reached the driver

@@ -82,7 +82,8 @@ def test_each_fault_stops_latches_and_waits_for_the_operator(tmp_path):
                 assert np.all(stop[np.argmax(stop):])
                 assert np.allclose(cmd[-1], cmd[-2]), "not at rest"
             k = int(np.argmax(stop)) if stop.any() else len(t)
-            v_fault = np.abs(np.diff(cmd[max(k - 2, 0):k, 0:3], axis=0)).max(initial=0.0) / 0.01
+            seg = slice(max(k - 2, 0), k)
+            v_fault = float((np.abs(np.diff(cmd[seg, 0:3], axis=0)) / np.diff(t[seg])[:, None]).max(initial=0.0))
             stop_s = float(t[-1] - t[k - 1]) if stop.any() else 0.0
             print(f"FAULT {fault}: outcome {end.outcome}; reason: {end.reason}; speed at the fault {v_fault:.3f} m/s "
                   f"per axis; {int(stop.sum())} stop commands over {stop_s:.3f} s; latched, no episode start in 2.5 s")
