@@ -63,7 +63,13 @@ cautious updates) with a diagonal preconditioner from the per-piece energies, st
 relative decrease below ``rel_tol`` (1e-3) over 2 iterations or at ``max_iter``; ~8 iterations and
 ~11 evaluations per chunk on the benchmark, whose costs end within ~0.3 % of a tight solve. Each
 line search's first trial moves no variable by more than ``max_move`` (2 in τ): the diagonal
-preconditioner ignores the limit penalty, and on a too-fast chunk its step was 1e4 in τ.
+preconditioner ignores the limit penalty, and on a too-fast chunk its step was 1e4 in τ. For
+the same reason L-BFGS scales that diagonal down by the newest pair's curvature where the
+penalty is stiffer than the estimate, and an Armijo failure backtracks to the quadratic model's
+minimizer rather than halving: on closed-loop chunks that start far behind their keypoints or
+move at the limits (one step per piece, soft waypoints), the unit step was ~1000× too long in
+each of 60 iterations, ~10 bisections apiece, ~500–650 evaluations and about a second per chunk.
+A penalty retry tightens ``rel_tol`` tenfold with each raise of λ_P (see :func:`refine`).
 
 Softened waypoints (``waypoint_weight`` set): the waypoints q_1..q_{K-1} become decision
 variables with the extra cost w Σ‖q_i − a_i‖² (SI units). The refined trajectory then no longer
@@ -401,8 +407,18 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
             f_new, g_new = fun(x_new)
             # A non-finite cost or gradient (e.g. a singular system at the trial point) rejects
             # the step like an Armijo failure: the search bisects back towards x.
-            if (not math.isfinite(f_new) or not np.all(np.isfinite(g_new))
-                    or f_new > f + c1 * step * gd):
+            finite = math.isfinite(f_new) and bool(np.all(np.isfinite(g_new)))
+            if not finite or f_new > f + c1 * step * gd:
+                if finite and lo == 0.0:
+                    # Armijo failure with no lower bracket: the minimizer of the quadratic
+                    # through f, gd and f_new, kept in [0.1, 0.5]·step. A step 1000× too long
+                    # (a stiff penalty the preconditioner misses) then costs ~3 trials, not ~10
+                    # bisections.
+                    curv = f_new - f - gd * step
+                    step_q = -gd * step * step / (2.0 * curv) if curv > 0.0 else 0.5 * step
+                    hi = step
+                    step = min(max(step_q, 0.1 * step), 0.5 * step)
+                    continue
                 hi = step
             elif float(g_new @ d) < c2 * gd:
                 lo = step
@@ -452,7 +468,15 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
             alphas.append(a_i)
             q = q - a_i * y_i
         if hinv is not None:
+            # The diagonal estimate gives the relative scaling; the newest pair its magnitude
+            # where it underestimates the curvature (sᵀy < yᵀHy): the preconditioner models the
+            # energy only, and a violated limit penalty can be orders of magnitude stiffer.
+            # Never scaled up, so where the penalty is off the estimate is used as is.
             q = q * hinv
+            if s_hist:
+                yhy = float(y_hist[-1] @ (hinv * y_hist[-1]))
+                if yhy > 0.0:
+                    q = q * min(1.0, 1.0 / (rho_hist[-1] * yhy))
         elif s_hist:
             q = q * (1.0 / (rho_hist[-1] * float(y_hist[-1] @ y_hist[-1])))
         for (s_i, y_i, r_i), a_i in zip(zip(s_hist, y_hist, rho_hist), reversed(alphas)):
@@ -854,10 +878,14 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
             converged = True
     for attempt in range(attempts):
         prob.lam_p = lam0 * (10.0 ** attempt)
+        # A retry is for the penalty alone, which is a small part of a cost that soft waypoints
+        # dominate: the relative-decrease stop tightens with λ_P, or it ends the retry before
+        # the limits are met.
+        rel_tol = params.rel_tol * 0.1 ** attempt
         # overflow at a trial point shows up as a non-finite cost, which fun() rejects
         with np.errstate(all="ignore"):
             x_new, f_new, nit, conv, msg = lbfgs(prob.fun, x, max_iter=params.max_iter,
-                                                 rel_tol=params.rel_tol, past=2,
+                                                 rel_tol=rel_tol, past=2,
                                                  precond=prob.precond, max_move=params.max_move)
         iterations += nit
         built = None

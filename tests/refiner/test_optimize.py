@@ -83,6 +83,32 @@ def test_too_fast_chunk_is_slowed_into_the_limits():
     assert np.all((p[:, 9] >= -1e-9) & (p[:, 9] <= 1 + 1e-9))
 
 
+@pytest.mark.parametrize("gap", [0.0, 0.05, 0.135])
+def test_chunk_behind_its_keypoints_costs_bounded_work(gap):
+    # As the running stack produces them: the executor ran out of plan and holds at rest, the
+    # chunk's keypoints start ``gap`` ahead and move at ~90 % of v_max, one step per piece, soft
+    # waypoints (the service's configuration). No solution meets the limits, and the limit
+    # penalty is far stiffer than the preconditioner's energy-only estimate; unscaled, each of
+    # the 60 iterations bisected ~10 times (350-520 evaluations, about a second per chunk).
+    k = 13
+    kp = np.zeros((k, 10))
+    kp[:, 0] = 0.40 + gap + 0.054 * np.arange(k)
+    kp[:, 1] = 0.3 * 0.054 * np.arange(k)
+    kp[:, 2] = 0.20
+    kp[:, 3] = kp[:, 7] = kp[:, 9] = 1.0
+    head = np.zeros((3, 10))
+    head[0] = kp[0]
+    head[0, :2] = (0.40, 0.0)
+    params = RefineParams(time_mode="fixed", waypoint_weight=1e7)
+    traj, res = refine(kp, head, params, t0=5.0)
+    assert res.success, res.reason
+    assert res.evaluations <= 150, res.evaluations
+    np.testing.assert_array_equal(traj.durations, np.ones(k - 1))
+    for order in range(3):
+        np.testing.assert_allclose(traj.evaluate(5.0, order), head[order], atol=1e-9)
+    assert np.all(np.isfinite(traj.sample_steps()))
+
+
 def test_overshooting_box_is_pulled_back():
     # Keypoints that rise to a plateau just under the box top: the spline through them overshoots
     # the plateau, and only the time allocation can take the overshoot away.
