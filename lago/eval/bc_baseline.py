@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.inference.dataset import NORM_MODES, Normalizer, ReplayDataset
+from services.inference.dataset import NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset, derive_obs
 
 __all__ = ["RegressorConfig", "RegressorPolicy", "train_regressor", "main"]
 
@@ -39,15 +39,17 @@ class RegressorConfig:
     batch: int = 256
     lr: float = 1e-3
     norm: str = "limits"
+    obs_features: str = "absolute"
     seed: int = 0
 
 
 class RegressorPolicy:
     """MLP chunk regressor with the Policy.predict interface (the condition is ignored)."""
 
-    def __init__(self, net: nn.Module, normalizer: Normalizer, cfg: RegressorConfig, obs_dim: int, action_dim: int):
+    def __init__(self, net: nn.Module, normalizer: Normalizer, cfg: RegressorConfig, obs_dim: int, action_dim: int,
+                 obs_keys=()):
         self.net, self.normalizer, self.rcfg = net.eval(), normalizer, cfg
-        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.obs_dim, self.action_dim, self.obs_keys = obs_dim, action_dim, obs_keys
 
     @property
     def n_obs_steps(self) -> int:
@@ -62,6 +64,7 @@ class RegressorPolicy:
         obs = np.asarray(obs_hist, dtype=np.float32)
         if obs.shape != (self.n_obs_steps, self.obs_dim) or not np.all(np.isfinite(obs)):
             raise ValueError(f"obs_hist: expected finite ({self.n_obs_steps}, {self.obs_dim}), got {obs.shape}")
+        obs = derive_obs(obs, self.obs_keys, self.rcfg.obs_features)
         x = torch.from_numpy(self.normalizer.normalize("obs", obs).reshape(1, -1))
         a = self.net(x).reshape(self.horizon, self.action_dim).numpy()
         return self.normalizer.unnormalize("action", a).astype(np.float32), np.zeros(3, np.float32)
@@ -81,7 +84,9 @@ def train_regressor(
 ) -> tuple[RegressorPolicy, dict]:
     """Train on the windows of ``data`` (optionally only ``episodes``); returns the policy and stats."""
     torch.manual_seed(cfg.seed)
-    ds = ReplayDataset(data, cfg.n_obs_steps, cfg.horizon, n_action_steps=8, episodes=episodes)
+    ds = ReplayDataset(data, cfg.n_obs_steps, cfg.horizon, n_action_steps=8, episodes=episodes,
+                       obs_features=cfg.obs_features)
+    raw_dim = int(ds.attrs.get("obs_dim", ds.obs_dim))
     normalizer = ds.fit_normalizer(cfg.norm)
     net = _mlp(cfg.n_obs_steps * ds.obs_dim, cfg.horizon * ds.action_dim, cfg.hidden, cfg.depth)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-6)
@@ -114,8 +119,9 @@ def train_regressor(
     if bar is not None:
         bar.close()
     stats = {"steps": cfg.steps, "first_loss": first, "final_loss": loss, "train_s": round(time.monotonic() - t0, 1),
-             "windows": len(ds), "episodes": len(ds.train_episodes), "norm": cfg.norm}
-    return RegressorPolicy(net, normalizer, cfg, ds.obs_dim, ds.action_dim), stats
+             "windows": len(ds), "episodes": len(ds.train_episodes), "norm": cfg.norm,
+             "obs_features": cfg.obs_features}
+    return RegressorPolicy(net, normalizer, cfg, raw_dim, ds.action_dim, ds.attrs.get("obs_keys", ())), stats
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -127,6 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--hidden", type=int, default=RegressorConfig.hidden)
     p.add_argument("--lr", type=float, default=RegressorConfig.lr)
     p.add_argument("--norm", choices=NORM_MODES, default=RegressorConfig.norm, help="normalization mode")
+    p.add_argument("--obs-features", choices=OBS_FEATURES, default=RegressorConfig.obs_features)
     p.add_argument("--train-episodes", type=int, default=0,
                    help="train on the first N demonstrations only (0: all); for the overfit check")
     p.add_argument("--episodes", type=int, default=10, help="closed-loop rollouts (0: skip)")
@@ -139,7 +146,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from lago.eval.policy_check import closed_loop
 
     torch.set_num_threads(1)
-    cfg = RegressorConfig(steps=args.steps, batch=args.batch, hidden=args.hidden, lr=args.lr, norm=args.norm)
+    cfg = RegressorConfig(steps=args.steps, batch=args.batch, hidden=args.hidden, lr=args.lr, norm=args.norm,
+                          obs_features=args.obs_features)
     eps = list(range(args.train_episodes)) if args.train_episodes > 0 else None
     policy, stats = train_regressor(args.data, cfg, eps, progress=not args.no_progress)
     out = {"data": args.data, "train": stats}

@@ -35,12 +35,40 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS", "NORM_MODES", "rotation_dims"]
+__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS", "NORM_MODES", "OBS_FEATURES", "rotation_dims", "derive_obs"]
 
 RANGE_EPS = 1e-4
 NORM_MODES = ("limits", "rot_identity")
 # rot6d entries of the 10-D action [pos(3), rot6d(6), gripper(1)]
 ACTION_ROT_DIMS = tuple(range(3, 9))
+
+
+OBS_FEATURES = ("absolute", "relative")
+
+
+def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
+    """The observation the network sees, from the one the robot sends (``(..., D_o)``).
+
+    ``absolute``: unchanged. ``relative``: every task position (``<name>_pos`` after the
+    end-effector prefix) minus the end-effector position is appended, so the error the policy has
+    to close (object - hand, target - hand) is an input rather than a difference the network must
+    form between two separately normalized coordinates.
+    """
+    if mode == "absolute":
+        return obs
+    if mode != "relative":
+        raise ValueError(f"obs_features: expected one of {OBS_FEATURES}, got {mode!r}")
+    width = sum(int(n) for _, n in obs_keys)
+    if width != obs.shape[-1]:
+        raise ValueError(f"obs: {obs.shape[-1]} components, but obs_keys describe {width}")
+    ee = obs[..., 0:3]
+    extra, i = [], 0
+    for name, n in obs_keys:
+        n = int(n)
+        if str(name).endswith("_pos") and str(name) != "ee_pos" and n == 3:
+            extra.append(obs[..., i:i + 3] - ee)
+        i += n
+    return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
 
 
 def rotation_dims(obs_keys) -> list[int]:
@@ -139,6 +167,7 @@ class ReplayDataset:
         delta_max: int = 4,
         cameras: Sequence[str] = (),
         episodes: Sequence[int] | None = None,
+        obs_features: str = "absolute",
     ):
         import zarr
 
@@ -158,6 +187,11 @@ class ReplayDataset:
             if k not in keys:
                 raise ValueError(f"data: dataset {path} has no data/{k}")
         self.obs = np.asarray(data["obs"][:], dtype=np.float32)
+        self.obs_features = obs_features
+        if obs_features != "absolute":
+            if "obs_keys" not in self.attrs:
+                raise ValueError(f"obs_features: {obs_features} needs the dataset's obs_keys attribute")
+            self.obs = derive_obs(self.obs, self.attrs["obs_keys"], obs_features)
         self.action = np.asarray(data["action"][:], dtype=np.float32)
         self.goal = np.asarray(data["goal"][:], dtype=np.float32)
         self.cameras = tuple(cameras)

@@ -66,6 +66,11 @@ class ModelConfig:
     image_widths: tuple[int, ...] = (64, 128, 256, 512)
     image_keypoints: int = 32
     image_feature_dim: int = 64
+    # Observation features (services.inference.dataset.derive_obs): "relative" appends task
+    # positions relative to the hand; obs_dim is then the derived width and obs_keys the layout
+    # of the observation the robot sends.
+    obs_features: str = "absolute"
+    obs_keys: tuple = ()
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANT_NAMES:
@@ -75,6 +80,9 @@ class ModelConfig:
         self.image_size = tuple(self.image_size)
         self.crop_size = None if self.crop_size is None else tuple(self.crop_size)
         self.image_widths = tuple(self.image_widths)
+        self.obs_keys = tuple((str(k), int(n)) for k, n in self.obs_keys)
+        if self.obs_features != "absolute" and not self.obs_keys:
+            raise ValueError(f"obs_features {self.obs_features!r} needs obs_keys")
         if len(self.down_dims) < 1:
             raise ValueError("down_dims must not be empty")
         if self.horizon % (2 ** (len(self.down_dims) - 1)) != 0:
@@ -89,8 +97,15 @@ class ModelConfig:
     def uses_condition(self) -> bool:
         return self.variant != "dp"
 
+    @property
+    def input_obs_dim(self) -> int:
+        """Width of the observation the robot sends (before derive_obs)."""
+        return sum(n for _, n in self.obs_keys) if self.obs_features != "absolute" else self.obs_dim
+
     def to_json(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+        d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+        d["obs_keys"] = [[k, n] for k, n in self.obs_keys]
+        return d
 
     @classmethod
     def from_json(cls, d: dict) -> "ModelConfig":

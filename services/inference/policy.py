@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from .dataset import Normalizer
+from .dataset import Normalizer, derive_obs
 from .diffusion import DDIMSampler, DDPMSchedule, sample_actions
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 
@@ -91,7 +91,8 @@ class Policy:
 
     @property
     def obs_dim(self) -> int:
-        return self.cfg.obs_dim
+        """Width of the observation a request carries."""
+        return self.cfg.input_obs_dim
 
     @property
     def action_dim(self) -> int:
@@ -152,7 +153,8 @@ class Policy:
         {camera: (T_o, H, W, 3) uint8} for image checkpoints. Returns (actions (T_p, D_a),
         goal (3,)) unnormalized float32. ``mode`` "naive" runs CFG as two forwards (reference)."""
         c = self.cfg
-        obs = self._check_array("obs_hist", obs_hist, (c.n_obs_steps, c.obs_dim))
+        obs = self._check_array("obs_hist", obs_hist, (c.n_obs_steps, c.input_obs_dim))
+        obs = derive_obs(obs, c.obs_keys, c.obs_features)
         try:
             w = float(w)
         except (TypeError, ValueError):

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .dataset import NORM_MODES, Normalizer, ReplayDataset
+from .dataset import NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset
 from .diffusion import DDPMSchedule
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 from .variants import TrainSpec, compute_loss, get_variant
@@ -81,6 +81,8 @@ class TrainConfig:
     # Normalization mode (services.inference.dataset.NORM_MODES); saved with the checkpoint's
     # normalizer, so a checkpoint keeps whatever it was trained with.
     norm: str = "limits"
+    # Observation features (services.inference.dataset.OBS_FEATURES), saved in the model config.
+    obs_features: str = "absolute"
     # Train on the first N demonstrations only (None: all); the overfit diagnostic uses it.
     train_episodes: int | None = None
 
@@ -97,6 +99,8 @@ class TrainConfig:
             raise ValueError("data: a dataset path is required")
         if self.norm not in NORM_MODES:
             raise ValueError(f"norm: expected one of {NORM_MODES}, got {self.norm!r}")
+        if self.obs_features not in OBS_FEATURES:
+            raise ValueError(f"obs_features: expected one of {OBS_FEATURES}, got {self.obs_features!r}")
         if self.train_episodes is not None and self.train_episodes < 1:
             raise ValueError(f"train_episodes must be >= 1, got {self.train_episodes}")
 
@@ -224,7 +228,8 @@ def _prune(out: Path, keep: int) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
-def build_model_config(cfg: TrainConfig, obs_dim: int, action_dim: int, image_hw: tuple[int, int] | None = None) -> ModelConfig:
+def build_model_config(cfg: TrainConfig, obs_dim: int, action_dim: int, image_hw: tuple[int, int] | None = None,
+                       obs_keys=()) -> ModelConfig:
     image = {}
     if image_hw is not None:
         # DP crops 84 of 96 px (random in training, centre in eval): keep that ratio
@@ -233,6 +238,8 @@ def build_model_config(cfg: TrainConfig, obs_dim: int, action_dim: int, image_hw
         **image,
         variant=cfg.variant,
         obs_dim=obs_dim,
+        obs_features=cfg.obs_features,
+        obs_keys=tuple(obs_keys) if cfg.obs_features != "absolute" else (),
         action_dim=action_dim,
         horizon=cfg.horizon,
         n_obs_steps=cfg.n_obs_steps,
@@ -255,7 +262,7 @@ def train(config: TrainConfig) -> Path:
     np.random.seed(cfg.seed)
     ds = ReplayDataset(
         cfg.data, cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps, cfg.n_future_steps, cfg.delta_max, cfg.cameras,
-        episodes=None if cfg.train_episodes is None else range(cfg.train_episodes),
+        episodes=None if cfg.train_episodes is None else range(cfg.train_episodes), obs_features=cfg.obs_features,
     )
     task_attr = ds.attrs.get("task")
     if task_attr is not None and str(task_attr) != cfg.task:
@@ -275,7 +282,7 @@ def train(config: TrainConfig) -> Path:
             if len(shapes) != 1:
                 raise ValueError(f"cameras: image sizes differ between cameras: {sorted(shapes)}")
             hw = shapes.pop()
-        model_cfg = build_model_config(cfg, ds.obs_dim, ds.action_dim, hw)
+        model_cfg = build_model_config(cfg, ds.obs_dim, ds.action_dim, hw, ds.attrs.get("obs_keys", ()))
         normalizer = ds.fit_normalizer(cfg.norm)
     net = PolicyNet(model_cfg).to(device)
     ema = EMA(net, cfg.ema_power, cfg.ema_max)
@@ -375,6 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--norm", choices=NORM_MODES, default=TrainConfig.norm,
                    help="normalization: limits (min-max per dimension) or rot_identity (rot6d left unscaled)")
+    p.add_argument("--obs-features", choices=OBS_FEATURES, default=TrainConfig.obs_features,
+                   help="absolute (as the robot sends them) or relative (task positions minus the hand appended)")
     p.add_argument("--train-episodes", type=int, default=None,
                    help="train on the first N demonstrations only (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -387,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
             task=a.task, variant=a.variant, data=a.data, out=a.out, steps=a.steps, batch=a.batch, lr=a.lr,
             down_dims=a.down_dims, cameras=a.cameras, p_drop=a.p_drop, lambda_goal=a.lambda_goal,
             delta_max=a.delta_max, ckpt_every=a.ckpt_every, seed=a.seed, device=a.device, resume=a.resume,
-            progress=not a.no_progress, norm=a.norm, train_episodes=a.train_episodes,
+            progress=not a.no_progress, norm=a.norm, train_episodes=a.train_episodes, obs_features=a.obs_features,
         )
         path = train(cfg)
     except ValueError as e:

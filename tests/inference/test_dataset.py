@@ -161,3 +161,21 @@ def test_rot_identity_leaves_rot6d_unscaled_and_scales_the_rest(ds_path, raw):
 def test_episode_selection_out_of_range_is_a_clear_error(ds_path):
     with pytest.raises(ValueError, match="no episode"):
         ReplayDataset(ds_path, episodes=[E])
+
+
+def test_relative_features_append_task_positions_minus_the_hand(ds_path, raw):
+    from services.inference.dataset import derive_obs
+
+    keys = ReplayDataset(ds_path).attrs["obs_keys"]
+    o = derive_obs(raw["obs"], keys, "relative")
+    D = raw["obs"].shape[1]
+    assert o.shape == (raw["obs"].shape[0], D + 3)  # one task position: object_pos
+    np.testing.assert_array_equal(o[:, :D], raw["obs"])
+    np.testing.assert_allclose(o[:, D:], raw["obs"][:, 10:13] - raw["obs"][:, 0:3], atol=1e-6)
+    assert derive_obs(raw["obs"], keys, "absolute") is raw["obs"]
+    ds = ReplayDataset(ds_path, obs_features="relative")
+    assert ds.obs_dim == D + 3
+    with pytest.raises(ValueError, match="obs_features"):
+        derive_obs(raw["obs"], keys, "polar")
+    with pytest.raises(ValueError, match="obs_keys describe"):
+        derive_obs(raw["obs"][:, :-1], keys, "relative")

@@ -175,3 +175,19 @@ def test_tiny_model_overfits_one_demonstration(tmp_path):
     assert pos < 0.05 and pos < pos0 / 2, (pos, pos0)
     assert grip >= 0.7, grip
     assert gerr < 0.01, gerr
+
+
+def test_relative_features_and_rot_identity_checkpoint_takes_the_robots_observation(data, tmp_path):
+    """A checkpoint trained on derived features still takes the observation the robot sends: the
+    features and the normalization mode travel in the checkpoint."""
+    ck = train(_cfg(data, tmp_path / "rel", obs_features="relative", norm="rot_identity"))
+    p = Policy.load(ck, device="cpu")
+    g = zarr.open_group(str(data), mode="r")
+    raw = g["data/obs"][3:5]
+    assert p.obs_dim == raw.shape[1] and p.cfg.obs_dim == raw.shape[1] + 3
+    a, goal = p.predict(raw, None, seed=0)
+    assert a.shape == (16, 10) and np.all(np.isfinite(a))
+    with pytest.raises(ValueError, match="obs_hist"):
+        p.predict(np.zeros((2, raw.shape[1] + 3), np.float32), None)
+    n = json.loads((ck / "normalizer.json").read_text())
+    assert n["action"]["scale"][3:9] == [1.0] * 6 and n["action"]["offset"][3:9] == [0.0] * 6
