@@ -52,6 +52,13 @@ class RegressorPolicy:
         self.obs_dim, self.action_dim, self.obs_keys = obs_dim, action_dim, obs_keys
 
     @property
+    def obs_features(self) -> str:
+        return self.rcfg.obs_features
+
+    def derive(self, obs: np.ndarray) -> np.ndarray:
+        return derive_obs(obs, self.obs_keys, self.rcfg.obs_features)
+
+    @property
     def n_obs_steps(self) -> int:
         return self.rcfg.n_obs_steps
 
@@ -64,7 +71,7 @@ class RegressorPolicy:
         obs = np.asarray(obs_hist, dtype=np.float32)
         if obs.shape != (self.n_obs_steps, self.obs_dim) or not np.all(np.isfinite(obs)):
             raise ValueError(f"obs_hist: expected finite ({self.n_obs_steps}, {self.obs_dim}), got {obs.shape}")
-        obs = derive_obs(obs, self.obs_keys, self.rcfg.obs_features)
+        obs = self.derive(obs)
         x = torch.from_numpy(self.normalizer.normalize("obs", obs).reshape(1, -1))
         a = self.net(x).reshape(self.horizon, self.action_dim).numpy()
         return self.normalizer.unnormalize("action", a).astype(np.float32), np.zeros(3, np.float32)

@@ -53,7 +53,9 @@ def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8
 
     sim = SimRobot(task, seed=seed)
     ticks = int(round(sim.control_hz * 0.1))
-    keys = [(str(k), int(n)) for k, n in sim.obs_keys]
+    from services.inference.dataset import derived_obs_keys
+
+    keys = derived_obs_keys(sim.obs_keys, policy.obs_features)
     outcomes, seen = [], []
     bar = None
     if progress:
@@ -77,7 +79,7 @@ def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8
                     if sim.done():
                         break
             outcomes.append(bool(sim.success()))
-            seen.append(np.abs(policy.normalizer.normalize("obs", np.asarray(hist, np.float32))))
+            seen.append(np.abs(policy.normalizer.normalize("obs", policy.derive(np.asarray(hist, np.float32)))))
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(sr=f"{np.mean(outcomes):.2f}")

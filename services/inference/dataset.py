@@ -35,7 +35,8 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS", "NORM_MODES", "OBS_FEATURES", "rotation_dims", "derive_obs"]
+__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS", "NORM_MODES", "OBS_FEATURES", "rotation_dims", "derive_obs",
+           "derived_obs_keys"]
 
 RANGE_EPS = 1e-4
 NORM_MODES = ("limits", "rot_identity")
@@ -69,6 +70,14 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
             extra.append(obs[..., i:i + 3] - ee)
         i += n
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
+
+
+def derived_obs_keys(obs_keys, mode: str = "absolute") -> list[tuple[str, int]]:
+    """The layout of :func:`derive_obs`'s output: ``obs_keys`` then ``<name>_rel`` per appended position."""
+    keys = [(str(k), int(n)) for k, n in obs_keys]
+    if mode == "relative":
+        keys += [(f"{k}_rel", 3) for k, n in keys if k.endswith("_pos") and k != "ee_pos" and n == 3]
+    return keys
 
 
 def rotation_dims(obs_keys) -> list[int]:

@@ -99,6 +99,14 @@ class Policy:
         return self.cfg.action_dim
 
     @property
+    def obs_features(self) -> str:
+        return self.cfg.obs_features
+
+    def derive(self, obs: np.ndarray) -> np.ndarray:
+        """The observation features the network sees (and the normalizer's "obs" key expects)."""
+        return derive_obs(obs, self.cfg.obs_keys, self.cfg.obs_features)
+
+    @property
     def n_obs_steps(self) -> int:
         return self.cfg.n_obs_steps
 

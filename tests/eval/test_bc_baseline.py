@@ -38,3 +38,21 @@ def test_regressor_fits_its_windows_and_predicts_unnormalized_chunks(data, norm)
 def test_training_on_selected_episodes_only(data):
     _, stats = train_regressor(str(data), RegressorConfig(steps=2, batch=4, hidden=16, depth=1), episodes=[0])
     assert stats["episodes"] == 1
+
+
+def test_closed_loop_check_runs_a_relative_feature_regressor():
+    """The closed-loop check reports the observation range in the features the policy sees."""
+    import subprocess
+    import sys
+    import tempfile
+
+    from lago.eval.policy_check import closed_loop
+    from tests.conftest import ROOT
+
+    with tempfile.TemporaryDirectory() as d:
+        subprocess.run([sys.executable, "-m", "lago.cli", "collect", "--task", "pick_place", "--episodes", "1",
+                        "--out", f"{d}/pp"], cwd=ROOT, check=True, capture_output=True, timeout=120)
+        policy, _ = train_regressor(f"{d}/pp", RegressorConfig(steps=20, batch=16, hidden=32, depth=1,
+                                                               norm="rot_identity", obs_features="relative"))
+        out = closed_loop(policy, "pick_place", 1, seed=5000)
+    assert out["episodes"] == 1 and "cube_pos_rel" in out["obs_max_abs_norm"]
