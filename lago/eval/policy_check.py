@@ -100,6 +100,46 @@ def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8
     return out
 
 
+def replay_demos(data: str, episodes: int, task: str | None = None) -> dict:
+    """Replay the first ``episodes`` demonstrations' recorded actions on their own seeds, with the
+    closed-loop check's execution (linear interpolation over the 10 ticks of a step), holding the
+    last action until the episode ends. Success here means the action labels and the execution
+    scheme reproduce the demonstrations; a policy that fails can then be blamed alone."""
+    import zarr
+
+    from services.robot_sim.sim import SimRobot
+
+    g = zarr.open_group(data, mode="r")
+    act = np.asarray(g["data/action"])
+    ends = np.asarray(g["meta/episode_ends"])
+    starts = np.concatenate([[0], ends[:-1]])
+    if int(g.attrs.get("attempts", len(ends))) != len(ends):
+        raise ValueError(f"data: {data} kept {len(ends)} of {g.attrs.get('attempts')} attempts, "
+                         "so episode i is not seed + i; replay needs an all-success collection")
+    seed0 = int(g.attrs.get("seed", 0))
+    sim = SimRobot(task or str(g.attrs["task"]), seed=seed0)
+    ticks = int(round(sim.control_hz * 0.1))
+    ok = []
+    try:
+        for e in range(min(episodes, len(ends))):
+            sim.reset(seed0 + e)
+            prev = sim.read_state().as_action()
+            for a in act[starts[e]:ends[e]]:
+                for j in range(1, ticks + 1):
+                    sim.command(prev + (j / ticks) * (a - prev))
+                    sim.advance()
+                prev = a
+                if sim.done():
+                    break
+            while not sim.done():
+                sim.command(prev)
+                sim.advance()
+            ok.append(bool(sim.success()))
+    finally:
+        sim.close()
+    return {"episodes": len(ok), "sr": float(np.mean(ok)) if ok else float("nan"), "seeds_from": seed0}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m lago.eval.policy_check", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
@@ -110,6 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--t-a", type=int, default=8, help="closed loop: actions executed per chunk (default 8)")
     p.add_argument("--seed", type=int, default=1000, help="closed loop: seed of the first episode")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--replay-demos", type=int, default=0,
+                   help="also replay the first N demonstrations of --data on their own seeds (0: skip)")
     args = p.parse_args(argv)
     import torch
 
@@ -125,6 +167,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         import zarr
 
         task = str(zarr.open_group(args.data, mode="r").attrs["task"])
+    if args.replay_demos:
+        if not args.data:
+            print("--replay-demos needs --data", file=sys.stderr)
+            return 2
+        out["replay_demos"] = replay_demos(args.data, args.replay_demos, task)
     if args.episodes:
         if task is None:
             print("--task or --data is needed for the closed-loop check", file=sys.stderr)

@@ -18,11 +18,14 @@ def test_policy_check_reports_open_and_closed_loop(tmp_path):
                     "--down-dims", "16,32", "--out", str(ck), "--threads", "1", "--no-progress", "--json"],
                    cwd=ROOT, check=True, capture_output=True, timeout=120)
     r = subprocess.run([sys.executable, "-m", "lago.eval.policy_check", str(ck), "--data", str(data), "--episodes", "1",
-                        "--windows", "5"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        "--windows", "5", "--replay-demos", "2", "--no-progress"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     ol = out["open_loop"]
     assert ol["windows"] > 0 and ol["pos_err_m"] > 0 and ol["demo_jitter_m"] > 0
+    # the demonstrations' own actions, replayed with the check's execution, do the task
+    assert out["replay_demos"] == {"episodes": 2, "sr": 1.0, "seeds_from": 0}
     cl = out["closed_loop"]
     assert (cl["episodes"], cl["sr"], cl["t_a"]) == (1, 0.0, 8)  # 5 training steps cannot pick a cube
     # what the policy saw, against the training range, per observation component
