@@ -21,9 +21,18 @@ Definitions used here
   min/max -> [-1, 1] normalizer) when a scale is given; ``con_pos`` is the same on the three
   position dims in metres.
 - **ISJ** (paper: ``∫_0^T ||d³A/dt³||²₂ dt``): on the executed (commanded) end-effector position
-  at the control rate: third forward difference divided by dt³, squared L2 norm, times dt,
-  summed. Only interior samples are used (M samples give M-3 jerk values); nothing is padded,
-  because padding with a hold would invent jerk at the rollout's ends. Fewer than 4 samples give 0.
+  at the times the episode log records for each command (``log_t``: the measured send time on
+  the realtime clock, the nominal tick time on the stepped one). The realtime loop skips
+  overdue ticks, so those times are not one control period apart; the jerk of each four
+  consecutive samples is 6 × their third divided difference (the third derivative of the cubic
+  through them, exact for cubic motion on any spacing and the usual ``Δ³p / dt³`` on a uniform
+  grid), and ISJ sums ``||j_i||²`` times the stencil's middle interval (the intervals tile the
+  log once, so the sum is a Riemann sum of the integral). Divided differences rather than
+  resampling onto a uniform grid: interpolation across a skipped stretch would put a kink, and
+  so jerk, where the command had none. A log without times (old logs) falls back to samples one
+  control period apart. Only interior samples are used (M samples give M-3 jerk values);
+  nothing is padded, because padding with a hold would invent jerk at the rollout's ends. Fewer
+  than 4 samples give 0.
 - Run-level CON and ISJ: the mean over rollouts (all rollouts with a defined value, as the paper
   reports them over its 20 rollouts per setting); the means over successful rollouts only are
   reported alongside under ``con_success`` / ``isj_success``.
@@ -181,26 +190,66 @@ def con_pos(committed, new, mask=None, reduce: str = "frobenius") -> float:
 
 
 # ----------------------------------------------------------------------------- ISJ
-def isj(positions, dt: float) -> float:
+def isj(positions, dt: float | None = None, t=None) -> float:
     """ISJ = ∫||d³p/dt³||² dt by finite differences.
 
-    ``positions``: (M, k) samples at a fixed period ``dt`` (s) (or (M,) for one axis). Jerk
-    ``j_i = (p[i+3] - 3 p[i+2] + 3 p[i+1] - p[i]) / dt³`` for i = 0..M-4 (interior only, no
-    padding); ISJ = Σ ||j_i||² dt. Fewer than 4 samples: 0.0 (no jerk can be measured).
+    ``positions``: (M, k) samples (or (M,) for one axis), either at a fixed period ``dt`` (s) or
+    at the times ``t`` (M,) (s, finite and strictly increasing); give exactly one of the two.
+    Uniform: ``j_i = (p[i+3] - 3 p[i+2] + 3 p[i+1] - p[i]) / dt³`` and ISJ = Σ ||j_i||² dt.
+    Times: ``j_i = 6 p[t_i, .., t_i+3]`` (third divided difference) and ISJ = Σ ||j_i||² (t_i+2 -
+    t_i+1), which is the uniform formula when the times are ``dt`` apart. i = 0..M-4 (interior
+    only, no padding). Fewer than 4 samples: 0.0 (no jerk can be measured).
     """
     p = np.asarray(positions, dtype=np.float64)
     if p.ndim == 1:
         p = p[:, None]
     if p.ndim != 2:
         raise ValueError(f"positions: expected shape (M, k), got {p.shape}")
-    if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
+    if (dt is None) == (t is None):
+        raise ValueError("isj: give either dt (a fixed period) or t (the sample times), not both or neither")
+    if dt is not None and not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt: must be a positive finite number, got {dt!r}")
     if not np.all(np.isfinite(p)):
         raise ValueError("positions: non-finite sample")
+    if t is not None:
+        tt = np.asarray(t, dtype=np.float64)
+        if tt.shape != (p.shape[0],):
+            raise ValueError(f"t: expected shape ({p.shape[0]},) to match positions, got {tt.shape}")
+        if not np.all(np.isfinite(tt)):
+            raise ValueError("t: non-finite sample time")
+        if np.any(np.diff(tt) <= 0):
+            raise ValueError("t: sample times must be strictly increasing")
     if p.shape[0] < 4:
         return 0.0
-    j = np.diff(p, n=3, axis=0) / dt**3
-    return float(np.sum(j * j) * dt)
+    if t is None:
+        j = np.diff(p, n=3, axis=0) / dt**3
+        return float(np.sum(j * j) * dt)
+    d1 = np.diff(p, axis=0) / np.diff(tt)[:, None]
+    d2 = np.diff(d1, axis=0) / (tt[2:] - tt[:-2])[:, None]
+    j = 6.0 * np.diff(d2, axis=0) / (tt[3:] - tt[:-3])[:, None]
+    return float(np.sum(np.sum(j * j, axis=1) * np.diff(tt)[1:-1]))
+
+
+def _log_times(npz: dict, m: int) -> tuple[np.ndarray | None, np.ndarray]:
+    """The command times of an episode log, for the jerk metrics.
+
+    Returns (t, keep): ``t`` the kept samples' ``log_t`` (None when the log has no times: an old
+    log, the caller falls back to the control period) and ``keep`` (m,) bool, the log rows to
+    use. A row whose time is non-finite, or not after the last kept one, is left out: its command
+    is real but its time is not, and one bad stamp must not void the episode's metric. ``log_t``
+    of another length than the log's ``m`` rows is a ValueError.
+    """
+    raw = npz.get("log_t")
+    if raw is None or np.asarray(raw).size == 0:
+        return None, np.ones(m, dtype=bool)
+    t = np.asarray(raw, dtype=np.float64).reshape(-1)
+    if t.size != m:
+        raise ValueError(f"npz: log_t has {t.size} samples, log_cmd {m}")
+    finite = np.isfinite(t)
+    # the last kept time is the running maximum of the finite times before each row
+    before = np.maximum.accumulate(np.r_[-np.inf, np.where(finite, t, -np.inf)[:-1]])
+    keep = finite & (t > before)
+    return t[keep], keep
 
 
 def path_shape(positions, stride: int = 10, min_move: float = 0.005, align_cos: float = 0.95) -> dict:
@@ -293,15 +342,20 @@ def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | No
     """Metrics of one rollout from its log arrays (``npz``) and summary (``summary``).
 
     ``scale``: the action normalizer's (lo, hi) for CON on normalized actions; without it CON is
-    on raw actions (``con_space`` says which). ``dt_control``: control period (s) for ISJ; None
-    estimates it as the median spacing of ``log_t``.
+    on raw actions (``con_space`` says which). The jerk metrics use the log's command times
+    ``log_t`` (see :func:`isj`); rows with a non-finite time, or one not after the previous kept
+    time, are left out of them (counted in ``isj_dropped``; NaN jerk metrics where fewer than
+    four rows are left of a longer log). ``dt_control``: the control period
+    (s), used only for a log without ``log_t`` (old logs: samples taken one period apart); None
+    there is a ValueError. ``dt_action``: the action period (s), for ``isj_action`` on a log
+    without ``log_step``; the old-log fallback also takes its samples ``dt_action`` apart.
     Keys: episode, seed, task, outcome, success, time_s, con, con_pos_m, con_space, isj (on the
-    commanded position ``log_cmd[:, :3]`` at the control rate), isj_action (the same command sampled
-    at the action period ``dt_action``: the scale of action-level ISJ, which does not see the
-    per-tick limiting the control-rate figure is dominated by), isj_ee (on the measured
-    ``log_ee_pos``), collisions,
-    starvation, stale, chunks, n_boundaries, n_con (boundaries CON averaged over), sources (counts
-    of accepted chunks per source), deltas (δ of every boundary), stale_deltas.
+    commanded position ``log_cmd[:, :3]`` at the control rate), isj_action (the first command of
+    each action step, by ``log_step``, else every ``dt_action / dt_control``-th: the scale of
+    action-level ISJ, which does not see the per-tick limiting the control-rate figure is
+    dominated by), isj_ee (on the measured ``log_ee_pos``, at the same times), isj_dropped,
+    collisions, starvation, stale, chunks, n_boundaries, n_con (boundaries CON averaged over),
+    sources (counts of accepted chunks per source), deltas (δ of every boundary), stale_deltas.
     """
     for k in ("outcome", "time_s"):
         if k not in summary:
@@ -315,11 +369,13 @@ def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | No
     cmd = np.asarray(npz["log_cmd"], dtype=np.float64)
     if cmd.ndim != 2 or cmd.shape[1] < 3:
         raise ValueError(f"npz: log_cmd must be (M, D>=3), got {cmd.shape}")
-    if dt_control is None:
-        t = np.asarray(npz.get("log_t", []), dtype=np.float64)
-        if t.size < 2:
-            raise ValueError("dt_control: None needs at least two log_t samples to estimate it")
-        dt_control = float(np.median(np.diff(t)))
+    t, keep = _log_times(npz, cmd.shape[0])
+    if t is None and dt_control is None:
+        raise ValueError("dt_control: None needs the log's times (log_t), and this log has none")
+    ee = np.asarray(npz.get("log_ee_pos", np.zeros((0, 3))), dtype=np.float64)
+    if t is not None and ee.size and ee.shape[0] != cmd.shape[0]:
+        raise ValueError(f"npz: log_ee_pos has {ee.shape[0]} rows, log_cmd {cmd.shape[0]}")
+    jerk = _jerk_metrics(cmd, ee, npz.get("log_step"), t, keep, dt_control, dt_action)
     committed = np.asarray(npz["b_committed"], dtype=np.float64)
     new = np.asarray(npz["b_new"], dtype=np.float64)
     accepted = np.asarray(npz["b_accepted"], dtype=bool).reshape(-1)
@@ -337,7 +393,6 @@ def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | No
     else:
         c_all = c_pos = float("nan")
         n_con = 0
-    ee = np.asarray(npz.get("log_ee_pos", np.zeros((0, 3))), dtype=np.float64)
     src_counts = Counter(s for s, a in zip(sources, accepted) if a) if sources else Counter()
     return {
         "episode": int(summary.get("episode", -1)),
@@ -349,9 +404,7 @@ def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | No
         "con": c_all,
         "con_pos_m": c_pos,
         "con_space": "normalized" if scale is not None else "raw",
-        "isj": isj(cmd[:, :3], dt_control),
-        "isj_action": isj(cmd[:: max(1, round(dt_action / dt_control)), :3], dt_action),
-        "isj_ee": isj(ee, dt_control) if ee.size else 0.0,
+        **jerk,
         "collisions": float(summary.get("collisions", 0.0)),
         "starvation": float(summary.get("starvation", 0.0)),
         "stale": float(summary.get("stale", int(np.sum(~accepted)))),
@@ -362,6 +415,29 @@ def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | No
         "deltas": deltas.tolist(),
         "stale_deltas": deltas[~accepted].tolist(),
     }
+
+
+def _jerk_metrics(cmd: np.ndarray, ee: np.ndarray, step, t, keep: np.ndarray, dt_control, dt_action: float) -> dict:
+    """isj, isj_action, isj_ee and isj_dropped of one log (see :func:`episode_metrics`)."""
+    if t is None:  # old log: one sample per control period
+        stride = max(1, round(dt_action / dt_control))
+        return {"isj": isj(cmd[:, :3], dt_control), "isj_action": isj(cmd[::stride, :3], dt_action),
+                "isj_ee": isj(ee, dt_control) if ee.size else 0.0, "isj_dropped": 0}
+    dropped = int(keep.size - keep.sum())
+    if keep.size >= 4 > keep.size - dropped:  # a log long enough to measure, without usable times
+        return {"isj": float("nan"), "isj_action": float("nan"), "isj_ee": float("nan"), "isj_dropped": dropped}
+    c = cmd[keep, :3]
+    st = None if step is None else np.asarray(step).reshape(-1)
+    if st is not None and st.size == keep.size:
+        st = st[keep]
+        first = np.ones(st.size, dtype=bool)
+        first[1:] = st[1:] != st[:-1]  # the first command run in each action step
+    else:  # no step index: every (dt_action / period)-th command, the period estimated if not given
+        period = dt_control if dt_control is not None else (float(np.median(np.diff(t))) if t.size > 1 else dt_action)
+        first = np.zeros(c.shape[0], dtype=bool)
+        first[:: max(1, round(dt_action / period))] = True
+    return {"isj": isj(c, t=t), "isj_action": isj(c[first], t=t[first]),
+            "isj_ee": isj(ee[keep], t=t) if ee.size else 0.0, "isj_dropped": dropped}
 
 
 def _mean_finite(values) -> float:

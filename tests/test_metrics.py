@@ -62,6 +62,117 @@ def test_isj_bad_input():
         M.isj(p, 0.01)
 
 
+def _smooth_path(t):
+    """A smooth 3-D reach: jerk varies along the path (not a cubic, where any grid is exact)."""
+    return np.stack([0.4 + 0.15 * np.sin(1.3 * t), 0.1 * np.cos(2.1 * t) - 0.1, 0.3 + 0.05 * np.sin(0.7 * t + 0.4)], -1)
+
+
+def _skipped_times(rng, dt=0.01, T=6.0, stalls=12, max_skip=15, jitter=0.3):
+    """Send times of a realtime log: ticks dt apart with jitter, and stalls that skip ticks."""
+    n = np.arange(int(round(T / dt)))
+    keep = np.ones(n.size, dtype=bool)
+    for s in rng.integers(5, n.size - max_skip - 5, size=stalls):
+        keep[s:s + rng.integers(1, max_skip + 1)] = False
+    return (n[keep] + rng.uniform(0.0, jitter, size=int(keep.sum()))) * dt
+
+
+def test_isj_uniform_times_match_the_period_formula():
+    rng = np.random.default_rng(0)
+    dt = 0.01
+    t = np.arange(300) * dt
+    p = _smooth_path(t) + rng.normal(0.0, 1e-4, size=(t.size, 3))  # noisy: no formula is exact here
+    assert M.isj(p, t=t) == pytest.approx(M.isj(p, dt), rel=1e-9)
+    assert M.isj(p[:, 0], t=t + 5.0) == pytest.approx(M.isj(p[:, 0], dt), rel=1e-9)  # an offset changes nothing
+    assert M.isj(p[:3], t=t[:3]) == 0.0
+
+
+def test_isj_divided_differences_exact_on_a_cubic_at_any_spacing():
+    rng = np.random.default_rng(1)
+    t = np.cumsum(rng.uniform(0.005, 0.05, size=200))
+    p = np.stack([2.5 * t**3 / 6.0 + 0.3 * t**2, np.zeros_like(t), -t**3], -1)  # |jerk|² = 2.5² + 6²
+    assert M.isj(p, t=t) == pytest.approx((2.5**2 + 36.0) * (t[-2] - t[1]), rel=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_isj_on_logged_times_with_skipped_ticks_stays_close_to_uniform(seed):
+    rng = np.random.default_rng(seed)
+    dt = 0.01
+    t_u = np.arange(int(round(6.0 / dt))) * dt
+    ref = M.isj(_smooth_path(t_u), dt)
+    t = _skipped_times(rng, dt=dt)
+    assert t.size < t_u.size - 12  # ticks were skipped
+    p = _smooth_path(t)
+    assert M.isj(p, t=t) == pytest.approx(ref, rel=0.02)
+    # taking the samples as one period apart is what made the reported figure wrong
+    assert M.isj(p, dt) > 10 * ref
+
+
+def test_isj_times_bad_input():
+    p = np.zeros((10, 3))
+    t = np.arange(10) * 0.01
+    with pytest.raises(ValueError, match="either dt"):
+        M.isj(p)
+    with pytest.raises(ValueError, match="either dt"):
+        M.isj(p, 0.01, t=t)
+    for bad in (np.r_[t[:4], np.nan, t[5:]], np.r_[t[:4], t[3], t[5:]], t[::-1], np.r_[t[:4], np.inf, t[5:]]):
+        with pytest.raises(ValueError, match="t: "):
+            M.isj(p, t=bad)
+    with pytest.raises(ValueError, match="t: expected shape"):
+        M.isj(p, t=t[:-1])
+
+
+def _log_of(t, step_period=0.1):
+    """episode_metrics inputs for a smooth command at the times ``t`` (no chunk boundaries)."""
+    cmd = np.zeros((t.size, 10))
+    cmd[:, :3] = _smooth_path(t)
+    arrays = {"log_t": t, "log_step": np.floor(t / step_period + 1e-9).astype(np.int64), "log_cmd": cmd,
+              "log_ee_pos": cmd[:, :3].copy(), "b_committed": np.zeros((0, 4, 10)), "b_new": np.zeros((0, 4, 10)),
+              "b_delta": np.zeros(0, dtype=np.int64), "b_accepted": np.zeros(0, dtype=bool)}
+    return arrays, {"outcome": "success", "time_s": float(t[-1])}
+
+
+def test_episode_metrics_uses_the_logged_times():
+    dt = 0.01
+    t_u = np.arange(600) * dt
+    a_u, s_u = _log_of(t_u)
+    m_u = M.episode_metrics(a_u, s_u)
+    assert m_u["isj"] == pytest.approx(M.isj(a_u["log_cmd"][:, :3], dt), rel=1e-9)  # uniform: as before
+    assert m_u["isj_action"] == pytest.approx(M.isj(a_u["log_cmd"][::10, :3], 0.1), rel=1e-9)
+    assert m_u["isj_dropped"] == 0
+    a, s = _log_of(_skipped_times(np.random.default_rng(7), dt=dt))
+    m = M.episode_metrics(a, s)
+    assert m["isj"] == pytest.approx(m_u["isj"], rel=0.02)
+    assert m["isj_ee"] == pytest.approx(m_u["isj_ee"], rel=0.05)
+    assert m["isj_action"] == pytest.approx(m_u["isj_action"], rel=0.1)
+    # an old log without times: one sample per control period (dt_control), as before
+    old = {k: v for k, v in a.items() if k != "log_t"}
+    assert M.episode_metrics(old, s)["isj"] == pytest.approx(M.isj(a["log_cmd"][:, :3], dt), rel=1e-9)
+    assert M.episode_metrics(old, s, dt_control=0.02)["isj"] == pytest.approx(M.isj(a["log_cmd"][:, :3], 0.02), rel=1e-9)
+    with pytest.raises(ValueError, match="dt_control"):
+        M.episode_metrics(old, s, dt_control=None)
+
+
+def test_episode_metrics_skips_samples_with_bad_times():
+    t = np.arange(600) * 0.01
+    a, s = _log_of(t)
+    clean = M.episode_metrics(a, s)
+    bad = dict(a, log_t=t.copy())
+    bad["log_t"][100] = np.nan  # a lost stamp
+    bad["log_t"][200] = bad["log_t"][199]  # a repeated one
+    bad["log_t"][300] = bad["log_t"][250]  # one that goes back
+    bad["log_t"][400] = np.inf
+    m = M.episode_metrics(bad, s)
+    assert m["isj_dropped"] == 4
+    assert np.isfinite(m["isj"]) and m["isj"] == pytest.approx(clean["isj"], rel=0.02)
+    assert np.isfinite(m["isj_action"]) and np.isfinite(m["isj_ee"])
+    # no usable time at all: undefined (NaN, left out of the run mean), never a crash
+    none = M.episode_metrics(dict(a, log_t=np.full(t.size, np.nan)), s)
+    assert math.isnan(none["isj"]) and math.isnan(none["isj_ee"]) and none["isj_dropped"] == t.size
+    assert M.aggregate([none, clean])["isj"] == pytest.approx(clean["isj"])
+    with pytest.raises(ValueError, match="log_t"):
+        M.episode_metrics(dict(a, log_t=t[:-1]), s)
+
+
 # ----------------------------------------------------------------------------- CON
 def _blocks(rng, B=3, T_f=4, D=10):
     committed = rng.uniform(-0.5, 0.5, size=(B, T_f, D))
