@@ -1,8 +1,10 @@
 """config/zenoh/acl_router.json5 on a real router (loopback): who may publish the guarded topics.
 
 Only the ``inference`` user may publish ``lago/*/chunk/policy`` and only ``robot_sim`` may
-publish ``lago/*/policy/request``; everyone with credentials may publish the open topics and
-subscribe to everything; a session without valid credentials does not open.
+publish ``lago/*/policy/request`` and ``lago/*/fault``; everyone with credentials may publish
+the open topics and subscribe to everything else; only ``operator`` (``lago clear-fault``) may
+publish ``lago/*/control/clear_fault``, only ``robot_sim`` receives it, and ``operator`` may
+otherwise only read ``lago/*/fault``; a session without valid credentials does not open.
 
 Ordering makes "never arrives" checkable without sleeping: each publisher sends its guarded put
 and then a marker on an open topic over the same session. One session's puts at one priority
@@ -17,6 +19,7 @@ import sys
 import threading
 
 import pytest
+import zenoh
 
 from common.config import UsrPwdConfig, ZenohConfig
 from common.transport import open_session
@@ -25,7 +28,7 @@ from tests.conftest import free_port, wait_until
 from tests.deploy import ROOT, _env
 
 USERS = {"robot_sim": "pw-robot", "inference": "pw-inference", "planner": "pw-planner", "refiner": "pw-refiner",
-         "status": "pw-status"}
+         "status": "pw-status", "operator": "pw-operator"}
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +76,22 @@ class Inbox:
             return [p for k, p in self.got if k == key]
 
 
+class Declared:
+    """Puts through declared publishers, as ``common.transport`` sends them (express, blocking):
+    the path ``lago clear-fault`` and robot_sim use, which may depend on the router announcing a
+    matching subscriber."""
+
+    def __init__(self, session):
+        self._session = session
+        self._pubs: dict = {}
+
+    def put(self, key: str, payload: bytes) -> None:
+        if key not in self._pubs:
+            self._pubs[key] = self._session.declare_publisher(key, express=True,
+                                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        self._pubs[key].put(payload)
+
+
 def _send_until_seen(pub, inbox: Inbox, key: str, payload: bytes, timeout: float = 10.0) -> bool:
     """Put until the subscriber has it (subscriptions take a moment to reach the router)."""
     return wait_until(lambda: pub.put(key, payload) or inbox.has(payload), timeout, interval=0.1)
@@ -100,6 +119,43 @@ def test_only_inference_publishes_chunk_policy_and_only_the_executor_requests(ac
         assert set(inbox.payloads(req)) == {b"request-from-executor"}
     finally:
         for s in (listener, inf, rogue, executor):
+            s.close()
+
+
+def test_only_the_operator_clears_a_fault_and_only_robot_sim_hears_it(acl_router):
+    ep = acl_router
+    operator, executor = _session(ep, "operator"), _session(ep, "robot_sim")
+    planner, status = _session(ep, "planner"), _session(ep, "status")
+    try:
+        fault, clear, state = "lago/r1/fault", "lago/r1/control/clear_fault", "lago/r1/exec/state"
+        # the planner asks for clear_fault before the topics it may read: the router takes one
+        # session's declarations in order, so once fault arrives the clear_fault one is settled
+        eaves = Inbox(planner, [clear, fault, state])
+        ops = Inbox(operator, [fault])
+        robot = Inbox(executor, [clear, fault, state])
+        op_pub, ex_pub = Declared(operator), Declared(executor)
+        # robot_sim's latch reaches the operator and the services
+        assert _send_until_seen(ex_pub, ops, fault, b"fault-from-robot_sim"), "the operator never saw the fault"
+        assert _send_until_seen(ex_pub, eaves, fault, b"fault-to-services"), "a service never saw the fault"
+        # the operator's clear reaches robot_sim ...
+        assert _send_until_seen(op_pub, robot, clear, b"clear-from-operator"), "robot_sim never got the clear"
+        # ... and no one else: had the router routed it to the planner too, it would be queued on
+        # the planner's link before this later put
+        assert _send_until_seen(executor, eaves, state, b"marker-after-clear")
+        assert eaves.payloads(clear) == []
+        # services may neither clear the latch nor forge it (markers on an open topic, as above)
+        for name, s in (("planner", planner), ("status", status)):
+            s.put(clear, b"clear-from-" + name.encode())
+            s.put(fault, b"fault-from-" + name.encode())
+            assert _send_until_seen(s, robot, state, b"marker-" + name.encode()), f"{name}'s open-topic put never arrived"
+        # the operator may not publish a service topic (its later clear proves the session works)
+        op_pub.put(state, b"state-from-operator")
+        assert _send_until_seen(op_pub, robot, clear, b"clear-again")
+        assert set(robot.payloads(clear)) == {b"clear-from-operator", b"clear-again"}
+        assert set(robot.payloads(fault)) <= {b"fault-from-robot_sim", b"fault-to-services"}
+        assert b"state-from-operator" not in robot.payloads(state)
+    finally:
+        for s in (operator, executor, planner, status):
             s.close()
 
 
