@@ -12,19 +12,20 @@
 #   ca.pem, ca-key.pem                  the local certificate authority
 #   router.pem, router-key.pem          the router's server certificate (CN lago-router, SANs above)
 #   client-<name>.pem, -key.pem         client certificates, CN lago-<name>, for
-#                                       robot_sim, inference, planner, refiner, status
+#                                       robot_sim, inference, planner, refiner, status, and
+#                                       operator (`lago clear-fault`)
 #   rogue-ca.pem, rogue-ca-key.pem      ANOTHER authority, not trusted by the router
 #   rogue-client.pem, -key.pem          a client certificate signed by the other authority
 #                                       (CN lago-inference: right name, wrong issuer)
 #   usrpwd.txt                          a Zenoh user/password dictionary (user:password per
-#                                       line) with random passwords for the same five users
+#                                       line) with random passwords for the same users
 # Existing files are kept (re-running only adds what is missing); delete OUT_DIR to start over.
 set -euo pipefail
 
 OUT=${1:-certs}
 NAMES=${2:-robot-host,localhost,127.0.0.1}
 DAYS=${LAGO_CERT_DAYS:-825}
-CLIENTS=(robot_sim inference planner refiner status)
+CLIENTS=(robot_sim inference planner refiner status operator)
 
 command -v openssl >/dev/null || { echo "make_certs.sh: openssl not found" >&2; exit 1; }
 mkdir -p "$OUT"
@@ -76,11 +77,11 @@ done
 new_ca rogue-ca "Some other CA"
 new_leaf rogue-client lago-inference rogue-ca clientAuth "DNS:lago-inference"
 
-if [ ! -f "$OUT/usrpwd.txt" ]; then
-  for c in "${CLIENTS[@]}"; do
-    echo "$c:$(openssl rand -hex 16)"
-  done >"$OUT/usrpwd.txt"
-fi
+# add a random password for every user the dictionary lacks (an older one may predate operator)
+touch "$OUT/usrpwd.txt"
+for c in "${CLIENTS[@]}"; do
+  grep -q "^$c:" "$OUT/usrpwd.txt" || echo "$c:$(openssl rand -hex 16)" >>"$OUT/usrpwd.txt"
+done
 rm -f "$OUT"/*.srl
 chmod 644 "$OUT"/*.pem
 chmod 600 "$OUT"/*-key.pem "$OUT/usrpwd.txt"
