@@ -49,6 +49,7 @@ def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8
     """Synchronous rollouts; besides the success rate, how far the normalized observations the
     policy saw left the training range [-1, 1]: per observation component, the largest |x_n|
     over all rollouts, and the fraction of steps with any |x_n| > 1.1."""
+    from services.robot_sim.expert import execute_step
     from services.robot_sim.sim import SimRobot
 
     sim = SimRobot(task, seed=seed)
@@ -71,9 +72,7 @@ def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8
             while not sim.done():
                 acts, _ = policy.predict(np.stack(hist[-policy.n_obs_steps:]), None, seed=seed + step)
                 for a in acts[:T_a]:
-                    for j in range(1, ticks + 1):
-                        sim.command(prev + (j / ticks) * (a - prev))
-                        sim.advance()
+                    execute_step(sim, prev, a, ticks)
                     prev, step = a, step + 1
                     hist.append(sim.observe().lowdim)
                     if sim.done():
@@ -107,6 +106,7 @@ def replay_demos(data: str, episodes: int, task: str | None = None) -> dict:
     scheme reproduce the demonstrations; a policy that fails can then be blamed alone."""
     import zarr
 
+    from services.robot_sim.expert import execute_step
     from services.robot_sim.sim import SimRobot
 
     g = zarr.open_group(data, mode="r")
@@ -125,9 +125,7 @@ def replay_demos(data: str, episodes: int, task: str | None = None) -> dict:
             sim.reset(seed0 + e)
             prev = sim.read_state().as_action()
             for a in act[starts[e]:ends[e]]:
-                for j in range(1, ticks + 1):
-                    sim.command(prev + (j / ticks) * (a - prev))
-                    sim.advance()
+                execute_step(sim, prev, a, ticks)
                 prev = a
                 if sim.done():
                     break

@@ -285,6 +285,14 @@ class Expert:
         return [approach, grasp, carry, place]
 
 
+def execute_step(sim, prev: np.ndarray, a: np.ndarray, ticks: int) -> None:
+    """Run one 10 Hz step: reach action ``a`` from ``prev`` by linear interpolation over ``ticks``
+    control ticks (how demonstrations are recorded, and how the in-process checks replay them)."""
+    for j in range(1, ticks + 1):
+        sim.command(prev + (j / ticks) * (a - prev))
+        sim.advance()
+
+
 def rollout(sim, expert: Expert, max_steps: int | None = None, images: bool = False) -> dict:
     """Run one expert episode at 10 Hz; 100 Hz control interpolates linearly between actions.
 
@@ -306,9 +314,7 @@ def rollout(sim, expert: Expert, max_steps: int | None = None, images: bool = Fa
         if images:
             for c, im in o.images.items():
                 imgs.setdefault(c, []).append(im)
-        for j in range(1, ticks + 1):
-            sim.command(prev + (j / ticks) * (a - prev))
-            sim.advance()
+        execute_step(sim, prev, a, ticks)
         prev = a
         if sim.failed():
             break
