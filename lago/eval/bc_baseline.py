@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from services.inference.dataset import NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset, derive_obs
+from services.inference.train import TrainConfig
 
 __all__ = ["RegressorConfig", "RegressorPolicy", "train_regressor", "main"]
 
@@ -38,8 +39,9 @@ class RegressorConfig:
     steps: int = 4000
     batch: int = 256
     lr: float = 1e-3
-    norm: str = "limits"
-    obs_features: str = "absolute"
+    # the policies' own training defaults, so the baseline sees what they see
+    norm: str = TrainConfig.norm
+    obs_features: str = TrainConfig.obs_features
     seed: int = 0
 
 

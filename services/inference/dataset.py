@@ -251,8 +251,9 @@ class ReplayDataset:
     def __len__(self) -> int:
         return int(self.idx_t.shape[0])
 
-    def fit_normalizer(self, mode: str = "limits") -> Normalizer:
-        """Fit on the training episodes; ``mode`` is one of NORM_MODES (module docstring)."""
+    def fit_normalizer(self, mode: str) -> Normalizer:
+        """Fit on the training episodes; ``mode`` is one of NORM_MODES (module docstring; the
+        training default is TrainConfig.norm)."""
         if mode not in NORM_MODES:
             raise ValueError(f"norm: expected one of {NORM_MODES}, got {mode!r}")
         rows = np.concatenate(

@@ -79,8 +79,10 @@ class TrainConfig:
     stop_after: int | None = None  # end this run early at this step (checkpointed); resume later
     progress: bool = True
     # Normalization mode (services.inference.dataset.NORM_MODES); saved with the checkpoint's
-    # normalizer, so a checkpoint keeps whatever it was trained with.
-    norm: str = "limits"
+    # normalizer, so a checkpoint keeps whatever it was trained with. rot_identity: min-max
+    # scaling of near-constant rot6d entries amplified them up to ~900x, and the same regressor
+    # did pick_place 9/10 with rot_identity against 4/10 with limits (reports/training.md).
+    norm: str = "rot_identity"
     # Observation features (services.inference.dataset.OBS_FEATURES), saved in the model config.
     obs_features: str = "absolute"
     # Train on the first N demonstrations only (None: all); the overfit diagnostic uses it.

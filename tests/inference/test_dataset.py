@@ -64,7 +64,7 @@ def test_goal_labels_are_next_gripper_event(raw):
 
 def test_normalizer_fit_and_roundtrip(ds_path, raw, tmp_path):
     ds = ReplayDataset(ds_path)
-    n = ds.fit_normalizer()
+    n = ds.fit_normalizer("limits")
     a = n.normalize("action", raw["action"])
     rng = raw["action"].max(0) - raw["action"].min(0)
     varying = rng > 1e-4
@@ -83,7 +83,7 @@ def test_normalizer_fit_and_roundtrip(ds_path, raw, tmp_path):
 
 def test_normalizer_fitted_on_train_episodes_only(ds_path, raw):
     ds = ReplayDataset(ds_path, episodes=[0])
-    n = ds.fit_normalizer()
+    n = ds.fit_normalizer("limits")
     a = n.normalize("action", raw["action"][:L])
     v = (raw["action"][:L].max(0) - raw["action"][:L].min(0)) > 1e-4
     np.testing.assert_allclose(a.max(0)[v], 1, atol=1e-5)

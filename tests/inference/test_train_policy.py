@@ -160,8 +160,10 @@ def test_tiny_model_overfits_one_demonstration(tmp_path):
     from services.inference.model import PolicyNet
 
     data = write_synthetic_dataset(tmp_path / "one.zarr", n_episodes=1, length=20, seed=3)
+    # min-max normalization, as when the tolerances below were set: the synthetic rotation is
+    # constant, so rot_identity would leave the model an exact +-1 target at the clip boundary
     ck = train(_cfg(data, tmp_path / "of", steps=400, batch=32, lr=1e-3, down_dims=(64, 128), step_embed_dim=32,
-                    goal_hidden=64, cond_embed_dim=32, warmup=30, ckpt_every=400))
+                    goal_hidden=64, cond_embed_dim=32, warmup=30, ckpt_every=400, norm="limits"))
     log = [json.loads(x)["l_dp"] for x in (tmp_path / "of" / "log.jsonl").read_text().splitlines()]
     assert np.mean(log[:10]) > 10 * np.mean(log[-20:]), (np.mean(log[:10]), np.mean(log[-20:]))
     g = zarr.open_group(str(data), mode="r")
