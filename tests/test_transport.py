@@ -129,6 +129,19 @@ def test_async_bridge_latest_only_and_bounded_fifo(router, client):
         while time.monotonic() < deadline and (client.counters.get("rx/chunk/policy") < 10
                                                 or client.counters.get("rx/exec/state") < base + 50):
             await asyncio.sleep(0.01)
+        # ExecState is published with congestion control "drop": on a loaded machine the end of a
+        # 50-put burst can be dropped at the sender. Re-send the newest until one arrives, so the
+        # check below is of the receiver's latest-only queue, not of the sender's drops.
+        for _ in range(100):
+            if client.counters.get("rx/exec/state") >= base + 50:
+                break
+            n = client.counters.get("rx/exec/state")
+            spub.put(state(50))
+            t_end = time.monotonic() + 0.2
+            while time.monotonic() < t_end and client.counters.get("rx/exec/state") == n:
+                await asyncio.sleep(0.01)
+            if client.counters.get("rx/exec/state") > n:
+                break
         await asyncio.sleep(0.05)
         s = await latest.get(timeout=2)
         assert s is not None and s.step == 50 and len(latest) == 0
