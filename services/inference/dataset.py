@@ -42,9 +42,12 @@ RANGE_EPS = 1e-4
 NORM_MODES = ("limits", "rot_identity")
 # rot6d entries of the 10-D action [pos(3), rot6d(6), gripper(1)]
 ACTION_ROT_DIMS = tuple(range(3, 9))
-
-
 OBS_FEATURES = ("absolute", "relative")
+
+
+def _task_position(name: str, n: int) -> bool:
+    """A 3-D task position that ``relative`` features express relative to the hand."""
+    return name.endswith("_pos") and name != "ee_pos" and n == 3
 
 
 def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
@@ -66,7 +69,7 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     extra, i = [], 0
     for name, n in obs_keys:
         n = int(n)
-        if str(name).endswith("_pos") and str(name) != "ee_pos" and n == 3:
+        if _task_position(str(name), n):
             extra.append(obs[..., i:i + 3] - ee)
         i += n
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
@@ -76,7 +79,7 @@ def derived_obs_keys(obs_keys, mode: str = "absolute") -> list[tuple[str, int]]:
     """The layout of :func:`derive_obs`'s output: ``obs_keys`` then ``<name>_rel`` per appended position."""
     keys = [(str(k), int(n)) for k, n in obs_keys]
     if mode == "relative":
-        keys += [(f"{k}_rel", 3) for k, n in keys if k.endswith("_pos") and k != "ee_pos" and n == 3]
+        keys += [(f"{k}_rel", 3) for k, n in keys if _task_position(k, n)]
     return keys
 
 

@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .dataset import OBS_FEATURES
+
 __all__ = [
     "ModelConfig",
     "SinusoidalPosEmb",
@@ -81,6 +83,8 @@ class ModelConfig:
         self.crop_size = None if self.crop_size is None else tuple(self.crop_size)
         self.image_widths = tuple(self.image_widths)
         self.obs_keys = tuple((str(k), int(n)) for k, n in self.obs_keys)
+        if self.obs_features not in OBS_FEATURES:
+            raise ValueError(f"obs_features must be one of {OBS_FEATURES}, got {self.obs_features!r}")
         if self.obs_features != "absolute" and not self.obs_keys:
             raise ValueError(f"obs_features {self.obs_features!r} needs obs_keys")
         if len(self.down_dims) < 1:
