@@ -118,15 +118,23 @@ def test_async_bridge_latest_only_and_bounded_fifo(router, client):
             spub.put(state(0))
             if await latest.get(timeout=0.05) is not None:
                 break
-        await asyncio.sleep(0.1)  # stragglers of the route probe land before the count starts
+        # the same for the FIFO topic: its route may come up later than the state topic's
+        for i in range(200):
+            cpub.put(chunk(1000 + i))
+            if await fifo.get(timeout=0.05) is not None:
+                break
+        await asyncio.sleep(0.1)  # stragglers of the route probes land before the count starts
+        while fifo.get_nowait() is not None:
+            pass
         base = client.counters.get("rx/exec/state")
+        base_rx, base_drop = client.counters.get("rx/chunk/policy"), client.counters.get("dropped/chunk/policy")
         for i in range(1, 51):
             spub.put(state(i))
         for i in range(10):
             cpub.put(chunk(i))
         # let the callback thread hand everything over without consuming
         deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and (client.counters.get("rx/chunk/policy") < 10
+        while time.monotonic() < deadline and (client.counters.get("rx/chunk/policy") < base_rx + 10
                                                 or client.counters.get("rx/exec/state") < base + 50):
             await asyncio.sleep(0.01)
         # ExecState is published with congestion control "drop": on a loaded machine the end of a
@@ -149,7 +157,7 @@ def test_async_bridge_latest_only_and_bounded_fifo(router, client):
         while (m := fifo.get_nowait()) is not None:
             ids.append(m.request_id)
         assert ids == [6, 7, 8, 9]  # newest four kept, oldest dropped and counted
-        assert client.counters.get("dropped/chunk/policy") == 6
+        assert client.counters.get("dropped/chunk/policy") - base_drop == 6
 
     try:
         asyncio.run(scenario())
