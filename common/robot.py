@@ -21,6 +21,19 @@ import numpy as np
 ACTION_DIM = 10
 
 
+def check_action(action) -> np.ndarray:
+    """A driver's ``command`` argument as a float64 copy, or a ValueError naming what is wrong
+    (shape, non-finite values, a zero rot6d column)."""
+    a = np.array(action, dtype=np.float64)
+    if a.shape != (ACTION_DIM,):
+        raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("action contains non-finite values")
+    if np.linalg.norm(a[3:6]) < 1e-6 or np.linalg.norm(a[6:9]) < 1e-6:
+        raise ValueError("action rot6d columns must be non-zero")
+    return a
+
+
 @dataclass(frozen=True)
 class RobotState:
     """What the executor needs each tick."""

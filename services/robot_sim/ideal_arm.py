@@ -42,7 +42,7 @@ import mujoco  # noqa: E402
 import numpy as np
 
 from common.geometry import matrix_to_quat, matrix_to_rot6d, rot6d_to_matrix
-from common.robot import ACTION_DIM, Observation, Robot, RobotState
+from common.robot import Observation, Robot, RobotState, check_action
 from services.robot_sim.arm import FINGER_MAX, ArmConfig, ArmController
 from services.robot_sim.tasks import make_task
 from services.robot_sim.tasks.base import TaskEpisode, segment_box_intersects
@@ -203,14 +203,8 @@ class IdealArm(TaskEpisode, Robot):
                           gripper=float(np.clip(self._grip, 0.0, 1.0)))
 
     def command(self, action: np.ndarray) -> None:
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("action contains non-finite values")
-        if np.linalg.norm(a[3:6]) < 1e-6 or np.linalg.norm(a[6:9]) < 1e-6:
-            raise ValueError("action rot6d columns must be non-zero")
-        self._queue.append(a.copy())
+        a = check_action(action)
+        self._queue.append(a)
 
     def advance(self) -> None:
         # the command sent latency_ticks ticks ago takes effect now
@@ -383,15 +377,9 @@ class ServoArm(IdealArm):
 
     def command(self, action: np.ndarray) -> None:
         t = time.perf_counter()
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("action contains non-finite values")
-        if np.linalg.norm(a[3:6]) < 1e-6 or np.linalg.norm(a[6:9]) < 1e-6:
-            raise ValueError("action rot6d columns must be non-zero")
+        a = check_action(action)
         with self._lock:
-            self._pending.append((t, a.copy()))
+            self._pending.append((t, a))
             if self.record_commands:
                 self._received.append((t, a.copy(), self._resets))
 

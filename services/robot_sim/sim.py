@@ -17,7 +17,7 @@ import mujoco  # noqa: E402
 import numpy as np
 
 from common.geometry import rot6d_to_matrix
-from common.robot import ACTION_DIM, Observation, Robot, RobotState
+from common.robot import Observation, Robot, RobotState, check_action
 from services.robot_sim.arm import ArmConfig, ArmController
 from services.robot_sim.tasks import make_task
 from services.robot_sim.tasks.base import TaskEpisode
@@ -111,14 +111,8 @@ class SimRobot(TaskEpisode, Robot):
                           gripper=self.arm.gripper())
 
     def command(self, action: np.ndarray) -> None:
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("action contains non-finite values")
-        if np.linalg.norm(a[3:6]) < 1e-6 or np.linalg.norm(a[6:9]) < 1e-6:
-            raise ValueError("action rot6d columns must be non-zero")
-        self._target = a.copy()
+        a = check_action(action)
+        self._target = a
 
     def advance(self) -> None:
         a = self._target
