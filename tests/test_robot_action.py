@@ -10,7 +10,7 @@ GOOD = np.array([0.5, 0.0, 0.3, 1, 0, 0, 0, 1, 0, 1.0])
 
 def test_a_good_action_comes_back_as_a_float64_copy():
     a = check_action(GOOD.astype(np.float32))
-    assert a.dtype == np.float64 and np.array_equal(a, GOOD)
+    assert a.dtype == np.float64 and np.allclose(a, GOOD, atol=1e-7)
     src = GOOD.copy()
     out = check_action(src)
     out[0] = 9.0
