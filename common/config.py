@@ -84,6 +84,12 @@ class LimitsConfig(_Strict):
     workspace_hi: tuple[float, float, float] = (0.80, 0.45, 0.60)
     v_max: float = Field(0.6, gt=0)  # m/s per axis
     a_max: float = Field(3.0, gt=0)  # m/s^2 per axis
+    #: following-error stop: the measured end effector more than ``following_error_m`` from the
+    #: last command for ``following_error_s`` (wall-clock on the realtime clock) brakes the robot
+    #: to a hold and latches, as a driver fault does. Normal tracking lag in the simulator stays
+    #: under 0.08 m (reports/reliability.md); pressing against an obstacle reaches 0.3 m
+    following_error_m: float = Field(0.15, gt=0)
+    following_error_s: float = Field(0.1, gt=0)
 
 
 class WatchdogConfig(_Strict):

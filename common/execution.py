@@ -44,12 +44,13 @@ import dataclasses
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
-from common.config import WatchdogConfig
+from common.config import LimitsConfig, WatchdogConfig
 from common.clock import (
     StepClock,
     make_clock,
@@ -132,6 +133,7 @@ _COUNTER_NAMES = (
     "rejected_unknown",
     "rejected_old",
     "rejected_duplicate",
+    "rejected_horizon",
     "starvation_events",
     "starvation_ticks",
     "clamps",
@@ -140,8 +142,10 @@ _COUNTER_NAMES = (
     "wait_polls",
     "driver_over_budget",
     "driver_faults",
+    "following_error_stops",
 )
 _WATCHDOG = WatchdogConfig()  # the defaults live in the stack config model
+_LIMITS = LimitsConfig()
 
 
 # =========================================================================== configuration
@@ -175,6 +179,8 @@ class ExecutorConfig:
     driver_budget_ms: float = _WATCHDOG.budget_ms  # watchdog: a driver call's budget
     watchdog_policy: str = _WATCHDOG.policy  # "degrade" | "abort"
     watchdog_abort_after: int = _WATCHDOG.abort_after  # consecutive over-budget ticks before "abort"
+    following_error_m: float = _LIMITS.following_error_m  # measured vs commanded position bound, m
+    following_error_s: float = _LIMITS.following_error_s  # ... held this long (s) before the stop
 
     def __post_init__(self) -> None:
         ticks_per_step(self.dt, self.control_hz)  # raises ValueError naming dt / control_hz
@@ -196,7 +202,7 @@ class ExecutorConfig:
             raise ValueError(f"workspace_hi: must be 3 finite numbers, got {self.workspace_hi!r}")
         if np.any(hi <= lo):
             raise ValueError("workspace_hi: must be > workspace_lo on every axis")
-        for name in ("v_max", "a_max", "action_abs_max"):
+        for name in ("v_max", "a_max", "action_abs_max", "following_error_m", "following_error_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
@@ -243,6 +249,9 @@ class ExecutorConfig:
             v_max=float(limits.v_max),
             a_max=float(limits.a_max),
         )
+        for name in ("following_error_m", "following_error_s"):
+            if hasattr(limits, name):
+                kw[name] = float(getattr(limits, name))
         if watchdog is not None:
             kw.update(driver_budget_ms=float(watchdog.budget_ms), watchdog_policy=str(watchdog.policy),
                       watchdog_abort_after=int(watchdog.abort_after))
@@ -276,7 +285,7 @@ class DriverFault:
     """A latched driver fault: the call that failed, how, and where in the episode."""
 
     call: str  # one of DRIVER_CALLS, or an episode-API call reported by the shell ("reset", "done")
-    kind: str  # "raised" | "nonfinite" | "over_budget"
+    kind: str  # "raised" | "nonfinite" | "over_budget" | "following_error"
     reason: str  # one line for logs and the episode's end event; names the call
     episode: int
     tick: int  # the tick that was running
@@ -337,7 +346,17 @@ class ExecutorState:
     waiting: bool  # stepped mode: the loop is held until the pending chunk arrives
     in_flight: int  # request id awaiting an answer, -1 if none
     counters: dict[str, int]
+    last_request_id: int = -1  # the newest request id issued, -1 if none
     fault: DriverFault | None = None  # the latched driver fault, if any
+
+
+class StreamPosition(NamedTuple):
+    """The executor's own episode, step and newest issued request id (``ChunkOrder``'s state)."""
+
+    episode: int
+    step: int
+    last_request_id: int  # -1: none issued yet
+    stamp_ns: int  # when it was read (monotonic): always current
 
 
 @dataclass(frozen=True)
@@ -478,6 +497,8 @@ class Executor:
         self._ee_acc = np.zeros(3)
         self._prev_meas_vel: np.ndarray | None = None
         self._cmd: np.ndarray | None = None  # last command (10,)
+        self._follow_since: float | None = None  # clock time the following error went over its bound
+        self._follow_max = 0.0
         self._cmd_v = np.zeros(3)
         self._cmd_a = np.zeros(3)
         self._spliced_this_tick = False
@@ -592,6 +613,14 @@ class Executor:
                     )
             if trajectory is not None:
                 ok = ok and isinstance(trajectory, Trajectory) and trajectory.dim == ACTION_DIM
+                if ok and not self._within_horizon(trajectory, t):
+                    # a well-formed trajectory far from the chunk's steps: never evaluated or
+                    # spliced (the step ranges it would span are unbounded)
+                    p.answered = True
+                    self._finish_request(rid)
+                    self._counters["rejected_horizon"] += 1
+                    self._arrived.notify_all()
+                    return "invalid"
                 if ok:
                     # the same sanity bound as plain actions, on its values at the chunk's steps
                     vals = trajectory.evaluate(np.arange(t, t + cfg.T_p, dtype=np.float64))
@@ -620,6 +649,19 @@ class Executor:
             )
             self._arrived.notify_all()
             return "queued"
+
+    def _within_horizon(self, traj: Trajectory, obs_step: int) -> bool:
+        """A chunk's trajectory starts within its own steps (obs_step - 1 .. obs_step + T_p) and
+        lasts at most ``4 T_p`` steps: the refiner's start at the splice step and its length."""
+        T_p = self.cfg.T_p
+        t0, t_end = float(traj.t0), float(traj.t_end)
+        return (math.isfinite(t0) and math.isfinite(t_end) and obs_step - 1 <= t0 <= obs_step + T_p
+                and t_end <= t0 + 4 * T_p)
+
+    def stream_position(self) -> "StreamPosition":
+        """Where the executor's stream is, for the chunk filter in front of :meth:`submit_chunk`."""
+        with self._lock:
+            return StreamPosition(self._episode, self._n // self._R, self._next_request_id - 1, time.monotonic_ns())
 
     def _step_time_now_locked(self) -> float:
         if self.cfg.mode == "stepped":
@@ -746,6 +788,8 @@ class Executor:
             if not _finite_state(st):
                 # never command from it: the stop runs from the command stream alone
                 self._latch("read_state", "nonfinite", f"read_state() returned a non-finite state: {_describe(st)}")
+                return None
+            if self._following_error(st):
                 return None
             self._state = st
             self._update_meas_acc(st)
@@ -898,6 +942,29 @@ class Executor:
             self._latch(over[0], "over_budget",
                         f"watchdog: {over[0]}() took {over[1]:.1f} ms, over the {cfg.driver_budget_ms:g} ms budget, on "
                         f"{self._over_streak} consecutive ticks")
+
+    def _following_error(self, st: RobotState) -> bool:
+        """The servo controller's following-error check: True (and latched) once the measured end
+        effector has been more than ``following_error_m`` from the last command for
+        ``following_error_s``. Whatever the chunks say: a robot that does not go where it is
+        told (a collision, a forged command it cannot follow, a driver that lost its servo) is
+        stopped from the command stream, like any driver fault."""
+        cfg = self.cfg
+        err = float(np.linalg.norm(np.asarray(st.ee_pos, dtype=np.float64) - self._cmd[0:3]))
+        if err <= cfg.following_error_m:
+            self._follow_since = None
+            return False
+        now = self.clock.now()
+        if self._follow_since is None:
+            self._follow_since = now
+        self._follow_max = max(self._follow_max, err)
+        if now - self._follow_since < cfg.following_error_s:
+            return False
+        self._counters["following_error_stops"] += 1
+        self._latch("following", "following_error",
+                    f"following error: the end effector was {err:.3f} m from the command (up to {self._follow_max:.3f} m), "
+                    f"over the {cfg.following_error_m:g} m bound for {now - self._follow_since:.2f} s")
+        return True
 
     def _latch(self, call: str, kind: str, reason: str) -> None:
         """Latch a fault: drop the plan, stop using measurements, start the stop."""
@@ -1441,6 +1508,7 @@ class Executor:
                 waiting=self._waiting_locked(self._n),
                 in_flight=self._in_flight,
                 counters=dict(self._counters),
+                last_request_id=self._next_request_id - 1,
                 fault=self._fault,
             )
 

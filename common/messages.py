@@ -11,7 +11,7 @@ format for implementations in other languages.
 
 from __future__ import annotations
 
-from typing import ClassVar, Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -28,11 +28,27 @@ ACTION_ABS_MAX = 10.0
 #: images are at most 256x256x3 per camera per step, at most 4 observation steps
 IMAGE_MAX_ELEMENTS = 4 * 256 * 256 * 3
 
+#: largest episode, step, request id or scene id on the wire (int32). Receivers also check these
+#: against a window of their own state (``common.transport.ChunkOrder``, the executor)
+INT_MAX = 2**31 - 1
+#: largest stamp, sequence number or counter (int64)
+INT64_MAX = 2**63 - 1
+#: largest step time (``TrajectoryMsg.t0``) and largest trajectory length, in steps
+T0_MAX = float(INT_MAX)
+
 Actions = Array("float32", (None, ACTION_DIM), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX, max_elements=64 * ACTION_DIM)
+#: a position in the robot base frame (m): within the same sanity bound as action positions
+Position = Array("float64", (3,), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX)
+#: a measured velocity (m/s) or acceleration (m/s²): loose, a glitching sensor may read high
 Vec3 = Array("float64", (3,), lo=-1e3, hi=1e3)
 #: (p, v, a) of an action in step time, rows: value, per-step velocity, per-step² acceleration
-StartPVA = Array("float64", (3, ACTION_DIM), lo=-1e3, hi=1e3)
+StartPVA = Array("float64", (3, ACTION_DIM), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX)
 Goal = Array("float32", (3,), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX)
+
+#: an episode, step or id: 0..INT_MAX
+Index = Annotated[int, Field(ge=0, le=INT_MAX)]
+#: a count (counters, histograms): 0..INT64_MAX
+Count = Annotated[int, Field(ge=0, le=INT64_MAX)]
 
 
 class Message(BaseModel):
@@ -46,8 +62,8 @@ class Message(BaseModel):
 
     schema_version: Literal[1] = Field(default=SCHEMA_VERSION, alias="schema")
     robot_id: str = Field(default="", max_length=64)
-    seq: int = Field(default=0, ge=0)
-    stamp_ns: int = Field(default=0, ge=0)
+    seq: int = Field(default=0, ge=0, le=INT64_MAX)
+    stamp_ns: int = Field(default=0, ge=0, le=INT64_MAX)
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -58,7 +74,7 @@ class TrajectoryMsg(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
 
-    t0: float = Field(allow_inf_nan=False)
+    t0: float = Field(ge=0.0, le=T0_MAX, allow_inf_nan=False)
     durations: Array("float64", (None,), lo=1e-6, hi=1e3, max_elements=256)
     coeffs: Array("float64", (None, ACTION_DIM, 6), lo=-1e6, hi=1e6, max_elements=256 * ACTION_DIM * 6)
 
@@ -92,18 +108,18 @@ class PolicyRequest(Message):
     TOPIC: ClassVar[str] = "policy/request"
     LATEST_ONLY: ClassVar[bool] = True  # an older request is obsolete once a newer one exists
 
-    request_id: int = Field(ge=0)
-    episode: int = Field(ge=0)
-    obs_step: int = Field(ge=0)
+    request_id: Index
+    episode: Index
+    obs_step: Index
     obs: Array("float32", (None, None), lo=-1e3, hi=1e3, max_elements=16 * 256)  # (T_o, D_o)
     images: dict[str, Array("uint8", (None, None, None, 3), max_elements=IMAGE_MAX_ELEMENTS)] = Field(
         default_factory=dict, max_length=4
     )
     future_actions: Actions | None = None  # A^c_t, (T_f, D_a), absent on the first request
-    deadline_step: int = Field(ge=0)
+    deadline_step: Index
     #: the step the answer will take effect at, when the executor knows it in advance (stepped
     #: clock: obs_step + d); None in realtime. The planner and refiner splice there.
-    effect_step: int | None = Field(None, ge=0)
+    effect_step: Index | None = None
     #: with ``effect_step``: the committed plan's (p, v, a) there in step time, (3, D_a), or the
     #: hold where nothing is committed. Only this request is in flight, so nothing else can
     #: change the plan there before the answer: the start of the answer is known exactly
@@ -122,15 +138,15 @@ class PolicyChunk(Message):
 
     TOPIC: ClassVar[str] = "chunk/policy"
 
-    request_id: int = Field(ge=0)
-    episode: int = Field(ge=0)
-    obs_step: int = Field(ge=0)
+    request_id: Index
+    episode: Index
+    obs_step: Index
     actions: Actions
     goal: Goal
     variant: str = Field(max_length=32)
     model_id: str = Field(max_length=128)
     inference_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
-    effect_step: int | None = Field(None, ge=0)  # copied from the request
+    effect_step: Index | None = None  # copied from the request
     effect_pva: StartPVA | None = None  # copied from the request
 
     def splice_step(self, state: "ExecState | None", lead: int) -> int:
@@ -189,27 +205,30 @@ class ExecState(Message):
     TOPIC: ClassVar[str] = "exec/state"
     LATEST_ONLY: ClassVar[bool] = True
 
-    episode: int = Field(ge=0)
-    step: int = Field(ge=0)
-    ee_pos: Vec3
+    episode: Index
+    step: Index
+    ee_pos: Position
     ee_vel: Vec3
     ee_acc: Vec3
     gripper: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
-    committed_start_step: int = Field(ge=0)
+    committed_start_step: Index
     committed: Actions  # committed actions for steps committed_start_step, ...
     committed_traj: TrajectoryMsg | None = None  # the refined trajectory being followed, if any
     #: the executor's command stream now: position (m), velocity (m/s), acceleration (m/s²).
     #: Where nothing is committed (before an episode's first chunk) a new chunk starts here, at
     #: the hold the executor commands, not at the measured pose, which settles from tick to tick
     #: and would make the start depend on which state a service happened to see
-    cmd_pos: Vec3 | None = None
+    cmd_pos: Position | None = None
     cmd_vel: Vec3 | None = None
     cmd_acc: Vec3 | None = None
-    active_chunk: int = Field(ge=-1)
-    delta_last: int = Field(ge=-1)
-    t_d: int = Field(ge=0)
-    delta_hist: list[int] = Field(default_factory=list, max_length=64)
-    counters: dict[str, int] = Field(default_factory=dict, max_length=64)
+    active_chunk: int = Field(ge=-1, le=INT_MAX)
+    delta_last: int = Field(ge=-1, le=INT_MAX)
+    t_d: Index
+    delta_hist: list[Count] = Field(default_factory=list, max_length=64)
+    counters: dict[str, Count] = Field(default_factory=dict, max_length=64)
+    #: the newest request id the executor has issued (-1: none yet). A receiver refuses a chunk
+    #: that answers a later id: it cannot be an answer to anything asked
+    last_request_id: int = Field(-1, ge=-1, le=INT_MAX)
 
     def committed_pva(self, step: int) -> np.ndarray | None:
         """(3, 10) value, velocity and acceleration of the committed plan at ``step``, in step time.
@@ -255,7 +274,7 @@ class Obstacle(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
 
     kind: Literal["box", "sphere", "cylinder", "capsule"]
-    pos: Vec3
+    pos: Position
     quat: Array("float64", (4,), lo=-1.0 - 1e-6, hi=1.0 + 1e-6)
     size: Array("float64", (None,), lo=1e-4, hi=10.0, max_elements=3)
 
@@ -285,10 +304,18 @@ class Scene(Message):
     TOPIC: ClassVar[str] = "scene"
     LATEST_ONLY: ClassVar[bool] = True
 
-    scene_id: int = Field(ge=0)
+    scene_id: Index
     obstacles: list[Obstacle] = Field(default_factory=list, max_length=64)
-    workspace_lo: Vec3
-    workspace_hi: Vec3
+    workspace_lo: Position
+    workspace_hi: Position
+
+    @field_validator("workspace_hi")
+    @classmethod
+    def _box(cls, hi: np.ndarray, info) -> np.ndarray:  # noqa: ANN001
+        lo = info.data.get("workspace_lo")
+        if lo is not None and not bool(np.all(hi > lo)):
+            raise ValueError("workspace_hi must exceed workspace_lo on every axis")
+        return hi
 
 
 class EpisodeEvent(Message):
@@ -297,9 +324,9 @@ class EpisodeEvent(Message):
     TOPIC: ClassVar[str] = "episode"
 
     event: Literal["start", "end"]
-    episode: int = Field(ge=0)
+    episode: Index
     task: str = Field(max_length=64)
-    seed: int
+    seed: int = Field(ge=-INT64_MAX - 1, le=INT64_MAX)
     outcome: Literal["success", "failure", "timeout", "aborted"] | None = None
     metrics: dict[str, float] = Field(default_factory=dict, max_length=64)
     #: why an episode was aborted (a driver fault names the driver call), else None
@@ -314,9 +341,9 @@ class FaultStatus(Message):
 
     latched: bool
     call: str | None = Field(None, max_length=32)  # the driver call that failed ("read_state", ...)
-    kind: str | None = Field(None, max_length=32)  # "raised", "nonfinite", "over_budget", "exited"
+    kind: str | None = Field(None, max_length=32)  # "raised", "nonfinite", "over_budget", "following_error", "exited"
     reason: str = Field("", max_length=300)
-    episode: int = Field(-1, ge=-1)  # the episode it happened in, -1 unknown
+    episode: int = Field(-1, ge=-1, le=INT_MAX)  # the episode it happened in, -1 unknown
 
 
 class ClearFault(Message):
@@ -331,7 +358,7 @@ class ClearFault(Message):
 class LatencyStats(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    n: int = Field(ge=0)
+    n: Count
     p50_ms: float = Field(ge=0, allow_inf_nan=False)
     p95_ms: float = Field(ge=0, allow_inf_nan=False)
     p99_ms: float = Field(ge=0, allow_inf_nan=False)
@@ -343,9 +370,9 @@ class Telemetry(Message):
     TOPIC: ClassVar[str] = "telemetry"
 
     service: str = Field(max_length=64)
-    pid: int = Field(ge=0)
+    pid: int = Field(ge=0, le=INT_MAX)
     uptime_s: float = Field(ge=0, allow_inf_nan=False)
-    counters: dict[str, int] = Field(default_factory=dict, max_length=256)
+    counters: dict[str, Count] = Field(default_factory=dict, max_length=1024)
     gauges: dict[str, float] = Field(default_factory=dict, max_length=256)
     latency: dict[str, LatencyStats] = Field(default_factory=dict, max_length=64)
 

@@ -28,7 +28,7 @@ from common.messages import Message
 log = logging.getLogger("lago.transport")
 M = TypeVar("M", bound=Message)
 
-__all__ = ["Transport", "TypedPublisher", "AsyncSubscription", "StampOrder", "ChunkOrder", "zenoh_config", "open_session"]
+__all__ = ["Transport", "TypedPublisher", "AsyncSubscription", "StampOrder", "ChunkOrder", "Refusal", "zenoh_config", "open_session"]
 
 
 def zenoh_config(zc: ZenohConfig, *, mode: str | None = None, listen: list[str] | None = None,
@@ -61,14 +61,22 @@ def open_session(zc: ZenohConfig, **kw: Any) -> zenoh.Session:
 
 
 class Counters:
-    """Thread-safe named counters (the Zenoh callback thread and the loop both write)."""
+    """Thread-safe named counters (the Zenoh callback thread and the loop both write).
 
-    def __init__(self) -> None:
+    At most ``max_names`` distinct names: counters are keyed by topic and reason, and no stream
+    of messages may grow a service's telemetry without bound; increments of further names are
+    counted as ``counters/overflow``.
+    """
+
+    def __init__(self, max_names: int = 512) -> None:
         self._lock = threading.Lock()
         self._c: collections.Counter[str] = collections.Counter()
+        self._max = int(max_names)
 
     def inc(self, name: str, n: int = 1) -> None:
         with self._lock:
+            if name not in self._c and len(self._c) >= self._max:
+                name = "counters/overflow"
             self._c[name] += n
 
     def get(self, name: str) -> int:
@@ -80,66 +88,178 @@ class Counters:
             return dict(self._c)
 
 
+class Refusal:
+    """What an ``accept`` filter returns to refuse a message: falsy, with a short reason that the
+    transport counts as ``stale/<topic>/<reason>`` (a bounded set per filter)."""
+
+    __slots__ = ("reason",)
+
+    def __init__(self, reason: str):
+        self.reason = reason
+
+    def __bool__(self) -> bool:
+        return False
+
+    def __repr__(self) -> str:
+        return f"Refusal({self.reason!r})"
+
+
+_OLD, _DUPLICATE, _AHEAD = Refusal("old"), Refusal("duplicate"), Refusal("stamp_ahead")
+_EPISODE_AHEAD, _STEP_AHEAD, _ID_AHEAD, _LATE = (Refusal("episode_ahead"), Refusal("step_ahead"), Refusal("id_ahead"),
+                                                 Refusal("late"))
+
+
 class StampOrder:
     """``accept`` filter for a topic with one publishing process per robot (``exec/state``,
     ``policy/request``, ``scene``: the executor's host): a message whose sender stamp is not newer
     than the newest accepted one is a duplicate or arrived out of order, and is refused.
 
     Stamps are the sender's monotonic clock, so a restarted publisher on the same host still
-    stamps later than its predecessor. ``on_accept(previous, msg)`` runs for each accepted
-    message (``previous`` is None for the first), under the filter's lock.
+    stamps later than its predecessor. No single message can stop the stream:
+
+    - a stamp that runs ahead of the newest accepted one by more than the time that has passed
+      here (plus ``max_lead_s`` of transport jitter) is refused (``stamp_ahead``): a sender's clock
+      cannot advance faster than ours, whatever host it is on. So is an ``episode`` more than one
+      ahead of the newest (``episode_ahead``; episodes may go back: a new executor process);
+    - refused messages that form a stream of their own (each stamped later than the one before
+      by about the time that passed here, ``resync_n`` of them over ``resync_s``) mean the newest
+      accepted message was not the real stream's (a forged first message, a rebooted sender
+      host): the filter resynchronises on that stream (``resyncs`` counts it). Replays of old
+      messages do not form such a stream.
+
+    ``on_accept(previous, msg)`` runs for each accepted message (``previous`` is None for the
+    first), under the filter's lock. ``clock`` returns ns (tests pass a stepped one).
     """
 
-    def __init__(self, on_accept: Callable[[Any, Any], None] | None = None):
+    def __init__(self, on_accept: Callable[[Any, Any], None] | None = None, *, max_lead_s: float = 1.0,
+                 resync_s: float = 0.5, resync_n: int = 3, clock: Callable[[], int] = time.monotonic_ns):
         self._lock = threading.Lock()
         self.newest: Any = None
         self._on_accept = on_accept
+        self._lead_ns = int(max_lead_s * 1e9)
+        self._resync_ns = int(resync_s * 1e9)
+        self._resync_n = int(resync_n)
+        self._clock = clock
+        self._newest_local = 0  # our clock when ``newest`` was accepted
+        # the refused messages' own stream: (our clock at its first, its last stamp, our clock
+        # at its last, its length)
+        self._chain: tuple[int, int, int, int] | None = None
+        self.resyncs = 0
 
-    def __call__(self, msg: Any) -> bool:
+    def _consistent(self, stamp: int, prev_stamp: int, now: int, prev_local: int) -> bool:
+        return 0 < stamp - prev_stamp <= now - prev_local + self._lead_ns
+
+    def _check(self, msg: Any, now: int) -> Refusal | None:
+        new = self.newest
+        gap = msg.stamp_ns - new.stamp_ns
+        if gap <= 0:
+            return _DUPLICATE if gap == 0 else _OLD
+        if gap > now - self._newest_local + self._lead_ns:
+            return _AHEAD
+        ep, ep_new = getattr(msg, "episode", None), getattr(new, "episode", None)
+        if ep is not None and ep_new is not None and ep > ep_new + 1:
+            return _EPISODE_AHEAD
+        return None
+
+    def _resync(self, msg: Any, now: int) -> bool:
+        """Extend the refused messages' stream with ``msg``; True once it is long enough."""
+        c = self._chain
+        if c is not None and self._consistent(msg.stamp_ns, c[1], now, c[2]):
+            c = (c[0], msg.stamp_ns, now, c[3] + 1)
+        else:
+            c = (now, msg.stamp_ns, now, 1)
+        self._chain = c
+        return c[3] >= self._resync_n and now - c[0] >= self._resync_ns
+
+    def __call__(self, msg: Any) -> bool | Refusal:
+        now = self._clock()
         with self._lock:
-            if self.newest is not None and msg.stamp_ns <= self.newest.stamp_ns:
-                return False
-            prev, self.newest = self.newest, msg
+            if self.newest is not None:
+                refusal = self._check(msg, now)
+                if refusal is not None:
+                    if not self._resync(msg, now):
+                        return refusal
+                    self.resyncs += 1
+            self._chain = None
+            prev, self.newest, self._newest_local = self.newest, msg, now
             if self._on_accept is not None:
                 self._on_accept(prev, msg)
             return True
 
 
 class ChunkOrder:
-    """``accept`` filter for chunks (``chunk/policy``, ``chunk/planned``): refuses an exact
-    duplicate (same request and sender stamp), a chunk older than the newest one accepted in its
-    episode, one of an older episode, and one that can no longer take effect by the newest
+    """``accept`` filter for chunks (``chunk/policy``, ``chunk/planned``, ``chunk/exec``): refuses
+    an exact duplicate (same request and sender stamp), a chunk older than the newest one accepted
+    in its episode, one of an older episode, and one that can no longer take effect by the newest
     ``exec/state`` (δ beyond ``usable`` steps).
+
+    ``state()`` is the receiver's own view of the executor (an ``ExecState``, or anything with
+    ``episode``, ``step`` and ``last_request_id``). Against it, a chunk is also refused when it
+    answers something not yet asked: an episode beyond the next (``episode_ahead``), an
+    observation more than ``step_lead`` steps ahead (``step_ahead``), a request id beyond the
+    newest issued (``id_ahead``, with ``id_lead`` for a state that lags its request). And the
+    newest accepted chunk only bars older ones while the state confirms it: one that a later state
+    still does not confirm (a forged future episode or id that got in) is forgotten as soon as a
+    chunk the state does confirm arrives, so a single message cannot shut out the real stream.
 
     A new answer to the newest request (the executor re-sent it) passes; a copy of any answer
     already accepted does not. ``reset()`` forgets the order, for when the executor's stream
     restarted (its episodes and request ids begin again).
     """
 
-    def __init__(self, usable: int, state: Callable[[], Any] | None = None):
+    def __init__(self, usable: int | None, state: Callable[[], Any] | None = None, *, step_lead: int = 64,
+                 id_lead: int = 2):
         self._lock = threading.Lock()
-        self._usable = int(usable)
+        self._usable = None if usable is None else int(usable)  # None: no lateness check
         self._state = state
+        self._step_lead = int(step_lead)
+        self._id_lead = int(id_lead)
         self._newest: tuple[int, int] | None = None  # (episode, request id)
         self._stamps: set[int] = set()  # sender stamps of the answers accepted for it
+        self._newest_state = 0  # stamp of the state current when ``_newest`` was accepted
+        self.resyncs = 0
 
     def reset(self) -> None:
         with self._lock:
             self._newest = None
             self._stamps = set()
 
-    def __call__(self, msg: Any) -> bool:
+    @staticmethod
+    def _confirmed(key: tuple[int, int], ep: int, last_id: int) -> bool:
+        return key[0] < ep or (key[0] == ep and (last_id < 0 or key[1] <= last_id))
+
+    def __call__(self, msg: Any) -> bool | Refusal:
         st = self._state() if self._state is not None else None
-        if st is not None and st.episode == msg.episode and st.step + 1 - msg.obs_step > self._usable:
-            return False
         key = (msg.episode, msg.request_id)
+        last_id = -1
+        if st is not None:
+            last_id = int(getattr(st, "last_request_id", -1))
+            if st.episode == msg.episode:
+                if self._usable is not None and st.step + 1 - msg.obs_step > self._usable:
+                    return _LATE
+                if msg.obs_step > st.step + self._step_lead:
+                    return _STEP_AHEAD
+            if msg.episode > st.episode + 1:
+                return _EPISODE_AHEAD
+            if last_id >= 0 and msg.request_id > last_id + self._id_lead:
+                return _ID_AHEAD
         with self._lock:
+            # the newest is forgotten once a state newer than it still does not confirm it (a
+            # state that merely lagged the chunk is not evidence), and only for a chunk it does
+            if (st is not None and self._newest is not None and getattr(st, "stamp_ns", 0) > self._newest_state
+                    and not self._confirmed(self._newest, st.episode, last_id)
+                    and self._confirmed(key, st.episode, last_id)):
+                self._newest, self._stamps = None, set()
+                self.resyncs += 1
             if self._newest is not None:
-                if key < self._newest or (key == self._newest and msg.stamp_ns in self._stamps):
-                    return False
+                if key < self._newest:
+                    return _OLD
+                if key == self._newest and msg.stamp_ns in self._stamps:
+                    return _DUPLICATE
                 if key != self._newest:
                     self._stamps = set()
             self._newest = key
+            self._newest_state = getattr(st, "stamp_ns", 0) if st is not None else 0
             if len(self._stamps) < 64:  # a request is re-sent about once a second: a few answers each
                 self._stamps.add(msg.stamp_ns)
             return True
@@ -271,6 +391,7 @@ class Transport:
         rx, rejected, errors = f"rx/{topic}", f"rejected/{topic}", f"handler_errors/{topic}"
         stale = f"stale/{topic}"
         robot_id = self.robot_id
+        fields = set(msg_type.model_fields) | {"schema", "_type"}
 
         def on_sample(sample: zenoh.Sample) -> None:
             # runs on Zenoh's callback thread for every message: nothing here may block
@@ -280,6 +401,10 @@ class Transport:
                 msg = decode(sample.payload.to_bytes(), msg_type)
             except DecodeError as exc:
                 counters.inc(rejected)
+                # per field (top level, named only if the type has it: the names stay a bounded
+                # set, whatever keys a payload carries), so a monitor sees why
+                top = (exc.field or "").split(".")[0]
+                counters.inc(f"{rejected}/{top if top in fields else 'payload'}")
                 self._log_limited(str(sample.key_expr), "rejected payload on %s: %s", str(sample.key_expr), exc)
                 return
             except Exception as exc:  # a decoder gap must cost one payload, never the callback thread
@@ -289,6 +414,7 @@ class Transport:
                 return
             if msg.robot_id != robot_id:
                 counters.inc(rejected)
+                counters.inc(f"{rejected}/robot_id")
                 key = str(sample.key_expr)
                 self._log_limited(key, "rejected payload on %s: robot id %r, expected %r", key, msg.robot_id, robot_id)
                 return
@@ -303,6 +429,9 @@ class Transport:
                     return
                 if not ok:
                     counters.inc(stale)
+                    reason = getattr(ok, "reason", None)
+                    if reason:
+                        counters.inc(f"{stale}/{reason}")
                     return
             counters.inc(rx)
             try:
@@ -323,8 +452,9 @@ class Transport:
                   accept: Callable[[M], bool] | None = None) -> Any:
         """Call ``callback(msg)`` on Zenoh's thread for each valid message (keep it short, never block).
 
-        ``accept(msg)``, when given, runs first on the same thread; a message it refuses is
-        counted as ``stale/<topic>`` and dropped (see :class:`StampOrder`).
+        ``accept(msg)``, when given, runs first on the same thread; a message it refuses (a falsy
+        result: False or a :class:`Refusal`) is counted as ``stale/<topic>`` (and
+        ``stale/<topic>/<reason>``) and dropped (see :class:`StampOrder`).
         """
         t = topic or msg_type.TOPIC
         sub = self.session.declare_subscriber(self.key(t), self._decoder(msg_type, callback, t, accept))

@@ -17,7 +17,7 @@ from common.messages import (
 
 f32 = st.floats(-5, 5, width=32, allow_nan=False)
 f64 = st.floats(-5, 5, allow_nan=False)
-ints = st.integers(0, 2**40)
+ints = st.integers(0, 2**31 - 1)  # ids, steps and episodes are int32 on the wire
 name = st.text("abcdefghij_-.", min_size=1, max_size=12)
 
 
@@ -27,7 +27,7 @@ def acts(n_min=1, n_max=16):
 
 vec3 = arrays(np.float64, 3, elements=f64)
 traj = st.integers(1, 8).flatmap(lambda n: st.builds(
-    TrajectoryMsg, t0=f64, durations=arrays(np.float64, n, elements=st.floats(0.1, 3)),
+    TrajectoryMsg, t0=st.floats(0, 1e4), durations=arrays(np.float64, n, elements=st.floats(0.1, 3)),
     coeffs=arrays(np.float64, (n, 10, 6), elements=f64)))
 chunk_kw = dict(request_id=ints, episode=ints, obs_step=ints, actions=acts(), goal=arrays(np.float32, 3, elements=f32),
                 variant=name, model_id=name, inference_ms=st.floats(0, 1e3))
@@ -61,7 +61,7 @@ STRATEGIES = {
                          active_chunk=st.integers(-1, 100), delta_last=st.integers(-1, 10), t_d=st.integers(0, 8),
                          delta_hist=st.lists(st.integers(0, 100), max_size=8),
                          counters=st.dictionaries(name, st.integers(0, 10**9), max_size=4)),
-    Scene: st.builds(Scene, scene_id=ints, obstacles=st.lists(obstacle, max_size=4), workspace_lo=vec3, workspace_hi=vec3),
+    Scene: st.builds(Scene, scene_id=ints, obstacles=st.lists(obstacle, max_size=4), workspace_lo=vec3.map(lambda v: v / 2 - 2.6), workspace_hi=vec3.map(lambda v: v / 2 + 2.6)),
     EpisodeEvent: st.builds(EpisodeEvent, event=st.sampled_from(["start", "end"]), episode=ints, task=name,
                             seed=st.integers(-100, 100), outcome=st.none() | st.sampled_from(["success", "aborted"]),
                             metrics=st.dictionaries(name, f64, max_size=4), reason=st.none() | st.text(max_size=300)),

@@ -85,6 +85,7 @@ def state_message(s: ExecutorState) -> ExecState:
         cmd_acc=np.asarray(s.cmd_acc, np.float64),
         active_chunk=s.active_chunk, delta_last=s.delta_last, t_d=s.t_d, delta_hist=hist,
         counters={k: int(v) for k, v in list(s.counters.items())[:64]},
+        last_request_id=s.last_request_id,
     )
 
 
@@ -421,9 +422,6 @@ class RobotSimService(Service):
                 # one-shot, at episode boundaries only: never dropped
                 "episode": ctx.transport.publisher(EpisodeEvent, block=True),
                 "fault": ctx.transport.publisher(FaultStatus, block=True)}
-        # copies and out-of-order chunks are refused before the bounded FIFO, where a burst of them
-        # could evict a fresh chunk (request ids only grow in this process, across episodes)
-        chunks = ctx.transport.subscribe_async(ExecChunk, maxsize=32, accept=ChunkOrder(self.exec_cfg.usable))
         self.clears = ctx.transport.subscribe_async(ClearFault, maxsize=4)
         last_req: dict = {}
 
@@ -442,6 +440,12 @@ class RobotSimService(Service):
             pubs["request"].put(msg)
 
         ex = Executor(self.robot, self.exec_cfg, on_request=on_request)
+        # copies, out-of-order chunks and answers to nothing yet asked (a later episode or request
+        # id than the executor's own) are refused before the bounded FIFO, where a burst of them
+        # could evict a fresh chunk. No lateness check here: the executor measures δ of late
+        # chunks too. The executor's view never lags, so no slack for ids ahead
+        chunks = ctx.transport.subscribe_async(
+            ExecChunk, maxsize=32, accept=ChunkOrder(None, state=ex.stream_position, id_lead=0))
         # A pipeline service that (re)appears has missed the request in flight, or its answer died
         # with the previous process: send that request again at once instead of waiting for its
         # deadline (1.5 s at the defaults). Inference is stateless, so the answer is the same.
