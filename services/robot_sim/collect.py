@@ -6,6 +6,12 @@ Layout (zarr v3 group, Diffusion Policy ReplayBuffer style):
 Attributes: task, obs_dim, action_dim, dt, expert, obstacles, obs_keys, plus attempts, seed.
 
 Only successful episodes are kept; every attempt (seed, seed+1, ...) is counted.
+
+Demonstrations with recoveries (``perturb`` > 0, DART-style): the executed position is the
+expert's plan plus smooth noise (:class:`services.robot_sim.expert.PositionNoise`, ``perturb`` m
+per axis), while the recorded ``action`` is the expert's correction from the perturbed state;
+``data/executed`` (N, 10) then holds what was executed. Perturbed episodes that fail are dropped
+and counted (``dropped``). A share ``clean_frac`` of the attempts is collected without noise.
 """
 
 from __future__ import annotations
@@ -19,11 +25,15 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from services.robot_sim.expert import DT, STYLES, Expert, rollout
+from services.robot_sim.expert import DT, STYLES, Expert, PositionNoise, rollout
 from services.robot_sim.sim import CAMERAS, SimRobot
 from services.robot_sim.tasks import TASK_NAMES
 
 GRIP_THRESHOLD = 0.5
+PERTURB_DEFAULT = 0.0  # m: position noise of a collection (0: clean demonstrations)
+PERTURB_SUGGESTED = 0.015  # m: what a bare ``--perturb`` means
+PERTURB_HOLD = (4, 8)  # steps over which the noise moves to its next random offset
+NOISE_SEED_OFFSET = 104729  # the noise of attempt seed s is drawn from seed s + this
 
 
 def goal_labels(action: np.ndarray, ee_pos: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
@@ -54,11 +64,18 @@ def goal_labels(action: np.ndarray, ee_pos: np.ndarray, episode_ends: np.ndarray
 
 def collect(task: str, episodes: int, out: str | Path, images: bool = False, expert: str = "scripted",
             seed: int = 0, force: bool = False, obstacles: bool = False, max_attempts: int | None = None,
-            cameras: tuple[str, ...] = CAMERAS, progress: bool = True) -> dict:
+            cameras: tuple[str, ...] = CAMERAS, progress: bool = True, perturb: float = PERTURB_DEFAULT,
+            clean_frac: float = 0.0) -> dict:
     """Collect ``episodes`` successful demonstrations of ``task`` into the zarr group at ``out``.
 
-    Returns ``{"episodes", "success_rate", "steps", "attempts", "out"}``. Raises FileExistsError
-    when ``out`` exists and ``force`` is false.
+    ``perturb``: position noise (m per axis) for demonstrations with recoveries (see the module
+    doc); ``clean_frac``: share of the attempts collected without it.
+
+    Returns ``{"episodes", "success_rate", "steps", "attempts", "out", "perturbed", "dropped",
+    "clean_failed", "noisy_step_frac", "deviation_rms"}`` (``perturbed``: kept episodes collected
+    with noise; ``dropped``: perturbed attempts that failed; ``clean_failed``: clean attempts that
+    failed; ``deviation_rms``: RMS distance of the hand from the plan over the kept steps, m).
+    Raises FileExistsError when ``out`` exists and ``force`` is false.
     """
     if task not in TASK_NAMES:
         raise ValueError(f"task must be one of {TASK_NAMES}, got {task!r}")
@@ -68,6 +85,10 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
         raise ValueError(f"expert must be one of {STYLES}, got {expert!r}")
     if expert == "keyboard" and task != "pick_place":
         raise ValueError("expert='keyboard' is only provided for task 'pick_place'")
+    if not perturb >= 0:
+        raise ValueError(f"perturb must be >= 0 (m), got {perturb}")
+    if not 0.0 <= clean_frac <= 1.0:
+        raise ValueError(f"clean_frac must be in [0, 1], got {clean_frac}")
     out = Path(out)
     if out.exists():
         if not force:
@@ -82,6 +103,8 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
         "action": root.create_array("data/action", shape=(0, 10), dtype="float32", chunks=(4096, 10)),
         "ee_pos": root.create_array("data/ee_pos", shape=(0, 3), dtype="float32", chunks=(4096, 3)),
     }
+    if perturb > 0:
+        arrs["executed"] = root.create_array("data/executed", shape=(0, 10), dtype="float32", chunks=(4096, 10))
     if images:
         for c in cameras:
             arrs[f"img_{c}"] = root.create_array(f"data/img_{c}", shape=(0, sim.image_size, sim.image_size, 3),
@@ -89,6 +112,7 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
     ends: list[int] = []
     actions, ee_all = [], []
     attempts, total = 0, 0
+    perturbed, dropped, clean_failed, noisy, dev_sq = 0, 0, 0, 0, 0.0
     bar = None
     if progress:
         from tqdm import tqdm
@@ -99,9 +123,21 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
             s = seed + attempts
             attempts += 1
             sim.reset(s)
-            ep = rollout(sim, Expert(sim, s + 7919, expert), images=images)
+            noise = None
+            if perturb > 0:
+                nrng = np.random.default_rng(s + NOISE_SEED_OFFSET)
+                if nrng.random() >= clean_frac:
+                    noise = PositionNoise(perturb, nrng, PERTURB_HOLD)
+            ep = rollout(sim, Expert(sim, s + 7919, expert), images=images, noise=noise)
             if not ep["success"]:
+                if noise is not None:
+                    dropped += 1
+                else:
+                    clean_failed += 1
                 continue
+            perturbed += noise is not None
+            noisy += ep["noisy_steps"]
+            dev_sq += float(np.sum(ep["deviation"].astype(np.float64) ** 2))
             for k, arr in arrs.items():
                 arr.append(ep[k], axis=0)
             actions.append(ep["action"])
@@ -110,7 +146,7 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
             ends.append(total)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(success=f"{len(ends) / attempts:.2f}")
+                bar.set_postfix(success=f"{len(ends) / attempts:.2f}", dropped=dropped)
     finally:
         if bar is not None:
             bar.close()
@@ -127,9 +163,13 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
         "obstacles": bool(obstacles), "obs_keys": [[k, int(n)] for k, n in sim.obs_keys],
         "attempts": int(attempts), "seed": int(seed),
         "cameras": list(cameras) if images else [],
+        "perturb": float(perturb), "clean_frac": float(clean_frac), "perturbed_episodes": int(perturbed),
+        "dropped": int(dropped),
     })
     return {"episodes": len(ends), "success_rate": len(ends) / max(attempts, 1), "steps": int(total),
-            "attempts": attempts, "out": str(out)}
+            "attempts": attempts, "out": str(out), "perturbed": int(perturbed), "dropped": int(dropped),
+            "clean_failed": int(clean_failed), "noisy_step_frac": noisy / max(total, 1),
+            "deviation_rms": float(np.sqrt(dev_sq / max(total, 1)))}
 
 
 def load_dataset(path: str | Path) -> dict:
@@ -153,22 +193,40 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--obstacles", action="store_true", help="use the unseen-obstacles variant (not for training)")
     p.add_argument("--out", required=True, help="output directory (zarr group)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
-    p.add_argument("--json", action="store_true", help='print {"episodes", "success_rate", "steps"} on stdout')
+    p.add_argument("--perturb", type=float, nargs="?", const=PERTURB_SUGGESTED, default=PERTURB_DEFAULT,
+                   metavar="SIGMA",
+                   help="demonstrations with recoveries (DART-style): execute the expert's plan plus smooth "
+                        "position noise of SIGMA m per axis (a new random offset every 4-8 steps, reached along "
+                        "a minimum-jerk profile; none during grasps, releases and the descents onto them) while "
+                        "recording the expert's correction from the perturbed state as the action; perturbed "
+                        f"episodes that fail are dropped and counted. Bare --perturb: {PERTURB_SUGGESTED}; "
+                        f"default {PERTURB_DEFAULT} (clean demonstrations)")
+    p.add_argument("--clean-frac", type=float, default=0.0, metavar="F",
+                   help="with --perturb: share of the attempts collected without noise (default 0)")
+    p.add_argument("--json", action="store_true",
+                   help='print {"episodes", "success_rate", "steps"} on stdout (with --perturb also "perturbed", '
+                        '"dropped", "deviation_rms")')
     args = p.parse_args(argv)
     if Path(args.out).exists() and not args.force:
         print(f"error: output {args.out} already exists (use --force to overwrite)", file=sys.stderr)
         return 2
     try:
         res = collect(args.task, args.episodes, args.out, images=args.images, expert=args.expert, seed=args.seed,
-                      force=args.force, obstacles=args.obstacles, progress=True)
+                      force=args.force, obstacles=args.obstacles, progress=True, perturb=args.perturb,
+                      clean_frac=args.clean_frac)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({"episodes": res["episodes"], "success_rate": res["success_rate"], "steps": res["steps"]}))
+        keys = ["episodes", "success_rate", "steps"] + (["perturbed", "dropped", "deviation_rms"] if args.perturb else [])
+        print(json.dumps({k: res[k] for k in keys}))
     else:
+        extra = ""
+        if args.perturb:
+            extra = (f"; {res['perturbed']} perturbed, {res['dropped']} perturbed attempts dropped, hand "
+                     f"{res['deviation_rms'] * 100:.1f} cm RMS off the plan")
         print(f"kept {res['episodes']} episodes ({res['steps']} steps) from {res['attempts']} attempts "
-              f"(success rate {res['success_rate']:.2f}) -> {res['out']}", file=sys.stderr)
+              f"(success rate {res['success_rate']:.2f}{extra}) -> {res['out']}", file=sys.stderr)
     return 0 if res["episodes"] >= args.episodes else 1
 
 

@@ -13,6 +13,15 @@ Styles:
 - ``keyboard``: keyboard teleoperation: one axis at a time at constant speed, with stops between
   key presses (long axis-aligned piecewise paths, for the long-range study).
 
+Correcting from where it is: :meth:`Expert.act` takes the action that was actually executed last
+(``current``). When it differs from the plan (a perturbed collection, see
+:class:`PositionNoise`), the returned action is the correction from there: the remaining part of
+the current phase, re-planned from the current position as a smooth return onto the phase's path
+(each step keeps ``recover_keep`` of the offset, the return itself at most ``return_speed``), then
+the path to the phase's target. Object-relative targets (the place point) are taken from the
+actual hand position. With ``current`` equal to the previous action (or omitted) the actions are
+exactly the clean plan. Only the position is corrected; rotation and gripper follow the plan.
+
 Action layout (COMMON): ``[pos(3), rot6d(6), gripper(1)]``; the action at step k is the target
 for step k. The simulator reaches it by linear interpolation from the previous action over the
 10 control ticks of the step (see :func:`rollout`).
@@ -28,6 +37,7 @@ from common.geometry import axis_angle_to_matrix, matrix_to_rot6d, rotation_erro
 from services.robot_sim.arm import yaw_down
 
 DT = 0.1
+NOISE_CLEARANCE = 0.04  # m: a carried body this close above its support is not perturbed
 STYLES = ("scripted", "keyboard")
 
 
@@ -63,6 +73,8 @@ class ExpertConfig:
     key_travel: tuple[float, float] = (0.12, 0.16)  # keyboard: travel height
     v_max: float = 0.5  # per-axis speed bound of any planned segment (executor limit: 0.6 m/s)
     a_max: float = 2.5  # per-axis acceleration bound at 10 Hz (executor limit: 3 m/s^2)
+    recover_keep: float = 0.5  # share of a position offset from the plan kept after one corrective step
+    return_speed: float = 0.3  # m/s: largest speed of the return onto the plan (on top of the plan's)
 
 
 def minjerk(s: np.ndarray) -> np.ndarray:
@@ -87,33 +99,74 @@ class Expert:
         self.R = sim.arm.ee_rot()
         self.g = float(round(st.gripper))
         self.speed = self.rng.uniform(*cfg.speed)
-        self.queue: list = []  # pending actions (10,)
+        self.queue: list = []  # pending actions (10,): the plan
+        self.quiet: list = []  # per pending action: no perturbation there (grasp, release, final descents)
         self.phases = self._plan_phases(sim.task.expert_jobs())
         self.finished = False
+        self.hand: np.ndarray | None = None  # actual commanded position, when act() is told it
+        self.nominal: np.ndarray | None = None  # the plan's action for the last step handed out
+        self.deviation = np.zeros(3)  # position offset from the plan the last correction started from
+        self.last_quiet = False
 
     # ------------------------------------------------------------------ public
-    def act(self) -> np.ndarray | None:
-        """Next action, or None when the demonstration is over."""
+    def act(self, current: np.ndarray | None = None) -> np.ndarray | None:
+        """Next action, or None when the demonstration is over.
+
+        ``current``: the action executed at the previous step (10,), i.e. where the hand is being
+        held now. If its position is off the plan, the action returned is the correction from there
+        (see the module doc); omitted, or equal to the previous action, it is the plan's.
+        """
+        if current is not None:
+            self.hand = np.asarray(current, float)[:3].copy()
         while not self.queue:
             if not self.phases:
                 self.finished = True
                 return None
             phase = self.phases.pop(0)
             phase()
-        return self.queue.pop(0)
+        a = self.queue.pop(0)
+        self.last_quiet = self.quiet.pop(0)
+        prev_nominal, self.nominal = self.nominal, a
+        self.deviation = np.zeros(3)
+        if self.hand is None or prev_nominal is None:
+            return a
+        d = self.hand - prev_nominal[:3]
+        if not np.any(d):
+            return a
+        self.deviation = d
+        return self.correction(a, d)
+
+    def correction(self, planned: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The plan's action ``planned`` for a hand ``d`` (3,) off the plan's previous position: keep
+        ``recover_keep`` of the offset, returning at most ``return_speed`` per step."""
+        cfg = self.cfg
+        ret = (1.0 - cfg.recover_keep) * d
+        n, cap = float(np.linalg.norm(ret)), cfg.return_speed * DT
+        if n > cap:
+            ret *= cap / n
+        out = np.array(planned, float)
+        out[:3] += d - ret
+        return out
+
+    def perturbable(self, lookahead: int = 3) -> bool:
+        """Whether the step just handed out and the next ``lookahead`` planned ones may be perturbed
+        (not a grasp, a release, their settling pauses or a final descent onto them)."""
+        return not self.last_quiet and not any(self.quiet[:lookahead])
 
     # ------------------------------------------------------------------ primitives
-    def _emit(self, pos, R, g) -> None:
+    def _emit(self, pos, R, g, quiet: bool = False) -> None:
         self.pos, self.R, self.g = np.asarray(pos, float), np.asarray(R, float), float(g)
         self.queue.append(np.concatenate([self.pos, matrix_to_rot6d(self.R), [self.g]]))
+        self.quiet.append(bool(quiet))
 
     def _seg_speed(self, scale: float = 1.0) -> float:
         j = self.cfg.speed_jitter
         return self.speed * scale * float(self.rng.uniform(1 - j, 1 + j))
 
     def _move(self, target, R1=None, speed: float = 1.0, arc: float = 0.0, max_accel: float = 2.0,
-              min_steps: int = 3) -> None:
-        """Minimum-jerk move to ``target`` (optionally reorienting), with an optional lateral bulge."""
+              min_steps: int = 3, quiet: bool = False, quiet_below: float = -np.inf) -> None:
+        """Minimum-jerk move to ``target`` (optionally reorienting), with an optional lateral bulge.
+        Its steps are not to be perturbed if ``quiet``, or where the path is below ``quiet_below``."""
         p0, R0 = self.pos.copy(), self.R.copy()
         p1 = np.asarray(target, float)
         R1 = R0 if R1 is None else R1
@@ -137,17 +190,18 @@ class Expert:
                 break
             n += 1
         for k in range(1, n + 1):
-            self._emit(path[k], axis_angle_to_matrix(float(s[k, 0]) * w) @ R0, self.g)
+            self._emit(path[k], axis_angle_to_matrix(float(s[k, 0]) * w) @ R0, self.g,
+                       quiet or path[k][2] < quiet_below)
 
     def _grip(self, g1: float) -> None:
         n = int(self.rng.integers(self.cfg.grip_steps[0], self.cfg.grip_steps[1] + 1))
         g0 = self.g
         for k in range(1, n + 1):
-            self._emit(self.pos, self.R, g0 + (g1 - g0) * float(minjerk(np.array(k / n))))
+            self._emit(self.pos, self.R, g0 + (g1 - g0) * float(minjerk(np.array(k / n))), quiet=True)
 
-    def _pause(self, lo: int, hi: int) -> None:
+    def _pause(self, lo: int, hi: int, quiet: bool = False) -> None:
         for _ in range(int(self.rng.integers(lo, hi + 1))):
-            self._emit(self.pos, self.R, self.g)
+            self._emit(self.pos, self.R, self.g, quiet)
 
     def _maybe_pause(self) -> None:
         if self.rng.random() < self.cfg.pause_prob:
@@ -213,9 +267,10 @@ class Expert:
             return np.array([p[0], p[1], p[2] + job.grasp_dz])
 
         def place_point():
-            # Correct for where the body actually sits in the hand now.
+            # Correct for where the body actually sits in the hand now (the actual hand position
+            # when known: after a perturbation it is not the plan's).
             p, _ = task.body_pose(job.body)
-            off = self.pos - p
+            off = (self.pos if self.hand is None else self.hand) - p
             return np.asarray(job.place, float) + off
 
         if self.style == "keyboard":
@@ -257,13 +312,14 @@ class Expert:
             h = float(rng.uniform(*cfg.pregrasp))
             self._move(g + [0, 0, h], R1, arc=float(rng.uniform(-0.03, 0.03)))
             self._maybe_pause()
-            self._move(grasp_point(), R1, speed=job.descend_speed)
+            self._move(grasp_point(), R1, speed=job.descend_speed, quiet=True)
 
         def grasp():
             self._grip(0.0)
-            self._pause(*cfg.settle_steps)
+            self._pause(*cfg.settle_steps, quiet=True)
             p = self.pos.copy()
-            self._move([p[0], p[1], lift], speed=0.8, max_accel=job.max_accel)
+            # Not perturbed until the body is clear of the table: a push down there makes it slip.
+            self._move([p[0], p[1], lift], speed=0.8, max_accel=job.max_accel, quiet_below=p[2] + NOISE_CLEARANCE)
 
         def carry():
             pp = place_point()
@@ -275,12 +331,13 @@ class Expert:
 
         def place():
             pp = place_point()  # once, from the current grasp: later self.pos is the plan, not the state
-            self._move([pp[0], pp[1], pp[2] + job.pre_place], speed=job.descend_speed, max_accel=job.max_accel)
-            self._move(pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel)
-            self._pause(1, 2)
+            self._move([pp[0], pp[1], pp[2] + job.pre_place], speed=job.descend_speed, max_accel=job.max_accel,
+                       quiet_below=pp[2] + NOISE_CLEARANCE)
+            self._move(pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True)
+            self._pause(1, 2, quiet=True)
             self._grip(1.0)
-            self._pause(*cfg.settle_steps)
-            self._move(self.pos + [0, 0, rng.uniform(*cfg.retreat)], speed=0.7)
+            self._pause(*cfg.settle_steps, quiet=True)
+            self._move(self.pos + [0, 0, rng.uniform(*cfg.retreat)], speed=0.7, quiet=True)
 
         return [approach, grasp, carry, place]
 
@@ -293,38 +350,97 @@ def execute_step(sim, prev: np.ndarray, a: np.ndarray, ticks: int) -> None:
         sim.advance()
 
 
-def rollout(sim, expert: Expert, max_steps: int | None = None, images: bool = False) -> dict:
+class PositionNoise:
+    """Smooth position noise for collecting demonstrations with recoveries (DART-style).
+
+    A random offset (normal, ``sigma`` m per axis) is reached from the previous one along a
+    minimum-jerk profile over ``hold`` steps (drawn per segment), then the next is drawn: a smooth
+    push, unlike white noise, which position control would mostly filter out. ``gate`` ramps the
+    noise in and out (by ``1 / ramp_steps`` per step) where the expert allows it (see
+    :meth:`Expert.perturbable`), so grasps, releases and the descents onto them are not perturbed.
+    """
+
+    def __init__(self, sigma: float, rng: np.random.Generator, hold: tuple[int, int] = (4, 8),
+                 ramp_steps: int = 3):
+        if sigma < 0:
+            raise ValueError(f"sigma must be >= 0, got {sigma}")
+        if hold[0] < 1 or hold[1] < hold[0]:
+            raise ValueError(f"hold must be 1 <= lo <= hi, got {hold}")
+        self.sigma, self.rng, self.hold, self.ramp = float(sigma), rng, (int(hold[0]), int(hold[1])), 1.0 / ramp_steps
+        self._a = self._b = np.zeros(3)
+        self._k = self._n = 0
+        self.gate = 0.0
+
+    def __call__(self, allowed: bool) -> np.ndarray:
+        """The offset (3,) to add to this step's executed position."""
+        if self._k >= self._n:
+            self._a = self._b
+            self._b = self.rng.normal(0.0, self.sigma, 3)
+            self._n, self._k = int(self.rng.integers(self.hold[0], self.hold[1] + 1)), 0
+        self._k += 1
+        off = self._a + (self._b - self._a) * float(minjerk(np.array(self._k / self._n)))
+        self.gate = min(1.0, self.gate + self.ramp) if allowed else max(0.0, self.gate - self.ramp)
+        return self.gate * off
+
+
+def rollout(sim, expert: Expert, max_steps: int | None = None, images: bool = False,
+            noise: PositionNoise | None = None) -> dict:
     """Run one expert episode at 10 Hz; 100 Hz control interpolates linearly between actions.
 
-    Returns arrays ``obs`` (T, D_o), ``action`` (T, 10), ``ee_pos`` (T, 3), optional ``img_<cam>``
-    (T, H, W, 3), and ``success`` (bool), ``failed`` (bool), ``steps`` (int).
+    With ``noise``, the executed position is the expert's plan plus ``noise``'s offset, while the
+    recorded ``action`` is the expert's correction from where the hand is (the expert is told the
+    executed action at every step). The injected noise, ``executed - action``, is thus the offset
+    less the part of the previous offset the correction would have removed; defining it by the
+    offset keeps the perturbed path smooth and within ``sigma`` of the plan (a push added to the
+    correction instead would accumulate while it lasts).
+
+    Returns arrays ``obs`` (T, D_o), ``action`` (T, 10), ``executed`` (T, 10), ``ee_pos`` (T, 3),
+    ``deviation`` (T, 3) (how far the hand was off the plan when the step's action was chosen),
+    ``offset`` (T, 3) (the noise offset from the plan executed at the step; zeros without noise),
+    optional ``img_<cam>`` (T, H, W, 3), and ``success`` (bool), ``failed`` (bool), ``steps`` (int),
+    ``noisy_steps`` (int, steps with a non-zero injected offset).
     """
     ticks = int(round(sim.control_hz * DT))
     max_steps = max_steps or int(np.ceil(sim.time_limit / DT))
     prev = sim.read_state().as_action()
-    obs, acts, ee, imgs = [], [], [], {}
+    obs, acts, execd, ee, dev, offs, imgs = [], [], [], [], [], [], {}
     for _ in range(max_steps):
         o = sim.observe()
-        a = expert.act()
+        a = expert.act(prev)
         if a is None:
             break
+        e, off = a, np.zeros(3)
+        if noise is not None:
+            off = noise(expert.perturbable())
+            if np.any(off) or np.any(expert.deviation):
+                e = a.copy()
+                e[:3] = expert.nominal[:3] + off
         obs.append(o.lowdim)
         acts.append(a)
+        execd.append(e)
         ee.append(o.lowdim[:3])
+        dev.append(expert.deviation)
+        offs.append(off)
         if images:
             for c, im in o.images.items():
                 imgs.setdefault(c, []).append(im)
-        execute_step(sim, prev, a, ticks)
-        prev = a
+        execute_step(sim, prev, e, ticks)
+        prev = e
         if sim.failed():
             break
+    act_arr = np.asarray(acts, np.float32).reshape(len(acts), 10)
+    exe_arr = np.asarray(execd, np.float32).reshape(len(execd), 10)
     out = {
         "obs": np.asarray(obs, np.float32).reshape(len(obs), sim.obs_dim),
-        "action": np.asarray(acts, np.float32).reshape(len(acts), 10),
+        "action": act_arr,
+        "executed": exe_arr,
         "ee_pos": np.asarray(ee, np.float32).reshape(len(ee), 3),
+        "deviation": np.asarray(dev, np.float32).reshape(len(dev), 3),
+        "offset": np.asarray(offs, np.float32).reshape(len(offs), 3),
         "success": bool(sim.success() and not sim.failed()),
         "failed": bool(sim.failed()),
         "steps": len(acts),
+        "noisy_steps": int(np.any(exe_arr != act_arr, axis=1).sum()),
     }
     for c, ims in imgs.items():
         out[f"img_{c}"] = np.asarray(ims, np.uint8)
