@@ -3,7 +3,8 @@
 #
 #   scripts/make_certs.sh [OUT_DIR] [ROUTER_NAMES]
 #
-# OUT_DIR       where to write (default: certs/); keep it out of version control.
+# OUT_DIR       where to write (default: certs/); keep it out of version control (.gitignore
+#               ignores certs/, *-key.pem and usrpwd.txt anywhere in the tree).
 # ROUTER_NAMES  comma-separated names and IPs the router is reached by; they go into the router
 #               certificate's subjectAltName (default: robot-host,localhost,127.0.0.1).
 #               An entry that parses as an IPv4/IPv6 address becomes an IP SAN, others DNS SANs.
