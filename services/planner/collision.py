@@ -11,6 +11,10 @@ Two distance back-ends are used on purpose:
 * Closed-form signed distance functions of the MuJoCo primitives, vectorized over many points, for
   the optimizer and the fine clearance checks, where a per-point FCL call would dominate the time.
   Tests check that both agree.
+
+Work per message is bounded by :class:`SceneParams`' caps (``max_obstacles``, ``max_grid_cells``,
+``max_grid_evals``, ``max_check_samples``): a scene or a query beyond one raises
+:class:`WorkCapExceeded` before anything of that size is allocated.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ __all__ = [
     "OccupancyGrid",
     "Scene",
     "SceneParams",
+    "WorkCapExceeded",
     "parse_obstacles",
 ]
 
@@ -43,6 +48,24 @@ _DIRS = np.array(
 _DIRS /= np.linalg.norm(_DIRS, axis=1, keepdims=True)
 
 _SIZE_LEN = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
+#: points per block when the grid is built (bounds the build's temporaries whatever the grid size)
+_BUILD_BLOCK = 1 << 16
+
+
+class WorkCapExceeded(ValueError):
+    """A scene or query needs more work than a cap allows; refused before the work is done.
+
+    ``cap`` names the cap (``"obstacles"``, ``"grid_cells"``, ``"grid_evals"``,
+    ``"check_samples"``, or one of :class:`~services.planner.ego.EgoParams`' caps), ``need`` is
+    what the input asked for and ``limit`` the cap's value. A ValueError, so callers that treat
+    bad input as a ValueError keep working.
+    """
+
+    def __init__(self, cap: str, need: float, limit: float) -> None:
+        self.cap = cap
+        self.need = float(need)
+        self.limit = float(limit)
+        super().__init__(f"work cap {cap}: needs {self.need:.4g}, cap {self.limit:.4g}")
 
 
 @dataclass(frozen=True)
@@ -139,6 +162,19 @@ class SceneParams:
     resolution: float = 0.02  # occupancy grid cell size
     lo: tuple[float, float, float] = DEFAULT_LO  # workspace box (end-effector limits)
     hi: tuple[float, float, float] = DEFAULT_HI
+    #: work caps (see docs/ARCHITECTURE.md, "Work caps"). The default workspace at 0.02 m is
+    #: 28 x 46 x 30 = 38,640 cells; 500,000 also holds it at 0.01 m (300,664) and keeps a grid's
+    #: arrays, the A* tables included, under ~40 MB
+    max_grid_cells: int = 500_000
+    #: the message's own bound on obstacles: distance queries cost one pass per obstacle
+    max_obstacles: int = 64
+    #: cell-obstacle distance evaluations to build the grid: each obstacle is evaluated on the
+    #: cells within its reach (bounding radius + inflation) only. 2e6 is about 50 obstacles that
+    #: each cover the whole default grid (~0.4 s of CPU); 64 boxes of 10 cm take ~0.26e6
+    max_grid_evals: int = 2_000_000
+    #: points sampled by one polyline clearance check (each is one distance per obstacle); the
+    #: planner's checks inside the workspace take a few thousand
+    max_check_samples: int = 65_536
 
     def __post_init__(self) -> None:
         for name in ("r_ee", "resolution"):
@@ -150,11 +186,27 @@ class SceneParams:
         lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
         if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo):
             raise ValueError(f"lo/hi must be 3-vectors with hi > lo, got lo={self.lo} hi={self.hi}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"lo/hi must be finite, got lo={self.lo} hi={self.hi}")
+        for name in ("max_grid_cells", "max_obstacles", "max_grid_evals", "max_check_samples"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= 1):
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
 
     @property
     def clearance(self) -> float:
         """Required distance from the end-effector centre to any obstacle: r_ee + s_m."""
         return self.r_ee + self.s_m
+
+    def grid_extent(self) -> np.ndarray:
+        """Cells per axis of the occupancy grid, as floats (huge workspaces do not overflow)."""
+        span = np.asarray(self.hi, float) - np.asarray(self.lo, float)
+        return np.floor(span / float(self.resolution) + 1e-9) + 1.0
+
+    @property
+    def grid_cells(self) -> float:
+        """Number of cells of the occupancy grid (a float: it is compared to the cap first)."""
+        return float(np.prod(self.grid_extent()))
 
 
 @dataclass
@@ -225,6 +277,10 @@ class Scene:
     ) -> None:
         self.params = params or SceneParams()
         self.obstacles: list[Obstacle] = parse_obstacles(obstacles)
+        if len(self.obstacles) > self.params.max_obstacles:
+            raise WorkCapExceeded("obstacles", len(self.obstacles), self.params.max_obstacles)
+        if build_grid and not self.params.grid_cells <= self.params.max_grid_cells:
+            raise WorkCapExceeded("grid_cells", self.params.grid_cells, self.params.max_grid_cells)
         self.lo = np.asarray(self.params.lo, dtype=np.float64)
         self.hi = np.asarray(self.params.hi, dtype=np.float64)
         # Local frames for the analytic SDF: q_local = (p - pos) @ R.
@@ -237,7 +293,13 @@ class Scene:
         self._bound_r = np.array([_bounding_radius(ob) for ob in self.obstacles])
         self._creq = fcl.CollisionRequest()
         self._dreq = fcl.DistanceRequest()
-        self.grid: OccupancyGrid | None = self._build_grid() if build_grid else None
+        self.grid: OccupancyGrid | None = None
+        if build_grid:
+            blocks = self._grid_blocks()
+            evals = float(sum(np.prod(b - a + 1) for a, b in blocks if b is not None))
+            if not evals <= self.params.max_grid_evals:
+                raise WorkCapExceeded("grid_evals", evals, self.params.max_grid_evals)
+            self.grid = self._build_grid(blocks)
 
     # ------------------------------------------------------------------ distances
     def __len__(self) -> int:
@@ -335,34 +397,75 @@ class Scene:
         """Min signed distance along each segment of a polyline (K, 3), sampled every ``step`` metres.
 
         Returns (K-1,) values; the sampled minimum is an upper bound of the true minimum that is
-        within ``step/2`` of it (distance functions are 1-Lipschitz).
+        within ``step/2`` of it (distance functions are 1-Lipschitz). Each segment gets its own
+        number of samples (ceil(length / step) + 1, ends included); more than
+        ``params.max_check_samples`` in all raises :class:`WorkCapExceeded` (with no obstacles
+        nothing is sampled: every value is +inf).
         """
         P = np.atleast_2d(np.asarray(points, dtype=np.float64))
         if P.shape[0] < 2:
             return np.zeros(0)
         h = self.params.resolution * 0.25 if step is None else float(step)
+        if not (np.isfinite(h) and h > 0):
+            raise ValueError(f"step must be positive, got {step}")
+        if not self._frames:
+            return np.full(P.shape[0] - 1, np.inf)
         seg = P[1:] - P[:-1]
-        n = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / h).astype(int))
-        nmax = int(n.max())
-        s = np.linspace(0.0, 1.0, nmax + 1)
-        # Same number of samples per segment keeps it one array op; short segments are oversampled.
-        pts = P[:-1, None, :] + s[None, :, None] * seg[:, None, :]
-        d = self.signed_distance(pts.reshape(-1, 3)).reshape(P.shape[0] - 1, nmax + 1)
-        return d.min(axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            nf = np.maximum(1.0, np.ceil(np.linalg.norm(seg, axis=1) / h))
+        need = float(np.sum(nf + 1.0))
+        if not need <= self.params.max_check_samples:  # NaN (non-finite points) is refused too
+            raise WorkCapExceeded("check_samples", need, self.params.max_check_samples)
+        n = nf.astype(np.int64)
+        cnt = n + 1
+        first = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        sid = np.repeat(np.arange(n.shape[0]), cnt)  # segment of each sample
+        s = (np.arange(int(cnt.sum())) - first[sid]) / n[sid]
+        d = self.signed_distance(P[:-1][sid] + s[:, None] * seg[sid])
+        return np.minimum.reduceat(d, first)
 
     def in_workspace(self, points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
         p = np.atleast_2d(np.asarray(points, float))
         return np.all((p >= self.lo - tol) & (p <= self.hi + tol), axis=1)
 
     # ------------------------------------------------------------------ grid
-    def _build_grid(self) -> OccupancyGrid:
+    def _grid_blocks(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """Per obstacle, the inclusive index box (i0, i1) of the cells it can occupy: those
+        within its bounding radius + the inflation (+ one cell) of its centre; (i0, None)
+        where that box misses the grid. Cells outside it are farther than the inflation."""
         res = float(self.params.resolution)
-        n = np.floor((self.hi - self.lo) / res + 1e-9).astype(int) + 1
-        axes = [self.lo[i] + res * np.arange(n[i]) for i in range(3)]
-        X, Y, Z = np.meshgrid(*axes, indexing="ij")
-        pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+        top = self.params.grid_extent() - 1.0
         infl = self.params.clearance
-        occ = (self.signed_distance(pts) < infl).reshape(tuple(n))
+        out = []
+        for pos, r in zip(self._centres, self._bound_r):
+            reach = r + infl + res
+            with np.errstate(over="ignore", invalid="ignore"):
+                a = np.ceil((pos - reach - self.lo) / res)
+                b = np.floor((pos + reach - self.lo) / res)
+            a, b = np.clip(a, 0.0, top + 1.0), np.clip(b, -1.0, top)
+            if np.any(b < a):
+                out.append((a.astype(np.int64), None))
+            else:
+                out.append((a.astype(np.int64), b.astype(np.int64)))
+        return out
+
+    def _build_grid(self, blocks: list[tuple[np.ndarray, np.ndarray | None]]) -> OccupancyGrid:
+        res = float(self.params.resolution)
+        n = self.params.grid_extent().astype(np.int64)
+        infl = self.params.clearance
+        occ = np.zeros(tuple(n), dtype=bool)
+        for (kind, size, pos, R), (a, b) in zip(self._frames, blocks):
+            if b is None:
+                continue
+            axes = [self.lo[i] + res * np.arange(a[i], b[i] + 1) for i in range(3)]
+            plane = axes[1].size * axes[2].size
+            rows = max(1, _BUILD_BLOCK // plane)  # x-slabs of about _BUILD_BLOCK points
+            for k in range(0, axes[0].size, rows):
+                X, Y, Z = np.meshgrid(axes[0][k : k + rows], axes[1], axes[2], indexing="ij")
+                pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+                hit = (_sdf_local(kind, size, (pts - pos) @ R) < infl).reshape(X.shape)
+                i = a[0] + k
+                occ[i : i + X.shape[0], a[1] : b[1] + 1, a[2] : b[2] + 1] |= hit
         return OccupancyGrid(origin=self.lo.copy(), resolution=res, occupied=occ, inflation=infl)
 
 

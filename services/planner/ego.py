@@ -21,10 +21,17 @@ Costs follow the EGO-Planner code (notes Part A): J_s is the squared unscaled th
 the control points, J_f a per-axis quadratic hinge on velocity/acceleration control points, J_c the
 paper's C^2 penalty phi summed over pairs with s_f = r_ee + s_m (+ a small extra margin because the
 pairs' planes only approximate curved surfaces).
+
+Bounded work: the rounds, L-BFGS iterations (each with at most scipy's 20 line-search
+evaluations) and A* expansions are capped by :class:`EgoParams`; the clearance checks by the
+scene's ``max_check_samples``; and the whole plan by ``max_plan_cpu_s``. A start outside the
+workspace fails at once with "workspace" (the final check refuses such a curve anyway). A plan
+that would exceed a cap fails with reason "work_cap" and the cap's name in ``info["work_cap"]``.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +39,7 @@ from scipy.optimize import minimize
 
 from services.planner.astar import AStarParams, astar_world
 from services.planner.bspline import UniformBSpline, fit_bspline
-from services.planner.collision import Scene
+from services.planner.collision import Scene, WorkCapExceeded
 
 __all__ = [
     "Limits",
@@ -89,6 +96,13 @@ class EgoParams:
     #: a goal closer to an obstacle than the clearance (a grasp next to it) is moved out along
     #: the distance gradient by at most this much; the policy covers the rest after the hand-back
     goal_push_max: float = 0.05
+    #: CPU-time budget of one plan (s, the planning thread's: other processes' load does not
+    #: count), checked between rounds and inside A*; None: none. A backstop for what the
+    #: iteration caps allow (8 rounds x 150 L-BFGS iterations x 20 evaluations): plans take
+    #: ~20 ms CPU median, the test's plan through a wall 0.26 s (0.85 s with a multi-threaded
+    #: BLAS on 2 busy cores), and a plan much later than the chunk's horizon (T_p steps,
+    #: 1.6 s) is of no use
+    max_plan_cpu_s: float | None = 3.0
 
     def __post_init__(self) -> None:
         for n in ("lambda_s", "lambda_c", "lambda_f", "lambda_b", "ctrl_dt", "check_step", "out_dt"):
@@ -101,6 +115,8 @@ class EgoParams:
             raise ValueError("limit_margin and time_margin must be in (0, 1]")
         if self.max_rounds < 1:
             raise ValueError("max_rounds must be >= 1")
+        if self.max_plan_cpu_s is not None and not (np.isfinite(self.max_plan_cpu_s) and self.max_plan_cpu_s > 0):
+            raise ValueError(f"max_plan_cpu_s must be positive or None, got {self.max_plan_cpu_s}")
 
 
 @dataclass
@@ -126,7 +142,7 @@ class PlanResult:
 
     success: bool
     # "ok" | "goal_blocked" | "start_in_collision" | "no_path" | "astar_budget" | "collision"
-    # | "limits" | "workspace"
+    # | "limits" | "workspace" | "work_cap" (the cap's name in info["work_cap"])
     reason: str
     positions: np.ndarray  # (K, 3)
     times: np.ndarray  # (K,)
@@ -272,6 +288,9 @@ def _surface_along(scene: Scene, X: np.ndarray, Qj: np.ndarray, step: float) -> 
     J = X.shape[0]
     dvec = Qj - X
     L = np.linalg.norm(dvec, axis=1)
+    need = J * max(2.0, float(np.ceil(L.max() / step)) + 1.0)
+    if not need <= scene.params.max_check_samples:
+        raise WorkCapExceeded("check_samples", need, scene.params.max_check_samples)
     n = max(2, int(np.ceil(L.max() / step)) + 1)
     s = np.linspace(0.0, 1.0, n)
     pts = X[:, None, :] + s[None, :, None] * dvec[:, None, :]
@@ -315,6 +334,7 @@ def _make_pairs(
     thr: float,
     prm: EgoParams,
     stats: dict,
+    deadline: "_Deadline | None" = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs for control points inside runs of bad control-polygon segments (notes A4)."""
     N = Q.shape[0]
@@ -335,7 +355,10 @@ def _make_pairs(
         js = np.arange(max(lo_i + 1, free_lo), min(hi_i - 1, free_hi) + 1)
         if js.size == 0:
             continue
-        res_a = astar_world(grid, Q[lo_i], Q[hi_i], prm.astar, snap_radius=prm.snap_radius)
+        res_a = astar_world(grid, Q[lo_i], Q[hi_i], prm.astar, snap_radius=prm.snap_radius,
+                            budget=None if deadline is None else deadline.passed)
+        if deadline is not None:
+            deadline.check()
         stats["astar_expansions"] = stats.get("astar_expansions", 0) + res_a.expansions
         stats["astar_calls"] = stats.get("astar_calls", 0) + 1
         if not res_a.ok or res_a.path.shape[0] < 2:
@@ -392,6 +415,21 @@ def _make_pairs(
     if not all_idx:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
     return np.concatenate(all_idx), np.concatenate(all_p), np.concatenate(all_v)
+
+
+class _Deadline:
+    """The plan's CPU-time budget (``EgoParams.max_plan_cpu_s``), on this thread's clock."""
+
+    def __init__(self, seconds: float | None) -> None:
+        self.seconds = seconds
+        self.end = None if seconds is None else time.thread_time() + seconds
+
+    def passed(self) -> bool:
+        return self.end is not None and time.thread_time() > self.end
+
+    def check(self) -> None:
+        if self.passed():
+            raise WorkCapExceeded("plan_cpu", time.thread_time() - self.end + self.seconds, self.seconds)
 
 
 _MAX_CHECK_SAMPLES = 20000
@@ -581,11 +619,23 @@ def plan(
     g_in = _validate_vec(goal, "goal")
     if scene.grid is None:
         raise ValueError("scene must be built with build_grid=True for planning")
+    stats: dict = {}
+    try:
+        return _plan(p0, v0, a0, g_in, scene, lim, prm, stats, _Deadline(prm.max_plan_cpu_s))
+    except WorkCapExceeded as exc:
+        stats["work_cap"] = exc.cap
+        stats["work_cap_need"] = exc.need
+        g = np.clip(g_in, scene.lo, scene.hi)
+        return PlanResult(False, "work_cap", np.zeros((0, 3)), np.zeros(0), None, p0, g,
+                          goal_clipped=bool(np.any(np.abs(g - g_in) > 1e-12)), info=stats)
+
+
+def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: dict, deadline: _Deadline) -> PlanResult:
+    """:func:`plan` after input validation; raises :class:`WorkCapExceeded` past a cap."""
     g = np.clip(g_in, scene.lo, scene.hi)
     clipped = bool(np.any(np.abs(g - g_in) > 1e-12))
     thr = scene.params.clearance
     s_f = thr + prm.clearance_extra
-    stats: dict = {}
 
     def fail(reason: str, sp: UniformBSpline | None = None, **kw) -> PlanResult:
         return PlanResult(
@@ -605,6 +655,11 @@ def plan(
     # start inside an obstacle fails
     if d_start <= 0.0:
         return fail("start_in_collision", min_clearance=d_start)
+
+    if not scene.in_workspace(p0, tol=1e-6)[0]:
+        # the final check requires the whole curve in the workspace, its start included: a
+        # start outside can only fail, and planning from far away would only cost time
+        return fail("workspace")
 
     T = _initial_duration(p0, v0, a0, g, lim, prm)
     M = int(np.clip(np.ceil(T / prm.ctrl_dt), prm.min_segments, prm.max_segments))
@@ -626,12 +681,13 @@ def plan(
     # Initial pairs from the (possibly colliding) initial curve.
     if len(scene):
         bad_seg = scene.polyline_clearance(Q, 0.5 * scene.grid.resolution) < thr
-        idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats)
+        idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats, deadline)
         pairs.extend(idx, pp, vv)
         if "astar_fatal" in stats:
             return fail("no_path" if stats["astar_fatal"] == "no_path" else "astar_budget", sp)
 
     for rounds in range(1, prm.max_rounds + 1):
+        deadline.check()
         if free_hi >= free_lo:
             cost = _FusedCost(
                 Q, free_lo, free_hi, dt, pairs, s_f,
@@ -660,7 +716,7 @@ def plan(
             seg_of_t = np.minimum((bad_t / dt).astype(np.int64), N - 4) + 1  # middle polygon segment
             bad_seg = scene.polyline_clearance(Q, 0.5 * scene.grid.resolution) < thr
             bad_seg[np.unique(seg_of_t)] = True
-            idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats)
+            idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats, deadline)
             if "astar_fatal" in stats:
                 break
             if idx.size:

@@ -79,7 +79,12 @@ def local_filter(
     scene: Scene,
     params: LocalFilterParams | None = None,
 ) -> LocalFilterResult:
-    """Filter a policy chunk (T, 10) given the current end-effector position (3,)."""
+    """Filter a policy chunk (T, 10) given the current end-effector position (3,).
+
+    Raises :class:`~services.planner.collision.WorkCapExceeded` when the segment checks would
+    sample more than the scene's ``max_check_samples`` (a chunk or position far outside the
+    workspace); the A* detours are bounded by ``params.astar``.
+    """
     prm = params or LocalFilterParams()
     C = np.asarray(chunk, dtype=np.float64)
     if C.ndim != 2 or C.shape[1] != 10 or C.shape[0] < 1 or not np.all(np.isfinite(C)):

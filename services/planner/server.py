@@ -8,12 +8,17 @@ Timing: a chunk answers observation step t but can only take effect after the ex
 step, so planning starts from the committed plan's state at the *splice step* (the request's
 announced ``effect_step`` on the stepped clock, else the step after the newest ``exec/state``). Actions before the splice step are in the past and kept as the policy
 made them (the executor drops them). Planning failures pass the policy chunk through, flagged.
+
+Bounded work: a scene beyond a work cap of :class:`~services.planner.collision.SceneParams` is
+refused (the previous scene stays), a chunk whose planning or filtering would exceed one passes
+through flagged; both are counted as ``work_cap_<cap>`` (docs/ARCHITECTURE.md, "Work caps").
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import time
 from typing import TYPE_CHECKING, Literal, NamedTuple, Sequence
@@ -23,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.messages import ExecState, PlannedChunk, PolicyChunk, Scene as SceneMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
-from common.transport import ChunkOrder, StampOrder
+from common.transport import ChunkOrder, Counters, StampOrder
 
 if TYPE_CHECKING:
     from services.planner.collision import SceneParams
@@ -117,38 +122,63 @@ class PlannerService(Service):
         self.state_order = StampOrder(on_accept=self._on_state)
         self.chunk_order = ChunkOrder(config.timing.T_p - 1, state=lambda: self.state_order.newest)
         self.scene_order = StampOrder()
+        #: refusals by reason; ``run`` replaces it with the service's counters (telemetry)
+        self.counters = Counters()
 
     def _on_state(self, prev: ExecState | None, msg: ExecState) -> None:
         if prev is not None and (msg.episode, msg.step) < (prev.episode, prev.step):
             self.chunk_order.reset()  # a newer executor process: its request ids begin again
 
     def _build_scene(self, msg: SceneMsg | None):
-        from services.planner.collision import Scene, SceneParams
+        from services.planner.collision import Scene
 
         params = self.scene_params
         if msg is not None:
-            params = SceneParams(r_ee=params.r_ee, s_m=params.s_m, resolution=params.resolution,
-                                 lo=tuple(msg.workspace_lo), hi=tuple(msg.workspace_hi))
+            params = dataclasses.replace(params, lo=tuple(msg.workspace_lo), hi=tuple(msg.workspace_hi))
         return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
 
     def _build_filter_scene(self, msg: SceneMsg | None):
-        from services.planner.collision import Scene, SceneParams
+        from services.planner.collision import Scene
 
         if self.p.mode != "goal" or self.p.policy_filter_clearance is None:
             return None
         lo, hi = (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
-        params = SceneParams(r_ee=self.p.policy_filter_clearance, s_m=0.0, resolution=self.p.resolution,
-                             lo=tuple(lo), hi=tuple(hi))
+        params = dataclasses.replace(self.scene_params, r_ee=self.p.policy_filter_clearance, s_m=0.0,
+                                     lo=tuple(lo), hi=tuple(hi))
         return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
 
     def set_scene(self, msg: SceneMsg) -> None:
+        """Build the scene (and the policy filter's); raises ValueError (WorkCapExceeded for a
+        scene beyond a work cap) and keeps the current scenes if either cannot be built."""
         if msg.scene_id != self.scene_id:
-            self.scene = self._build_scene(msg)
-            self.filter_scene = self._build_filter_scene(msg)
-            self.scene_id = msg.scene_id
+            scene = self._build_scene(msg)
+            filter_scene = self._build_filter_scene(msg)
+            self.scene, self.filter_scene, self.scene_id = scene, filter_scene, msg.scene_id
+
+    def receive_scene(self, msg: SceneMsg) -> bool:
+        """:meth:`set_scene`, counting a refusal (``rejected_scenes``, and ``work_cap_<cap>``
+        for a scene beyond a work cap) instead of raising; whether the scene was taken."""
+        from services.planner.collision import WorkCapExceeded
+
+        try:
+            self.set_scene(msg)
+        except WorkCapExceeded as exc:
+            self.counters.inc("rejected_scenes")
+            self.counters.inc(f"work_cap_{exc.cap}")
+            log.warning("scene %d refused: %s", msg.scene_id, exc)
+            return False
+        except ValueError as exc:
+            self.counters.inc("rejected_scenes")
+            log.warning("scene %d rejected: %s", msg.scene_id, exc)
+            return False
+        return True
 
     def process(self, chunk: PolicyChunk, state: ExecState | None) -> tuple[PlannedChunk, bool]:
-        """Plan one chunk; returns the message and whether planning failed."""
+        """Plan one chunk; returns the message and whether planning failed.
+
+        Work beyond a cap (``work_cap``: the plan's, or the local filter's WorkCapExceeded)
+        passes the chunk through flagged and counts ``work_cap_<cap>``."""
+        from services.planner.collision import WorkCapExceeded
         from services.planner.local_filter import local_filter
 
         t0 = time.perf_counter()
@@ -165,6 +195,7 @@ class PlannerService(Service):
         if p_s is None:
             p_s = acts[i0, :3]
         source, trigger, failed, out = "policy", self.p.mode, False, acts
+        caps: set[str] = set()  # work caps this chunk hit, each counted once
         try:
             if self.p.mode == "local":
                 res = local_filter(acts[i0:], p_s, self.scene)
@@ -181,14 +212,24 @@ class PlannerService(Service):
                 source, trigger, failed = res.source, res.reason, res.flagged
                 if res.flagged and res.plan_reason:
                     trigger = f"{res.reason}: {res.plan_reason}"  # the episode log keeps why
+                    if res.plan_reason == "work_cap" and res.plan is not None:
+                        cap = res.plan.info.get("work_cap", "unknown")
+                        caps.add(cap)
+                        trigger = f"{trigger} {cap}"
                 if res.source == "policy" and self.filter_scene is not None and len(self.filter_scene):
                     filt = local_filter(out[i0:], p_s, self.filter_scene)
                     if filt.changed:
                         out = np.concatenate([acts[:i0], filt.chunk])
                         source = "local_filter"
+        except WorkCapExceeded as exc:  # e.g. segment checks from a position far outside the workspace
+            caps.add(exc.cap)
+            log.warning("chunk %d passed through: %s", chunk.request_id, exc)
+            out, source, trigger, failed = acts, "policy", f"work_cap {exc.cap}", True
         except ValueError as exc:  # bad geometry from a scene or chunk: pass through, flagged
             log.warning("planning failed for chunk %d: %s", chunk.request_id, exc)
             out, source, trigger, failed = acts, "policy", "error", True
+        for cap in sorted(caps):
+            self.counters.inc(f"work_cap_{cap}")
         try:
             msg = PlannedChunk(**{**base, "actions": out.astype(np.float32)}, source=source, trigger=trigger[:64],
                                plan_ms=(time.perf_counter() - t0) * 1e3, plan_failed=failed)
@@ -204,6 +245,7 @@ class PlannerService(Service):
         states = ctx.transport.subscribe_async(ExecState, accept=self.state_order)
         scenes = ctx.transport.subscribe_async(SceneMsg, accept=self.scene_order)
         pub = ctx.transport.publisher(PlannedChunk, block=True)  # a lost chunk costs a whole request cycle
+        self.counters = ctx.counters
         state: ExecState | None = None
         while not ctx.stopping.is_set():
             chunk = await chunks.get(timeout=0.5)
@@ -211,14 +253,15 @@ class PlannerService(Service):
             state = newest if newest is not None else state
             scene = scenes.get_nowait()
             if scene is not None:
-                try:
-                    self.set_scene(scene)
-                except ValueError as exc:
-                    ctx.counters.inc("rejected_scenes")
-                    log.warning("scene %d rejected: %s", scene.scene_id, exc)
+                self.receive_scene(scene)
             if chunk is None:
                 continue
-            msg, failed = await asyncio.to_thread(self.process, chunk, state)
+            try:
+                msg, failed = await asyncio.to_thread(self.process, chunk, state)
+            except Exception:  # one message must never take the service down
+                ctx.counters.inc("process_errors")
+                log.exception("chunk %d dropped: processing raised", chunk.request_id)
+                continue
             ctx.counters.inc(f"source_{msg.source}")
             if failed:
                 ctx.counters.inc("plan_failures")

@@ -70,6 +70,9 @@ minimizer rather than halving: on closed-loop chunks that start far behind their
 move at the limits (one step per piece, soft waypoints), the unit step was ~1000× too long in
 each of 60 iterations, ~10 bisections apiece, ~500–650 evaluations and about a second per chunk.
 A penalty retry tightens ``rel_tol`` tenfold with each raise of λ_P (see :func:`refine`).
+Work caps: more than ``max_pieces`` pieces raise :class:`WorkCapExceeded` before anything is
+built; ``max_evaluations`` bounds the cost evaluations of one call, all solves together (a
+solve it stops keeps its best point, and ``RefineResult.work_cap`` says so).
 
 Softened waypoints (``waypoint_weight`` set): the waypoints q_1..q_{K-1} become decision
 variables with the extra cost w Σ‖q_i − a_i‖² (SI units). The refined trajectory then no longer
@@ -94,11 +97,23 @@ import numpy as np
 from common.trajectory import Trajectory
 from services.refiner.minco import MincoS3, SingularSystemError, energy, energy_and_grad
 
-__all__ = ["RefineParams", "RefineResult", "refine", "lbfgs", "time_map", "time_map_inverse",
-           "bounded_time_map", "bounded_time_map_inverse", "duration_bounds", "check_bounds"]
+__all__ = ["RefineParams", "RefineResult", "WorkCapExceeded", "refine", "lbfgs", "time_map",
+           "time_map_inverse", "bounded_time_map", "bounded_time_map_inverse", "duration_bounds",
+           "check_bounds"]
 
 DEFAULT_POS_LO = (0.25, -0.45, 0.02)
 DEFAULT_POS_HI = (0.80, 0.45, 0.60)
+
+
+class WorkCapExceeded(ValueError):
+    """A problem larger than a work cap of :class:`RefineParams` (``cap`` names it: "pieces"),
+    refused before anything of its size is built. A ValueError like the other input errors."""
+
+    def __init__(self, cap: str, need: float, limit: float) -> None:
+        self.cap = cap
+        self.need = float(need)
+        self.limit = float(limit)
+        super().__init__(f"work cap {cap}: needs {self.need:.4g}, cap {self.limit:.4g}")
 
 
 @dataclass(frozen=True)
@@ -135,6 +150,15 @@ class RefineParams:
     max_duration_slack: float = 3.0
     max_duration_cap: float = 500.0
     max_iter: int = 20                  # L-BFGS iterations per solve
+    # work caps (docs/ARCHITECTURE.md, "Work caps"). Pieces: a chunk on the wire has at most 64
+    # actions (63 pieces), the service refines at most 64 keypoints; each evaluation costs one
+    # banded solve of 6 N rows. Evaluations per refine() call, all penalty retries together:
+    # recorded stack chunks take at most 81 (BENCHMARKS.md), hostile ones (positions and start
+    # states at the wire's bounds) up to ~240; without the cap the bound is (1 +
+    # penalty_retries) × max_iter × 16 line-search trials. A solve stopped by it keeps its best
+    # point (flagged in RefineResult.work_cap).
+    max_pieces: int = 64
+    max_evaluations: int = 400
     # ∞-norm cap on each line search's first trial step in the optimizer's variables (τ, and
     # waypoints in m): 2 in τ moves a one-step piece to at most ~3.5 steps or down to ~0.6
     max_move: float = 2.0
@@ -171,7 +195,7 @@ class RefineParams:
         g = np.asarray(self.gripper_range, dtype=float)
         if g.shape != (2,) or not np.all(np.isfinite(g)) or g[0] >= g[1]:
             raise ValueError("gripper_range: must be (lo, hi) with lo < hi")
-        for name in ("kappa", "check_samples", "max_iter"):
+        for name in ("kappa", "check_samples", "max_iter", "max_pieces", "max_evaluations"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name}: must be an int >= 1, got {v!r}")
@@ -245,6 +269,7 @@ class RefineResult:
     max_excess: dict = field(default_factory=dict)  # SI excess per limit kind (0 when met)
     converged: bool = False
     duration_bounds: tuple = (0.0, math.inf)
+    work_cap: str = ""                  # the cap that ended the solve early ("evaluations"), if any
 
 
 # ----------------------------------------------------------------------------- time map
@@ -350,7 +375,7 @@ def _rest_to_rest(head: np.ndarray, q: np.ndarray, durations: np.ndarray) -> np.
 # ----------------------------------------------------------------------------- L-BFGS
 def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float = 1e-6,
           past: int = 3, max_ls: int = 16, g_tol: float = 1e-10, precond=None,
-          max_move: float = math.inf):
+          max_move: float = math.inf, max_eval: int | None = None):
     """Minimize ``fun(x) -> (f, grad)`` by L-BFGS with a Lewis-Overton weak-Wolfe line search.
 
     The structure follows LBFGS-Lite as GCOPTER uses it (notes B8): bracketing/bisecting line
@@ -366,10 +391,14 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
     bisecting back from it costs evaluations and can strand the search on a plateau of the
     variable map. Expanding beyond the cap (weak-Wolfe doubling) is still allowed.
 
+    ``max_eval`` caps the calls of ``fun`` (the initial point included): when the next call
+    would exceed it, the search stops at the last accepted point with "evaluation limit".
+
     Returns (x, f, iterations, converged, message).
     """
     c1, c2 = 1e-4, 0.9
     x = np.array(x0, dtype=np.float64)
+    evals_left = math.inf if max_eval is None else int(max_eval) - 1
     f, g = fun(x)
     if not (math.isfinite(f) and np.all(np.isfinite(g))):
         return x, f, 0, False, "non-finite cost or gradient at the initial point"
@@ -403,6 +432,9 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
         accepted = False
         best = None  # best Armijo-satisfying trial, used if the curvature test never passes
         for _ in range(max_ls):
+            if evals_left <= 0:
+                return x, f, it, False, "evaluation limit"
+            evals_left -= 1
             x_new = x + step * d
             f_new, g_new = fun(x_new)
             # A non-finite cost or gradient (e.g. a singular system at the trial point) rejects
@@ -832,6 +864,8 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     if not isinstance(params, RefineParams):
         raise ValueError(f"params: expected RefineParams, got {type(params).__name__}")
     kp, head, t0f, durs = _validate(keypoints, start_pva, t0, init_durations, params.max_duration_cap)
+    if kp.shape[0] - 1 > params.max_pieces:
+        raise WorkCapExceeded("pieces", kp.shape[0] - 1, params.max_pieces)
     prob = _Problem(kp, head, params)
     n = prob.n
     if durs is None:
@@ -860,6 +894,7 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     iterations = 0
     converged = False
     reason = ""
+    work_cap = ""
     cost = float("nan")
     lam0 = prob.lam_p
     t = c = None  # the best finite solution so far
@@ -877,6 +912,10 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
             cost = float(f0)
             converged = True
     for attempt in range(attempts):
+        evals_left = params.max_evaluations - prob.n_eval
+        if evals_left < 2:  # the start point and one trial
+            work_cap = "evaluations"
+            break
         prob.lam_p = lam0 * (10.0 ** attempt)
         # A retry is for the penalty alone, which is a small part of a cost that soft waypoints
         # dominate: the relative-decrease stop tightens with λ_P, or it ends the retry before
@@ -886,8 +925,11 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
         with np.errstate(all="ignore"):
             x_new, f_new, nit, conv, msg = lbfgs(prob.fun, x, max_iter=params.max_iter,
                                                  rel_tol=rel_tol, past=2,
-                                                 precond=prob.precond, max_move=params.max_move)
+                                                 precond=prob.precond, max_move=params.max_move,
+                                                 max_eval=evals_left)
         iterations += nit
+        if msg == "evaluation limit":
+            work_cap = "evaluations"
         built = None
         if np.all(np.isfinite(x_new)) and math.isfinite(f_new):
             with np.errstate(all="ignore"):
@@ -919,7 +961,7 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
                               evaluations=prob.n_eval, cost=cost, reason=reason,
                               durations=np.array(traj.durations), start_gap=start_gap,
                               max_excess=excess, converged=converged,
-                              duration_bounds=(float(bounds[0]), float(bounds[1])))
+                              duration_bounds=(float(bounds[0]), float(bounds[1])), work_cap=work_cap)
 
 
 def _build_finite(prob: "_Problem", x):

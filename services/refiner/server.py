@@ -6,6 +6,11 @@ is in (never before the chunk's own observation step). The
 refinement starts from the committed plan's position, velocity and acceleration at that step, so
 consecutive chunks join C²; the executor starts the trajectory no earlier than its ``t0``.
 A chunk that cannot be refined passes through as its keypoints, flagged and counted.
+
+Bounded work: every refinement is capped in pieces and evaluations
+(:class:`~services.refiner.optimize.RefineParams`); a chunk beyond the piece cap passes through
+flagged, a solve cut short by the evaluation cap keeps its best point; both count
+``work_cap_<cap>`` (docs/ARCHITECTURE.md, "Work caps").
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.messages import ExecChunk, ExecState, PlannedChunk, TrajectoryMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
-from common.transport import ChunkOrder, StampOrder
+from common.transport import ChunkOrder, Counters, StampOrder
 from common.trajectory import Trajectory
 
 log = logging.getLogger("lago.refiner")
@@ -82,14 +87,17 @@ class RefinerService(Service):
         # stale, duplicate and out-of-order messages never reach the loop (see the planner)
         self.state_order = StampOrder(on_accept=self._on_state)
         self.chunk_order = ChunkOrder(config.timing.T_p - 1, state=lambda: self.state_order.newest)
+        #: work-cap refusals; ``run`` replaces it with the service's counters (telemetry)
+        self.counters = Counters()
 
     def _on_state(self, prev: ExecState | None, msg: ExecState) -> None:
         if prev is not None and (msg.episode, msg.step) < (prev.episode, prev.step):
             self.chunk_order.reset()  # a newer executor process: its request ids begin again
 
     def process(self, chunk: PlannedChunk, state: ExecState | None) -> tuple[ExecChunk, str]:
-        """Refine one chunk; returns the message and an outcome tag for the counters."""
-        from services.refiner.optimize import refine
+        """Refine one chunk; returns the message and an outcome tag for the counters (work
+        caps count ``work_cap_<cap>`` in ``self.counters``)."""
+        from services.refiner.optimize import WorkCapExceeded, refine
 
         t0 = time.perf_counter()
         acts = np.asarray(chunk.actions, dtype=np.float64)
@@ -107,8 +115,14 @@ class RefinerService(Service):
         try:
             start = chunk.start_pva(state, splice, kp[0], self.config.timing.dt)
             traj, res = refine(kp, start, self.refine_params, t0=float(splice))
+            if res.work_cap:
+                self.counters.inc(f"work_cap_{res.work_cap}")
             if not res.success:
                 raise ValueError(res.reason or "optimizer failed")
+        except WorkCapExceeded as exc:
+            self.counters.inc(f"work_cap_{exc.cap}")
+            log.warning("chunk %d not refined: %s", chunk.request_id, exc)
+            return self._msg(base, None, chunk.actions, t0, True), "work_cap"
         except ValueError as exc:
             log.warning("chunk %d not refined: %s", chunk.request_id, exc)
             return self._msg(base, None, chunk.actions, t0, True), "failed"
@@ -131,6 +145,7 @@ class RefinerService(Service):
         chunks = ctx.transport.subscribe_async(PlannedChunk, maxsize=16, accept=self.chunk_order)
         states = ctx.transport.subscribe_async(ExecState, accept=self.state_order)
         pub = ctx.transport.publisher(ExecChunk, block=True)  # a lost chunk costs a whole request cycle
+        self.counters = ctx.counters
         state: ExecState | None = None
         while not ctx.stopping.is_set():
             chunk = await chunks.get(timeout=0.5)
@@ -142,7 +157,12 @@ class RefinerService(Service):
             # process() ignores a state of another episode; ``state`` itself is kept: a late
             # chunk of the last episode must not drop the new episode's state, which may be the
             # only one before its first chunk arrives (that chunk then started off the hold)
-            msg, outcome = self.process(chunk, state)
+            try:
+                msg, outcome = self.process(chunk, state)
+            except Exception:  # one message must never take the service down
+                ctx.counters.inc("process_errors")
+                log.exception("chunk %d dropped: processing raised", chunk.request_id)
+                continue
             ctx.counters.inc(f"refine_{outcome}")
             if msg.refine_failed:
                 ctx.counters.inc("refine_failures")
