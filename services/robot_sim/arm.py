@@ -83,6 +83,13 @@ class ArmConfig:
     limit_margin: float = 0.02  # rad kept clear of each joint limit
     max_pos_step: float = 0.03  # m of task-space error used per IK iteration
     max_rot_step: float = 0.15  # rad of rotation error used per IK iteration
+    #: the servos' speed limit at the TCP, on the joint reference (m/s, rad/s). The joint rate
+    #: limits alone let an unreachable target swing every joint at once, several m/s at the
+    #: hand; the demonstrations peak at 0.55 m/s and 1.25 rad/s. (Torque limits at a real
+    #: arm's values would not do it: these stiff, heavily damped servos need more torque than
+    #: that for normal tracking.)
+    max_tcp_speed: float = 1.5
+    max_tcp_rot_speed: float = 3.0
     home_q: tuple = tuple(HOME_Q.tolist())
 
 
@@ -263,12 +270,27 @@ class ArmController:
             q = np.clip(self.ik_step(q, pos, R), self.lo, self.hi)
         step = np.clip(q - self.q_ref, -QD_MAX * self.control_dt, QD_MAX * self.control_dt)
         q_new = np.clip(self.q_ref + step, self.lo, self.hi)
+        q_new = self._cap_tcp_speed(q_new)
         self.qd_ref = (q_new - self.q_ref) / self.control_dt
         self.q_ref = q_new
         self.d.ctrl[self.act] = self.q_ref
         # Velocity feed-forward cancels the servo damping term kv * qdot at the reference speed.
         self.d.qfrc_applied[self.dadr] = self.kv * self.qd_ref
         self.d.ctrl[self.fact] = float(np.clip(gripper, 0.0, 1.0)) * FINGER_MAX
+
+    def _cap_tcp_speed(self, q_new: np.ndarray) -> np.ndarray:
+        """Shorten the reference's step so the TCP moves at most ``max_tcp_speed`` and turns at
+        most ``max_tcp_rot_speed`` over the control tick (a first-order scaling: the step is small)."""
+        cfg = self.cfg
+        p0, R0 = self.fk(self.q_ref)
+        p1, R1 = self.fk(q_new)
+        dist = float(np.linalg.norm(p1 - p0))
+        ang = float(np.arccos(np.clip((np.trace(R0.T @ R1) - 1.0) / 2.0, -1.0, 1.0)))
+        scale = min(1.0, cfg.max_tcp_speed * self.control_dt / max(dist, 1e-12),
+                    cfg.max_tcp_rot_speed * self.control_dt / max(ang, 1e-12))
+        if scale >= 1.0:
+            return q_new
+        return self.q_ref + scale * (q_new - self.q_ref)
 
     def track_action(self, action: np.ndarray) -> None:
         """Track a 10-D action ``[pos, rot6d, gripper]``."""

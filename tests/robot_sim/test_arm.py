@@ -91,3 +91,30 @@ def test_command_validation(sim):
         sim.command(bad)
     with pytest.raises(ValueError, match="task_name"):
         SimRobot("no_such_task")
+
+
+def test_hand_speed_is_capped_whatever_the_command(sim):
+    """Targets that jump across the workspace with flipped orientations every few ticks (what a
+    forged chunk stream can ask) move the hand at most at the servos' TCP speed limit."""
+    cfg = sim.arm.cfg
+    rng = np.random.default_rng(5)
+    sim.reset(4)
+    v_max, w_max = 0.0, 0.0
+    p_prev, R_prev = sim.arm.ee_pos(), sim.arm.ee_rot()
+    a = None
+    for k in range(400):
+        if k % 7 == 0:
+            R = yaw_down(rng.uniform(-3.0, 3.0)) @ np.diag([1.0, -1.0, -1.0]) ** int(rng.integers(2))
+            a = np.concatenate([rng.uniform([0.25, -0.45, 0.02], [0.8, 0.45, 0.6]), matrix_to_rot6d(R),
+                                [float(rng.integers(2))]])
+        sim.command(a)
+        sim.advance()
+        p, Rm = sim.arm.ee_pos(), sim.arm.ee_rot()
+        v_max = max(v_max, float(np.linalg.norm(p - p_prev)) / 0.01)
+        w_max = max(w_max, float(np.linalg.norm(rotation_error(Rm, R_prev))) / 0.01)
+        p_prev, R_prev = p, Rm
+    # the servo follows its capped reference, catching up on its lag by up to a quarter more
+    # (measured: 1.84 m/s and 4.4 rad/s here; 3.1 m/s and 10 rad/s without the cap)
+    assert v_max < 1.35 * cfg.max_tcp_speed, v_max
+    assert w_max < 1.6 * cfg.max_tcp_rot_speed, w_max
+    assert v_max > 0.5 * cfg.max_tcp_speed  # and it did try to go fast
