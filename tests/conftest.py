@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import os
+
+# numpy's BLAS in this process: the planner's and refiner's small solves only pay thread
+# overhead on two shared cores (set before numpy loads; the stacks' processes set their own)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import socket
 import subprocess
 import sys
