@@ -1,8 +1,8 @@
 """Evaluation metrics (paper §IV "Evaluation Metrics", DESIGN §7): SR, ATR, CON, ISJ.
 
 Pure numpy: arrays in, numbers out. The per-episode inputs are the files the simulator service
-writes for each rollout (``episode_NNNN.json`` summary + ``episode_NNNN.npz`` arrays, see
-:func:`load_episode`).
+writes for each rollout (``episode_NNNN.json`` summary + the episode log, ``common.episode_log``;
+see :func:`load_episode`).
 
 Definitions used here
 ---------------------
@@ -48,6 +48,8 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+
+from common.episode_log import EpisodeLog, as_episode_log, episode_paths
 
 __all__ = [
     "OUTCOMES",
@@ -230,16 +232,15 @@ def isj(positions, dt: float | None = None, t=None) -> float:
     return float(np.sum(np.sum(j * j, axis=1) * np.diff(tt)[1:-1]))
 
 
-def _log_times(npz: dict, m: int) -> tuple[np.ndarray | None, np.ndarray]:
-    """The command times of an episode log, for the jerk metrics.
+def _log_times(raw, m: int) -> tuple[np.ndarray | None, np.ndarray]:
+    """The command times of an episode log (``EpisodeLog.t``), for the jerk metrics.
 
-    Returns (t, keep): ``t`` the kept samples' ``log_t`` (None when the log has no times: an old
+    Returns (t, keep): ``t`` the kept samples' times (None when the log has no times: an old
     log, the caller falls back to the control period) and ``keep`` (m,) bool, the log rows to
     use. A row whose time is non-finite, or not after the last kept one, is left out: its command
-    is real but its time is not, and one bad stamp must not void the episode's metric. ``log_t``
-    of another length than the log's ``m`` rows is a ValueError.
+    is real but its time is not, and one bad stamp must not void the episode's metric. Times of
+    another length than the log's ``m`` rows are a ValueError.
     """
-    raw = npz.get("log_t")
     if raw is None or np.asarray(raw).size == 0:
         return None, np.ones(m, dtype=bool)
     t = np.asarray(raw, dtype=np.float64).reshape(-1)
@@ -337,9 +338,10 @@ def _str_array(a) -> list[str]:
     return [str(x) for x in a.reshape(-1)] if a.size else []
 
 
-def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | None = 0.01,
+def episode_metrics(log: "EpisodeLog | dict", summary: dict, scale=None, dt_control: float | None = 0.01,
                     dt_action: float = 0.1) -> dict:
-    """Metrics of one rollout from its log arrays (``npz``) and summary (``summary``).
+    """Metrics of one rollout from its log (an :class:`EpisodeLog`, or its on-disk arrays) and
+    summary (``summary``).
 
     ``scale``: the action normalizer's (lo, hi) for CON on normalized actions; without it CON is
     on raw actions (``con_space`` says which). The jerk metrics use the log's command times
@@ -360,30 +362,28 @@ def episode_metrics(npz: dict, summary: dict, scale=None, dt_control: float | No
     for k in ("outcome", "time_s"):
         if k not in summary:
             raise ValueError(f"summary: missing key {k!r}")
-    for k in ("log_cmd", "b_committed", "b_new", "b_delta", "b_accepted"):
-        if k not in npz:
-            raise ValueError(f"npz: missing array {k!r}")
+    log = as_episode_log(log)
     outcome = str(summary["outcome"])
     if outcome not in OUTCOMES:
         raise ValueError(f"summary: unknown outcome {outcome!r}")
-    cmd = np.asarray(npz["log_cmd"], dtype=np.float64)
+    cmd = np.asarray(log.cmd, dtype=np.float64)
     if cmd.ndim != 2 or cmd.shape[1] < 3:
         raise ValueError(f"npz: log_cmd must be (M, D>=3), got {cmd.shape}")
-    t, keep = _log_times(npz, cmd.shape[0])
+    t, keep = _log_times(log.t, cmd.shape[0])
     if t is None and dt_control is None:
         raise ValueError("dt_control: None needs the log's times (log_t), and this log has none")
-    ee = np.asarray(npz.get("log_ee_pos", np.zeros((0, 3))), dtype=np.float64)
+    ee = np.zeros((0, 3)) if log.ee_pos is None else np.asarray(log.ee_pos, dtype=np.float64)
     if t is not None and ee.size and ee.shape[0] != cmd.shape[0]:
         raise ValueError(f"npz: log_ee_pos has {ee.shape[0]} rows, log_cmd {cmd.shape[0]}")
-    jerk = _jerk_metrics(cmd, ee, npz.get("log_step"), t, keep, dt_control, dt_action)
-    committed = np.asarray(npz["b_committed"], dtype=np.float64)
-    new = np.asarray(npz["b_new"], dtype=np.float64)
-    accepted = np.asarray(npz["b_accepted"], dtype=bool).reshape(-1)
-    deltas = np.asarray(npz["b_delta"]).reshape(-1).astype(np.int64)
+    jerk = _jerk_metrics(cmd, ee, log.step, t, keep, dt_control, dt_action)
+    committed = np.asarray(log.committed, dtype=np.float64)
+    new = np.asarray(log.new, dtype=np.float64)
+    accepted = np.asarray(log.accepted, dtype=bool).reshape(-1)
+    deltas = np.asarray(log.delta).reshape(-1).astype(np.int64)
     B = accepted.size
     if deltas.size != B or committed.shape[0] != B or new.shape[0] != B:
         raise ValueError("npz: boundary arrays (b_*) have different lengths")
-    sources = _str_array(npz.get("b_source", np.array([], dtype=str)))
+    sources = _str_array(np.array([], dtype=str) if log.source is None else log.source)
     if sources and len(sources) != B:
         raise ValueError("npz: b_source length differs from the other boundary arrays")
     if B:
@@ -497,27 +497,16 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
 _EP_RE = re.compile(r"^episode_(\d+)\.npz$")
 
 
-def load_episode(run_dir, episode: int) -> tuple[dict, dict]:
-    """Read ``episode_NNNN.npz`` and ``episode_NNNN.json`` from ``run_dir``.
-
-    Returns (arrays, summary). Arrays are loaded without pickle; ``obstacles`` becomes the JSON
-    string (see :func:`parse_obstacles`).
-    """
-    d = Path(run_dir)
-    npz_path, js_path = d / f"episode_{int(episode):04d}.npz", d / f"episode_{int(episode):04d}.json"
-    if not npz_path.is_file():
-        raise ValueError(f"episode: no {npz_path}")
+def load_episode(run_dir, episode: int) -> tuple[EpisodeLog, dict]:
+    """Read ``episode_NNNN.npz`` and ``episode_NNNN.json`` from ``run_dir``: (log, summary)."""
+    npz_path, js_path = episode_paths(run_dir, episode)
     if not js_path.is_file():
         raise ValueError(f"episode: no {js_path}")
-    with np.load(npz_path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    if "obstacles" in arrays:
-        arrays["obstacles"] = str(arrays["obstacles"][()] if arrays["obstacles"].ndim == 0 else arrays["obstacles"])
-    return arrays, json.loads(js_path.read_text())
+    return EpisodeLog.load(npz_path), json.loads(js_path.read_text())
 
 
-def load_run(run_dir) -> list[tuple[dict, dict]]:
-    """All episodes of a run directory, sorted by episode number: a list of (arrays, summary)."""
+def load_run(run_dir) -> list[tuple[EpisodeLog, dict]]:
+    """All episodes of a run directory, sorted by episode number: a list of (log, summary)."""
     d = Path(run_dir)
     if not d.is_dir():
         raise ValueError(f"run_dir: not a directory: {d}")
@@ -525,14 +514,6 @@ def load_run(run_dir) -> list[tuple[dict, dict]]:
     return [load_episode(d, e) for e in eps]
 
 
-def parse_obstacles(arrays: dict) -> list[dict]:
-    """The obstacle list of an episode (``[]`` when the log has none)."""
-    raw = arrays.get("obstacles")
-    if raw is None:
-        return []
-    if isinstance(raw, np.ndarray):
-        raw = str(raw[()]) if raw.ndim == 0 else str(raw)
-    obs = json.loads(raw) if raw else []
-    if not isinstance(obs, list):
-        raise ValueError("obstacles: expected a JSON list")
-    return obs
+def parse_obstacles(log) -> list[dict]:
+    """The obstacle list of an episode log (``[]`` when the log has none)."""
+    return list(as_episode_log(log).obstacles)

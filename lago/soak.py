@@ -46,9 +46,9 @@ def period_errors(ep_dir: Path, period_s: float) -> np.ndarray:
     from common.metrics import load_run
 
     out = []
-    for arrays, _ in load_run(ep_dir):
-        t = np.asarray(arrays.get("log_t", []), dtype=np.float64)
-        n = np.asarray(arrays.get("log_tau", []), dtype=np.float64)
+    for log, _ in load_run(ep_dir):
+        t = np.asarray(() if log.t is None else log.t, dtype=np.float64)
+        n = np.asarray(() if log.tau is None else log.tau, dtype=np.float64)
         if t.size < 2:
             continue
         dn = np.diff(n) * round(1.0 / (np.median(np.diff(n)) or 1.0))  # ticks between entries (skips > 1)
@@ -64,9 +64,10 @@ def starvation(ep_dir: Path) -> tuple[int, int, int]:
 
     events = ticks = 0
     eps = load_run(ep_dir)
-    for arrays, summary in eps:
+    for log, summary in eps:
         events += int(summary.get("starvation", 0))
-        ticks += int(np.count_nonzero(np.asarray(arrays["log_flags"]) & FLAG_STARVING))
+        if log.flags is not None:
+            ticks += int(np.count_nonzero(np.asarray(log.flags) & FLAG_STARVING))
     return len(eps), events, ticks
 
 

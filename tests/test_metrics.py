@@ -358,10 +358,11 @@ def test_load_run_roundtrip(tmp_path):
         (tmp_path / f"episode_{i:04d}.json").write_text(json.dumps(s))
     run = M.load_run(tmp_path)
     assert [s["episode"] for _, s in run] == [0, 1]
-    arrays, summary = run[0]
-    assert arrays["b_committed"].shape == (4, 4, 10) and arrays["b_source"][0] == "policy"
-    assert M.parse_obstacles(arrays)[0]["kind"] == "box"
-    m = M.episode_metrics(arrays, summary)
+    log, summary = run[0]  # files without a schema entry: version 1, same fields
+    assert log.schema == 1
+    assert log.committed.shape == (4, 4, 10) and log.source[0] == "policy"
+    assert M.parse_obstacles(log)[0]["kind"] == "box"
+    m = M.episode_metrics(log, summary)
     assert m["con_pos_m"] == pytest.approx(2 * 0.02)
     with pytest.raises(ValueError, match="episode"):
         M.load_episode(tmp_path, 7)

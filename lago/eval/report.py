@@ -15,6 +15,7 @@ from typing import Sequence, TextIO
 import numpy as np
 
 from common.geometry import quat_to_matrix
+from common.episode_log import EpisodeLog
 from common.metrics import AGGREGATE_KEYS, load_episode, parse_obstacles
 
 __all__ = ["write_report", "print_table", "format_table", "obstacle_outline"]
@@ -224,10 +225,14 @@ def _plt():
     return plt
 
 
-def _step_times(arrays: dict, steps: np.ndarray) -> np.ndarray:
+def _arr(a, dtype, default=()) -> np.ndarray:
+    return np.asarray(default if a is None else a, dtype=dtype)
+
+
+def _step_times(log: EpisodeLog, steps: np.ndarray) -> np.ndarray:
     """Seconds at step time ``steps`` (action k is the target at step time k), from the tick log."""
-    tau = np.asarray(arrays.get("log_tau", []), dtype=np.float64)
-    t = np.asarray(arrays.get("log_t", []), dtype=np.float64)
+    tau = _arr(log.tau, np.float64)
+    t = _arr(log.t, np.float64)
     steps = np.asarray(steps, dtype=np.float64)
     if tau.size < 2:
         return steps * DT_ACTION
@@ -237,13 +242,13 @@ def _step_times(arrays: dict, steps: np.ndarray) -> np.ndarray:
     return np.where(steps < tau[0], t[0] + (steps - tau[0]) * DT_ACTION, out)
 
 
-def _tick_sources(arrays: dict) -> list[str]:
+def _tick_sources(log: EpisodeLog) -> list[str]:
     """Source of the chunk driving each tick: the last accepted boundary with effect step <= tick step."""
-    step = np.asarray(arrays.get("log_step", []), dtype=np.int64)
-    chunk = np.asarray(arrays.get("log_chunk", np.full(step.shape, -1)), dtype=np.int64)
-    acc = np.asarray(arrays.get("b_accepted", []), dtype=bool).reshape(-1)
-    eff = np.asarray(arrays.get("b_effect", []), dtype=np.int64).reshape(-1)[acc] if acc.size else np.zeros(0, int)
-    src = np.asarray(arrays.get("b_source", []), dtype=str).reshape(-1)
+    step = _arr(log.step, np.int64)
+    chunk = _arr(log.chunk, np.int64, np.full(step.shape, -1))
+    acc = _arr(log.accepted, bool).reshape(-1)
+    eff = _arr(log.effect, np.int64).reshape(-1)[acc] if acc.size and log.effect is not None else np.zeros(0, int)
+    src = _arr(log.source, str).reshape(-1)
     src = src[acc] if src.size == acc.size and acc.size else np.full(eff.shape, "policy")
     order = np.argsort(eff, kind="stable")
     eff, src = eff[order], src[order]
@@ -277,14 +282,14 @@ def _plot_delta_hist(agg: dict, episodes: Sequence[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def _plot_chunk_overlay(arrays: dict, summary: dict, path: Path, max_boundaries: int = 10) -> None:
+def _plot_chunk_overlay(log: EpisodeLog, summary: dict, path: Path, max_boundaries: int = 10) -> None:
     plt = _plt()
-    t = np.asarray(arrays["log_t"], dtype=np.float64)
-    cmd = np.asarray(arrays["log_cmd"], dtype=np.float64)
-    acc = np.asarray(arrays["b_accepted"], dtype=bool).reshape(-1)
-    obs = np.asarray(arrays["b_obs_step"], dtype=np.int64).reshape(-1)
-    com = np.asarray(arrays["b_committed"], dtype=np.float64)
-    new = np.asarray(arrays["b_new"], dtype=np.float64)
+    cmd = np.asarray(log.cmd, dtype=np.float64)
+    t = _arr(log.t, np.float64, np.arange(cmd.shape[0]) * 0.01)
+    acc = np.asarray(log.accepted, dtype=bool).reshape(-1)
+    obs = _arr(log.obs_step, np.int64, np.zeros(acc.size)).reshape(-1)
+    com = np.asarray(log.committed, dtype=np.float64)
+    new = np.asarray(log.new, dtype=np.float64)
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), dpi=100, sharex=True)
     T_f = com.shape[1] if com.ndim == 3 else 0
     # a readable window: the first boundaries that have a committed block (all of them if few)
@@ -293,8 +298,8 @@ def _plot_chunk_overlay(arrays: dict, summary: dict, path: Path, max_boundaries:
         b for b in range(acc.size) if full[0] <= b <= full[max_boundaries - 1]]
     window = None
     if show and len(show) < acc.size:
-        ts0 = _step_times(arrays, obs[show[0]] + np.arange(T_f))
-        ts1 = _step_times(arrays, obs[show[-1]] + np.arange(T_f))
+        ts0 = _step_times(log, obs[show[0]] + np.arange(T_f))
+        ts1 = _step_times(log, obs[show[-1]] + np.arange(T_f))
         window = (ts0[0] - 1.0, ts1[-1] + 1.0)
     for i, ax in enumerate(axes):
         ax.plot(t, cmd[:, i], color="0.3", lw=1.0, label="executed command")
@@ -307,7 +312,7 @@ def _plot_chunk_overlay(arrays: dict, summary: dict, path: Path, max_boundaries:
             return name
 
         for b in show:
-            ts = _step_times(arrays, obs[b] + np.arange(T_f))
+            ts = _step_times(log, obs[b] + np.arange(T_f))
             if np.all(np.isfinite(com[b])):
                 ax.plot(ts, com[b, :, i], "o-", color="tab:green", ms=2.5, lw=0.8, label=once("committed $A^c_t$"))
             if acc[b]:
@@ -340,19 +345,19 @@ def _plot_trajectory(eps: Sequence[tuple[dict, dict]], path: Path) -> None:
     views = (((0, 1), "top view", "x [m]", "y [m]"), ((0, 2), "side view", "x [m]", "z [m]"))
     seen_obs: set[str] = set()
     used: set[str] = set()
-    for arrays, _summary in eps:
-        raw = json.dumps(parse_obstacles(arrays), sort_keys=True)
+    for log, _summary in eps:
+        raw = json.dumps(parse_obstacles(log), sort_keys=True)
         if raw in seen_obs:
             continue
         seen_obs.add(raw)
-        for ob in parse_obstacles(arrays):
+        for ob in parse_obstacles(log):
             for ax, (dims, *_r) in zip(axes, views):
                 ax.add_patch(Polygon(obstacle_outline(ob, dims), closed=True, fc="gold", ec="0.3", alpha=0.45, lw=0.8))
-    for k, (arrays, summary) in enumerate(eps):
-        ee = np.asarray(arrays.get("log_ee_pos", np.zeros((0, 3))), dtype=np.float64)
+    for k, (log, summary) in enumerate(eps):
+        ee = _arr(log.ee_pos, np.float64, np.zeros((0, 3)))
         if len(ee) < 2:
             continue
-        srcs = _tick_sources(arrays)
+        srcs = _tick_sources(log)
         colors = [SOURCE_COLORS.get(s, _OTHER_COLOR) for s in srcs[:-1]]
         used.update(srcs)
         for ax, (dims, *_r) in zip(axes, views):
@@ -412,9 +417,9 @@ def write_report(run_dir, episodes_metrics: Sequence[dict], aggregate: dict, tit
         overlay_episode = max(eps, key=lambda e: (e.get("n_con", 0), -int(e["episode"])))["episode"]
     if int(overlay_episode) not in ids:
         raise ValueError(f"overlay_episode: {overlay_episode} is not among the episodes")
-    arrays, summary = load_episode(run_dir, int(overlay_episode))
+    log, summary = load_episode(run_dir, int(overlay_episode))
     plots["chunk_overlay"] = out / "chunk_overlay.png"
-    _plot_chunk_overlay(arrays, summary, plots["chunk_overlay"])
+    _plot_chunk_overlay(log, summary, plots["chunk_overlay"])
 
     if max_trajectories < 1:
         raise ValueError("max_trajectories: must be >= 1")

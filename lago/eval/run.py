@@ -168,7 +168,7 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
     if not episodes:
         raise RuntimeError(f"no episode finished; see {run_dir / 'stack.log'}")
     scale = action_scale(spec.checkpoint)
-    per_ep = [episode_metrics(npz, summary, scale=scale) for npz, summary in episodes]
+    per_ep = [episode_metrics(log, summary, scale=scale) for log, summary in episodes]
     agg = aggregate(per_ep)
     try:
         from lago.eval.report import write_report

@@ -39,6 +39,7 @@ from common.keys import alive_key, alive_pattern, service_of_alive_key
 from common.messages import (ClearFault, EpisodeEvent, ExecChunk, ExecState, FaultStatus, Obstacle, PolicyRequest, Scene,
                              TrajectoryMsg)
 from common.service import Service, ServiceContext, run_service, service_argparser
+from common.episode_log import EpisodeLog, episode_paths
 from common.transport import ChunkOrder
 
 log = logging.getLogger("lago.robot_sim")
@@ -344,21 +345,9 @@ class RobotSimService(Service):
         d = Path(self.p.log_dir)
         d.mkdir(parents=True, exist_ok=True)
         ep = result["episode"]
-        logd = ex.executed_log()
-        b = ex.boundaries
-        np.savez_compressed(
-            d / f"episode_{ep:04d}.npz", **{f"log_{k}": np.asarray(v) for k, v in logd.items()},
-            b_request_id=np.array([r.request_id for r in b]), b_obs_step=np.array([r.obs_step for r in b]), b_effect=np.array([r.effect_step for r in b]),
-            b_delta=np.array([r.delta for r in b]), b_accepted=np.array([r.accepted for r in b]),
-            b_committed=np.array([r.committed if r.committed is not None else np.full((self.exec_cfg.T_f, 10), np.nan) for r in b]).reshape(-1, self.exec_cfg.T_f, 10),
-            b_new=np.array([r.new for r in b]).reshape(-1, self.exec_cfg.T_f, 10),
-            b_source=np.array([str(r.meta.get("source", "")) for r in b]),
-            b_trigger=np.array([str(r.meta.get("trigger", "")) for r in b]),
-            b_goal=np.array([r.goal for r in b]).reshape(-1, 3),
-            b_refined=np.array([r.refined for r in b]),
-            obstacles=json.dumps(self.robot.obstacles(), default=lambda a: np.asarray(a).tolist()),
-        )
-        (d / f"episode_{ep:04d}.json").write_text(json.dumps(result, indent=1))
+        EpisodeLog.from_executor(ex.executed_log(), ex.boundaries, self.exec_cfg.T_f,
+                                 self.robot.obstacles()).save(episode_paths(d, ep)[0])
+        episode_paths(d, ep)[1].write_text(json.dumps(result, indent=1))
 
     def _write_video(self, states: list, ep: int) -> None:
         try:

@@ -21,13 +21,13 @@ def test_stepped_rollout_through_all_five_processes(tmp_path):
     assert agg["episodes"] == 3
     assert any(e["outcome"] == "success" for e in per_ep), [e["outcome"] for e in per_ep]
     assert all(e["outcome"] in ("success", "failure", "timeout") for e in per_ep), [e["outcome"] for e in per_ep]
-    for arrays, summary in load_run(run_dir / "episodes"):
-        acc = arrays["b_accepted"].astype(bool)
+    for log, summary in load_run(run_dir / "episodes"):
+        acc = log.accepted
         assert acc.sum() >= 3
         # every executed chunk came through the planner (it sets the source) and the refiner
-        assert set(arrays["b_source"][acc].tolist()) <= {"policy", "planner", "local_filter"}
+        assert set(log.source[acc].tolist()) <= {"policy", "planner", "local_filter"}
         # every chunk came through the refiner; one whose solution it could not send (it overshot
         # the wire bounds) is passed through unrefined and flagged, which must stay rare
-        assert arrays["b_refined"][acc].mean() >= 0.9, arrays["b_refined"][acc]
-        assert np.isfinite(arrays["log_cmd"]).all()
+        assert log.refined[acc].mean() >= 0.9, log.refined[acc]
+        assert np.isfinite(log.cmd).all()
     assert (run_dir / "summary.md").exists() and (run_dir / "delta_hist.png").exists()

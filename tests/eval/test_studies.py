@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from common.episode_log import EpisodeLog
 from lago.eval.experiments import cli, paper
 from lago.eval.experiments import studies as S
 
@@ -118,7 +119,9 @@ def test_long_range_report_measures_the_paths(settings, tmp_path):
         ep = p.run_dir / "episodes"
         ep.mkdir(parents=True)
         for i, outcome in enumerate(("success", "timeout")):
-            np.savez(ep / f"episode_{i:04d}.npz", log_ee_pos=shapes[p.spec.planner] + i)
+            path = shapes[p.spec.planner] + i
+            EpisodeLog(cmd=np.zeros((len(path), 10)), committed=np.zeros((0, 4, 10)), new=np.zeros((0, 4, 10)),
+                       delta=np.zeros(0, int), accepted=np.zeros(0, bool), ee_pos=path).save(ep / f"episode_{i:04d}.npz")
             (ep / f"episode_{i:04d}.json").write_text(json.dumps({"outcome": outcome}))
         p.result = {"episodes": 2, "sr": 0.5, "atr_s": 20.0, "isj": 1e4}
     assert S.path_figures(pts[0]) == {"n": 1, "length_m": pytest.approx(0.5, abs=0.01), "aligned_frac": 1.0}

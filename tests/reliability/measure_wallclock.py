@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.episode_log import EpisodeLog
+
 
 def _spin(stop) -> None:  # a busy core
     x = 0
@@ -94,8 +96,8 @@ def main(argv=None) -> int:
     # late_ticks: ticks flagged late (after a stall or > 1 period late); skipped: tick indices never run
     ex = {"max_axis_speed": 0.0, "max_norm_speed": 0.0, "late_ticks": 0, "skipped_ticks": 0, "max_interval_ms": 0.0}
     for f in sorted((tmp / "wallclock" / "episodes").glob("episode_*.npz")):
-        with np.load(f) as z:
-            lt, lc, tau, flags = z["log_t"], z["log_cmd"], z["log_tau"], z["log_flags"]
+        log = EpisodeLog.load(f)
+        lt, lc, tau, flags = log.t, log.cmd, log.tau, log.flags
         if len(lt) < 3:
             continue
         ticks = np.round(tau * 10).astype(int)

@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 
+from common.episode_log import EpisodeLog
 from common.execution import FLAG_STARVING
 from lago import soak
 
@@ -28,7 +29,9 @@ def test_period_error_and_starvation_from_episode_logs(tmp_path):
     t = np.delete(t, [700, 701])
     flags = np.zeros(tau.size, np.int64)
     flags[100:130] = FLAG_STARVING
-    np.savez(tmp_path / "episode_0000.npz", log_t=t, log_tau=tau, log_flags=flags)
+    EpisodeLog(cmd=np.zeros((tau.size, 10)), committed=np.zeros((0, 4, 10)), new=np.zeros((0, 4, 10)),
+               delta=np.zeros(0, int), accepted=np.zeros(0, bool), t=t, tau=tau,
+               flags=flags).save(tmp_path / "episode_0000.npz")
     (tmp_path / "episode_0000.json").write_text(json.dumps({"episode": 0, "starvation": 1}))
     err = soak.period_errors(tmp_path, 0.01)
     assert err.size == tau.size - 1

@@ -330,8 +330,9 @@ def episode_paths(pt: Point | None, successes_only: bool = True) -> list[np.ndar
 
     if pt is None or pt.run_dir is None or not (pt.run_dir / "episodes").is_dir():
         return []
-    return [np.asarray(a["log_ee_pos"], dtype=np.float64) for a, summ in load_run(pt.run_dir / "episodes")
-            if len(a.get("log_ee_pos", ())) > 1 and (not successes_only or summ.get("outcome") == "success")]
+    return [np.asarray(log.ee_pos, dtype=np.float64) for log, summ in load_run(pt.run_dir / "episodes")
+            if log.ee_pos is not None and len(log.ee_pos) > 1
+            and (not successes_only or summ.get("outcome") == "success")]
 
 
 def path_figures(pt: Point | None) -> dict:
