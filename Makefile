@@ -12,7 +12,7 @@ LOCK   ?= requirements.lock
 # pip-tools writes the lock; its own version is pinned so a refresh is reproducible too.
 PIP_TOOLS ?= pip-tools==7.6.2
 
-.PHONY: venv demo test bench lock fresh-check clean
+.PHONY: venv demo test lint bench lock fresh-check clean
 
 venv: $(VENV)/.installed
 
@@ -44,6 +44,10 @@ demo: venv
 
 test: venv
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/pytest -q
+
+# the rules in pyproject.toml [tool.ruff]; CI runs it before the tests
+lint: venv
+	$(VENV)/bin/ruff check common services lago tests scripts
 
 bench: venv
 	$(VENV)/bin/lago bench transport

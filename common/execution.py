@@ -1323,7 +1323,6 @@ class Executor:
     # ------------------------------------------------------------------ command
     def _command_at(self, tau: float, n: int, dt: float) -> tuple[np.ndarray, int, int]:
         """The command for tick ``n`` (step time ``tau``), ``dt`` s after the previous command."""
-        cfg = self.cfg
         flags = 0
         prev = self._cmd
         p0 = prev[0:3]

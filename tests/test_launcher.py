@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import time
 
 from common.config import ZenohConfig, load_config
 from common.messages import Telemetry

@@ -182,7 +182,7 @@ class MincoS3:
         tail_va : (2, D) end velocity and acceleration for ``tail="fixed"`` (default zeros);
             ignored for ``tail="free"``.
         """
-        n, d = self.n, self.dim
+        n = self.n
         durations = np.asarray(durations, dtype=np.float64)
         if durations.shape != (n,):
             raise ValueError(f"durations: expected shape ({n},), got {durations.shape}")

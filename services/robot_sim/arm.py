@@ -100,7 +100,7 @@ def arm_xml(cfg: ArmConfig = ArmConfig()) -> tuple[str, str]:
     # Base: visual only (it never moves, and touching the table is meaningless).
     body_open.append(
         '<body name="link0" pos="0 0 0">'
-        f'<geom type="cylinder" size="0.07 0.05" pos="0 0 0.05" rgba=".9 .9 .9 1" contype="0" conaffinity="0"/>'
+        '<geom type="cylinder" size="0.07 0.05" pos="0 0 0.05" rgba=".9 .9 .9 1" contype="0" conaffinity="0"/>'
     )
     body_close.append("</body>")
     for i, (a, d, alpha) in enumerate(MDH):

@@ -6,7 +6,6 @@ import numpy as np
 
 from common.config import StackConfig
 from common.messages import ExecChunk, ExecState, PlannedChunk
-from common.trajectory import Trajectory
 from common.messages import TrajectoryMsg
 from services.refiner.server import RefinerService
 from tests.conftest import wait_until

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from services.robot_sim.expert import Expert, rollout, run_expert
-from services.robot_sim.sim import SimRobot
 from services.robot_sim.tasks import TASK_NAMES
 
 V_MAX, A_MAX = 0.6, 3.0  # COMMON end-effector limits, per axis
