@@ -49,6 +49,8 @@ Goal = Array("float32", (3,), lo=-ACTION_ABS_MAX, hi=ACTION_ABS_MAX)
 Index = Annotated[int, Field(ge=0, le=INT_MAX)]
 #: a count (counters, histograms): 0..INT64_MAX
 Count = Annotated[int, Field(ge=0, le=INT64_MAX)]
+#: a key of a counter, gauge, metric or camera map
+Name = Annotated[str, Field(min_length=1, max_length=96)]
 
 
 class Message(BaseModel):
@@ -112,7 +114,7 @@ class PolicyRequest(Message):
     episode: Index
     obs_step: Index
     obs: Array("float32", (None, None), lo=-1e3, hi=1e3, max_elements=16 * 256)  # (T_o, D_o)
-    images: dict[str, Array("uint8", (None, None, None, 3), max_elements=IMAGE_MAX_ELEMENTS)] = Field(
+    images: dict[Name, Array("uint8", (None, None, None, 3), max_elements=IMAGE_MAX_ELEMENTS)] = Field(
         default_factory=dict, max_length=4
     )
     future_actions: Actions | None = None  # A^c_t, (T_f, D_a), absent on the first request
@@ -225,7 +227,7 @@ class ExecState(Message):
     delta_last: int = Field(ge=-1, le=INT_MAX)
     t_d: Index
     delta_hist: list[Count] = Field(default_factory=list, max_length=64)
-    counters: dict[str, Count] = Field(default_factory=dict, max_length=64)
+    counters: dict[Name, Count] = Field(default_factory=dict, max_length=64)
     #: the newest request id the executor has issued (-1: none yet). A receiver refuses a chunk
     #: that answers a later id: it cannot be an answer to anything asked
     last_request_id: int = Field(-1, ge=-1, le=INT_MAX)
@@ -328,7 +330,7 @@ class EpisodeEvent(Message):
     task: str = Field(max_length=64)
     seed: int = Field(ge=-INT64_MAX - 1, le=INT64_MAX)
     outcome: Literal["success", "failure", "timeout", "aborted"] | None = None
-    metrics: dict[str, float] = Field(default_factory=dict, max_length=64)
+    metrics: dict[Name, float] = Field(default_factory=dict, max_length=64)
     #: why an episode was aborted (a driver fault names the driver call), else None
     reason: str | None = Field(None, max_length=300)
 
@@ -372,9 +374,9 @@ class Telemetry(Message):
     service: str = Field(max_length=64)
     pid: int = Field(ge=0, le=INT_MAX)
     uptime_s: float = Field(ge=0, allow_inf_nan=False)
-    counters: dict[str, Count] = Field(default_factory=dict, max_length=1024)
-    gauges: dict[str, float] = Field(default_factory=dict, max_length=256)
-    latency: dict[str, LatencyStats] = Field(default_factory=dict, max_length=64)
+    counters: dict[Name, Count] = Field(default_factory=dict, max_length=1024)
+    gauges: dict[Name, float] = Field(default_factory=dict, max_length=256)
+    latency: dict[Name, LatencyStats] = Field(default_factory=dict, max_length=64)
 
 
 #: topic name -> message type, for tools that subscribe by name
