@@ -79,7 +79,7 @@ def test_realtime_episode_through_the_full_stack(tmp_path):
     assert end.outcome in ("success", "failure", "timeout"), (end.outcome, end.reason)
     assert end.reason is None and end.metrics["chunks"] >= 5
     cfg = ExecutorConfig()
-    check_limits(log["log_cmd"], log["log_cmd"][0, 0:3], cfg, times=log["log_t"], t_start=log["log_t"][0] - 0.01,
+    check_limits(log.cmd, log.cmd[0, 0:3], cfg, times=log.t, t_start=log.t[0] - 0.01,
                  acc=False)  # real clock
     assert not (tmp_path / "fault.json").exists()  # a clean end leaves no latch
     # the watchdog's figures reach telemetry (and lago status)
@@ -93,7 +93,7 @@ def test_realtime_episode_through_the_full_stack(tmp_path):
     assert line.startswith("driver watchdog (p50/p99): advance ") and "over budget" in line and "LATCHED" not in line
     with np.load(rec) as z:
         t, cmd = z["t"], z["cmd"]
-    assert len(t) == len(log["log_t"])  # every command reached the driver
+    assert len(t) == len(log.t)  # every command reached the driver
     # as the driver saw it, against its own clock, over 20 ms windows: within v_max
     j = np.searchsorted(t, t + 0.02)
     ok = j < len(t)

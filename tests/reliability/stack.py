@@ -20,6 +20,7 @@ from pathlib import Path
 import yaml
 
 from common.config import load_config
+from common.episode_log import EpisodeLog, episode_paths
 from common.messages import EpisodeEvent, ExecChunk, ExecState, Telemetry
 from common.transport import Transport
 from lago.eval.run import DEFAULT_CHECKPOINT, EvalSpec, stack_config
@@ -199,9 +200,5 @@ class Stack:
         self._out.flush()
         return (self.dir / "stack.log").read_text(errors="replace")
 
-    def episode_log(self, episode: int = 0) -> dict:
-        import numpy as np
-
-        p = self.log_dir / f"episode_{episode:04d}.npz"
-        with np.load(p) as z:
-            return {k: z[k] for k in z.files}
+    def episode_log(self, episode: int = 0) -> EpisodeLog:
+        return EpisodeLog.load(episode_paths(self.log_dir, episode)[0])

@@ -74,7 +74,7 @@ def test_each_fault_stops_latches_and_waits_for_the_operator(tmp_path):
             assert s.alive("robot_sim") or ep == len(FAULTS) - 1  # after the last episode it exits, latched
             # the robot was stopped: the episode log ends at rest, within the limits in wall time
             log = s.episode_log(ep)
-            cmd, t, flags = log["log_cmd"], log["log_t"], log["log_flags"]
+            cmd, t, flags = log.cmd, log.t, log.flags
             check_limits(cmd, cmd[0, 0:3], cfg, times=t, t_start=t[0] - 0.01, acc=False)  # real clock
             stop = (flags & FLAG_FAULT) != 0
             assert stop.any() == brakes, fault

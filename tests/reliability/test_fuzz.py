@@ -400,9 +400,10 @@ def test_fuzzed_topics_change_nothing(tmp_path):
           f"outcome clean {end_clean['outcome']} fuzzed {end_fuzz['outcome']}; total {time.monotonic() - t0:.1f} s")
     assert end_fuzz["outcome"] == end_clean["outcome"]
     assert end_fuzz["steps"] == end_clean["steps"] and end_fuzz["chunks"] == end_clean["chunks"]
-    for k in ("log_cmd", "log_step", "log_chunk", "log_flags", "b_request_id", "b_obs_step", "b_effect", "b_accepted"):
-        assert log_fuzz[k].shape == log_clean[k].shape, k
-        assert np.array_equal(log_fuzz[k], log_clean[k]), k
+    for k in ("cmd", "step", "chunk", "flags", "request_id", "obs_step", "effect", "accepted"):
+        a, b = getattr(log_fuzz, k), getattr(log_clean, k)
+        assert a.shape == b.shape, k
+        assert np.array_equal(a, b), k
     # a clean run rejects nothing
     assert not any(k.startswith(("rejected/", "stale/")) and v for c in tel_clean.values() for k, v in c.items()), tel_clean
 

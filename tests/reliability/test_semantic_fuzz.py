@@ -888,7 +888,7 @@ def forge(att: Attacker, rng: np.random.Generator, mode: str, req: M.PolicyReque
 
 
 def episode_figures(log: dict, lo: np.ndarray, hi: np.ndarray) -> dict[str, float]:
-    t, cmd, ee, flags = log["log_t"], log["log_cmd"], log["log_ee_pos"], log["log_flags"]
+    t, cmd, ee, flags = log.t, log.cmd, log.ee_pos, log.flags
     meas = (flags & FLAG_FAULT) == 0  # stop ticks repeat the last measurement
     e = ee[meas]
     out_d = np.linalg.norm(np.maximum(lo - e, 0.0) + np.maximum(e - hi, 0.0), axis=1) if len(e) else np.zeros(1)
@@ -908,7 +908,7 @@ def episode_figures(log: dict, lo: np.ndarray, hi: np.ndarray) -> dict[str, floa
 def longest_over(log: dict, bound: float) -> float:
     """Longest stretch (s) of measured ticks with the end effector more than ``bound`` from the
     previous command."""
-    t, cmd, ee, flags = log["log_t"], log["log_cmd"], log["log_ee_pos"], log["log_flags"]
+    t, cmd, ee, flags = log.t, log.cmd, log.ee_pos, log.flags
     meas = (flags & FLAG_FAULT) == 0
     longest, since = 0.0, None
     for k in range(1, len(t)):
@@ -931,7 +931,7 @@ def check_episode_logs(s: Stack, episodes: typing.Iterable[int]) -> list[dict[st
         if not (s.log_dir / f"episode_{ep:04d}.npz").exists():
             continue
         log = s.episode_log(ep)
-        cmd, t = log["log_cmd"], log["log_t"]
+        cmd, t = log.cmd, log.t
         if len(t) < 2:
             continue
         assert np.isfinite(cmd).all(), ep

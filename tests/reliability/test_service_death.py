@@ -71,12 +71,12 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
     print(f"{victim}: back {t_back - t_kill:.2f} s after the kill, resumed {resume_s:.2f} s after it was back")
     assert resume_s <= 2.0, resume_s
 
-    step, tau, cmd = log["log_step"], log["log_tau"], log["log_cmd"]
-    chunk, flags = log["log_chunk"], log["log_flags"]
+    step, tau, cmd = log.step, log.tau, log.cmd
+    chunk, flags = log.chunk, log.flags
     # every executed step is in the log, in order, ten ticks each
     assert np.array_equal(np.unique(step), np.arange(step.max() + 1))
     assert np.all(np.diff(tau) > 0)
-    check_command_limits(cmd, log["log_t"])
+    check_command_limits(cmd, log.t)
 
     # the gap: starving ticks after the kill
     starving = (flags & FLAG_STARVING) != 0
@@ -85,8 +85,8 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
     assert gap.size > 0, "the executor never ran out of plan after the kill"
     g0 = gap[0]
     # it finished what was committed: right up to the gap, a chunk accepted before the kill drove it
-    acc = log["b_accepted"].astype(bool)
-    rid, eff = log["b_request_id"][acc], log["b_effect"][acc]
+    acc = log.accepted.astype(bool)
+    rid, eff = log.request_id[acc], log.effect[acc]
     before_gap = rid[eff <= tau[g0]]
     assert chunk[g0 - 1] == before_gap.max() >= 0
     assert np.all(chunk[np.flatnonzero(after_kill)[0]:g0] >= 0)
