@@ -67,7 +67,7 @@ def full_demo(args: argparse.Namespace) -> int:
 
 
 def video_paths(record: str | Path | None, episodes: int) -> list[Path]:
-    """The videos robot_sim writes for ``record`` (its ``_write_video`` rule): the path itself
+    """The videos robot_sim writes for ``record`` (its ``EpisodeRunner.write_video`` rule): the path itself
     for a one-episode run, else ``<stem>_000<suffix>``, ``<stem>_001<suffix>``, ... per episode."""
     if not record:
         return []

@@ -16,31 +16,32 @@ non-simulated one the latch is written to ``fault_file`` and the service starts 
 ``reset``) until an operator clears it with a ``ClearFault`` message (``lago clear-fault``); the
 file also marks a running episode, so a process that died mid-episode and was restarted stays
 latched too. ``FaultStatus`` on ``fault`` says where the latch stands.
+
+This module is the shell: parameters, the driver, the executor and the topics. The episode loop
+and its recording are ``episodes.py``; the latch file is ``latch.py``.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import logging
 import os
 import threading
 import time
-from pathlib import Path
 from typing import Literal, Sequence
 
 import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.execution import DriverFaultError, Executor, ExecutorConfig, ExecutorState, Request
+from common.execution import Executor, ExecutorConfig, ExecutorState, Request
 from common.keys import alive_key, alive_pattern, service_of_alive_key
-from common.messages import (ClearFault, EpisodeEvent, ExecChunk, ExecState, FaultStatus, Obstacle, PolicyRequest, Scene,
-                             TrajectoryMsg)
+from common.messages import ClearFault, EpisodeEvent, ExecChunk, ExecState, FaultStatus, PolicyRequest, Scene, TrajectoryMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
-from common.episode_log import EpisodeLog, episode_paths
 from common.transport import ChunkOrder
+from services.robot_sim.episodes import EpisodeRunner
+from services.robot_sim.latch import FaultLatch
 
 log = logging.getLogger("lago.robot_sim")
 
@@ -145,240 +146,17 @@ class RobotSimService(Service):
             forced_shift=self.p.shift, rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
         )
         self.stop = threading.Event()
-        self.results: list[dict] = []
-        self.hardware = not self.robot.is_simulated
-        self.fault_path = Path(os.path.expanduser(self.p.fault_file.format(robot_id=config.robot_id)))
-        self.latched: dict | None = None  # the fault an operator must clear before the next episode
-        self.clear_request = threading.Event()
-        self.clear_by: str = ""
-        if self.hardware and self.fault_path.exists():
-            self.latched = self._read_latch()
-            log.error("driver fault latched from before this process started: %s; no episode starts until "
-                      "`lago clear-fault`", self.latched["reason"])
+        latch = None
+        if not self.robot.is_simulated:
+            latch = FaultLatch(os.path.expanduser(self.p.fault_file.format(robot_id=config.robot_id)))
+            if latch.restore() is not None:
+                log.error("driver fault latched from before this process started: %s; no episode starts until "
+                          "`lago clear-fault`", latch.latched["reason"])
+        self.runner = EpisodeRunner(self.robot, self.p, config, self.exec_cfg, latch, self.stop)
 
-    # ------------------------------------------------------------------ fault latch
-    def _read_latch(self) -> dict:
-        try:
-            rec = json.loads(self.fault_path.read_text())
-        except (OSError, ValueError) as exc:
-            rec = {"state": "fault", "reason": f"unreadable fault file {self.fault_path}: {exc}"}
-        if rec.get("state") == "running":
-            ep = int(rec.get("episode", -1))
-            rec = {"state": "fault", "call": None, "kind": "exited", "episode": ep,
-                   "reason": f"robot_sim exited during episode {ep} without a controlled stop"}
-        rec.setdefault("reason", "driver fault")
-        return rec
-
-    def _write_latch(self, rec: dict) -> None:
-        self.fault_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.fault_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(rec))
-        os.replace(tmp, self.fault_path)  # never a half-written latch
-
-    def _fault_status(self) -> FaultStatus:
-        f = self.latched
-        if f is None:
-            return FaultStatus(latched=False)
-        return FaultStatus(latched=True, call=f.get("call"), kind=f.get("kind"), reason=str(f.get("reason", ""))[:300],
-                           episode=max(int(f.get("episode", -1)), -1))
-
-    def _wait_for_clear(self, ctx: ServiceContext, ex: Executor, pubs: dict) -> bool:
-        """While a fault is latched: publish it at 1 Hz and wait for an operator; False on stop."""
-        if self.latched is None:
-            return not self.stop.is_set()
-        self.clear_request.clear()
-        while not self.stop.is_set():
-            ctx.gauges["fault_latched"] = 1.0
-            pubs["fault"].put(self._fault_status())
-            if self.clear_request.wait(1.0):
-                break
-        if self.stop.is_set():
-            return False
-        if ex.fault is not None:
-            while not ex.stopped and not self.stop.is_set():  # never clear during the stop itself
-                ex.run(n_ticks=1)
-            ex.clear_fault()
-        log.warning("fault cleared by %s: %s", self.clear_by or "an operator", self.latched.get("reason"))
-        self.latched = None
-        try:
-            self.fault_path.unlink()
-        except FileNotFoundError:
-            pass
-        ctx.gauges["fault_latched"] = 0.0
-        pubs["fault"].put(self._fault_status())
-        return True
-
-    # ------------------------------------------------------------------ control thread
-    def _scene(self, scene_id: int) -> Scene:
-        lim = self.config.limits
-        return Scene(scene_id=scene_id, obstacles=[Obstacle(**o) for o in self.robot.obstacles()],
-                     workspace_lo=np.asarray(lim.workspace_lo, float), workspace_hi=np.asarray(lim.workspace_hi, float))
-
-    def _episode(self, ctx: ServiceContext, ex: Executor, ep: int, pubs: dict) -> dict:
-        seed = self.p.seed + ep
-        if self.hardware:  # a process that dies from here on leaves the robot latched
-            self._write_latch({"state": "running", "episode": ep, "pid": os.getpid()})
-        reason = None
-        try:
-            self.robot.reset(seed)
-        except Exception as exc:  # the driver could not reach the start pose: a fault like any other
-            reason = f"reset() raised {type(exc).__name__}: {exc}"
-            ex.report_fault("reset", "raised", reason)
-        if reason is None:
-            try:
-                ex.start_episode(ep)
-            except DriverFaultError as exc:
-                reason = str(exc)
-        pubs["episode"].put(EpisodeEvent(event="start", episode=ep, task=self.p.task, seed=seed))
-        if reason is not None:
-            return self._end_aborted(ctx, ex, ep, seed, pubs, reason, time.monotonic())
-        scene = self._scene(scene_id=ep + 1)
-        pubs["scene"].put(scene)
-        # the episode's state before its first request: the planner and the refiner start the
-        # first chunk at this hold, and must not be left with the last episode's state, or none
-        pubs["state"].put(state_message(ex.state()))
-        R = self.exec_cfg.ticks_per_step
-        frames = [] if self.p.record and hasattr(self.robot, "data") else None
-        t_start = time.monotonic()
-        aborted = False
-        over_seen = 0
-        while not self.stop.is_set():
-            try:
-                if self.robot.done():
-                    break
-            except Exception as exc:  # the episode API is the driver too
-                ex.report_fault("done", "raised", f"done() raised {type(exc).__name__}: {exc}")
-            t_wait = time.monotonic()
-            ex.run(n_ticks=R, stop=self.stop)
-            for call, ms in ex.pop_driver_samples().items():
-                for m in ms:
-                    ctx.latency.add(f"driver_{call}", m)
-            over = ex.counters.get("driver_over_budget", 0)
-            if over > over_seen:
-                ctx.counters.inc("driver_over_budget", over - over_seen)
-                over_seen = over
-            if ex.fault is not None:
-                while not ex.stopped and not self.stop.is_set():
-                    ex.run(n_ticks=R, stop=self.stop)  # the controlled stop, to rest
-                return self._end_aborted(ctx, ex, ep, seed, pubs, ex.fault.reason, t_start)
-            st = ex.state()
-            pubs["state"].put(state_message(st))
-            if st.step % 10 == 0:
-                pubs["scene"].put(scene)
-            if frames is not None:
-                # keep the joint state only; frames are rendered after the episode so the
-                # (slow, CPU) renderer never delays the control loop
-                frames.append(np.array(self.robot.data.qpos, copy=True))
-            if self.p.clock == "stepped" and time.monotonic() - t_wait > self.p.chunk_timeout_s:
-                log.error("episode %d: no chunk for %.0f s; aborting", ep, self.p.chunk_timeout_s)
-                aborted = True
-                break
-            ctx.gauges["step"] = st.step
-            ctx.gauges["delta_last"] = st.delta_last
-        reason = None
-        if aborted:
-            reason = f"no chunk for {self.p.chunk_timeout_s:.0f} s"
-        elif self.stop.is_set():
-            reason = "stopped"
-        outcome = "aborted" if reason else (
-            "success" if self.robot.success() else ("failure" if self.robot.failed() else "timeout"))
-        if self.hardware:
-            try:
-                self.fault_path.unlink()  # a clean end: no longer running
-            except FileNotFoundError:
-                pass
-        return self._finish(ex, ep, seed, pubs, outcome, reason, t_start, frames)
-
-    def _end_aborted(self, ctx: ServiceContext, ex: Executor, ep: int, seed: int, pubs: dict, reason: str,
-                     t_start: float) -> dict:
-        """A driver fault ended the episode: latch it (hardware) or clear it (simulation), report it."""
-        f = ex.fault
-        rec = {"state": "fault", "call": None if f is None else f.call, "kind": None if f is None else f.kind,
-               "episode": ep, "reason": reason}
-        ctx.counters.inc("driver_faults")
-        if self.hardware:
-            self._write_latch(rec)
-            self.latched = rec
-            pubs["fault"].put(self._fault_status())
-            log.error("episode %d aborted by a driver fault: %s. The robot is stopped and the fault latched: no "
-                      "episode starts until `lago clear-fault`", ep, reason)
-        else:
-            log.error("episode %d aborted by a driver fault: %s (simulated robot: the next episode starts)", ep, reason)
-            if f is not None:
-                while not ex.stopped and not self.stop.is_set():
-                    ex.run(n_ticks=1)
-                ex.clear_fault()
-        return self._finish(ex, ep, seed, pubs, "aborted", reason, t_start, None)
-
-    def _finish(self, ex: Executor, ep: int, seed: int, pubs: dict, outcome: str, reason: str | None, t_start: float,
-                frames) -> dict:
-        c = ex.counters
-        try:
-            t_ep, collisions = float(self.robot.time), float(self.robot.collisions)
-        except Exception:  # a broken driver must not hide the episode's end
-            t_ep, collisions = float("nan"), float("nan")
-        metrics = {
-            "time_s": t_ep, "steps": float(ex.state().step), "collisions": collisions,
-            "starvation": float(c.get("starvation_events", 0)), "stale": float(c.get("chunks_stale", 0)),
-            "chunks": float(c.get("chunks_accepted", 0)), "wall_s": time.monotonic() - t_start,
-            "driver_over_budget": float(c.get("driver_over_budget", 0)),
-        }
-        metrics = {k: v for k, v in metrics.items() if np.isfinite(v)}
-        pubs["episode"].put(EpisodeEvent(event="end", episode=ep, task=self.p.task, seed=seed, outcome=outcome,
-                                         metrics=metrics, reason=None if reason is None else reason[:300]))
-        result = {"episode": ep, "seed": seed, "task": self.p.task, "outcome": outcome, **metrics}
-        if reason is not None:
-            result["reason"] = reason
-        if self.p.log_dir:
-            try:
-                self._write_log(ex, result)
-            except Exception as exc:  # e.g. a broken driver's obstacles(): keep the end event
-                log.error("episode %d: could not write the episode log: %s", ep, exc)
-        if frames:
-            self._write_video(frames, ep)
-        log.info("episode %d (seed %d): %s%s in %.1f s, %d chunks, %d starvation, %d stale, %d collisions", ep, seed,
-                 outcome, f" ({reason})" if reason else "", metrics.get("time_s", float("nan")), metrics["chunks"],
-                 metrics["starvation"], metrics["stale"], metrics.get("collisions", float("nan")))
-        return result
-
-    def _write_log(self, ex: Executor, result: dict) -> None:
-        d = Path(self.p.log_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        ep = result["episode"]
-        EpisodeLog.from_executor(ex.executed_log(), ex.boundaries, self.exec_cfg.T_f,
-                                 self.robot.obstacles()).save(episode_paths(d, ep)[0])
-        episode_paths(d, ep)[1].write_text(json.dumps(result, indent=1))
-
-    def _write_video(self, states: list, ep: int) -> None:
-        try:
-            import imageio.v2 as imageio
-            import mujoco
-
-            frames = []
-            for q in states:
-                self.robot.data.qpos[:] = q
-                mujoco.mj_forward(self.robot.model, self.robot.data)
-                frames.append(self.robot.render("ext0", 320, 240))
-
-            path = Path(self.p.record)
-            if self.p.episodes != 1:
-                path = path.with_name(f"{path.stem}_{ep:03d}{path.suffix}")
-            imageio.mimsave(path, frames, fps=int(round(1 / self.config.timing.dt)))
-            log.info("video written to %s", path)
-        except Exception as exc:  # video is a convenience; never lose the episode over it
-            log.warning("could not write video: %s", exc)
-
-    def _control(self, ctx: ServiceContext, ex: Executor, pubs: dict) -> None:
-        ep = 0
-        try:
-            while not self.stop.is_set() and (self.p.episodes == 0 or ep < self.p.episodes):
-                if not self._wait_for_clear(ctx, ex, pubs):  # a latched fault: an operator decides
-                    break
-                self.results.append(self._episode(ctx, ex, ep, pubs))
-                ep += 1
-        finally:
-            # GL contexts belong to the thread that rendered: release them here
-            self.robot.close()
+    @property
+    def results(self) -> list[dict]:
+        return self.runner.results
 
     # ------------------------------------------------------------------ event loop
     async def _wait_for_services(self, ctx: ServiceContext) -> bool:
@@ -462,16 +240,19 @@ class RobotSimService(Service):
         if not await self._wait_for_services(ctx):
             return
         back.clear()
-        control = asyncio.create_task(asyncio.to_thread(self._control, ctx, ex, pubs))
+        runner = self.runner
+        pub = {"state": lambda st: pubs["state"].put(state_message(st)), "scene": pubs["scene"].put,
+               "episode": pubs["episode"].put, "fault": pubs["fault"].put}
+        control = asyncio.create_task(asyncio.to_thread(runner.control, ctx, ex, pub))
         try:
             while not control.done():
                 clear = self.clears.get_nowait()
                 if clear is not None:
-                    if self.latched is not None:
-                        self.clear_by = clear.operator
-                        self.clear_request.set()
+                    if runner.latched is not None:
+                        runner.clear_by = clear.operator
+                        runner.clear_request.set()
                     else:
-                        pubs["fault"].put(self._fault_status())  # nothing latched: say so
+                        pubs["fault"].put(runner.fault_status())  # nothing latched: say so
                 msg = await chunks.get(timeout=0.2)
                 if msg is not None:
                     traj = None

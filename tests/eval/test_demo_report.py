@@ -40,9 +40,9 @@ def test_printed_paths_exist(sim_service, tmp_path, monkeypatch):
     (tmp_path / "delta_hist.png").write_bytes(b"\x89PNG")
     qpos = [np.array(sim_service.robot.data.qpos)]
     for episodes in (3, 1):
-        sim_service.p = sim_service.p.model_copy(update={"episodes": episodes})
+        sim_service.runner.p = sim_service.p.model_copy(update={"episodes": episodes})
         for ep in range(episodes):
-            sim_service._write_video(qpos, ep)
+            sim_service.runner.write_video(qpos, ep)
         lines = report_lines(tmp_path, tmp_path / "demo.mp4", episodes)
         printed = _printed_paths(lines)
         assert not any("not written" in line for line in lines), lines
