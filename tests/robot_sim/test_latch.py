@@ -26,7 +26,7 @@ def test_a_latched_fault_persists_until_cleared_and_a_clean_end_leaves_nothing(t
     latch.ended_cleanly()
     assert not path.exists()
     latch.latch({"state": "fault", "call": "read_state", "kind": "raised", "episode": 1, "reason": "bus timeout"})
-    assert FaultLatch(path).restore()["reason"] == "bus timeout"
-    assert FaultLatch(path).status().call == "read_state"
+    restarted = FaultLatch(path)
+    assert restarted.restore()["reason"] == "bus timeout" and restarted.status().call == "read_state"
     path.write_text("{not json")
     assert "unreadable fault file" in FaultLatch(path).restore()["reason"]
