@@ -1,0 +1,265 @@
+"""Command generation: from the plan to a command the robot may be sent.
+
+Pure functions on arrays: :func:`limit` (the per-axis tracking law under the acceleration,
+velocity and workspace-braking bounds), :func:`orthonormal_rot6d` and :func:`initial_command`.
+:class:`CommandStream` holds what was commanded (position, velocity, acceleration, when) and
+makes the next command from the plan, or the braking one after a fault.
+
+They run every tick: the arithmetic on 3-vectors is written on plain floats (several times
+faster than numpy at that size). Not thread-safe by itself: the executor holds its lock.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.exec_config import ExecutorConfig
+from common.exec_plan import CommittedPlan
+from common.exec_types import (
+    FLAG_CLAMP_ACC,
+    FLAG_CLAMP_GRIPPER,
+    FLAG_CLAMP_VEL,
+    FLAG_CLAMP_WORKSPACE,
+    FLAG_NO_PLAN,
+    FLAG_NONFINITE,
+    FLAG_ROT_FALLBACK,
+    FLAG_STARVING,
+)
+from common.robot import ACTION_DIM
+from common.trajectory import command_pva
+
+
+def orthonormal_rot6d(r6: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Gram-Schmidt a rot6d; (result, ok). Not ok for non-finite or (nearly) degenerate input.
+
+    Same construction as ``common.geometry.rot6d_to_matrix`` (normalize the first column, remove
+    its component from the second, normalize), written on floats because it runs every tick.
+    """
+    r6 = np.asarray(r6, dtype=np.float64)
+    if r6.shape != (6,):
+        return r6, False
+    x0, x1, x2, y0, y1, y2 = (float(c) for c in r6)
+    n1 = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    if not (math.isfinite(n1) and n1 >= 1e-6) or not all(math.isfinite(c) for c in (y0, y1, y2)):
+        return r6, False
+    x0, x1, x2 = x0 / n1, x1 / n1, x2 / n1
+    d = x0 * y0 + x1 * y1 + x2 * y2
+    z0, z1, z2 = y0 - d * x0, y1 - d * x1, y2 - d * x2
+    n2 = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+    if n2 < 1e-6 * max(1.0, math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)):
+        return r6, False
+    return np.array([x0, x1, x2, z0 / n2, z1 / n2, z2 / n2]), True
+
+
+def initial_command(action: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The start hold at a measured pose (10,): position clipped into the box, rot6d made
+    orthonormal (the identity if degenerate), gripper clipped to [0, 1]."""
+    a = np.asarray(action, dtype=np.float64).copy()
+    if a.shape != (ACTION_DIM,) or not np.all(np.isfinite(a)):
+        raise ValueError("robot: read_state() returned a non-finite or wrongly shaped state")
+    a[0:3] = np.clip(a[0:3], lo, hi)
+    r6, ok = orthonormal_rot6d(a[3:9])
+    a[3:9] = r6 if ok else np.array([1.0, 0, 0, 0, 1.0, 0])
+    a[9] = min(max(a[9], 0.0), 1.0)
+    return a
+
+
+def limit(
+    p0: np.ndarray, v0: np.ndarray, p_des: np.ndarray | None, anchor: np.ndarray | None, dt: float,
+    lo: np.ndarray, hi: np.ndarray, v_max: float, a_max: float,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Next commanded position under the per-axis limits; returns (p, v, flags).
+
+    ``p0``, ``v0``: the previous command's position and velocity; ``p_des`` the plan now,
+    ``anchor`` the plan at the previous command's tick, ``dt`` the time since the previous
+    command (s; the control period on the stepped clock, the real time on the realtime clock).
+    The command moves as p = p0 + v·dt. Tracking law: feed forward the plan's own motion
+    (p_des - anchor) and close the previous error (p0 - anchor) no faster than a braking curve
+    allows, so a command on the plan stays exactly on it and a jump is approached without
+    overshoot. Hard bounds, per axis: |v - v0| <= a_max·dt, |v| <= v_max, and a braking envelope
+    at each face of the box [lo, hi] (v·dt + v²/(2·a_max) <= distance to the face), which keeps a
+    stop inside the box always possible whatever the later periods are, so the box is never left
+    and no face forces a deceleration above a_max. ``p_des`` None brakes to a hold.
+    """
+    h = dt
+    a = a_max
+    vm = v_max
+    ah = a * h
+    ah2 = ah * ah
+    flags = 0
+    p_out = [0.0, 0.0, 0.0]
+    v_out = [0.0, 0.0, 0.0]
+    for i in range(3):
+        q0 = float(p0[i])
+        w0 = float(v0[i])
+        lo_i = float(lo[i])
+        hi_i = float(hi[i])
+        if p_des is None:
+            v_want = 0.0
+        else:
+            anc = float(anchor[i])
+            v_plan = min(max((float(p_des[i]) - anc) / h, -vm), vm)
+            gap = anc - q0
+            dist = abs(gap)
+            corr = min(dist / h, -ah + math.sqrt(ah2 + 2.0 * a * dist))
+            v_want = v_plan + (corr if gap >= 0.0 else -corr)
+        brake_hi = -ah + math.sqrt(ah2 + 2.0 * a * max(hi_i - q0, 0.0))
+        brake_lo = -ah + math.sqrt(ah2 + 2.0 * a * max(q0 - lo_i, 0.0))
+        lo_b = max(w0 - ah, -vm, -brake_lo)
+        hi_b = min(w0 + ah, vm, brake_hi)
+        if lo_b > hi_b:  # only reachable from an infeasible start: favour the box
+            lo_b, hi_b = -brake_lo, brake_hi
+        v = min(max(v_want, lo_b), hi_b)
+        if p_des is not None and abs(v - v_want) > 1e-12:
+            on_acc = abs(v - (w0 - ah)) < 1e-12 or abs(v - (w0 + ah)) < 1e-12
+            flags |= FLAG_CLAMP_ACC if on_acc else FLAG_CLAMP_VEL
+        q = min(max(q0 + v * h, lo_i), hi_i)
+        p_out[i] = q
+        v_out[i] = (q - q0) / h
+    return np.array(p_out), np.array(v_out), flags
+
+
+class CommandStream:
+    """The commands of one episode: the last one, its velocity and acceleration, and when.
+
+    ``counters``: the executor's counter dict (``starvation_events``, ``starvation_ticks``).
+    """
+
+    def __init__(self, cfg: ExecutorConfig, counters: dict[str, int]) -> None:
+        self._counters = counters
+        self._R = cfg.ticks_per_step
+        self._step_h = 1.0 / self._R  # one tick in step time
+        self._lo = np.asarray(cfg.workspace_lo, dtype=np.float64)
+        self._hi = np.asarray(cfg.workspace_hi, dtype=np.float64)
+        self._v_max = cfg.v_max
+        self._a_max = cfg.a_max
+        self._step_s = (1.0 / cfg.control_hz) * self._R  # s per step: the unit of step-time rates
+        self.cmd: np.ndarray | None = None  # last command (10,)
+        self.v = np.zeros(3)  # its velocity, m/s
+        self.a = np.zeros(3)  # its acceleration, m/s^2
+        self.chunk = -1  # the request id of the chunk that produced it (-1: hold)
+        self.starving = False
+        self.n_prev = -1  # tick of the previous command (-1: the start hold)
+        self.t_prev = 0.0  # clock time of the previous command, s since the episode start
+        self.t_sent = 0.0  # realtime: when the previous command was handed to the driver
+        self.p_sent: np.ndarray | None = None  # and its position
+
+    def initial(self, pose: np.ndarray) -> np.ndarray:
+        """The start hold for a measured pose (:func:`initial_command` in this box)."""
+        return initial_command(pose, self._lo, self._hi)
+
+    def start(self, cmd: np.ndarray, t: float) -> None:
+        """The start hold ``cmd``, at rest, at clock time ``t``."""
+        self.cmd = cmd
+        self.t_prev = self.t_sent = t
+        self.p_sent = cmd[0:3].copy()
+
+    def next(self, plan: CommittedPlan, tau: float, n: int, t_cmd: float, dt: float) -> tuple[np.ndarray, int, int]:
+        """(command, flags, chunk) for tick ``n`` (step time ``tau``) at clock time ``t_cmd``,
+        ``dt`` s after the previous command."""
+        flags = 0
+        prev = self.cmd
+        p0 = prev[0:3]
+        v0 = self.v
+        lo, hi = self._lo, self._hi
+        k_back = n - self.n_prev if self.n_prev >= 0 else 1  # ticks since the last command
+        back = None if k_back == 1 else k_back / self._R
+        step_h = self._step_h
+        target, chunk, prv = plan.value_and_previous(tau, step_h if back is None else back)
+        anchor = None
+        if target is not None and not np.all(np.isfinite(target)):
+            flags |= FLAG_NONFINITE
+            target = None
+        if target is None:
+            if plan.ever_committed and not plan.ahead(tau):
+                flags |= FLAG_STARVING
+                self._counters["starvation_ticks"] += 1
+                if not self.starving:
+                    self.starving = True
+                    self._counters["starvation_events"] += 1
+            else:
+                flags |= FLAG_NO_PLAN
+            chunk = -1
+            p_des = None
+            rot = prev[3:9]
+            grip = prev[9]
+        else:
+            self.starving = False
+            p_des = np.asarray(target[0:3], dtype=np.float64)
+            clipped = np.clip(p_des, lo, hi)
+            if np.any(clipped != p_des):
+                flags |= FLAG_CLAMP_WORKSPACE
+            p_des = clipped
+            # where the plan was at the previous command's tick (its own motion since); ahead of
+            # the plan's start, extrapolate back from its next tick
+            if prv is None:
+                prv, _ = plan.value(tau - (step_h if back is None else back))
+            if prv is not None and np.all(np.isfinite(prv[0:3])):
+                anchor = np.clip(prv[0:3], lo, hi)
+            else:
+                nxt, _ = plan.value(tau + step_h)
+                if nxt is not None and np.all(np.isfinite(nxt[0:3])):
+                    nxt_c = np.clip(nxt[0:3], lo, hi)
+                    anchor = 2.0 * p_des - nxt_c if back is None else p_des + k_back * (p_des - nxt_c)
+                else:
+                    anchor = p_des
+            rot, ok = orthonormal_rot6d(target[3:9])
+            if not ok:
+                flags |= FLAG_ROT_FALLBACK
+                rot = prev[3:9]
+            grip = float(target[9])
+            if not 0.0 <= grip <= 1.0:
+                flags |= FLAG_CLAMP_GRIPPER
+                grip = min(max(grip, 0.0), 1.0)
+        p, v, f3 = limit(p0, v0, p_des, anchor, dt, lo, hi, self._v_max, self._a_max)
+        flags |= f3
+        cmd = np.empty(ACTION_DIM)
+        cmd[0:3] = p
+        cmd[3:9] = rot
+        cmd[9] = grip
+        if not np.all(np.isfinite(cmd)):  # belt and braces: never hand NaN to the robot
+            flags |= FLAG_NONFINITE
+            cmd = prev.copy()
+            v = np.zeros(3)
+        self.a = (v - v0) / dt
+        self.v = v
+        self.cmd = cmd
+        self.chunk = chunk
+        self.n_prev = n
+        self.t_prev = t_cmd
+        return cmd, flags, chunk
+
+    def brake(self, n: int, t_cmd: float, dt: float) -> np.ndarray:
+        """The command for tick ``n`` of the stop after a fault: brake to rest within the limits,
+        from the command stream alone (orientation and gripper held)."""
+        v0 = self.v
+        p, v, _ = limit(self.cmd[0:3], v0, None, None, dt, self._lo, self._hi, self._v_max, self._a_max)
+        cmd = self.cmd.copy()
+        cmd[0:3] = p
+        self.a = (v - v0) / dt
+        self.v = v
+        self.cmd = cmd
+        self.n_prev = n
+        self.t_prev = t_cmd
+        self.chunk = -1
+        return cmd
+
+    def sent(self, t_send: float, cmd: np.ndarray) -> None:
+        """Realtime: ``cmd`` left at ``t_send``. Over a longer interval than the limits used (a
+        delay between computing and sending), the stream's velocity is what it moved over it, and
+        the next command is limited over the time since this instant."""
+        dt_true = t_send - self.t_sent
+        if self.p_sent is not None and dt_true > 0 and t_send > self.t_prev:
+            v_prev = self.v - self.a * (self.t_prev - self.t_sent)
+            self.v = (cmd[0:3] - self.p_sent) / dt_true
+            self.a = (self.v - v_prev) / dt_true
+        self.t_prev = self.t_sent = t_send
+        self.p_sent = cmd[0:3].copy()
+
+    def pva(self) -> np.ndarray:
+        """(3, 10) the command stream's state in step time (the hold before the first chunk)."""
+        if self.cmd is None:
+            return np.zeros((3, ACTION_DIM))
+        return command_pva(self.cmd, self.cmd[0:3], self.v, self.a, self._step_s)
