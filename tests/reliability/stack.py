@@ -80,7 +80,8 @@ class Stack:
 
     def __init__(self, tmp: Path, *, clock: str = "realtime", episodes: int = 1, seed: int = 1000, delay: int = 0,
                  inject_latency_ms: float = 0.0, own_router: bool = False, extra_params: dict | None = None,
-                 probe: bool = True, name: str = "stack", stop_with_robot: bool = True, restart_backoff: float = 0.5):
+                 probe: bool = True, name: str = "stack", stop_with_robot: bool = True, restart_backoff: float = 0.5,
+                 config: dict | None = None):
         self.dir = Path(tmp) / name
         self.dir.mkdir(parents=True, exist_ok=True)
         self.log_dir = self.dir / "episodes"
@@ -89,6 +90,8 @@ class Stack:
         spec = EvalSpec(checkpoint=str(DEFAULT_CHECKPOINT), clock=clock, episodes=episodes, seed=seed, delay=delay,
                         inject_latency_ms=inject_latency_ms, device="cpu", extra_params=extra_params or {})
         cfg = stack_config(spec, self.port, self.log_dir)
+        for section, values in (config or {}).items():  # stack-level overrides, e.g. {"limits": {...}}
+            cfg.setdefault(section, {}).update(values)
         # one torch thread: two cores are shared by every process of the stack
         cfg["services"]["inference"]["params"]["threads"] = 1
         self.cfg_path = self.dir / "stack.yaml"

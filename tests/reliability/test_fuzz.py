@@ -264,8 +264,10 @@ def run_episode(tmp_path, name: str, fuzz: dict[str, list[bytes]] | None, seed: 
     # an episode long enough to fuzz through: with the obstacles and no planner the policy runs
     # into the pillar and times out (30 s of sim time), where a clean grasp ends in a few seconds
     extra = {"robot_sim": {"obstacles": True}, "planner": {"mode": "none"}}
+    # pressing against the pillar is a following error: its stop would end the episode early,
+    # so its bound is put out of reach here (the stop has its own tests)
     with Stack(tmp_path, clock="stepped", episodes=episodes, seed=1000, name=name, stop_with_robot=False,
-               extra_params=extra) as s:
+               extra_params=extra, config={"limits": {"following_error_m": 5.0}}) as s:
         rec = s.rec
         assert wait_until(lambda: rec.last_state() is not None, 90, 0.02), s.log_text()[-3000:]
         pids = {n: s.pid(n) for n in ("robot_sim", "inference", "planner", "refiner")}
