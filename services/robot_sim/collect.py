@@ -31,7 +31,7 @@ from services.robot_sim.tasks import TASK_NAMES
 
 GRIP_THRESHOLD = 0.5
 PERTURB_DEFAULT = 0.0  # m: position noise of a collection (0: clean demonstrations)
-PERTURB_SUGGESTED = 0.015  # m: what a bare ``--perturb`` means
+PERTURB_SUGGESTED = 0.03  # m: what a bare ``--perturb`` means (cup_transfer: 43/50 against 2/50 at 0.015)
 PERTURB_HOLD = (4, 8)  # steps over which the noise moves to its next random offset
 NOISE_SEED_OFFSET = 104729  # the noise of attempt seed s is drawn from seed s + this
 
