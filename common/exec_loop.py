@@ -46,8 +46,9 @@ class ControlLoop:
     command ``stream``, the ``measured`` state, the tick ``log`` and the ``inbox`` of answers
     queued for the control thread. Across episodes: the driver ``guard`` (made here; the faults
     it finds latch through :meth:`latch`); ``requests`` and ``counters`` are the executor's.
-    ``lock`` is the executor's one re-entrant lock and ``arrived`` its condition: :meth:`tick`,
-    :meth:`wait` and the pacing in :meth:`run` take the lock, every other method runs with it held.
+    ``lock`` is the executor's one re-entrant lock and ``arrived`` its condition: :meth:`start`,
+    :meth:`tick`, :meth:`wait` and the pacing in :meth:`run` take the lock, every other method
+    runs with it held.
     """
 
     def __init__(
@@ -86,18 +87,20 @@ class ControlLoop:
         """A new episode from the robot's current pose, at rest; step 0 = now. Raises
         :class:`DriverFaultError` when the start state cannot be read or is not finite."""
         g = self.guard
-        self.reset(episode)
-        st = g.call("read_state", self.robot.read_state)
-        if st is not FAILED and not finite_state(st):
-            self.latch("read_state", "nonfinite", f"read_state() returned a non-finite state at the start: {describe(st)}")
-        if g.fault is not None:
-            g.end_stop()  # nothing commanded yet: nothing to brake
-            raise DriverFaultError(g.fault)
-        cmd = self.stream.initial(st.as_action())
-        self.measured.state = st
-        self.clock.start()
-        self.stream.start(cmd, self.clock.now())
-        self._arrived.notify_all()
+        with self._lock:
+            self.reset(episode)
+            st = g.call("read_state", self.robot.read_state)
+            if st is not FAILED and not finite_state(st):
+                self.latch("read_state", "nonfinite",
+                           f"read_state() returned a non-finite state at the start: {describe(st)}")
+            if g.fault is not None:
+                g.end_stop()  # nothing commanded yet: nothing to brake
+                raise DriverFaultError(g.fault)
+            cmd = self.stream.initial(st.as_action())
+            self.measured.state = st
+            self.clock.start()
+            self.stream.start(cmd, self.clock.now())
+            self._arrived.notify_all()
 
     def step_time_now(self) -> float:
         return self.n / self._R if self.cfg.mode == "stepped" else self.clock.step_time()
@@ -265,14 +268,14 @@ class ControlLoop:
             if g.fault is not None and g.stopped:
                 break  # latched and at rest: nothing more to run until the fault is cleared
             if realtime:
-                self.clock.wait_until(self._resync_if_behind())
+                self.clock.wait_until(self.resync_if_behind())
             if tick().advanced:
                 done += 1
             else:
                 self.wait(wait_timeout)
         return done
 
-    def _resync_if_behind(self) -> float:
+    def resync_if_behind(self) -> float:
         """Catch-up rule; returns when the next tick may run (s since the episode start).
 
         A tick may run at its due time, and no sooner than half a period after the previous
