@@ -84,6 +84,8 @@ class LimitsConfig(_Strict):
     workspace_hi: tuple[float, float, float] = (0.80, 0.45, 0.60)
     v_max: float = Field(0.6, gt=0)  # m/s per axis
     a_max: float = Field(3.0, gt=0)  # m/s^2 per axis
+    #: the commanded orientation turns at most this fast (rad/s; the demonstrations peak at 1.25)
+    w_max: float = Field(2.0, gt=0)
     #: following-error stop: the measured end effector more than ``following_error_m`` from the
     #: last command for ``following_error_s`` (wall-clock on the realtime clock) brakes the robot
     #: to a hold and latches, as a driver fault does. Normal tracking lag in the simulator stays

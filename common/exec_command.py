@@ -1,7 +1,8 @@
 """Command generation: from the plan to a command the robot may be sent.
 
 Pure functions on arrays: :func:`limit` (the per-axis tracking law under the acceleration,
-velocity and workspace-braking bounds), :func:`orthonormal_rot6d` and :func:`initial_command`.
+velocity and workspace-braking bounds), :func:`limit_rotation` (the orientation's turn rate),
+:func:`orthonormal_rot6d` and :func:`initial_command`.
 :class:`CommandStream` holds what was commanded (position, velocity, acceleration, when) and
 makes the next command from the plan, or the braking one after a fault.
 
@@ -19,6 +20,7 @@ from common.exec_config import ExecutorConfig
 from common.exec_plan import CommittedPlan
 from common.exec_types import (
     FLAG_CLAMP_ACC,
+    FLAG_CLAMP_ROT,
     FLAG_CLAMP_GRIPPER,
     FLAG_CLAMP_VEL,
     FLAG_CLAMP_WORKSPACE,
@@ -51,6 +53,36 @@ def orthonormal_rot6d(r6: np.ndarray) -> tuple[np.ndarray, bool]:
     if n2 < 1e-6 * max(1.0, math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)):
         return r6, False
     return np.array([x0, x1, x2, z0 / n2, z1 / n2, z2 / n2]), True
+
+
+def _rot(r6: np.ndarray) -> np.ndarray:
+    """The rotation matrix of an orthonormal rot6d (its columns x, y, x × y)."""
+    x, y = r6[0:3], r6[3:6]
+    return np.column_stack((x, y, np.cross(x, y)))
+
+
+def limit_rotation(r_prev: np.ndarray, r_want: np.ndarray, max_angle: float) -> tuple[np.ndarray, bool]:
+    """Turn from the orthonormal rot6d ``r_prev`` toward ``r_want`` by at most ``max_angle`` rad
+    (along the shortest arc); returns (rot6d, clamped). A forged or jumping orientation would
+    otherwise make the arm swing its hand around the wrist as fast as the joints allow."""
+    Rp, Rw = _rot(r_prev), _rot(r_want)
+    Rrel = Rp.T @ Rw
+    c = min(max((Rrel[0, 0] + Rrel[1, 1] + Rrel[2, 2] - 1.0) * 0.5, -1.0), 1.0)
+    angle = math.acos(c)
+    if angle <= max_angle:
+        return r_want, False
+    axis = np.array([Rrel[2, 1] - Rrel[1, 2], Rrel[0, 2] - Rrel[2, 0], Rrel[1, 0] - Rrel[0, 1]])
+    n = float(np.linalg.norm(axis))
+    if n < 1e-9:  # a half turn: no unique arc; any axis orthogonal to the turn's plane, here the
+        # eigenvector of Rrel with eigenvalue 1 (the column of Rrel + I with the largest norm)
+        M = Rrel + np.eye(3)
+        axis = M[:, int(np.argmax(np.linalg.norm(M, axis=0)))]
+        n = float(np.linalg.norm(axis))
+    k = axis / n
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    step = np.eye(3) + math.sin(max_angle) * K + (1.0 - math.cos(max_angle)) * (K @ K)
+    R = Rp @ step
+    return np.concatenate((R[:, 0], R[:, 1])), True
 
 
 def initial_command(action: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -135,6 +167,7 @@ class CommandStream:
         self._hi = np.asarray(cfg.workspace_hi, dtype=np.float64)
         self._v_max = cfg.v_max
         self._a_max = cfg.a_max
+        self._w_max = cfg.w_max
         self._step_s = (1.0 / cfg.control_hz) * self._R  # s per step: the unit of step-time rates
         self.cmd: np.ndarray | None = None  # last command (10,)
         self.v = np.zeros(3)  # its velocity, m/s
@@ -209,6 +242,10 @@ class CommandStream:
             if not ok:
                 flags |= FLAG_ROT_FALLBACK
                 rot = prev[3:9]
+            else:
+                rot, turned = limit_rotation(prev[3:9], rot, self._w_max * dt)
+                if turned:
+                    flags |= FLAG_CLAMP_ROT
             grip = float(target[9])
             if not 0.0 <= grip <= 1.0:
                 flags |= FLAG_CLAMP_GRIPPER

@@ -34,6 +34,7 @@ class ExecutorConfig:
     workspace_hi: tuple[float, float, float] = tuple(_LIMITS.workspace_hi)
     v_max: float = _LIMITS.v_max  # m/s per axis
     a_max: float = _LIMITS.a_max  # m/s^2 per axis
+    w_max: float = _LIMITS.w_max  # rad/s: the commanded orientation's turn rate
     usable_len: int | None = None  # a chunk with δ > usable_len is stale; default T_p - 1
     td_percentile: float = 90.0  # T_d = ceil(percentile of recent δ)
     td_window: int = 20  # how many recent δ the estimate uses
@@ -71,7 +72,7 @@ class ExecutorConfig:
             raise ValueError(f"workspace_hi: must be 3 finite numbers, got {self.workspace_hi!r}")
         if np.any(hi <= lo):
             raise ValueError("workspace_hi: must be > workspace_lo on every axis")
-        for name in ("v_max", "a_max", "action_abs_max", "following_error_m", "following_error_s"):
+        for name in ("v_max", "a_max", "w_max", "action_abs_max", "following_error_m", "following_error_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
@@ -118,7 +119,7 @@ class ExecutorConfig:
             v_max=float(limits.v_max),
             a_max=float(limits.a_max),
         )
-        for name in ("following_error_m", "following_error_s"):
+        for name in ("w_max", "following_error_m", "following_error_s"):
             if hasattr(limits, name):
                 kw[name] = float(getattr(limits, name))
         if watchdog is not None:

@@ -26,6 +26,7 @@ FLAG_LATE = 1 << 7  # realtime: the tick started more than one period late
 FLAG_NONFINITE = 1 << 8  # the plan produced a non-finite value: previous command held
 FLAG_SPLICE = 1 << 9  # a chunk was committed on this tick
 FLAG_FAULT = 1 << 10  # a driver fault is latched: a stop command from the command stream alone
+FLAG_CLAMP_ROT = 1 << 11  # the orientation's rate limit cut the turn
 
 FLAG_NAMES = {
     FLAG_CLAMP_WORKSPACE: "clamp_workspace",
@@ -39,10 +40,12 @@ FLAG_NAMES = {
     FLAG_NONFINITE: "nonfinite",
     FLAG_SPLICE: "splice",
     FLAG_FAULT: "fault",
+    FLAG_CLAMP_ROT: "clamp_rot",
 }
 #: the flags that count a tick as clamped
 CLAMP_MASK = (
     FLAG_CLAMP_WORKSPACE | FLAG_CLAMP_VEL | FLAG_CLAMP_ACC | FLAG_CLAMP_GRIPPER | FLAG_ROT_FALLBACK | FLAG_NONFINITE
+    | FLAG_CLAMP_ROT
 )
 
 EPS = 1e-9  # step-time tolerance

@@ -143,3 +143,44 @@ def test_brake_and_a_late_send():
     assert np.isclose(s.v[0], (cmd[0] - p_before[0]) / 0.015) and s.t_prev == s.t_sent == 0.015
     pva = s.pva()
     assert pva.shape == (3, 10) and np.isclose(pva[1, 0], s.v[0] * 0.1)
+
+
+def _angle(r6a: np.ndarray, r6b: np.ndarray) -> float:
+    from common.geometry import rot6d_to_matrix
+
+    Ra, Rb = rot6d_to_matrix(r6a), rot6d_to_matrix(r6b)
+    return float(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_orientation_turns_at_most_its_rate_toward_any_target(seed):
+    from common.exec_command import limit_rotation
+    from common.geometry import matrix_to_rot6d
+
+    rng = np.random.default_rng(seed)
+
+    def random_rot6d():
+        q = rng.normal(size=4)
+        w, x, y, z = q / np.linalg.norm(q)
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        return matrix_to_rot6d(R)
+
+    r = random_rot6d()
+    step = 0.02
+    for _ in range(200):
+        want = random_rot6d() if rng.random() < 0.2 else r
+        out, clamped = limit_rotation(r, want, step)
+        assert _angle(r, out) <= step + 1e-9
+        x, y = out[0:3], out[3:6]
+        assert abs(np.linalg.norm(x) - 1) < 1e-9 and abs(np.linalg.norm(y) - 1) < 1e-9 and abs(x @ y) < 1e-9
+        if clamped:  # on the arc toward the target: the rest of the way is shorter by the step
+            assert _angle(out, want) == pytest.approx(_angle(r, want) - step, abs=1e-7)
+        else:
+            assert np.array_equal(out, want)
+        r = out
+    # a half turn (no unique arc) is still turned by exactly the step
+    half = np.array([-1.0, 0, 0, 0, -1.0, 0])  # 180° about z
+    out, clamped = limit_rotation(np.array([1.0, 0, 0, 0, 1.0, 0]), half, step)
+    assert clamped and _angle(np.array([1.0, 0, 0, 0, 1.0, 0]), out) == pytest.approx(step, abs=1e-9)

@@ -301,3 +301,34 @@ def test_tracking_lag_under_the_bound_and_short_spikes_do_not_stop():
     assert ex.fault is None
     ex, *_ = _drive(StuckRobot(spike=(100, 108, 0.5)))  # 0.08 s over: a glitch, not a fault
     assert ex.fault is None and ex.counters["chunks_accepted"] > 3
+
+
+def test_forged_orientation_flips_are_turned_at_the_rate_limit():
+    """Chunks whose orientation flips at every step (what a forged stream can send): the commanded
+    orientation turns at most w_max over the real time between commands."""
+    from common.geometry import matrix_to_rot6d, rot6d_to_matrix
+
+    mt = ManualTime()
+    cfg = ExecutorConfig(mode="realtime")
+    clock = RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
+    robot = TrackerRobot()
+    ex = Executor(robot, cfg, clock=clock)
+    ex.start_episode(0)
+    rng = np.random.default_rng(3)
+    flips = [matrix_to_rot6d(np.diag(d)) for d in ([1.0, -1, -1], [-1.0, 1, -1], [-1.0, -1, 1], [1.0, 1, 1])]
+    times = []
+    orig = robot.command
+    robot.command = lambda a: (times.append(mt.time()), orig(a))
+    for _ in range(300):
+        ex.run(n_ticks=1)
+        for q in ex.pop_requests():
+            acts = line_chunk(q.obs_step, START, [0, 0, 0])
+            acts[:, 3:9] = [flips[int(rng.integers(4))] for _ in range(len(acts))]
+            ex.submit_chunk(q.request_id, q.obs_step, acts, None, np.zeros(3), {})
+    cmds = np.array(robot.commands)
+    R = np.stack([rot6d_to_matrix(c[3:9]) for c in cmds])
+    ang = np.arccos(np.clip((np.einsum("nij,nij->n", R[:-1], R[1:]) - 1.0) / 2.0, -1.0, 1.0))
+    dt = np.diff(np.array(times))
+    assert np.all(ang <= cfg.w_max * dt + 1e-9)
+    assert ang.max() > 0.5 * cfg.w_max * 0.01  # it did turn
+    assert ex.counters["clamps"] > 0
