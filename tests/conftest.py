@@ -137,3 +137,23 @@ def serve(router, stack_file):
     yield start
     for sp in procs:
         sp.close()
+
+
+def bounded(fn, *args, seconds: float = 2.0, peak_mb: float = 200.0, **kw):
+    """Run ``fn``; return its result or the exception it raised, asserting its CPU time (this
+    thread's, so other processes' load does not count) and its peak Python memory."""
+    import tracemalloc
+
+    tracemalloc.start()
+    t0 = time.thread_time()
+    try:
+        out = fn(*args, **kw)
+    except Exception as exc:  # the caller checks which
+        out = exc
+    finally:
+        dt = time.thread_time() - t0
+        peak = tracemalloc.get_traced_memory()[1] / 1e6
+        tracemalloc.stop()
+    assert dt < seconds, f"{fn.__name__} took {dt:.2f} s"
+    assert peak < peak_mb, f"{fn.__name__} peaked at {peak:.0f} MB"
+    return out

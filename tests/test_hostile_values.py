@@ -21,7 +21,7 @@ from common.execution import FLAG_FAULT, Executor, ExecutorConfig, StreamPositio
 from common.robot import RobotState
 from common.trajectory import Trajectory
 from common.transport import ChunkOrder, StampOrder
-from tests.test_execution import START, TrackerRobot, check_limits, line_chunk
+from tests.test_execution import START, TrackerRobot, check_limits, line_chunk, manual_realtime
 
 BIG = 2**64 - 1
 S = 10**9  # ns per second
@@ -308,12 +308,8 @@ def test_forged_orientation_flips_are_turned_at_the_rate_limit():
     orientation turns at most w_max over the real time between commands."""
     from common.geometry import matrix_to_rot6d, rot6d_to_matrix
 
-    mt = ManualTime()
-    cfg = ExecutorConfig(mode="realtime")
-    clock = RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
-    robot = TrackerRobot()
-    ex = Executor(robot, cfg, clock=clock)
-    ex.start_episode(0)
+    ex, robot, mt = manual_realtime()
+    cfg = ex.cfg
     rng = np.random.default_rng(3)
     flips = [matrix_to_rot6d(np.diag(d)) for d in ([1.0, -1, -1], [-1.0, 1, -1], [-1.0, -1, 1], [1.0, 1, 1])]
     times = []

@@ -7,8 +7,6 @@ what any decoder might let through, not only what ``common.messages`` accepts to
 
 from __future__ import annotations
 
-import time
-import tracemalloc
 
 import numpy as np
 import pytest
@@ -22,6 +20,7 @@ from services.planner.ego import EgoParams, plan
 from services.planner.local_filter import local_filter
 from services.planner.server import PlannerParams, PlannerService, algorithm_params
 from services.planner.trigger import GoalTrigger
+from tests.conftest import bounded as _bounded
 
 #: CPU seconds of the calling thread (other processes' load does not count; tracemalloc's
 #: overhead does): generous, the point is "not hours". Refusals take milliseconds
@@ -33,20 +32,7 @@ WALL = [{"kind": "box", "pos": [0.5, 0.0, 0.15], "quat": [1, 0, 0, 0], "size": [
 
 
 def bounded(fn, *args, seconds: float = TIME_S, **kw):
-    """Run fn; return (result or the exception it raised), asserting CPU time and peak memory."""
-    tracemalloc.start()
-    t0 = time.thread_time()
-    try:
-        out = fn(*args, **kw)
-    except Exception as exc:  # the caller checks which
-        out = exc
-    finally:
-        dt = time.thread_time() - t0
-        peak = tracemalloc.get_traced_memory()[1] / 1e6
-        tracemalloc.stop()
-    assert dt < seconds, f"{fn.__name__} took {dt:.2f} s"
-    assert peak < PEAK_MB, f"{fn.__name__} peaked at {peak:.0f} MB"
-    return out
+    return _bounded(fn, *args, seconds=seconds, peak_mb=PEAK_MB, **kw)
 
 
 def scene_msg(obstacles, lo=LO, hi=HI, scene_id=2) -> SceneMsg:

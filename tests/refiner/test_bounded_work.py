@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import time
 import tracemalloc
 
 import numpy as np
@@ -21,6 +20,7 @@ from common.messages import PlannedChunk
 from services.refiner import minco, optimize
 from services.refiner.optimize import RefineParams, WorkCapExceeded, lbfgs, refine
 from services.refiner.server import RefinerService
+from tests.conftest import bounded as _bounded
 
 #: CPU seconds of the calling thread (other processes' load does not count; tracemalloc's
 #: overhead does): generous, the point is "not hours". Refusals take milliseconds
@@ -31,20 +31,7 @@ STILL = [0.5, 0.0, 0.2, 1, 0, 0, 0, 1, 0, 1.0]  # an action inside the workspace
 
 
 def bounded(fn, *args, seconds: float = TIME_S, **kw):
-    """Run fn; return (result or the exception it raised), asserting CPU time and peak memory."""
-    tracemalloc.start()
-    t0 = time.thread_time()
-    try:
-        out = fn(*args, **kw)
-    except Exception as exc:  # the caller checks which
-        out = exc
-    finally:
-        dt = time.thread_time() - t0
-        peak = tracemalloc.get_traced_memory()[1] / 1e6
-        tracemalloc.stop()
-    assert dt < seconds, f"{fn.__name__} took {dt:.2f} s"
-    assert peak < PEAK_MB, f"{fn.__name__} peaked at {peak:.0f} MB"
-    return out
+    return _bounded(fn, *args, seconds=seconds, peak_mb=PEAK_MB, **kw)
 
 
 def hostile_keypoints(k: int = 64, seed: int = 0, bound: float = 10.0) -> np.ndarray:
