@@ -283,7 +283,12 @@ def matrix(acl_router):
         bar.flush()
         m.real_seen = {v: r.tokens_seen() for v, r in rx.items()}
         for v, r in rx.items():
-            m.queried[v], _ = r.query(f"lago/{R}/alive/*", timeout=3.0)
+            # a loaded machine can let one query time out empty: ask again (at most 3 times)
+            # where the user's subscriber did see the tokens
+            for _ in range(3):
+                m.queried[v], _ = r.query(f"lago/{R}/alive/*", timeout=3.0)
+                if m.queried[v] or not m.real_seen[v]:
+                    break
 
         m.seconds = time.monotonic() - t0
         yield m

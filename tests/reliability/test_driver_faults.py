@@ -26,7 +26,9 @@ from tests.reliability.stack import Stack
 from tests.test_execution import check_limits
 
 FAULTS = [  # (injected fault, what the published reason must contain, the executor brakes)
-    ("read_state_raise", "read_state() raised RuntimeError: encoder bus timeout", True),
+    # the servo arm's observe() reads the state too: whichever of the two the loop calls first
+    # after the fault names itself ("read_state() raised ..." or "observe() raised ...")
+    ("read_state_raise", "() raised RuntimeError: encoder bus timeout", True),
     ("read_state_nan", "read_state() returned a non-finite state", True),
     ("command_raise", "command() raised RuntimeError: controller refused the command", False),
     ("command_slow", "watchdog: command() took", True),
