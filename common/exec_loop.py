@@ -241,6 +241,11 @@ class ControlLoop:
             if effect is None:
                 keep.append(arr)  # held until its step comes
                 continue
+            if arr.request_id < self.plan.newest:
+                # a newer chunk was committed since this one was handed in (both arrived within
+                # one tick, the newer first): never go back to an older plan
+                c["rejected_old"] += 1
+                continue
             rec = self.plan.commit(arr, effect, p, self.cfg)
             rq.delivered(arr.request_id, p, rec.delta)  # every δ feeds T_d, stale ones too
             self.log.boundaries.append(rec)

@@ -328,3 +328,26 @@ def test_forged_orientation_flips_are_turned_at_the_rate_limit():
     assert np.all(ang <= cfg.w_max * dt + 1e-9)
     assert ang.max() > 0.5 * cfg.w_max * 0.01  # it did turn
     assert ex.counters["clamps"] > 0
+
+
+def test_an_older_answer_arriving_in_the_same_tick_as_a_newer_one_never_replaces_it():
+    """An abandoned request's answer and its successor's, both handed in before the next tick,
+    the newer first: the newer one drives the robot."""
+    ex, robot, _ = manual_realtime()
+    ex.run(n_ticks=1)
+    q0 = ex.pop_requests()[0]
+    ex.abandon_pending()
+    q1 = None
+    for _ in range(50):
+        ex.run(n_ticks=1)
+        if (rs := ex.pop_requests()):
+            q1 = rs[0]
+            break
+    assert q1 is not None and q1.request_id > q0.request_id
+    new = line_chunk(q1.obs_step, START + [0, 0.05, 0], [0, 0, 0])
+    old = line_chunk(q0.obs_step, START + [0, -0.05, 0], [0, 0, 0])
+    assert ex.submit_chunk(q1.request_id, q1.obs_step, new, None, np.zeros(3), {}) == "queued"
+    assert ex.submit_chunk(q0.request_id, q0.obs_step, old, None, np.zeros(3), {}) == "queued"
+    ex.run(n_ticks=60)
+    assert ex.state().active_chunk == q1.request_id
+    assert robot.p[1] == pytest.approx(0.05) and ex.counters["rejected_old"] == 1
