@@ -58,6 +58,7 @@ from common.execution import FLAG_FAULT
 from common.keys import topic_key
 from tests.conftest import wait_until
 from tests.reliability.stack import SERVICES, Stack
+from tests.reliability.test_fuzz import RECEIVERS as FUZZ_RECEIVERS
 
 ROBOT = "eval"
 I32, I64 = M.INT_MAX, M.INT64_MAX
@@ -82,15 +83,7 @@ TYPES: dict[str, type[M.Message]] = {
     "chunk/policy": M.PolicyChunk,
 }
 #: who subscribes to what (each counts its own refusals); nobody subscribes to ``episode``
-RECEIVERS = {
-    "policy/request": ["inference"],
-    "chunk/policy": ["planner"],
-    "chunk/planned": ["refiner"],
-    "chunk/exec": ["robot_sim"],
-    "exec/state": ["planner", "refiner"],
-    "scene": ["planner"],
-    "control/clear_fault": ["robot_sim"],
-}
+RECEIVERS = {**FUZZ_RECEIVERS, "control/clear_fault": ["robot_sim"]}
 HEADER = {"schema_version", "robot_id", "seq", "stamp_ns"}
 R_DOWN6 = np.array([1.0, 0.0, 0.0, 0.0, -1.0, 0.0])  # rot6d of the top-down grasp orientation
 
