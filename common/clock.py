@@ -23,6 +23,10 @@ import os
 import time
 from typing import Callable
 
+from common.config import DEFAULT_TIMING
+
+_DT, _HZ = DEFAULT_TIMING.dt, DEFAULT_TIMING.control_hz
+
 __all__ = [
     "StepClock",
     "RealtimeClock",
@@ -53,7 +57,7 @@ class StepClock:
 
     mode: str = ""
 
-    def __init__(self, dt: float = 0.1, control_hz: float = 100.0) -> None:
+    def __init__(self, dt: float = _DT, control_hz: float = _HZ) -> None:
         self.ticks_per_step = ticks_per_step(dt, control_hz)
         self.dt = float(dt)
         self.control_hz = float(control_hz)
@@ -91,8 +95,8 @@ class RealtimeClock(StepClock):
 
     def __init__(
         self,
-        dt: float = 0.1,
-        control_hz: float = 100.0,
+        dt: float = _DT,
+        control_hz: float = _HZ,
         *,
         spin_s: float = 1e-3,
         time_fn: Callable[[], float] = time.perf_counter,
@@ -136,7 +140,7 @@ class SteppedClock(StepClock):
 
     mode = "stepped"
 
-    def __init__(self, dt: float = 0.1, control_hz: float = 100.0, *,
+    def __init__(self, dt: float = _DT, control_hz: float = _HZ, *,
                  time_fn: Callable[[], float] = time.perf_counter) -> None:
         super().__init__(dt, control_hz)
         self._now = 0.0
@@ -176,7 +180,7 @@ class ManualTime:
         self.t += float(s)
 
 
-def make_clock(mode: str, dt: float = 0.1, control_hz: float = 100.0, **kwargs) -> StepClock:
+def make_clock(mode: str, dt: float = _DT, control_hz: float = _HZ, **kwargs) -> StepClock:
     """``"realtime"`` -> :class:`RealtimeClock` (kwargs: spin_s, time_fn, sleep_fn); ``"stepped"``
     -> :class:`SteppedClock` (kwargs: time_fn, the wall clock for timing calls)."""
     if mode == "realtime":

@@ -10,6 +10,15 @@ insensitive), for example::
 
 Values are parsed as YAML scalars/lists (``true``, ``3``, ``[1, 2]``), so types follow the model.
 Each service validates its own ``params`` section with its own model (``ServiceSpec.params``).
+
+Where each default lives, once (``tests/test_defaults.py`` fails on a second copy):
+
+- shared timing and limits (dt, T_p, v_max, the workspace, ...): :class:`TimingConfig` and
+  :class:`LimitsConfig` here; algorithm objects that need them default to :data:`DEFAULT_TIMING`
+  and :data:`DEFAULT_LIMITS` and are built from the stack's values by their service;
+- an algorithm's own parameters: its dataclass (``SceneParams``, ``RefineParams``, ...), whose
+  defaults are the deployed ones. A service's ``Params`` model exposes some of them by name (the
+  keys of ``services.<name>.params`` and ``--param``) and takes each default from the dataclass.
 """
 
 from __future__ import annotations
@@ -77,6 +86,9 @@ class TimingConfig(_Strict):
     T_o: int = Field(2, ge=1)
     T_a: int = Field(8, ge=1)
     T_f: int = Field(4, ge=1)
+    #: steps between the newest exec/state and the first step a new chunk can take effect at
+    #: (the planner and refiner splice there; the executor is that far ahead when it arrives)
+    splice_lead: int = Field(1, ge=0, le=8)
 
 
 class LimitsConfig(_Strict):
@@ -138,6 +150,13 @@ class StackConfig(_Strict):
 
     def service(self, name: str) -> ServiceSpec:
         return self.services.get(name, ServiceSpec())
+
+
+#: the defaults, for algorithm objects built outside a stack (benchmarks, tests, notebooks): the
+#: same values a stack without a file runs with
+DEFAULT_TIMING = TimingConfig()
+DEFAULT_LIMITS = LimitsConfig()
+DEFAULT_WATCHDOG = WatchdogConfig()
 
 
 def _read_file(path: Path) -> dict[str, Any]:

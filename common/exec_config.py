@@ -7,17 +7,19 @@ config models in ``common.config``, so each default is written once.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from common.clock import ticks_per_step
-from common.config import LimitsConfig, TimingConfig, WatchdogConfig
+from common.config import DEFAULT_LIMITS as _LIMITS
+from common.config import DEFAULT_TIMING as _TIMING
+from common.config import DEFAULT_WATCHDOG as _WATCHDOG
 
-# the defaults live in the stack config models
-_TIMING = TimingConfig()
-_LIMITS = LimitsConfig()
-_WATCHDOG = WatchdogConfig()
+#: stack-config fields that have an ExecutorConfig field of the same name (from_stack copies them)
+_TIMING_KEYS = ("dt", "control_hz", "T_p", "T_o", "T_a", "T_f")
+#: WatchdogConfig field -> ExecutorConfig field
+_WATCHDOG_KEYS = {"budget_ms": "driver_budget_ms", "policy": "watchdog_policy", "abort_after": "watchdog_abort_after"}
 
 
 @dataclass(frozen=True)
@@ -111,19 +113,15 @@ class ExecutorConfig:
 
     @classmethod
     def from_stack(cls, timing, limits, watchdog=None, **overrides) -> "ExecutorConfig":
-        """Build from ``common.config`` TimingConfig/LimitsConfig/WatchdogConfig-like objects."""
-        kw = {name: getattr(timing, name) for name in ("dt", "control_hz", "T_p", "T_o", "T_a", "T_f")}
-        kw.update(
-            workspace_lo=tuple(limits.workspace_lo),
-            workspace_hi=tuple(limits.workspace_hi),
-            v_max=float(limits.v_max),
-            a_max=float(limits.a_max),
-        )
-        for name in ("w_max", "following_error_m", "following_error_s"):
-            if hasattr(limits, name):
-                kw[name] = float(getattr(limits, name))
+        """Build from ``common.config``'s TimingConfig, LimitsConfig and WatchdogConfig: every
+        limit the executor has a field for is taken by name, so a new ``LimitsConfig`` field with
+        an executor counterpart needs no line here."""
+        names = {f.name for f in fields(cls)}
+        kw = {name: getattr(timing, name) for name in _TIMING_KEYS}
+        for name, value in dict(limits).items():
+            if name in names:
+                kw[name] = tuple(float(x) for x in value) if name.startswith("workspace") else float(value)
         if watchdog is not None:
-            kw.update(driver_budget_ms=float(watchdog.budget_ms), watchdog_policy=str(watchdog.policy),
-                      watchdog_abort_after=int(watchdog.abort_after))
+            kw.update({ours: getattr(watchdog, theirs) for theirs, ours in _WATCHDOG_KEYS.items()})
         kw.update(overrides)
         return cls(**kw)

@@ -9,6 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.messages import NO_REQUEST
 from common.trajectory import Trajectory
 
 #: the Robot calls the executor makes, each timed by the watchdog
@@ -157,7 +158,7 @@ class ExecutorState:
     waiting: bool  # stepped mode: the loop is held until the pending chunk arrives
     in_flight: int  # request id awaiting an answer, -1 if none
     counters: dict[str, int]
-    last_request_id: int = -1  # the newest request id issued, -1 if none
+    last_request_id: int = NO_REQUEST  # the newest request id issued
     fault: DriverFault | None = None  # the latched driver fault, if any
 
 

@@ -31,6 +31,8 @@ IMAGE_MAX_ELEMENTS = 4 * 256 * 256 * 3
 #: largest episode, step, request id or scene id on the wire (int32). Receivers also check these
 #: against a window of their own state (``common.transport.ChunkOrder``, the executor)
 INT_MAX = 2**31 - 1
+#: ``last_request_id`` before the executor has issued any request
+NO_REQUEST = -1
 #: largest stamp, sequence number or counter (int64)
 INT64_MAX = 2**63 - 1
 #: largest step time (``TrajectoryMsg.t0``) and largest trajectory length, in steps
@@ -230,7 +232,7 @@ class ExecState(Message):
     counters: dict[Name, Count] = Field(default_factory=dict, max_length=64)
     #: the newest request id the executor has issued (-1: none yet). A receiver refuses a chunk
     #: that answers a later id: it cannot be an answer to anything asked
-    last_request_id: int = Field(-1, ge=-1, le=INT_MAX)
+    last_request_id: int = Field(NO_REQUEST, ge=NO_REQUEST, le=INT_MAX)
 
     def committed_pva(self, step: int) -> np.ndarray | None:
         """(3, 10) value, velocity and acceleration of the committed plan at ``step``, in step time.

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.config import DEFAULT_TIMING
+
 ACTION_DIM = 10
 
 
@@ -60,7 +62,7 @@ class Robot(ABC):
     """A robot under the executor's control (see module docstring for the contract)."""
 
     #: control-loop rate the robot expects, Hz
-    control_hz: float = 100.0
+    control_hz: float = DEFAULT_TIMING.control_hz
 
     @abstractmethod
     def read_state(self) -> RobotState:

@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from common.config import DEFAULT_TIMING
 from common.execution import Executor, ExecutorConfig
 from common.robot import Observation, Robot, RobotState
 
@@ -36,7 +37,7 @@ _ROT0 = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
 class LagRobot(Robot):
     """Kinematic end effector following its target with a first-order lag (time constant tau_s)."""
 
-    def __init__(self, control_hz: float = 100.0, tau_s: float = 0.03, start=(0.5, 0.0, 0.3)) -> None:
+    def __init__(self, control_hz: float = DEFAULT_TIMING.control_hz, tau_s: float = 0.03, start=(0.5, 0.0, 0.3)) -> None:
         self.control_hz = float(control_hz)
         self._alpha = 1.0 - math.exp(-1.0 / (self.control_hz * tau_s))
         self._h = 1.0 / self.control_hz
@@ -97,8 +98,8 @@ def deployed_config(stack=None, **overrides) -> ExecutorConfig:
 
     stack = stack if stack is not None else load_config()
     p = service_params(stack, "robot_sim", RobotSimParams)
-    return ExecutorConfig.from_stack(stack.timing, stack.limits, **{"mode": "realtime", "rt_priority": p.rt_priority,
-                                                                  **overrides})
+    return ExecutorConfig.from_stack(stack.timing, stack.limits, stack.watchdog,
+                                     **{"mode": "realtime", "rt_priority": p.rt_priority, **overrides})
 
 
 def run_bench(seconds: float = 60.0, spin_ms: float | None = None, load: bool = True, feed_s: float = 0.8,

@@ -32,6 +32,7 @@ import time
 
 import numpy as np
 
+from common.config import DEFAULT_TIMING
 from common.geometry import matrix_to_rot6d
 from services.refiner.optimize import RefineParams, refine
 from services.refiner.server import RefinerParams, refine_params
@@ -68,7 +69,7 @@ def _yaw_rot6d(yaw: np.ndarray) -> np.ndarray:
     return matrix_to_rot6d(r)
 
 
-def make_demo(rng: np.random.Generator, dt: float = 0.1) -> np.ndarray:
+def make_demo(rng: np.random.Generator, dt: float = DEFAULT_TIMING.dt) -> np.ndarray:
     """One synthetic pick-and-place demonstration, actions (N, 10) at Δt."""
     lo, hi = DEMO_LO, DEMO_HI
     start = rng.uniform(lo, hi)
@@ -118,7 +119,7 @@ def deployed_params(cfg=None) -> tuple[RefinerParams, RefineParams, int]:
     p = service_params(cfg, "refiner", RefinerParams)
     # the service refines p.keypoints actions from the splice step, which is at least splice_lead
     # steps into the T_p-step chunk
-    keypoints = max(2, min(p.keypoints, cfg.timing.T_p - p.splice_lead))
+    keypoints = max(2, min(p.keypoints, cfg.timing.T_p - cfg.timing.splice_lead))
     return p, refine_params(cfg, p), keypoints
 
 

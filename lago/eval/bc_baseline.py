@@ -24,7 +24,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.config import DEFAULT_TIMING
+from lago.eval.policy_check import HELD_OUT_SEED
 from services.inference.dataset import NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset, derive_obs
+from services.inference.model import ModelConfig
 from services.inference.train import TrainConfig
 
 __all__ = ["RegressorConfig", "RegressorPolicy", "train_regressor", "main"]
@@ -32,8 +35,8 @@ __all__ = ["RegressorConfig", "RegressorPolicy", "train_regressor", "main"]
 
 @dataclass
 class RegressorConfig:
-    n_obs_steps: int = 2
-    horizon: int = 16
+    n_obs_steps: int = ModelConfig.n_obs_steps
+    horizon: int = ModelConfig.horizon
     hidden: int = 512
     depth: int = 3
     steps: int = 4000
@@ -146,8 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--train-episodes", type=int, default=0,
                    help="train on the first N demonstrations only (0: all); for the overfit check")
     p.add_argument("--episodes", type=int, default=10, help="closed-loop rollouts (0: skip)")
-    p.add_argument("--seed", type=int, default=1000, help="closed loop: seed of the first episode")
-    p.add_argument("--t-a", type=int, default=8, help="closed loop: actions executed per chunk")
+    p.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="closed loop: seed of the first episode (default %(default)s)")
+    p.add_argument("--t-a", type=int, default=DEFAULT_TIMING.T_a, help="closed loop: actions executed per chunk (default %(default)s)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     import zarr

@@ -22,6 +22,11 @@ from typing import Sequence
 
 import numpy as np
 
+from common.config import DEFAULT_TIMING
+
+#: first seed of closed-loop checks: demonstrations are collected from seed 0 on
+HELD_OUT_SEED = 1000
+
 
 def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
     import zarr
@@ -45,7 +50,8 @@ def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
     return {"pos_err_m": float(np.mean(errs)), "jitter_m": float(np.mean(jit)), "demo_jitter_m": demo_jit, "windows": len(errs)}
 
 
-def closed_loop(policy, task: str, episodes: int, seed: int = 1000, T_a: int = 8, progress: bool = False) -> dict:
+def closed_loop(policy, task: str, episodes: int, seed: int = HELD_OUT_SEED, T_a: int = DEFAULT_TIMING.T_a,
+                progress: bool = False) -> dict:
     """Synchronous rollouts; besides the success rate, how far the normalized observations the
     policy saw left the training range [-1, 1]: per observation component, the largest |x_n|
     over all rollouts, and the fraction of steps with any |x_n| > 1.1."""
@@ -145,8 +151,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--task", default=None, help="task for the closed-loop check (default: the dataset's)")
     p.add_argument("--episodes", type=int, default=0, help="closed-loop rollouts (0: skip)")
     p.add_argument("--windows", type=int, default=30)
-    p.add_argument("--t-a", type=int, default=8, help="closed loop: actions executed per chunk (default 8)")
-    p.add_argument("--seed", type=int, default=1000, help="closed loop: seed of the first episode")
+    p.add_argument("--t-a", type=int, default=DEFAULT_TIMING.T_a, help="closed loop: actions executed per chunk (default %(default)s)")
+    p.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="closed loop: seed of the first episode (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--replay-demos", type=int, default=0,
                    help="also replay the first N demonstrations of --data on their own seeds (0: skip)")

@@ -24,7 +24,11 @@ import yaml
 from common.config import load_config
 from common.messages import EpisodeEvent, ExecChunk, ExecState
 from common.transport import Transport
+from lago.eval.policy_check import HELD_OUT_SEED
 from lago.launcher import Launcher, open_probe, stack_commands
+from services.inference.server import InferenceParams
+
+_INFERENCE = InferenceParams.model_fields  # the service's defaults, which EvalSpec passes on
 
 log = logging.getLogger("lago.eval")
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,10 +51,10 @@ class EvalSpec:
     delay: int = 0
     shift: int = 0
     episodes: int = 10
-    seed: int = 1000  # held-out seeds: demonstrations are collected from seed 0 on
+    seed: int = HELD_OUT_SEED
     obstacles: bool = False
-    guidance: float = 1.0
-    inject_latency_ms: float = 0.0
+    guidance: float = _INFERENCE["guidance"].default
+    inject_latency_ms: float = _INFERENCE["inject_latency_ms"].default
     device: str = "auto"
     record: str | None = None
     name: str | None = None
@@ -195,19 +199,19 @@ def _json_num(v):
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lago eval", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="pick_place")
+    p.add_argument("--task", default=EvalSpec.task)
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT.relative_to(ROOT)), help="checkpoint or run directory")
-    p.add_argument("--planner", choices=["none", "local", "goal"], default="goal")
-    p.add_argument("--refiner", choices=["on", "off"], default="on")
-    p.add_argument("--clock", choices=["stepped", "realtime"], default="stepped")
-    p.add_argument("--delay", type=int, default=0, help="stepped clock: chunk for step t takes effect at t + d")
-    p.add_argument("--shift", type=int, default=0, help="force a shift of the future-action condition by s steps")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0..)")
+    p.add_argument("--planner", choices=["none", "local", "goal"], default=EvalSpec.planner)
+    p.add_argument("--refiner", choices=["on", "off"], default=EvalSpec.refiner)
+    p.add_argument("--clock", choices=["stepped", "realtime"], default=EvalSpec.clock)
+    p.add_argument("--delay", type=int, default=EvalSpec.delay, help="stepped clock: chunk for step t takes effect at t + d")
+    p.add_argument("--shift", type=int, default=EvalSpec.shift, help="force a shift of the future-action condition by s steps")
+    p.add_argument("--episodes", type=int, default=EvalSpec.episodes)
+    p.add_argument("--seed", type=int, default=EvalSpec.seed, help="seed of the first episode (demonstrations use 0..)")
     p.add_argument("--obstacles", action="store_true", help="the unseen-obstacles variant")
-    p.add_argument("--guidance", type=float, default=1.0, help="CFG guidance scale w")
-    p.add_argument("--inject-latency-ms", type=float, default=0.0)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--guidance", type=float, default=EvalSpec.guidance, help="CFG guidance scale w")
+    p.add_argument("--inject-latency-ms", type=float, default=EvalSpec.inject_latency_ms)
+    p.add_argument("--device", default=EvalSpec.device)
     p.add_argument("--record", help="write a video of camera ext0 (mp4)")
     p.add_argument("--name", help="run name (default: from the settings)")
     p.add_argument("--runs-dir", default=str(ROOT / "runs"))

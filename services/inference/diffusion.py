@@ -25,7 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["DDPMSchedule", "DDIMSampler", "cosine_betas", "sample_actions"]
+__all__ = ["DDPMSchedule", "DDIMSampler", "DDIM_STEPS", "cosine_betas", "sample_actions"]
+
+#: DDIM denoising steps at inference (training, the policy and the service default to it)
+DDIM_STEPS = 8
 
 
 def cosine_betas(n: int, max_beta: float = 0.999) -> np.ndarray:
@@ -57,7 +60,7 @@ class DDPMSchedule:
 class DDIMSampler:
     """Deterministic DDIM (eta = 0) over a :class:`DDPMSchedule`."""
 
-    def __init__(self, schedule: DDPMSchedule, num_steps: int = 8, clip_sample: bool = True, clip_range: float = 1.0):
+    def __init__(self, schedule: DDPMSchedule, num_steps: int = DDIM_STEPS, clip_sample: bool = True, clip_range: float = 1.0):
         n = schedule.num_train_steps
         if not 1 <= num_steps <= n:
             raise ValueError(f"num_steps must be in [1, {n}], got {num_steps}")

@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.config import DEFAULT_TIMING
+
 from .dataset import OBS_FEATURES
 
 __all__ = [
@@ -48,9 +50,9 @@ class ModelConfig:
     obs_dim: int = 20
     action_dim: int = 10
     goal_dim: int = 3
-    horizon: int = 16  # T_p
-    n_obs_steps: int = 2  # T_o
-    n_future_steps: int = 4  # T_f
+    horizon: int = DEFAULT_TIMING.T_p
+    n_obs_steps: int = DEFAULT_TIMING.T_o
+    n_future_steps: int = DEFAULT_TIMING.T_f
     down_dims: tuple[int, ...] = (64, 128, 256)
     step_embed_dim: int = 128
     kernel_size: int = 5

@@ -20,7 +20,7 @@ import torch
 from safetensors.torch import load_file
 
 from .dataset import Normalizer, derive_obs
-from .diffusion import DDIMSampler, DDPMSchedule, sample_actions
+from .diffusion import DDIM_STEPS, DDIMSampler, DDPMSchedule, sample_actions
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 
 __all__ = ["Policy"]
@@ -45,8 +45,8 @@ class Policy:
         self,
         net: PolicyNet,
         normalizer: Normalizer,
-        num_train_timesteps: int = 100,
-        num_inference_steps: int = 8,
+        num_train_timesteps: int = DDPMSchedule.num_train_steps,
+        num_inference_steps: int = DDIM_STEPS,
         device: str | torch.device = "cpu",
         model_id: str = "",
     ):
@@ -78,8 +78,8 @@ class Policy:
         return cls(
             net,
             normalizer,
-            int(cfg.get("num_train_timesteps", 100)),
-            int(cfg.get("num_inference_steps", 8)),
+            int(cfg.get("num_train_timesteps", DDPMSchedule.num_train_steps)),
+            int(cfg.get("num_inference_steps", DDIM_STEPS)),
             device,
             model_id=f"{model_cfg.variant}:{ck.parent.name}/{ck.name}",
         )

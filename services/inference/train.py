@@ -30,8 +30,10 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from common.config import DEFAULT_TIMING
+
 from .dataset import NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset
-from .diffusion import DDPMSchedule
+from .diffusion import DDIM_STEPS, DDPMSchedule
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 from .variants import TrainSpec, compute_loss, get_variant
 
@@ -42,6 +44,9 @@ FORMAT = "lago-policy-v1"
 
 @dataclass
 class TrainConfig:
+    """One training run. The network's widths and the loss's hyper-parameters default to
+    :class:`ModelConfig`'s and :class:`TrainSpec`'s, the windows to the stack's timing."""
+
     task: str = "pick_place"
     variant: str = "la_cfg"
     data: str = ""
@@ -54,22 +59,22 @@ class TrainConfig:
     warmup: int = 500
     ema_power: float = 0.75
     ema_max: float = 0.9999
-    down_dims: tuple[int, ...] = (64, 128, 256)
-    cameras: tuple[str, ...] = ()
-    image_widths: tuple[int, ...] = (64, 128, 256, 512)
-    lowdim_hidden: int | None = None
-    step_embed_dim: int = 128
-    goal_hidden: int = 256
-    cond_embed_dim: int = 64
-    p_drop: float = 0.2
-    lambda_goal: float = 0.1
-    delta_max: int = 4
-    n_obs_steps: int = 2
-    horizon: int = 16
-    n_action_steps: int = 8
-    n_future_steps: int = 4
-    num_train_timesteps: int = 100
-    num_inference_steps: int = 8
+    down_dims: tuple[int, ...] = ModelConfig.down_dims
+    cameras: tuple[str, ...] = ModelConfig.cameras
+    image_widths: tuple[int, ...] = ModelConfig.image_widths
+    lowdim_hidden: int | None = ModelConfig.lowdim_hidden
+    step_embed_dim: int = ModelConfig.step_embed_dim
+    goal_hidden: int = ModelConfig.goal_hidden
+    cond_embed_dim: int = ModelConfig.cond_embed_dim
+    p_drop: float = TrainSpec.p_drop
+    lambda_goal: float = TrainSpec.lambda_goal
+    delta_max: int = TrainSpec.delta_max
+    n_obs_steps: int = ModelConfig.n_obs_steps
+    horizon: int = ModelConfig.horizon
+    n_action_steps: int = DEFAULT_TIMING.T_a
+    n_future_steps: int = ModelConfig.n_future_steps
+    num_train_timesteps: int = DDPMSchedule.num_train_steps
+    num_inference_steps: int = DDIM_STEPS
     ckpt_every: int = 1000
     keep_last: int = 3
     log_every: int = 50
@@ -368,19 +373,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", required=True, help="task name (must match the dataset's `task` attribute)")
     p.add_argument("--variant", required=True, choices=["dp", "sail", "cfg", "la_cfg"])
     p.add_argument("--data", required=True, help="dataset directory (zarr) written by `lago collect`")
-    p.add_argument("--steps", type=int, default=10_000, help="gradient steps (default 10000)")
-    p.add_argument("--batch", type=int, default=64, help="batch size (default 64)")
-    p.add_argument("--device", default="auto", help="auto (CUDA if present), cpu, cuda, cuda:1, ...")
+    p.add_argument("--steps", type=int, default=TrainConfig.steps, help="gradient steps (default %(default)s)")
+    p.add_argument("--batch", type=int, default=TrainConfig.batch, help="batch size (default %(default)s)")
+    p.add_argument("--device", default=TrainConfig.device, help="auto (CUDA if present), cpu, cuda, cuda:1, ...")
     p.add_argument("--out", default=None, help="run directory (default checkpoints/<task>/<variant>)")
-    p.add_argument("--down-dims", type=_ints, default=(64, 128, 256), help="U-Net widths, e.g. 64,128,256")
-    p.add_argument("--cameras", type=_names, default=(), help="cameras to use, e.g. ext0,wrist (default: low-dim only)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--down-dims", type=_ints, default=TrainConfig.down_dims, help="U-Net widths, e.g. 64,128,256")
+    p.add_argument("--cameras", type=_names, default=TrainConfig.cameras, help="cameras to use, e.g. ext0,wrist (default: low-dim only)")
+    p.add_argument("--seed", type=int, default=TrainConfig.seed)
     p.add_argument("--resume", action="store_true", help="continue from <out>/latest.json (optimizer state too)")
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--p-drop", type=float, default=0.2, help="CFG condition-drop probability")
-    p.add_argument("--lambda-goal", type=float, default=0.1, help="goal-loss weight")
-    p.add_argument("--delta-max", type=int, default=4, help="la_cfg: delta ~ uniform{0..delta_max}")
-    p.add_argument("--ckpt-every", type=int, default=1000)
+    p.add_argument("--lr", type=float, default=TrainConfig.lr, help="peak learning rate (default %(default)s)")
+    p.add_argument("--p-drop", type=float, default=TrainConfig.p_drop, help="CFG condition-drop probability")
+    p.add_argument("--lambda-goal", type=float, default=TrainConfig.lambda_goal, help="goal-loss weight")
+    p.add_argument("--delta-max", type=int, default=TrainConfig.delta_max, help="la_cfg: delta ~ uniform{0..delta_max}")
+    p.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--norm", choices=NORM_MODES, default=TrainConfig.norm,
                    help="normalization: limits (min-max per dimension) or rot_identity (rot6d left unscaled)")

@@ -18,6 +18,9 @@ from services.planner.collision import OccupancyGrid
 __all__ = ["AStarParams", "AStarResult", "astar", "astar_world", "nearest_free_index", "octile3d"]
 
 _SQ2 = float(np.sqrt(2.0))
+#: cells an A* endpoint in an occupied cell may move to reach a free one (the planner's and the
+#: local filter's searches both snap this far)
+SNAP_RADIUS = 6
 _SQ3 = float(np.sqrt(3.0))
 
 

@@ -26,11 +26,10 @@ import fcl
 import numpy as np
 from scipy import ndimage
 
+from common.config import DEFAULT_LIMITS
 from common.geometry import quat_to_matrix
 
 __all__ = [
-    "DEFAULT_LO",
-    "DEFAULT_HI",
     "Obstacle",
     "OccupancyGrid",
     "Scene",
@@ -39,8 +38,6 @@ __all__ = [
     "parse_obstacles",
 ]
 
-DEFAULT_LO = (0.25, -0.45, 0.02)
-DEFAULT_HI = (0.80, 0.45, 0.60)
 
 _DIRS = np.array(
     [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float
@@ -157,11 +154,15 @@ def _sdf_local(kind: str, size: np.ndarray, q: np.ndarray) -> np.ndarray:
 class SceneParams:
     """Geometry parameters of the planner's collision model."""
 
-    r_ee: float = 0.05  # end-effector collision sphere radius
+    #: the hand as a sphere around the TCP (m): the palm is 20 cm wide across the fingers, so a
+    #: 5 cm sphere let it hit obstacles the plan was clear of (153 contact onsets in 20 obstacle
+    #: episodes against 57 with 9 cm; docs/ARCHITECTURE.md)
+    r_ee: float = 0.09
     s_m: float = 0.03  # safety margin beyond the sphere
     resolution: float = 0.02  # occupancy grid cell size
-    lo: tuple[float, float, float] = DEFAULT_LO  # workspace box (end-effector limits)
-    hi: tuple[float, float, float] = DEFAULT_HI
+    #: workspace box (end-effector limits): the stack's ``limits.workspace_lo/hi``
+    lo: tuple[float, float, float] = tuple(DEFAULT_LIMITS.workspace_lo)
+    hi: tuple[float, float, float] = tuple(DEFAULT_LIMITS.workspace_hi)
     #: work caps (see docs/ARCHITECTURE.md, "Work caps"). The default workspace at 0.02 m is
     #: 28 x 46 x 30 = 38,640 cells; 500,000 also holds it at 0.01 m (300,664) and keeps a grid's
     #: arrays, the A* tables included, under ~40 MB

@@ -37,7 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
-from services.planner.astar import AStarParams, astar_world
+from common.config import DEFAULT_LIMITS, DEFAULT_TIMING
+from services.planner.astar import SNAP_RADIUS, AStarParams, astar_world
 from services.planner.bspline import UniformBSpline, fit_bspline
 from services.planner.collision import Scene, WorkCapExceeded
 
@@ -58,10 +59,10 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Limits:
-    """Per-axis end-effector limits (shared defaults)."""
+    """Per-axis end-effector limits (m/s, m/s²): the stack's ``limits.v_max`` and ``a_max``."""
 
-    v_max: float = 0.6
-    a_max: float = 3.0
+    v_max: float = DEFAULT_LIMITS.v_max
+    a_max: float = DEFAULT_LIMITS.a_max
 
     def __post_init__(self) -> None:
         for n in ("v_max", "a_max"):
@@ -89,10 +90,10 @@ class EgoParams:
     lbfgs_ftol: float = 1e-7
     lbfgs_gtol: float = 1e-7
     check_step: float = 0.004  # spatial step (m) of the fine clearance check
-    out_dt: float = 0.1  # output sampling period (s)
+    out_dt: float = DEFAULT_TIMING.dt  # output sampling period (s): the action period
     limit_tol: float = 1e-3  # relative tolerance on limits in the final check
     astar: AStarParams = field(default_factory=lambda: AStarParams(max_expansions=6000, heuristic_weight=1.5))
-    snap_radius: int = 6  # A* endpoints in occupied cells move to a free cell this close
+    snap_radius: int = SNAP_RADIUS  # A* endpoints in occupied cells move to a free cell this close
     #: a goal closer to an obstacle than the clearance (a grasp next to it) is moved out along
     #: the distance gradient by at most this much; the policy covers the rest after the hand-back
     goal_push_max: float = 0.05

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.planner.astar import AStarParams, astar_world
+from services.planner.astar import SNAP_RADIUS, AStarParams, astar_world
 from services.planner.collision import Scene
 
 __all__ = ["LocalFilterParams", "LocalFilterResult", "local_filter", "project_free"]
@@ -26,7 +26,7 @@ class LocalFilterParams:
     project_iters: int = 4
     project_extra: float = 0.005  # aim this far beyond r_ee + s_m so grid cells read free
     astar: AStarParams = AStarParams(max_expansions=4000, heuristic_weight=1.5)
-    snap_radius: int = 6
+    snap_radius: int = SNAP_RADIUS
     seg_step: float = 0.005  # sampling step of the segment checks (m)
 
 

@@ -21,7 +21,7 @@ import asyncio
 import dataclasses
 import logging
 import time
-from typing import TYPE_CHECKING, Literal, NamedTuple, Sequence
+from typing import Literal, NamedTuple, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -29,58 +29,53 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.messages import ExecState, PlannedChunk, PolicyChunk, Scene as SceneMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
 from common.transport import ChunkOrder, Counters, StampOrder
-
-if TYPE_CHECKING:
-    from services.planner.collision import SceneParams
-    from services.planner.ego import EgoParams, Limits
-    from services.planner.trigger import TriggerParams
+from services.planner.collision import Scene, SceneParams, WorkCapExceeded
+from services.planner.ego import EgoParams, Limits
+from services.planner.local_filter import local_filter
+from services.planner.trigger import GoalTrigger, TriggerParams
 
 log = logging.getLogger("lago.planner")
 
+# the algorithms' defaults, which PlannerParams exposes by name
+_SCENE, _TRIGGER = SceneParams(), TriggerParams()
+
 
 class PlannerParams(BaseModel):
+    """``services.planner.params``. The geometry and trigger keys are the fields of the same name
+    of :class:`SceneParams` and :class:`TriggerParams`, whose defaults (and reasons) they take."""
+
     model_config = ConfigDict(extra="forbid")
 
     mode: Literal["none", "local", "goal"] = "goal"
-    #: the hand as a sphere around the TCP: the palm is 20 cm wide across the fingers, so a
-    #: 5 cm sphere let it hit obstacles the plan was clear of (153 contact onsets in 20 obstacle
-    #: episodes against 57 with 9 cm; docs/ARCHITECTURE.md)
-    r_ee: float = Field(0.09, gt=0)
-    s_m: float = Field(0.03, ge=0)
-    resolution: float = Field(0.02, gt=0)
-    d_th: float = Field(0.15, gt=0)
-    replan_goal_tol: float = Field(0.05, ge=0)
-    #: plans end this far above the predicted goal; the policy makes the final descent
-    approach_height: float = Field(0.06, ge=0)
-    #: hand back to the policy only once the plan has come to rest (TriggerParams.finish_plan)
-    finish_plan: bool = False
+    r_ee: float = Field(_SCENE.r_ee, gt=0)
+    s_m: float = Field(_SCENE.s_m, ge=0)
+    resolution: float = Field(_SCENE.resolution, gt=0)
+    d_th: float = Field(_TRIGGER.d_th, gt=0)
+    replan_goal_tol: float = Field(_TRIGGER.replan_goal_tol, ge=0)
+    approach_height: float = Field(_TRIGGER.approach_height, ge=0)
+    finish_plan: bool = _TRIGGER.finish_plan
     #: goal mode: chunks the policy drives (near the goal, or where planning failed) still pass
     #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
     #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
     policy_filter_clearance: float | None = Field(0.08, gt=0)
-    splice_lead: int = Field(1, ge=0, le=8)
 
 
 class PlannerAlgoParams(NamedTuple):
     """The algorithm parameters the planner service runs with (see :func:`algorithm_params`)."""
 
-    scene: "SceneParams"
-    limits: "Limits"
-    trigger: "TriggerParams"
-    ego: "EgoParams"
+    scene: SceneParams
+    limits: Limits
+    trigger: TriggerParams
+    ego: EgoParams
 
 
 def algorithm_params(config, p: PlannerParams) -> PlannerAlgoParams:
     """Collision scene, limits, trigger and EGO parameters from the stack config and the service's
     params (the service and ``lago bench planner`` both call this)."""
-    from services.planner.collision import SceneParams
-    from services.planner.ego import EgoParams, Limits
-    from services.planner.trigger import TriggerParams
-
     scene = SceneParams(r_ee=p.r_ee, s_m=p.s_m, resolution=p.resolution,
                         lo=tuple(config.limits.workspace_lo), hi=tuple(config.limits.workspace_hi))
     limits = Limits(v_max=config.limits.v_max, a_max=config.limits.a_max)
-    trigger = TriggerParams(d_th=p.d_th, replan_goal_tol=p.replan_goal_tol, dt=config.timing.dt, lead_steps=0,
+    trigger = TriggerParams(d_th=p.d_th, replan_goal_tol=p.replan_goal_tol, dt=config.timing.dt,
                             approach_height=p.approach_height, finish_plan=p.finish_plan)
     return PlannerAlgoParams(scene, limits, trigger, EgoParams())
 
@@ -106,9 +101,8 @@ class PlannerService(Service):
         if args is not None and getattr(args, "mode", None):
             self.params["mode"] = args.mode
         self.p = PlannerParams(**self.params)
-        from services.planner.trigger import GoalTrigger
-
         self.dt = config.timing.dt
+        self.splice_lead = config.timing.splice_lead
         algo = algorithm_params(config, self.p)
         self.scene_params = algo.scene
         self.limits = algo.limits
@@ -130,16 +124,12 @@ class PlannerService(Service):
             self.chunk_order.reset()  # a newer executor process: its request ids begin again
 
     def _build_scene(self, msg: SceneMsg | None):
-        from services.planner.collision import Scene
-
         params = self.scene_params
         if msg is not None:
             params = dataclasses.replace(params, lo=tuple(msg.workspace_lo), hi=tuple(msg.workspace_hi))
         return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
 
     def _build_filter_scene(self, msg: SceneMsg | None):
-        from services.planner.collision import Scene
-
         if self.p.mode != "goal" or self.p.policy_filter_clearance is None:
             return None
         lo, hi = (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
@@ -158,8 +148,6 @@ class PlannerService(Service):
     def receive_scene(self, msg: SceneMsg) -> bool:
         """:meth:`set_scene`, counting a refusal (``rejected_scenes``, and ``work_cap_<cap>``
         for a scene beyond a work cap) instead of raising; whether the scene was taken."""
-        from services.planner.collision import WorkCapExceeded
-
         try:
             self.set_scene(msg)
         except WorkCapExceeded as exc:
@@ -178,9 +166,6 @@ class PlannerService(Service):
 
         Work beyond a cap (``work_cap``: the plan's, or the local filter's WorkCapExceeded)
         passes the chunk through flagged and counts ``work_cap_<cap>``."""
-        from services.planner.collision import WorkCapExceeded
-        from services.planner.local_filter import local_filter
-
         t0 = time.perf_counter()
         if chunk.episode != self.episode:
             self.trigger.reset()
@@ -189,7 +174,7 @@ class PlannerService(Service):
         acts = np.asarray(chunk.actions, dtype=np.float64)
         if state is not None and state.episode != chunk.episode:
             state = None
-        splice = chunk.splice_step(state, self.p.splice_lead)
+        splice = chunk.splice_step(state, self.splice_lead)
         i0 = min(splice - chunk.obs_step, len(acts) - 1)
         p_s, v_s, a_s = splice_state(chunk, state, splice, self.dt)
         if p_s is None:

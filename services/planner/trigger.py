@@ -26,6 +26,7 @@ from typing import Callable
 
 import numpy as np
 
+from common.config import DEFAULT_TIMING
 from services.planner.collision import Scene
 from services.planner.ego import EgoParams, Limits, PlanResult, plan, push_out
 
@@ -38,8 +39,10 @@ D_A = 10
 class TriggerParams:
     d_th: float = 0.15  # hand-back distance to the predicted goal (m)
     replan_goal_tol: float = 0.05  # re-plan when the goal moves more than this (m)
-    dt: float = 0.1  # action period (s)
-    lead_steps: int = 1  # chunk action k targets the plan at t + (k + lead_steps) * dt
+    dt: float = DEFAULT_TIMING.dt  # action period (s)
+    #: chunk action k targets the plan at t + (k + lead_steps) * dt; the service hands the trigger
+    #: the chunk from its splice step, whose time is t, so 0
+    lead_steps: int = 0
     check_step: float = 0.01  # spatial step (m) of the kept-plan collision re-check
     #: plans end this far above ĝ (a pre-grasp / pre-place point, as in the demonstrations): the
     #: detour stays off the table, and the policy makes the final descent after the hand-back
@@ -121,8 +124,8 @@ def build_planned_chunk(
     plan_result: PlanResult,
     t_rel: float,
     policy_chunk: np.ndarray,
-    dt: float = 0.1,
-    lead_steps: int = 1,
+    dt: float = DEFAULT_TIMING.dt,
+    lead_steps: int = 0,
 ) -> np.ndarray:
     """T_p x 10 chunk: positions from the plan at plan-relative times t_rel + (k + lead_steps) dt
     (held at the goal after the plan ends), rot6d and gripper from ``policy_chunk``."""

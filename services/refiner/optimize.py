@@ -94,6 +94,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.config import DEFAULT_LIMITS, DEFAULT_TIMING
 from common.trajectory import Trajectory
 from services.refiner.minco import MincoS3, SingularSystemError, energy, energy_and_grad
 
@@ -101,8 +102,6 @@ __all__ = ["RefineParams", "RefineResult", "WorkCapExceeded", "refine", "lbfgs",
            "time_map_inverse", "bounded_time_map", "bounded_time_map_inverse", "duration_bounds",
            "check_bounds"]
 
-DEFAULT_POS_LO = (0.25, -0.45, 0.02)
-DEFAULT_POS_HI = (0.80, 0.45, 0.60)
 
 
 class WorkCapExceeded(ValueError):
@@ -118,17 +117,22 @@ class WorkCapExceeded(ValueError):
 
 @dataclass(frozen=True)
 class RefineParams:
-    """Weights, limits and solver settings. Limits are SI (m, m/s, m/s²)."""
+    """Weights, limits and solver settings. Limits are SI (m, m/s, m/s²).
+
+    The defaults are what the refiner service runs: the stack's timing and limits, one step per
+    piece (``time_mode="fixed"``) and soft waypoints. The paper's free-time formulation is
+    ``time_mode="free", waypoint_weight=None``.
+    """
 
     lambda_energy: float = 1.0          # λ_E on ∫‖jerk‖² (SI)
     lambda_time: float = 5000.0         # λ_T on total duration (s); see the module docstring
     lambda_penalty: float = 1.0e6       # λ_P on the normalized limit penalty
-    dt: float = 0.1                     # seconds per step
-    pos_lo: tuple = DEFAULT_POS_LO      # workspace box on dims pos_dims
-    pos_hi: tuple = DEFAULT_POS_HI
+    dt: float = DEFAULT_TIMING.dt       # seconds per step
+    pos_lo: tuple = tuple(DEFAULT_LIMITS.workspace_lo)  # workspace box on dims pos_dims
+    pos_hi: tuple = tuple(DEFAULT_LIMITS.workspace_hi)
     pos_dims: tuple = (0, 1, 2)
-    vel_max: float = 0.6                # per axis on pos_dims
-    acc_max: float = 3.0                # per axis on pos_dims
+    vel_max: float = DEFAULT_LIMITS.v_max  # per axis on pos_dims
+    acc_max: float = DEFAULT_LIMITS.a_max  # per axis on pos_dims
     gripper_dim: int | None = 9         # used only when dim > gripper_dim
     gripper_range: tuple = (0.0, 1.0)
     gripper_rest_to_rest: bool = True
@@ -164,8 +168,18 @@ class RefineParams:
     max_move: float = 2.0
     rel_tol: float = 1e-3               # relative cost decrease over 2 iterations to stop
     tail: str = "free"                  # "free" or "stop"
-    time_mode: str = "free"             # "free" (λ_T ΣT), "fixed_total" (ΣT = ΣT_init), "fixed" (T = T_init)
-    waypoint_weight: float | None = None  # None: hard waypoints; else soft with this weight
+    #: "fixed" (T = T_init): one step per piece, so the arm is at action k at step k as in the
+    #: demonstrations, and MINCO only shapes the path (C² at the splice, minimum jerk between);
+    #: "fixed_total" (ΣT = ΣT_init): keep the chunk's duration, redistribute it between pieces
+    #: (retiming cost success: docs/ARCHITECTURE.md); "free": the paper's λ_T·ΣT term, which may
+    #: compress a slow chunk to half its steps and leave the executor without a plan
+    time_mode: str = "fixed"
+    #: soft waypoints: the trajectory may pass the actions within about a millimetre (weight w on
+    #: Σ‖q_i − a_i‖², SI units) instead of through them; None: hard waypoints. Hard waypoints one
+    #: step apart, with the start bound C² to the plan being replaced, made the spline ring after
+    #: every splice: at δ = 3 the executor clamped acceleration on two thirds of the ticks and
+    #: success halved (0.40 against 0.95 with 1e7, 20 episodes; reports/studies/README.md)
+    waypoint_weight: float | None = 1e7
     penalty_retries: int = 2
 
     def __post_init__(self) -> None:

@@ -27,8 +27,11 @@ from common.messages import ExecChunk, ExecState, PlannedChunk, TrajectoryMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
 from common.transport import ChunkOrder, Counters, StampOrder
 from common.trajectory import Trajectory
+from services.refiner.optimize import RefineParams, WorkCapExceeded, refine
 
 log = logging.getLogger("lago.refiner")
+
+_REFINE = RefineParams()  # the algorithm's defaults, which RefinerParams exposes by name
 
 
 class RefinerParams(BaseModel):
@@ -41,29 +44,16 @@ class RefinerParams(BaseModel):
     #: by up to delta_max) is read from this plan, and 12 keypoints left only ~5 steps beyond the
     #: next request, so conditions shifted by 3 or more were silently absent
     keypoints: int = Field(16, ge=2, le=64)
-    #: "fixed" (default): one step per piece, so the arm is at action k at step k as in the
-    #: demonstrations, and MINCO only shapes the path (C² at the splice, minimum jerk between);
-    #: "fixed_total": keep the chunk's duration, redistribute it between pieces (retiming cost
-    #: success: see docs/ARCHITECTURE.md); "free": the paper's λ_T·T term, which may compress a
-    #: slow chunk to half its steps and leave the executor without a plan
-    time_mode: Literal["free", "fixed_total", "fixed"] = "fixed"
-    lambda_time: float = Field(5000.0, ge=0)
-    #: soft waypoints: the trajectory may pass the policy's actions within about a millimetre
-    #: (weight w on Σ‖q_i − a_i‖², SI units) instead of through them; None: hard waypoints.
-    #: Hard waypoints one step apart, with the start bound C² to the plan being replaced, made
-    #: the spline ring after every splice: at δ = 3 the executor clamped acceleration on two
-    #: thirds of the ticks and success halved (0.40 against 0.95 with 1e7, 20 episodes;
-    #: reports/studies/README.md)
-    waypoint_weight: float | None = Field(1e7, gt=0)
-    #: steps between the newest exec/state and the step a chunk can take effect at
-    splice_lead: int = Field(1, ge=0, le=8)
+    #: the refinement's time mode, time weight and waypoint weight: :class:`RefineParams`'s
+    #: fields of the same name, whose defaults (and reasons) they take
+    time_mode: Literal["free", "fixed_total", "fixed"] = _REFINE.time_mode
+    lambda_time: float = Field(_REFINE.lambda_time, ge=0)
+    waypoint_weight: float | None = Field(_REFINE.waypoint_weight, gt=0)
 
 
 def refine_params(config, p: RefinerParams):
     """The MINCO parameters (``services.refiner.optimize.RefineParams``) from the stack config and
     the service's params (the service and ``lago bench refiner`` both call this)."""
-    from services.refiner.optimize import RefineParams
-
     lim = config.limits
     return RefineParams(
         dt=config.timing.dt, pos_lo=tuple(lim.workspace_lo), pos_hi=tuple(lim.workspace_hi),
@@ -84,6 +74,7 @@ class RefinerService(Service):
             self.params["mode"] = args.mode
         self.p = RefinerParams(**self.params)
         self.refine_params = refine_params(config, self.p)
+        self.splice_lead = config.timing.splice_lead
         # stale, duplicate and out-of-order messages never reach the loop (see the planner)
         self.state_order = StampOrder(on_accept=self._on_state)
         self.chunk_order = ChunkOrder(config.timing.T_p - 1, state=lambda: self.state_order.newest)
@@ -97,8 +88,6 @@ class RefinerService(Service):
     def process(self, chunk: PlannedChunk, state: ExecState | None) -> tuple[ExecChunk, str]:
         """Refine one chunk; returns the message and an outcome tag for the counters (work
         caps count ``work_cap_<cap>`` in ``self.counters``)."""
-        from services.refiner.optimize import WorkCapExceeded, refine
-
         t0 = time.perf_counter()
         acts = np.asarray(chunk.actions, dtype=np.float64)
         base = {k: getattr(chunk, k) for k in PlannedChunk.model_fields if k not in ("schema_version", "robot_id", "seq", "stamp_ns")}
@@ -107,7 +96,7 @@ class RefinerService(Service):
             return self._msg(base, traj, chunk.actions, t0, False), "bypass"
         if state is not None and state.episode != chunk.episode:
             state = None  # the previous episode's plan and pose say nothing about this one
-        splice = chunk.splice_step(state, self.p.splice_lead)
+        splice = chunk.splice_step(state, self.splice_lead)
         i0 = splice - chunk.obs_step
         kp = acts[i0 : i0 + self.p.keypoints]
         if len(kp) < 2:

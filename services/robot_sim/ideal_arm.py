@@ -41,6 +41,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np
 
+from common.config import DEFAULT_TIMING
 from common.geometry import matrix_to_quat, matrix_to_rot6d, rot6d_to_matrix
 from common.robot import Observation, Robot, RobotState, check_action
 from services.robot_sim.arm import FINGER_MAX, ArmConfig, ArmController
@@ -97,7 +98,7 @@ class IdealArm(TaskEpisode, Robot):
     def __init__(self, task_name: str, seed: int = 0, obstacles: bool = False, images: bool = False,
                  n_obstacles: int = 1, command_latency_s: float = 0.03, tracking_tau_s: float = 0.05,
                  gripper_tau_s: float = 0.05, grasp_radius_m: float = 0.02, grasp_close: float = 0.5,
-                 grasp_release: float = 0.6, tcp_radius_m: float = 0.02, control_hz: float = 100.0,
+                 grasp_release: float = 0.6, tcp_radius_m: float = 0.02, control_hz: float = DEFAULT_TIMING.control_hz,
                  cameras: tuple[str, ...] = CAMERAS, image_size: int = 96, time_limit_s: float | None = None):
         for name, v in (("command_latency_s", command_latency_s), ("tracking_tau_s", tracking_tau_s),
                         ("gripper_tau_s", gripper_tau_s), ("tcp_radius_m", tcp_radius_m)):

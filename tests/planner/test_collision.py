@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from services.planner.collision import Scene, SceneParams, parse_obstacles
+from tests.planner import SPHERE_5CM
 
 OBS = [
     {"kind": "box", "pos": [0.5, 0.1, 0.3], "quat": [0.9, 0.1, 0.3, -0.2], "size": [0.05, 0.08, 0.03]},
@@ -13,7 +14,7 @@ OBS = [
 
 @pytest.fixture(scope="module")
 def scene():
-    return Scene(OBS)
+    return Scene(OBS, SPHERE_5CM)
 
 
 def test_sdf_matches_fcl_distance(scene):

@@ -17,6 +17,7 @@ from services.planner.ego import (
     plan,
     smoothness_cost,
 )
+from tests.planner import SPHERE_5CM
 
 BOX = [{"kind": "box", "pos": [0.5, 0.0, 0.3], "quat": [1, 0, 0, 0], "size": [0.05, 0.08, 0.08]}]
 
@@ -176,7 +177,7 @@ def test_goal_inside_obstacle_fails_clearly():
 
 def test_goal_beside_an_obstacle_is_pushed_out_to_the_clearance():
     # a grasp 6 cm above the box top: inside the 8 cm clearance, outside the box
-    sc = Scene(BOX)
+    sc = Scene(BOX, SPHERE_5CM)
     goal = np.array([0.5, 0.0, 0.3 + 0.08 + 0.06])
     r = plan([0.3, 0.0, 0.3], goal, sc)
     assert r.success, r.reason

@@ -4,6 +4,7 @@ import pytest
 from services.planner.collision import Scene
 from services.planner.ego import EgoParams, plan
 from services.planner.trigger import GoalTrigger, TriggerParams, build_planned_chunk, needs_planning
+from tests.planner import SPHERE_5CM
 
 BOX = [{"kind": "box", "pos": [0.5, 0.0, 0.3], "quat": [1, 0, 0, 0], "size": [0.05, 0.08, 0.08]}]
 START = np.array([0.3, 0.0, 0.3])
@@ -57,7 +58,7 @@ def test_state_machine_transitions():
     o2 = tr.step(0.1, p, GOAL + [0.01, 0.0, 0.0], sc, pc)
     assert (o2.source, o2.reason, o2.replanned) == ("planner", "keep_plan", False)
     assert tr.plan is first_plan
-    assert np.allclose(o2.chunk[:, :3], first_plan.position_at(0.1 + 0.1 * (np.arange(16) + 1)))
+    assert np.allclose(o2.chunk[:, :3], first_plan.position_at(0.1 + 0.1 * (np.arange(16) + tr.params.lead_steps)))
     # Goal moves by more than the tolerance: re-plan from the kept plan's state.
     o3 = tr.step(0.2, o2.chunk[0, :3], GOAL + [0.0, 0.1, 0.0], sc, pc)
     assert o3.replanned and o3.replan_cause == "goal_moved" and o3.source == "planner"
@@ -116,7 +117,7 @@ def test_goal_touching_an_obstacle_is_handed_back_once_near():
     # is tested to the nearest point clear of the box; near it, the policy takes over
     from services.planner.trigger import needs_planning
 
-    sc = Scene(BOX)
+    sc = Scene(BOX, SPHERE_5CM)
     goal = np.array([0.5, 0.0, 0.3 + 0.08 + 0.03])
     assert not sc.line_of_sight(goal + [0.0, 0.0, 0.1], goal)
     do_plan, reason, _, los = needs_planning(sc, goal + [0.0, 0.0, 0.1], goal, 0.15)
@@ -165,7 +166,7 @@ def test_finish_plan_keeps_driving_until_the_plan_rests():
             assert (o2.source, o2.reason) == ("policy", "near_goal")
             continue
         assert (o2.source, o2.reason, o2.replanned) == ("planner", "finish_plan", False)
-        assert np.allclose(o2.chunk[:, :3], tr.plan.position_at(t_in + 0.1 * np.arange(1, 17)))
+        assert np.allclose(o2.chunk[:, :3], tr.plan.position_at(t_in + 0.1 * (np.arange(16) + tr.params.lead_steps)))
         # a goal that moved beyond the tolerance ends the plan at once (the policy's goal wins)
         moved = GoalTrigger(TriggerParams(approach_height=0.0, finish_plan=True))
         moved.step(0.0, START, GOAL, Scene([]), pc)

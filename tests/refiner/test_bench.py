@@ -90,7 +90,7 @@ def test_default_is_the_deployed_refiner(capsys, monkeypatch):
     svc = RefinerService(cfg)
     p, params, keypoints = deployed_params(cfg)
     assert p == svc.p and params == svc.refine_params
-    assert keypoints == min(p.keypoints, cfg.timing.T_p - p.splice_lead) == 15
+    assert keypoints == min(p.keypoints, cfg.timing.T_p - cfg.timing.splice_lead) == 15
     assert main(["--json", "--chunks", "3"]) == 0
     d = json.loads(capsys.readouterr().out.strip())
     assert d["config"]["refiner"] == RefinerParams(**cfg.service("refiner").params).model_dump()

@@ -18,9 +18,11 @@ import pytest
 from common.config import StackConfig
 from common.messages import PlannedChunk
 from services.refiner import minco, optimize
-from services.refiner.optimize import RefineParams, WorkCapExceeded, lbfgs, refine
+from services.refiner.optimize import WorkCapExceeded, lbfgs, refine
 from services.refiner.server import RefinerService
 from tests.conftest import bounded as _bounded
+from tests.refiner import paper_params
+
 
 #: CPU seconds of the calling thread (other processes' load does not count; tracemalloc's
 #: overhead does): generous, the point is "not hours". Refusals take milliseconds
@@ -64,7 +66,7 @@ MODES = [(tm, w) for tm in ("fixed", "fixed_total", "free") for w in (None, 1e7)
 @pytest.mark.parametrize("time_mode,weight", MODES)
 @pytest.mark.parametrize("case", ["samples10", "start10", "start-10", "start1e3", "samples10_start10"])
 def test_refine_is_bounded_whatever_the_chunk_values(time_mode, weight, case):
-    prm = RefineParams(time_mode=time_mode, waypoint_weight=weight)
+    prm = paper_params(time_mode=time_mode, waypoint_weight=weight)
     kp = hostile_keypoints() if case.startswith("samples10") else np.tile(STILL, (16, 1))
     head = None
     if "start" in case:
@@ -79,7 +81,7 @@ def test_refine_is_bounded_whatever_the_chunk_values(time_mode, weight, case):
 
 
 def test_more_pieces_than_the_cap_are_refused_before_building_anything():
-    prm = RefineParams()
+    prm = paper_params()
     kp = hostile_keypoints(100_000, bound=0.3)
     kp[:, :3] += 0.5
     exc = bounded(refine, kp, None, prm)
@@ -90,12 +92,12 @@ def test_more_pieces_than_the_cap_are_refused_before_building_anything():
 
 
 def test_the_evaluation_cap_ends_a_solve_at_its_best_point_flagged():
-    prm = RefineParams(time_mode="free", waypoint_weight=1e7, max_evaluations=12)
+    prm = paper_params(time_mode="free", waypoint_weight=1e7, max_evaluations=12)
     traj, res = bounded(refine, hostile_keypoints(), far_start(), prm)
     assert res.work_cap == "evaluations" and res.evaluations <= 12
     assert res.success and np.all(np.isfinite(traj.coeffs)) and not res.converged
     with pytest.raises(ValueError):
-        RefineParams(max_evaluations=0)
+        paper_params(max_evaluations=0)
 
 
 def test_lbfgs_stops_at_its_evaluation_limit():
@@ -150,7 +152,7 @@ def test_a_burst_of_hostile_chunks_leaves_no_state_behind():
             svc.process(planned(hostile_keypoints(k, seed=i), far_start(float(rng.uniform(-10, 10))), rid=i), None)
 
     for k in range(2, 65):  # fill the caches of every chunk size (a single solve each)
-        refine(hostile_keypoints(k), None, RefineParams(time_mode="fixed"))
+        refine(hostile_keypoints(k), None, paper_params(time_mode="fixed"))
     burst(4, 0)
     gc.collect()
     tracemalloc.start()

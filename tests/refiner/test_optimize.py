@@ -7,7 +7,9 @@ import pytest
 
 from common.trajectory import Trajectory
 from services.refiner.minco import energy
-from services.refiner.optimize import RefineParams, _Problem, check_bounds, refine, time_map, time_map_inverse
+from services.refiner.optimize import _Problem, check_bounds, refine, time_map, time_map_inverse
+from tests.refiner import paper_params
+
 
 DT = 0.1
 
@@ -41,16 +43,16 @@ def _dense_limits(traj, n=200):
 
 def test_hard_waypoints_met():
     kp, head = _chunk(1)
-    traj, res = refine(kp, head, t0=12.0)
+    traj, res = refine(kp, head, paper_params(), t0=12.0)
     assert res.success and res.bounds_ok, res.reason
     assert traj.t0 == 12.0 and traj.n_pieces == 7 and traj.dim == 10
     np.testing.assert_allclose(traj.evaluate(_knot_times(traj)), kp[1:], atol=1e-6)
     np.testing.assert_allclose(traj.evaluate(12.0), head[0], atol=1e-12)
 
 
-@pytest.mark.parametrize("params", [RefineParams(), RefineParams(waypoint_weight=1e3),
-                                    RefineParams(time_mode="fixed_total"), RefineParams(time_mode="fixed"),
-                                    RefineParams(tail="stop")])
+@pytest.mark.parametrize("params", [paper_params(), paper_params(waypoint_weight=1e3),
+                                    paper_params(time_mode="fixed_total"), paper_params(time_mode="fixed"),
+                                    paper_params(tail="stop")])
 def test_c2_continuity_at_the_splice(params):
     kp1, head1 = _chunk(2)
     prev, _ = refine(kp1, head1, params=params, t0=0.0)
@@ -71,10 +73,10 @@ def test_too_fast_chunk_is_slowed_into_the_limits():
     head[1, :3] = 0.0  # starting at rest
     p_raw = Trajectory.from_keypoints(0.0, kp, "linear")
     assert np.max(np.abs(p_raw.evaluate(0.5, 1)[:3])) / DT > 0.6
-    traj, res = refine(kp, head)
+    traj, res = refine(kp, head, paper_params())
     assert res.bounds_ok and res.success, res.reason
     assert traj.duration > 7.0 * 0.9 / 0.6  # at least the time the limit forces
-    params = RefineParams()
+    params = paper_params()
     lo, hi = np.array(params.pos_lo), np.array(params.pos_hi)
     p, v, a = _dense_limits(traj)
     assert np.all(np.abs(v[:, :3]) <= 0.6 + 1e-9)
@@ -99,7 +101,7 @@ def test_chunk_behind_its_keypoints_costs_bounded_work(gap):
     head = np.zeros((3, 10))
     head[0] = kp[0]
     head[0, :2] = (0.40, 0.0)
-    params = RefineParams(time_mode="fixed", waypoint_weight=1e7)
+    params = paper_params(time_mode="fixed", waypoint_weight=1e7)
     traj, res = refine(kp, head, params, t0=5.0)
     assert res.success, res.reason
     assert res.evaluations <= 150, res.evaluations
@@ -118,11 +120,11 @@ def test_overshooting_box_is_pulled_back():
     head[0, 2] = z[0]
     head[1, 2] = 0.04
     box = dict(pos_hi=(0.80, 0.45, 0.5991), pos_margin=2e-4)
-    t_free, r_free = refine(kp, head, params=RefineParams(lambda_penalty=1e-12, penalty_retries=0, **box))
+    t_free, r_free = refine(kp, head, params=paper_params(lambda_penalty=1e-12, penalty_retries=0, **box))
     p_free, _, _ = _dense_limits(t_free)
     assert p_free[:, 2].max() > 0.5991 + 1e-4  # without the penalty it leaves the box
     assert not r_free.bounds_ok and r_free.max_excess["position"] > 1e-4
-    traj, res = refine(kp, head, params=RefineParams(**box))
+    traj, res = refine(kp, head, params=paper_params(**box))
     assert res.bounds_ok, res.reason
     p, _, _ = _dense_limits(traj)
     assert p[:, 2].max() <= 0.5991 + 1e-9
@@ -132,20 +134,20 @@ def test_overshooting_box_is_pulled_back():
 def test_keypoint_outside_the_box_is_flagged_infeasible():
     kp, head = _chunk(6)
     kp[4, 1] = 0.55  # workspace y <= 0.45
-    traj, res = refine(kp, head)
+    traj, res = refine(kp, head, paper_params())
     assert not res.bounds_ok
     assert "keypoints [4]" in res.reason
     assert res.max_excess["position"] > 0.09
     np.testing.assert_allclose(traj.evaluate(_knot_times(traj)), kp[1:], atol=1e-6)  # still hard
     # Soft waypoints may move it back inside.
-    traj_s, res_s = refine(kp, head, params=RefineParams(waypoint_weight=10.0))
+    traj_s, res_s = refine(kp, head, params=paper_params(waypoint_weight=10.0))
     assert res_s.bounds_ok, res_s.reason
 
 
 def test_start_state_over_the_limit_is_flagged():
     kp, head = _chunk(7)
     head[1, 0] = 0.09  # 0.9 m/s at the splice
-    _, res = refine(kp, head)
+    _, res = refine(kp, head, paper_params())
     assert not res.bounds_ok
     assert "start velocity" in res.reason
 
@@ -169,8 +171,8 @@ def _fd_check(params, seed):
     return g, fd
 
 
-@pytest.mark.parametrize("params", [RefineParams(), RefineParams(time_mode="fixed_total"),
-                                    RefineParams(tail="stop"), RefineParams(waypoint_weight=100.0)],
+@pytest.mark.parametrize("params", [paper_params(), paper_params(time_mode="fixed_total"),
+                                    paper_params(tail="stop"), paper_params(waypoint_weight=100.0)],
                          ids=["free", "fixed_total", "stop", "soft"])
 def test_objective_gradient_matches_finite_differences(params):
     g, fd = _fd_check(params, 8)
@@ -184,7 +186,7 @@ def test_objective_gradient_matches_finite_differences(params):
 def test_penalty_term_is_active_in_the_gradient_check():
     kp, head = _chunk(8)
     kp[3, 0] += 0.04
-    prob = _Problem(kp, head, RefineParams())
+    prob = _Problem(kp, head, paper_params())
     x = np.random.default_rng(8).normal(size=prob.n) * 0.3 - 1.0
     t, _, _ = prob.unpack(x)
     c = prob.minco.solve_rhs(t, prob.b_fixed)
@@ -231,7 +233,7 @@ def _cubic_clamped_natural(knot_t, y, v0):
 @pytest.mark.parametrize("seed", [9, 10, 11])
 def test_refined_jerk_at_most_cubic_interpolation(seed):
     kp, head = _chunk(seed, rot=False)
-    traj, res = refine(kp, head)
+    traj, res = refine(kp, head, paper_params())
     assert res.bounds_ok
     # Fair comparison: same keypoints (the first replaced by the start position, as refine does),
     # same start p and v, same total duration, uniform knots.
@@ -254,9 +256,9 @@ def test_refined_jerk_at_most_cubic_interpolation(seed):
 
 def test_soft_waypoints_trade_accuracy_for_smoothness():
     kp, head = _chunk(12, noise=0.004, rot=False)
-    hard, _ = refine(kp, head, params=RefineParams(time_mode="fixed_total"))
-    soft, res = refine(kp, head, params=RefineParams(time_mode="fixed_total", waypoint_weight=1e3))
-    stiff, _ = refine(kp, head, params=RefineParams(time_mode="fixed_total", waypoint_weight=1e9))
+    hard, _ = refine(kp, head, params=paper_params(time_mode="fixed_total"))
+    soft, res = refine(kp, head, params=paper_params(time_mode="fixed_total", waypoint_weight=1e3))
+    stiff, _ = refine(kp, head, params=paper_params(time_mode="fixed_total", waypoint_weight=1e9))
     assert res.success
     e = lambda tr: energy(np.transpose(tr.coeffs, (0, 2, 1)), tr.durations)[:3].sum()  # noqa: E731
     assert e(soft) < 0.9 * e(hard)
@@ -268,10 +270,10 @@ def test_soft_waypoints_trade_accuracy_for_smoothness():
 
 def test_fixed_total_keeps_the_chunk_duration_and_stop_tail_stops():
     kp, head = _chunk(13)
-    traj, res = refine(kp, head, params=RefineParams(time_mode="fixed_total"))
+    traj, res = refine(kp, head, params=paper_params(time_mode="fixed_total"))
     assert traj.duration == pytest.approx(7.0, abs=1e-9)
     assert np.all(traj.durations >= 0.5)
-    traj2, _ = refine(kp, head, params=RefineParams(tail="stop"))
+    traj2, _ = refine(kp, head, params=paper_params(tail="stop"))
     np.testing.assert_allclose(traj2.evaluate(traj2.t_end, 1), 0.0, atol=1e-9)
     np.testing.assert_allclose(traj2.evaluate(traj2.t_end, 2), 0.0, atol=1e-9)
 
@@ -279,32 +281,32 @@ def test_fixed_total_keeps_the_chunk_duration_and_stop_tail_stops():
 def test_fixed_time_keeps_every_keypoint_on_its_step():
     kp, head = _chunk(15, noise=0.004)
     kp[:, 9] = [1, 1, 1, 0, 0, 0, 0, 0]
-    traj, res = refine(kp, head, params=RefineParams(time_mode="fixed"), t0=20.0)
+    traj, res = refine(kp, head, params=paper_params(time_mode="fixed"), t0=20.0)
     assert res.success and res.iterations == 0
     np.testing.assert_allclose(traj.durations, 1.0)
     # the action for step 20 + k is where the trajectory is at step 20 + k, gripper included
     np.testing.assert_allclose(traj.evaluate(20.0 + np.arange(1, 8)), kp[1:], atol=1e-9)
     # retiming moves where the arm is at each step; fixed time does not
-    moved, _ = refine(kp, head, params=RefineParams(time_mode="fixed_total"), t0=20.0)
+    moved, _ = refine(kp, head, params=paper_params(time_mode="fixed_total"), t0=20.0)
     assert np.abs(moved.evaluate(20.0 + np.arange(1, 8))[:, :3] - kp[1:, :3]).max() > 1e-4
     # soft waypoints with fixed durations optimize the waypoints only
-    soft, res_s = refine(kp, head, params=RefineParams(time_mode="fixed", waypoint_weight=1e3), t0=20.0)
+    soft, res_s = refine(kp, head, params=paper_params(time_mode="fixed", waypoint_weight=1e3), t0=20.0)
     assert res_s.success and res_s.iterations > 0
     np.testing.assert_allclose(soft.durations, 1.0)
     with pytest.raises(ValueError, match="time_mode"):
-        RefineParams(time_mode="retimed")
+        paper_params(time_mode="retimed")
 
 
 def test_gripper_step_stays_in_range():
     kp, head = _chunk(14)
     kp[:, 9] = [1, 1, 1, 0, 0, 0, 0, 0]
-    traj, res = refine(kp, head)
+    traj, res = refine(kp, head, paper_params())
     assert res.bounds_ok, res.reason
     p, _, _ = _dense_limits(traj)
     assert p[:, 9].min() >= 0.0 and p[:, 9].max() <= 1.0
     np.testing.assert_allclose(traj.evaluate(_knot_times(traj))[:, 9], kp[1:, 9], atol=1e-12)
     # Put into MINCO like the other dims, the C⁴ spline overshoots the range.
-    traj_m, res_m = refine(kp, head, params=RefineParams(gripper_rest_to_rest=False, penalty_retries=0,
+    traj_m, res_m = refine(kp, head, params=paper_params(gripper_rest_to_rest=False, penalty_retries=0,
                                                          lambda_penalty=1e-9))
     pm, _, _ = _dense_limits(traj_m)
     assert pm[:, 9].min() < 0.0 or pm[:, 9].max() > 1.0
@@ -315,31 +317,31 @@ def test_repeated_keypoints_give_a_valid_pause():
     kp[:] = kp[0]  # a robot that holds still
     head[1:] = 0.0
     head[0] = kp[0]
-    traj, res = refine(kp, head)
+    traj, res = refine(kp, head, paper_params())
     assert res.success and res.bounds_ok
     assert np.all(np.isfinite(traj.coeffs))
-    assert np.all(traj.durations >= RefineParams().min_duration - 1e-12)
+    assert np.all(traj.durations >= paper_params().min_duration - 1e-12)
     ts = np.linspace(traj.t0, traj.t_end, 50)
     np.testing.assert_allclose(traj.evaluate(ts), np.repeat(kp[:1], 50, axis=0), atol=1e-12)
     # A pause in the middle of a motion: repeated keypoints 3 and 4.
     kp2, head2 = _chunk(16)
     kp2[4] = kp2[3]
-    traj2, res2 = refine(kp2, head2)
+    traj2, res2 = refine(kp2, head2, paper_params())
     assert res2.success and res2.bounds_ok
     np.testing.assert_allclose(traj2.evaluate(_knot_times(traj2)), kp2[1:], atol=1e-6)
 
 
 def test_deterministic():
     kp, head = _chunk(17)
-    a, ra = refine(kp, head)
-    b, rb = refine(kp, head)
+    a, ra = refine(kp, head, paper_params())
+    b, rb = refine(kp, head, paper_params())
     assert a == b and ra.cost == rb.cost
 
 
 def test_check_bounds_reports_si_excess():
     traj = Trajectory(t0=0.0, durations=np.ones(1),
                       coeffs=np.array([[[0.5, 0.08, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0], [0.3, 0, 0, 0, 0, 0]]]))
-    ex = check_bounds(traj, RefineParams())
+    ex = check_bounds(traj, paper_params())
     assert ex["velocity"] == pytest.approx(0.2, rel=1e-9)  # 0.08 m/step = 0.8 m/s
     assert ex["position"] == 0.0 and ex["acceleration"] == 0.0
 
@@ -385,18 +387,18 @@ def test_bad_input_raises_value_error_naming_the_argument(kwargs, name):
 )
 def test_bad_params_raise(kwargs, name):
     with pytest.raises(ValueError, match=name):
-        RefineParams(**kwargs)
+        paper_params(**kwargs)
 
 
 def test_energy_weights_length_checked():
     kp, head = _chunk(19)
     with pytest.raises(ValueError, match="energy_weights"):
-        refine(kp, head, params=RefineParams(energy_weights=(1.0, 1.0)))
+        refine(kp, head, params=paper_params(energy_weights=(1.0, 1.0)))
 
 
 def test_position_only_chunks():
     kp, head = _chunk(20)
-    traj, res = refine(kp[:, :3], head[:, :3], t0=3.0)
+    traj, res = refine(kp[:, :3], head[:, :3], paper_params(), t0=3.0)
     assert traj.dim == 3 and res.success and res.bounds_ok
     np.testing.assert_allclose(traj.evaluate(_knot_times(traj)), kp[1:, :3], atol=1e-6)
     np.testing.assert_allclose(traj.evaluate_pva(3.0), head[:, :3], atol=1e-12)

@@ -13,10 +13,12 @@ from hypothesis import strategies as st
 from common.config import StackConfig
 from services.refiner import optimize
 from services.refiner.minco import MincoS3, SingularSystemError
-from services.refiner.optimize import (RefineParams, bounded_time_map, bounded_time_map_inverse,
+from services.refiner.optimize import (bounded_time_map, bounded_time_map_inverse,
                                        check_bounds, duration_bounds, lbfgs, refine)
 from tests.refiner.test_optimize import _chunk
 from tests.refiner.test_server import planned
+from tests.refiner import paper_params
+
 
 DT = 0.1
 
@@ -26,7 +28,7 @@ def _too_fast_case():
     # drove durations to 1e8 steps and raised out of refine()
     kp, head = _chunk(4, v=(0.65, 0.9, 0.0), start=(0.30, -0.35, 0.3), noise=0.0)
     head[1, :3] = 0.0
-    return dict(kp=kp, head=head, params=RefineParams(), durs=None)
+    return dict(kp=kp, head=head, params=paper_params(), durs=None)
 
 
 @st.composite
@@ -34,7 +36,7 @@ def cases(draw):
     """Random chunks, start states (p, v, a), time modes, tails and waypoint kinds."""
     k = draw(st.integers(2, 17))
     dim = draw(st.sampled_from([3, 10]))
-    params = RefineParams(time_mode=draw(st.sampled_from(["free", "fixed_total", "fixed"])),
+    params = paper_params(time_mode=draw(st.sampled_from(["free", "fixed_total", "fixed"])),
                           tail=draw(st.sampled_from(["free", "stop"])),
                           waypoint_weight=draw(st.sampled_from([None, 1e3, 1e7])))
     step = draw(st.sampled_from([0.0, 0.005, 0.03, 0.1, 0.3]))  # m per step: still .. 3 m/s
@@ -121,7 +123,7 @@ def test_refine_never_raises_and_holds_bounds_or_flags(case):
 
 def test_the_too_fast_chunk_is_refined_within_bounds_and_limits():
     case = _too_fast_case()
-    traj, res = refine(case["kp"], case["head"])
+    traj, res = refine(case["kp"], case["head"], paper_params())
     assert res.success and res.bounds_ok, res.reason
     t_min, t_max = res.duration_bounds
     assert t_min == 0.5 and t_max < 20.0  # bounded by what the chunk needs at the limits
@@ -134,7 +136,7 @@ def test_extreme_finite_input_gives_a_finite_result(time_mode):
     kp[:, :3] *= 1e6  # kilometres apart
     head[1, :3] = 1e3
     head[2, :3] = -1e3
-    params = RefineParams(time_mode=time_mode)
+    params = paper_params(time_mode=time_mode)
     durs = np.full(kp.shape[0] - 1, params.max_duration_cap)
     for d in (None, durs):
         traj, res = refine(kp, head, params=params, init_durations=d)
@@ -156,7 +158,7 @@ def test_singular_trial_points_are_rejected_not_raised(monkeypatch):
 
     monkeypatch.setattr(MincoS3, "solve_rhs", solve_rhs)
     case = _too_fast_case()
-    traj, res = refine(case["kp"], case["head"])
+    traj, res = refine(case["kp"], case["head"], paper_params())
     assert hits and res.success  # a finite solution was found among the non-singular points
     assert np.all(traj.durations <= 1.3)
     assert not res.bounds_ok and res.reason  # too short to meet the limits: flagged
@@ -168,7 +170,7 @@ def test_no_finite_solution_returns_the_flagged_fallback(monkeypatch):
 
     monkeypatch.setattr(MincoS3, "solve_rhs", solve_rhs)
     kp, head = _chunk(22)
-    for params in (RefineParams(), RefineParams(time_mode="fixed", waypoint_weight=None)):
+    for params in (paper_params(), paper_params(time_mode="fixed", waypoint_weight=None)):
         traj, res = refine(kp, head, params=params, t0=3.0)
         assert not res.success and "fallback" in res.reason
         assert np.all(np.isfinite(traj.coeffs))
@@ -228,7 +230,7 @@ def test_bounded_time_map_is_c2_bounded_and_inverts():
 
 
 def test_duration_bounds_follow_the_chunk_and_the_limits():
-    params = RefineParams()
+    params = paper_params()
     kp, head = _chunk(23, noise=0.0)
     assert duration_bounds(kp, params) == (0.5, params.max_duration)  # a slow chunk: the floor
     fast = kp.copy()
@@ -240,6 +242,6 @@ def test_duration_bounds_follow_the_chunk_and_the_limits():
     far[1:, 0] = 1e9
     assert duration_bounds(far, params)[1] == params.max_duration_cap
     with pytest.raises(ValueError, match="max_duration"):
-        RefineParams(max_duration=0.9)  # below init_duration
+        paper_params(max_duration=0.9)  # below init_duration
     with pytest.raises(ValueError, match="init_durations"):
-        refine(kp, head, init_durations=np.full(kp.shape[0] - 1, 1e4))
+        refine(kp, head, paper_params(), init_durations=np.full(kp.shape[0] - 1, 1e4))

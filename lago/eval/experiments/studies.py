@@ -49,7 +49,7 @@ class Point:
 class StudySettings:
     episodes: int = 50
     delay: int = 3  # stepped clock: the δ every study runs at unless it varies it
-    seed: int = 1000
+    seed: int = EvalSpec.seed  # held-out seeds, as lago eval
     device: str = "auto"
     checkpoints: Path = ROOT / "checkpoints"
     q1_task: str = "pick_place"
