@@ -156,7 +156,7 @@ class SceneParams:
 
     #: the hand as a sphere around the TCP (m): the palm is 20 cm wide across the fingers, so a
     #: 5 cm sphere let it hit obstacles the plan was clear of (153 contact onsets in 20 obstacle
-    #: episodes against 57 with 9 cm; docs/ARCHITECTURE.md)
+    #: episodes against 57 with 9 cm; reports/architecture_history.md §7)
     r_ee: float = 0.09
     s_m: float = 0.03  # safety margin beyond the sphere
     resolution: float = 0.02  # occupancy grid cell size

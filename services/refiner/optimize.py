@@ -171,7 +171,7 @@ class RefineParams:
     #: "fixed" (T = T_init): one step per piece, so the arm is at action k at step k as in the
     #: demonstrations, and MINCO only shapes the path (C² at the splice, minimum jerk between);
     #: "fixed_total" (ΣT = ΣT_init): keep the chunk's duration, redistribute it between pieces
-    #: (retiming cost success: docs/ARCHITECTURE.md); "free": the paper's λ_T·ΣT term, which may
+    #: (retiming cost success: reports/architecture_history.md §2); "free": the paper's λ_T·ΣT term, which may
     #: compress a slow chunk to half its steps and leave the executor without a plan
     time_mode: str = "fixed"
     #: soft waypoints: the trajectory may pass the actions within about a millimetre (weight w on
