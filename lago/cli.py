@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("lago.status:main", "list live services and their telemetry"),
     "clear-fault": ("lago.launcher:clear_fault_main", "clear the robot's latched driver fault (an operator's step)"),
     "serve": ("lago.cli:serve", "run one service in the foreground: lago serve NAME [--config FILE] ..."),
-    "demo": ("lago.demo_job:main", "the main job: run the demo stack end to end"),
+    "demo": ("lago.demo:main", "the main job: run the demo stack end to end"),
     "collect": ("services.robot_sim.collect:main", "record scripted demonstrations into a zarr dataset"),
     "train": ("services.inference.train:main", "train a policy variant on a dataset"),
     "eval": ("lago.eval.run:main", "evaluate a checkpoint through the multi-process stack"),

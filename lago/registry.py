@@ -15,8 +15,8 @@ BUILTIN: dict[str, str] = {
     "planner": "services.planner.server:main",
     "refiner": "services.refiner.server:main",
     # the two-process transport demo (a heartbeat talker and a listener)
-    "demo_talker": "lago.demo:talker_main",
-    "demo_listener": "lago.demo:listener_main",
+    "demo_talker": "lago.transport_demo:talker_main",
+    "demo_listener": "lago.transport_demo:listener_main",
 }
 
 

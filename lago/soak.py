@@ -43,7 +43,7 @@ def rss_mb(pid: int | None) -> float | None:
 
 def period_errors(ep_dir: Path, period_s: float) -> np.ndarray:
     """Tick-to-tick interval minus the control period (s), over every logged realtime episode."""
-    from common.metrics import load_run
+    from lago.eval.metrics import load_run
 
     out = []
     for log, _ in load_run(ep_dir):
@@ -60,7 +60,7 @@ def period_errors(ep_dir: Path, period_s: float) -> np.ndarray:
 def starvation(ep_dir: Path) -> tuple[int, int, int]:
     """(episodes, starvation events, starvation ticks) over the logged episodes."""
     from common.execution import FLAG_STARVING
-    from common.metrics import load_run
+    from lago.eval.metrics import load_run
 
     events = ticks = 0
     eps = load_run(ep_dir)

@@ -38,7 +38,7 @@ def deployed_params(cfg=None):
     ``cfg`` (default: the one the service loads), resolved as the inference service resolves them."""
     from common.config import load_config
     from lago.bench.deployed import service_params
-    from services.inference.policy import _resolve_checkpoint
+    from services.inference.policy import resolve_checkpoint
     from services.inference.server import InferenceParams, checkpoint_path
 
     cfg = cfg if cfg is not None else load_config()
@@ -46,7 +46,7 @@ def deployed_params(cfg=None):
     ck = checkpoint_path(p)
     if not ck.exists():
         raise FileNotFoundError(f"checkpoint {ck} does not exist (services.inference.params.checkpoint)")
-    meta = json.loads((_resolve_checkpoint(ck) / "config.json").read_text())
+    meta = json.loads((resolve_checkpoint(ck) / "config.json").read_text())
     steps = p.num_steps or int(meta.get("num_inference_steps", 8))
     return p.model_copy(update={"checkpoint": str(ck)}), ModelConfig.from_json(meta["model"]), steps
 

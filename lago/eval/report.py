@@ -1,7 +1,7 @@
 """Evaluation reports: ``summary.md`` / ``summary.json`` and plots for one run directory.
 
 The run directory holds the simulator's per-episode logs (``episode_NNNN.json`` + ``.npz``);
-metrics come from :mod:`common.metrics`. Plots use matplotlib's Agg backend (no display).
+metrics come from :mod:`lago.eval.metrics`. Plots use matplotlib's Agg backend (no display).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 
 from common.geometry import quat_to_matrix
 from common.episode_log import EpisodeLog
-from common.metrics import AGGREGATE_KEYS, load_episode, parse_obstacles
+from lago.eval.metrics import AGGREGATE_KEYS, load_episode, parse_obstacles
 
 __all__ = ["write_report", "print_table", "format_table", "obstacle_outline"]
 

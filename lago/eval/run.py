@@ -129,7 +129,7 @@ class StatusLine:
 
 def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, command: str = "") -> tuple[dict, list, Path]:
     """Run the rollouts; returns (aggregate metrics, per-episode metrics, run directory)."""
-    from common.metrics import aggregate, episode_metrics, load_run
+    from lago.eval.metrics import aggregate, episode_metrics, load_run
 
     ck = Path(spec.checkpoint)
     if not ck.is_absolute() and not ck.exists() and (ROOT / ck).exists():
@@ -185,10 +185,10 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
 
 def action_scale(checkpoint: str):
     """(lo, hi) of the checkpoint's action normalizer, for CON on normalized actions."""
-    from common.metrics import action_scale_from_normalizer
-    from services.inference.policy import _resolve_checkpoint
+    from lago.eval.metrics import action_scale_from_normalizer
+    from services.inference.policy import resolve_checkpoint
 
-    ck = _resolve_checkpoint(checkpoint)
+    ck = resolve_checkpoint(checkpoint)
     return action_scale_from_normalizer(json.loads((ck / "normalizer.json").read_text())["action"])
 
 

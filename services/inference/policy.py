@@ -23,10 +23,10 @@ from .dataset import Normalizer, derive_obs
 from .diffusion import DDIM_STEPS, DDIMSampler, DDPMSchedule, sample_actions
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 
-__all__ = ["Policy"]
+__all__ = ["Policy", "resolve_checkpoint"]
 
 
-def _resolve_checkpoint(path: str | Path) -> Path:
+def resolve_checkpoint(path: str | Path) -> Path:
     p = Path(path)
     if (p / "config.json").exists():
         return p
@@ -66,7 +66,7 @@ class Policy:
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device = "auto") -> "Policy":
         """Load from a checkpoint directory, or from a run directory (uses its latest.json)."""
-        ck = _resolve_checkpoint(path)
+        ck = resolve_checkpoint(path)
         cfg = json.loads((ck / "config.json").read_text())
         model_cfg = ModelConfig.from_json(cfg["model"])
         net = PolicyNet(model_cfg)

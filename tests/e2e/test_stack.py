@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.metrics import load_run
+from lago.eval.metrics import load_run
 from lago.eval.run import DEFAULT_CHECKPOINT, EvalSpec, run_eval
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from common.config import load_config
-from lago.demo_job import report_lines, video_paths
+from lago.demo import report_lines, video_paths
 
 
 @pytest.fixture

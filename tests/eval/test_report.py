@@ -10,9 +10,9 @@ import zlib
 import numpy as np
 import pytest
 
-from common import metrics as M
+from lago.eval import metrics as M
 from lago.eval import report as R
-from tests.test_metrics import synthetic_episode
+from tests.eval.test_metrics import synthetic_episode
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -158,9 +158,9 @@ def checkpoint_id(path: str | Path) -> str:
     """A content fingerprint of a checkpoint: cached results of replaced weights are not reused."""
     import hashlib
 
-    from services.inference.policy import _resolve_checkpoint
+    from services.inference.policy import resolve_checkpoint
 
-    ck = _resolve_checkpoint(path)
+    ck = resolve_checkpoint(path)
     h = hashlib.sha256()
     for f in ("config.json", "normalizer.json", "model.safetensors"):
         with open(ck / f, "rb") as fh:
@@ -326,7 +326,7 @@ def report_q3(points: list[Point], cli: str) -> str:
 
 def episode_paths(pt: Point | None, successes_only: bool = True) -> list[np.ndarray]:
     """The executed end-effector paths (M, 3) of a point's episodes (successful ones by default)."""
-    from common.metrics import load_run
+    from lago.eval.metrics import load_run
 
     if pt is None or pt.run_dir is None or not (pt.run_dir / "episodes").is_dir():
         return []
@@ -337,7 +337,7 @@ def episode_paths(pt: Point | None, successes_only: bool = True) -> list[np.ndar
 
 def path_figures(pt: Point | None) -> dict:
     """Mean path length and axis-aligned share over a point's successful episodes."""
-    from common.metrics import path_shape
+    from lago.eval.metrics import path_shape
 
     shapes = [path_shape(p) for p in episode_paths(pt)]
     if not shapes:
@@ -358,7 +358,7 @@ def report_long(points: list[Point], cli: str) -> str:
     lines += ["", "Hand-back: `d_th`, the paper's rule (the policy takes over as soon as ĝ is within d_th "
               "with a free line of sight, mid-approach); `at rest`, the plan keeps the hand until it has "
               "come to rest above ĝ (`--param planner.finish_plan=true`).",
-              "", "Path figures are means over the successful episodes (`common.metrics.path_shape`: 0.1 s "
+              "", "Path figures are means over the successful episodes (`lago.eval.metrics.path_shape`: 0.1 s "
               "displacements of the executed end effector, pauses under 5 mm left out; a displacement is "
               "axis-aligned when one axis carries ≥ 95 % of it). `long_paths.png` overlays the paths.",
               "", f"Paper: {paper.LONG_RANGE_CLAIM}", ""]

@@ -1,4 +1,4 @@
-"""Metrics on synthetic data with known values (common/metrics.py)."""
+"""Metrics on synthetic data with known values (lago/eval/metrics.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from common import metrics as M
+from lago.eval import metrics as M
 
 
 # ----------------------------------------------------------------------------- SR / ATR
@@ -369,7 +369,7 @@ def test_load_run_roundtrip(tmp_path):
 
 
 def test_path_shape_tells_a_staircase_from_a_diagonal():
-    from common.metrics import path_shape
+    from lago.eval.metrics import path_shape
 
     t = np.linspace(0.0, 1.0, 101)[:, None]
     z = 0.0 * t
