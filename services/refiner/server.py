@@ -16,6 +16,7 @@ flagged, a solve cut short by the evaluation cap keeps its best point; both coun
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
 import time
 from typing import Literal, Sequence
@@ -147,7 +148,9 @@ class RefinerService(Service):
             # chunk of the last episode must not drop the new episode's state, which may be the
             # only one before its first chunk arrives (that chunk then started off the hold)
             try:
-                msg, outcome = self.process(chunk, state)
+                # off the event loop (as the planner does): telemetry and liveliness keep their
+                # rate while a chunk is refined, and a burst of slow chunks cannot starve them
+                msg, outcome = await asyncio.to_thread(self.process, chunk, state)
             except Exception:  # one message must never take the service down
                 ctx.counters.inc("process_errors")
                 log.exception("chunk %d dropped: processing raised", chunk.request_id)
