@@ -143,14 +143,15 @@ class GemmConv1d(nn.Conv1d):
 
     PyTorch's CPU conv for these small (C, T) shapes runs per sample, reading the weights once
     per sample, so a batch of 2 (the CFG pair) costs about twice a batch of 1. One GEMM over
-    B*T columns reads them once, which is what makes batched CFG cheap here. Same weights and
-    result as nn.Conv1d (checked in the tests); CUDA uses the native kernel.
+    B*T columns reads them once, which is what makes batched CFG cheap here; a training step
+    (forward and backward) is also about a fifth faster at batch 64 and 256 (BENCHMARKS.md,
+    training). Same weights, result and gradients as nn.Conv1d (checked in the tests); CUDA
+    uses the native kernel.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, C, T = x.shape
-        # large training batches are faster on the native kernel; inference batches (1-2) here
-        if x.is_cuda or B > 8 or self.stride != (1,) or self.dilation != (1,) or self.groups != 1:
+        if x.is_cuda or self.stride != (1,) or self.dilation != (1,) or self.groups != 1:
             return super().forward(x)
         k = self.kernel_size[0]
         p = self.padding[0]

@@ -76,6 +76,19 @@ def test_gemm_conv_matches_native():
         assert torch.allclose(conv(x), ref, atol=1e-5)
 
 
+def test_gemm_conv_gradients_match_native_at_training_batch():
+    torch.manual_seed(0)
+    conv = GemmConv1d(32, 64, 5, padding=2)
+    x = torch.randn(64, 32, 16, requires_grad=True)
+    conv(x).square().sum().backward()
+    gw, gx = conv.weight.grad.clone(), x.grad.clone()
+    conv.weight.grad = None
+    x.grad = None
+    F.conv1d(x, conv.weight, conv.bias, padding=2).square().sum().backward()
+    assert torch.allclose(gw, conv.weight.grad, rtol=1e-4, atol=1e-3)
+    assert torch.allclose(gx, x.grad, rtol=1e-4, atol=1e-4)
+
+
 def test_split_film_equals_single_linear_on_concat():
     """DP's FiLM is Linear(Mish([s, g])); the split form must be the same function."""
     torch.manual_seed(0)
