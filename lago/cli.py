@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("lago.eval.run:main", "evaluate a checkpoint through the multi-process stack"),
     "study": ("lago.eval.experiments.cli:main", "train for and run the paper's studies (Q1-Q3, long range)"),
     "soak": ("lago.soak:main", "run the stack in realtime for a while: RSS, starvation, loop period"),
-    "bench": ("lago.cli:bench", "benchmarks: transport, executor, planner, refiner, inference, pipeline"),
+    "bench": ("lago.cli:bench", "benchmarks: transport, executor, planner, refiner, inference, training, pipeline"),
 }
 
 BENCHES = {
@@ -31,6 +31,7 @@ BENCHES = {
     "planner": "lago.bench.planner:main",
     "refiner": "lago.bench.refiner:main",
     "inference": "lago.bench.inference:main",
+    "training": "lago.bench.training:main",
     "pipeline": "lago.bench.pipeline:main",
 }
 

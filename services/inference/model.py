@@ -149,9 +149,12 @@ class GemmConv1d(nn.Conv1d):
     uses the native kernel.
     """
 
+    #: False: the native kernel on CPU too (``lago bench training`` compares the two)
+    cpu_gemm = True
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, C, T = x.shape
-        if x.is_cuda or self.stride != (1,) or self.dilation != (1,) or self.groups != 1:
+        if x.is_cuda or not self.cpu_gemm or self.stride != (1,) or self.dilation != (1,) or self.groups != 1:
             return super().forward(x)
         k = self.kernel_size[0]
         p = self.padding[0]
