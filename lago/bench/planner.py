@@ -40,7 +40,7 @@ import numpy as np
 
 from services.planner.astar import astar_world
 from services.planner.collision import Scene, SceneParams
-from services.planner.ego import EgoParams, Limits, plan
+from services.planner.ego import GOAL_PUSH_MARGIN, EgoParams, Limits, plan
 
 __all__ = ["CLASSES", "make_scenes", "make_scene_set", "feasibility", "verify_plan", "run", "main"]
 
@@ -199,9 +199,10 @@ def _gen_clutter(rng, sp: SceneParams, lo, hi):
     return start, goal, obs
 
 
-def _stop_path(p, v, a, a_brake, dt=0.01):
+def _stop_path(p, v, a, a_brake, step=0.01):
     """Points of a per-axis braking manoeuvre from (p, v, a): acceleration ramps to -a_brake
-    sign(v) (jerk bounded by a_brake / 0.1 s) and the axis rests once its speed reaches zero."""
+    sign(v) (jerk bounded by a_brake / 0.1 s) and the axis rests once its speed reaches zero;
+    integrated with time step ``step`` (s)."""
     pts = [p.copy()]
     p, v, a = p.astype(float).copy(), v.astype(float).copy(), a.astype(float).copy()
     moving = np.abs(v) > 1e-9
@@ -209,12 +210,12 @@ def _stop_path(p, v, a, a_brake, dt=0.01):
         if not moving.any():
             break
         target = -a_brake * np.sign(v)
-        a = np.where(moving, a + np.clip(target - a, -a_brake * dt / 0.1, a_brake * dt / 0.1), 0.0)
-        v_new = v + a * dt
+        a = np.where(moving, a + np.clip(target - a, -a_brake * step / 0.1, a_brake * step / 0.1), 0.0)
+        v_new = v + a * step
         stop = moving & (np.sign(v_new) != np.sign(v))
         v = np.where(stop, 0.0, v_new)
         moving &= ~stop
-        p = p + v * dt
+        p = p + v * step
         pts.append(p.copy())
     return np.array(pts)
 
@@ -239,7 +240,7 @@ def feasibility(scene: Scene, start, goal, start_v=None, start_a=None, goal_push
         near = (np.linalg.norm(pts - g, axis=1) <= goal_push_max) & scene.in_workspace(pts)
         pts = pts[near]
         d = scene.signed_distance(pts) if pts.size else np.zeros(0)
-        ok = d >= thr + 1e-3
+        ok = d >= thr + GOAL_PUSH_MARGIN  # as the planner pushes a goal out
         if not ok.any():
             out["why"] = "goal_blocked"
             return out

@@ -12,10 +12,20 @@ Pipeline of :func:`plan`:
    along that ray (EGO-Planner's ``initControlPoints``).
 3. L-BFGS (scipy L-BFGS-B, analytic gradients) on lambda_s J_s + lambda_c J_c + lambda_f J_f
    (+ a workspace-box hinge) over the free control points.
+   Pairs of the first free control points (``_EARLY`` after the three fixed by the start
+   state) take the local distance gradient as direction instead: from a moving start these
+   points follow its momentum, and a guide-path direction (sideways round the obstacle) can ask
+   for more acceleration than the limits give, where moving straight away from the surface
+   (braking included) is open.
 4. Rebound: the optimized curve is sampled finely against the exact distance field; new collisions
    add pairs (only where the existing pairs are already satisfied, i.e. a new obstacle), otherwise
    lambda_c doubles; warm restart. Limit violations trigger time re-allocation (knot span scaled by
    EGO's ratio, boundary states re-imposed) and a warm restart.
+
+A moving start whose plan fails (collision, limits, workspace) is planned once more from an
+initial trajectory that first brakes to rest near the start (``_brake_then_go``), within the same
+CPU budget. A goal inside the clearance is moved out by :func:`push_out` (gradient steps, then
+the nearest point of a lattice where the steps zig-zag between obstacles).
 
 Costs follow the EGO-Planner code (notes Part A): J_s is the squared unscaled third difference of
 the control points, J_f a per-axis quadratic hinge on velocity/acceleration control points, J_c the
@@ -87,7 +97,7 @@ class EgoParams:
     max_retime: int = 4
     lbfgs_maxiter: int = 150
     lbfgs_maxcor: int = 16
-    lbfgs_ftol: float = 1e-7
+    lbfgs_ftol: float = 1e-6
     lbfgs_gtol: float = 1e-7
     check_step: float = 0.004  # spatial step (m) of the fine clearance check
     out_dt: float = DEFAULT_TIMING.dt  # output sampling period (s): the action period
@@ -267,6 +277,37 @@ def _initial_duration(p0, v0, a0, g, lim: Limits, prm: EgoParams) -> float:
     return T
 
 
+def _brake_then_go(p0, v0, a0, g, lim: Limits, prm: EgoParams):
+    """Initial trajectory of the braking fallback: a quintic from (p0, v0, a0) to rest at p_b,
+    about where a braking at half the limit stops, then the rest-to-rest quintic p_b -> g.
+    Returns (sampler t -> (M, 3), duration); C^2 at the junction (both at rest)."""
+    al = 0.5 * prm.time_margin * lim.a_max
+    Tb = float(np.clip(3.0 * np.max(np.abs(v0)) / al, 0.2, 1.0))
+    for _ in range(8):  # the braking quintic within the limits' time margin
+        pb = p0 + 0.5 * v0 * Tb + a0 * Tb * Tb / 12.0
+        ts = np.linspace(0.0, Tb, 21)
+        x = _min_jerk(p0, v0, a0, pb, Tb, ts)
+        v = np.gradient(x, ts, axis=0)
+        acc = np.gradient(v, ts, axis=0)
+        if np.max(np.abs(acc[1:-1])) <= prm.time_margin * lim.a_max:
+            break
+        Tb *= 1.25
+    T2 = _initial_duration(pb, np.zeros(3), np.zeros(3), g, lim, prm)
+    z = np.zeros(3)
+
+    def sample(t):
+        t = np.asarray(t, float)
+        out = np.empty((t.shape[0], 3))
+        m = t < Tb
+        if m.any():
+            out[m] = _min_jerk(p0, v0, a0, pb, Tb, t[m])
+        if (~m).any():
+            out[~m] = _min_jerk(pb, z, z, g, T2, np.minimum(t[~m] - Tb, T2))
+        return out
+
+    return sample, Tb + T2
+
+
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Inclusive [a, b] runs of True in a 1-D boolean array."""
     out = []
@@ -348,6 +389,10 @@ def _make_pairs(
         lo_i, hi_i = a, b + 1
         if hi_i - lo_i < 2:
             lo_i, hi_i = lo_i - 1, hi_i + 1
+        elif a <= free_lo + _EARLY:
+            # near the start Q_a gets a pair too: there the fixed start state leaves the first
+            # free points as the only levers on the curve
+            lo_i -= 1
         while lo_i > 0 and ctrl_sdf[lo_i] < thr:
             lo_i -= 1
         while hi_i < N - 1 and ctrl_sdf[hi_i] < thr:
@@ -415,7 +460,19 @@ def _make_pairs(
                 all_idx.append(gj), all_p.append(gp), all_v.append(gv)
     if not all_idx:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    return np.concatenate(all_idx), np.concatenate(all_p), np.concatenate(all_v)
+    idx, pp, vv = np.concatenate(all_idx), np.concatenate(all_p), np.concatenate(all_v)
+    early = idx < free_lo + _EARLY
+    if early.any():
+        # the first free control points follow the start's momentum: a guide-path direction
+        # (sideways around the obstacle) can ask for more acceleration than the limits give,
+        # while moving straight away from the surface (braking included) is always open
+        gj, gp, gv = _gradient_pairs(scene, Q, np.unique(idx[early]))
+        idx, pp, vv = np.concatenate([idx[~early], gj]), np.concatenate([pp[~early], gp]), np.concatenate([vv[~early], gv])
+    return idx, pp, vv
+
+
+#: control points after the fixed start ones that get distance-gradient pairs
+_EARLY = 3
 
 
 class _Deadline:
@@ -581,17 +638,60 @@ def _validate_vec(x, name: str) -> np.ndarray:
     return a
 
 
-def push_out(scene: Scene, p: np.ndarray, clearance: float, max_push: float, iters: int = 8) -> np.ndarray | None:
-    """The point near ``p`` with at least ``clearance`` to every obstacle, found by stepping along
-    the distance gradient, inside the workspace; None if that takes more than ``max_push``."""
-    q = np.asarray(p, dtype=np.float64).copy()
+def push_out(scene: Scene, p: np.ndarray, clearance: float, max_push: float, iters: int = 8,
+             step: float = 0.005) -> np.ndarray | None:
+    """A point near ``p`` with at least ``clearance`` to every obstacle, inside the workspace and
+    at most ``max_push`` from ``p``; None if there is none (an enclosed goal).
+
+    First steps along the distance gradient (one obstacle: a single step); where that does not
+    settle within ``iters`` steps (between obstacles the steps zig-zag from one to the other) or
+    ends farther than ``max_push``, the nearest point of a lattice (spacing ``step``, at most 21
+    points a side) in the ball of radius ``max_push`` with the clearance, drawn back toward ``p``
+    by bisection along the segment while it keeps the clearance. Deterministic; the lattice
+    answer is within half a diagonal of the lattice of the nearest free point."""
+    p = np.asarray(p, dtype=np.float64)
+    need = clearance - 1e-6
+
+    def free(x: np.ndarray) -> np.ndarray:
+        x = np.atleast_2d(x)
+        return (scene.signed_distance(x) >= need) & scene.in_workspace(x, tol=1e-9)
+
+    q = p.copy()
     for _ in range(iters):
         d, grad = scene.distance_gradient(q[None])
         if d[0] >= clearance - 1e-9:
             break
         q = np.clip(q + (clearance - d[0] + 1e-4) * grad[0], scene.lo, scene.hi)
-    ok = float(scene.signed_distance(q)) >= clearance - 1e-6
-    return q if ok and float(np.linalg.norm(q - p)) <= max_push else None
+    if bool(free(q)[0]) and float(np.linalg.norm(q - p)) <= max_push:
+        return q
+    if not (np.isfinite(max_push) and max_push > 0):
+        return None
+    h = max(float(step), max_push / 10.0)
+    r = int(np.floor(max_push / h))
+    ax = h * np.arange(-r, r + 1)
+    off = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    dist = np.linalg.norm(off, axis=1)
+    keep = dist <= max_push
+    off, dist = off[keep], dist[keep]
+    ok = free(p + off)
+    if not ok.any():
+        return None
+    best = off[ok][np.argsort(dist[ok], kind="stable")[0]]
+    lo_s, hi_s = 0.0, 1.0  # p + hi_s * best is free
+    for _ in range(8):
+        mid = 0.5 * (lo_s + hi_s)
+        if bool(free(p + mid * best)[0]):
+            hi_s = mid
+        else:
+            lo_s = mid
+    return p + hi_s * best
+
+
+#: a goal inside the clearance is moved to one with the clearance plus this much (m)
+GOAL_PUSH_MARGIN = 1e-3
+
+#: failures of a moving start that the braking fallback retries
+_RETRY_REASONS = ("collision", "limits", "workspace")
 
 
 def plan(
@@ -622,7 +722,13 @@ def plan(
         raise ValueError("scene must be built with build_grid=True for planning")
     stats: dict = {}
     try:
-        return _plan(p0, v0, a0, g_in, scene, lim, prm, stats, _Deadline(prm.max_plan_cpu_s))
+        deadline = _Deadline(prm.max_plan_cpu_s)
+        res = _plan(p0, v0, a0, g_in, scene, lim, prm, stats, deadline)
+        if res.success or res.reason not in _RETRY_REASONS or not np.any(v0 != 0):
+            return res
+        stats2: dict = {"first_try": res.reason}
+        res2 = _plan(p0, v0, a0, g_in, scene, lim, prm, stats2, deadline, brake_first=True)
+        return res2 if res2.success else res
     except WorkCapExceeded as exc:
         stats["work_cap"] = exc.cap
         stats["work_cap_need"] = exc.need
@@ -631,7 +737,8 @@ def plan(
                           goal_clipped=bool(np.any(np.abs(g - g_in) > 1e-12)), info=stats)
 
 
-def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: dict, deadline: _Deadline) -> PlanResult:
+def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: dict, deadline: _Deadline,
+          brake_first: bool = False) -> PlanResult:
     """:func:`plan` after input validation; raises :class:`WorkCapExceeded` past a cap."""
     g = np.clip(g_in, scene.lo, scene.hi)
     clipped = bool(np.any(np.abs(g - g_in) > 1e-12))
@@ -645,7 +752,7 @@ def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: di
 
     d_goal = float(scene.signed_distance(g)) if len(scene) else np.inf
     if d_goal < thr:
-        g_free = push_out(scene, g, s_f + 0.005, prm.goal_push_max)
+        g_free = push_out(scene, g, thr + GOAL_PUSH_MARGIN, prm.goal_push_max)
         if g_free is None:
             return fail("goal_blocked", min_clearance=d_goal)
         stats["goal_pushed_m"] = float(np.linalg.norm(g_free - g))
@@ -662,11 +769,18 @@ def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: di
         # start outside can only fail, and planning from far away would only cost time
         return fail("workspace")
 
-    T = _initial_duration(p0, v0, a0, g, lim, prm)
+    if brake_first:
+        init, T = _brake_then_go(p0, v0, a0, g, lim, prm)
+    else:
+        T = _initial_duration(p0, v0, a0, g, lim, prm)
+
+        def init(t):
+            return _min_jerk(p0, v0, a0, g, T, t)
+
     M = int(np.clip(np.ceil(T / prm.ctrl_dt), prm.min_segments, prm.max_segments))
     dt = T / M
     ts = dt * np.arange(M + 1)
-    sp = fit_bspline(_min_jerk(p0, v0, a0, g, T, ts), dt, v0, a0, None, None, hard_boundary=True)
+    sp = fit_bspline(init(ts), dt, v0, a0, None, None, hard_boundary=True)
     Q = sp.ctrl.copy()
     N = Q.shape[0]
     free_lo, free_hi = 3, N - 4  # decision variables Q_3..Q_{N-4}
