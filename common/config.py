@@ -96,6 +96,12 @@ class LimitsConfig(_Strict):
     workspace_hi: tuple[float, float, float] = (0.80, 0.45, 0.60)
     v_max: float = Field(0.6, gt=0)  # m/s per axis
     a_max: float = Field(3.0, gt=0)  # m/s^2 per axis
+    #: the deceleration the braking toward the workspace faces plans with (m/s^2, at most a_max):
+    #: an arm lags its commands, so it must be asked to stop sooner than a_max would allow
+    a_face: float = Field(0.5, gt=0)
+    #: the commands keep this far inside the box (m): the arm's path between commands is not
+    #: straight, and no deceleration covers that
+    face_margin: float = Field(0.003, ge=0)
     #: the commanded orientation turns at most this fast (rad/s; the demonstrations peak at 1.25)
     w_max: float = Field(2.0, gt=0)
     #: following-error stop: the measured end effector more than ``following_error_m`` from the

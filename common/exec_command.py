@@ -100,7 +100,7 @@ def initial_command(action: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.nd
 
 def limit(
     p0: np.ndarray, v0: np.ndarray, p_des: np.ndarray | None, anchor: np.ndarray | None, dt: float,
-    lo: np.ndarray, hi: np.ndarray, v_max: float, a_max: float,
+    lo: np.ndarray, hi: np.ndarray, v_max: float, a_max: float, a_face: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Next commanded position under the per-axis limits; returns (p, v, flags).
 
@@ -111,12 +111,17 @@ def limit(
     (p_des - anchor) and close the previous error (p0 - anchor) no faster than a braking curve
     allows, so a command on the plan stays exactly on it and a jump is approached without
     overshoot. Hard bounds, per axis: |v - v0| <= a_max·dt, |v| <= v_max, and a braking envelope
-    at each face of the box [lo, hi] (v·dt + v²/(2·a_max) <= distance to the face), which keeps a
+    at each face of the box [lo, hi] (v·dt + v²/(2·a_face) <= distance to the face), which keeps a
     stop inside the box always possible whatever the later periods are, so the box is never left
-    and no face forces a deceleration above a_max. ``p_des`` None brakes to a hold.
+    and no face forces a deceleration above a_face. ``a_face`` (at most a_max; None: a_max) is
+    gentler than a_max so that a real arm, which lags its commands, also stops inside the box.
+    ``p_des`` None brakes to a hold.
     """
     h = dt
     a = a_max
+    af = a if a_face is None else min(a_face, a)
+    afh = af * h
+    afh2 = afh * afh
     vm = v_max
     ah = a * h
     ah2 = ah * ah
@@ -137,8 +142,8 @@ def limit(
             dist = abs(gap)
             corr = min(dist / h, -ah + math.sqrt(ah2 + 2.0 * a * dist))
             v_want = v_plan + (corr if gap >= 0.0 else -corr)
-        brake_hi = -ah + math.sqrt(ah2 + 2.0 * a * max(hi_i - q0, 0.0))
-        brake_lo = -ah + math.sqrt(ah2 + 2.0 * a * max(q0 - lo_i, 0.0))
+        brake_hi = -afh + math.sqrt(afh2 + 2.0 * af * max(hi_i - q0, 0.0))
+        brake_lo = -afh + math.sqrt(afh2 + 2.0 * af * max(q0 - lo_i, 0.0))
         lo_b = max(w0 - ah, -vm, -brake_lo)
         hi_b = min(w0 + ah, vm, brake_hi)
         if lo_b > hi_b:  # only reachable from an infeasible start: favour the box
@@ -163,10 +168,12 @@ class CommandStream:
         self._counters = counters
         self._R = cfg.ticks_per_step
         self._step_h = 1.0 / self._R  # one tick in step time
-        self._lo = np.asarray(cfg.workspace_lo, dtype=np.float64)
-        self._hi = np.asarray(cfg.workspace_hi, dtype=np.float64)
+        # the commands keep face_margin inside the box (the arm's own path error)
+        self._lo = np.asarray(cfg.workspace_lo, dtype=np.float64) + cfg.face_margin
+        self._hi = np.asarray(cfg.workspace_hi, dtype=np.float64) - cfg.face_margin
         self._v_max = cfg.v_max
         self._a_max = cfg.a_max
+        self._a_face = cfg.a_face
         self._w_max = cfg.w_max
         self._step_s = (1.0 / cfg.control_hz) * self._R  # s per step: the unit of step-time rates
         self.cmd: np.ndarray | None = None  # last command (10,)
@@ -250,7 +257,7 @@ class CommandStream:
             if not 0.0 <= grip <= 1.0:
                 flags |= FLAG_CLAMP_GRIPPER
                 grip = min(max(grip, 0.0), 1.0)
-        p, v, f3 = limit(p0, v0, p_des, anchor, dt, lo, hi, self._v_max, self._a_max)
+        p, v, f3 = limit(p0, v0, p_des, anchor, dt, lo, hi, self._v_max, self._a_max, self._a_face)
         flags |= f3
         cmd = np.empty(ACTION_DIM)
         cmd[0:3] = p
@@ -272,7 +279,8 @@ class CommandStream:
         """The command for tick ``n`` of the stop after a fault: brake to rest within the limits,
         from the command stream alone (orientation and gripper held)."""
         v0 = self.v
-        p, v, _ = limit(self.cmd[0:3], v0, None, None, dt, self._lo, self._hi, self._v_max, self._a_max)
+        p, v, _ = limit(self.cmd[0:3], v0, None, None, dt, self._lo, self._hi, self._v_max, self._a_max,
+                     self._a_face)
         cmd = self.cmd.copy()
         cmd[0:3] = p
         self.a = (v - v0) / dt

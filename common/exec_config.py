@@ -36,6 +36,8 @@ class ExecutorConfig:
     workspace_hi: tuple[float, float, float] = tuple(_LIMITS.workspace_hi)
     v_max: float = _LIMITS.v_max  # m/s per axis
     a_max: float = _LIMITS.a_max  # m/s^2 per axis
+    a_face: float = _LIMITS.a_face  # m/s^2 (<= a_max): the braking toward the workspace faces
+    face_margin: float = _LIMITS.face_margin  # m: commands keep this far inside the box
     w_max: float = _LIMITS.w_max  # rad/s: the commanded orientation's turn rate
     usable_len: int | None = None  # a chunk with δ > usable_len is stale; default T_p - 1
     td_percentile: float = 90.0  # T_d = ceil(percentile of recent δ)
@@ -74,10 +76,16 @@ class ExecutorConfig:
             raise ValueError(f"workspace_hi: must be 3 finite numbers, got {self.workspace_hi!r}")
         if np.any(hi <= lo):
             raise ValueError("workspace_hi: must be > workspace_lo on every axis")
-        for name in ("v_max", "a_max", "w_max", "action_abs_max", "following_error_m", "following_error_s"):
+        for name in ("v_max", "a_max", "a_face", "w_max", "action_abs_max", "following_error_m", "following_error_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.face_margin) and self.face_margin >= 0):
+            raise ValueError(f"face_margin: must be finite and >= 0, got {self.face_margin!r}")
+        if np.any(hi - lo <= 2.0 * self.face_margin):
+            raise ValueError("face_margin: must leave a box (2 * margin < workspace_hi - workspace_lo)")
+        if self.a_face > self.a_max:
+            raise ValueError(f"a_face: must be <= a_max ({self.a_max}), got {self.a_face!r}")
         u = self.usable
         if not 0 <= u <= self.T_p - 1:
             raise ValueError(f"usable_len: must be in [0, T_p - 1 = {self.T_p - 1}], got {self.usable_len}")

@@ -90,6 +90,14 @@ class ArmConfig:
     #: that for normal tracking.)
     max_tcp_speed: float = 1.5
     max_tcp_rot_speed: float = 3.0
+    #: the reference closes on its target no faster than it could stop at it at this deceleration
+    #: (m/s^2). Catching up with a command it lags, it otherwise arrives at the hand's full speed
+    #: and stops in one tick, and the servos carry the hand several mm past it (out of the
+    #: workspace at a face, reports/reliability.md)
+    max_tcp_close_decel: float = 5.0
+    #: add M(q) times the reference's acceleration to the servo torques (computed-torque
+    #: feed-forward); without it the hand lags the reference by mm while it turns or brakes
+    inertia_feedforward: bool = True
     home_q: tuple = tuple(HOME_Q.tolist())
 
 
@@ -194,7 +202,9 @@ class ArmController:
         self.hi = Q_MAX - cfg.limit_margin
         self.q_ref = self.q.copy()
         self.qd_ref = np.zeros(7)
+        self._target_prev: np.ndarray | None = None  # the previous tick's position target
         self._jp = np.zeros((3, model.nv))
+        self._M = np.zeros((model.nv, model.nv))
         self._jr = np.zeros((3, model.nv))
 
     # ---------------------------------------------------------------- state
@@ -231,6 +241,7 @@ class ArmController:
         self.d.qvel[self.fdadr] = 0.0
         self.q_ref = q.copy()
         self.qd_ref = np.zeros(7)
+        self._target_prev = None
         self.d.ctrl[self.act] = q
         self.d.ctrl[self.fact] = gripper * FINGER_MAX
         self.d.qfrc_applied[self.dadr] = 0.0
@@ -268,26 +279,53 @@ class ArmController:
         q = self.q_ref.copy()
         for _ in range(self.cfg.ik_iters):
             q = np.clip(self.ik_step(q, pos, R), self.lo, self.hi)
-        step = np.clip(q - self.q_ref, -QD_MAX * self.control_dt, QD_MAX * self.control_dt)
+        # Scale the whole step to the joint rate limits instead of clipping each joint on its own:
+        # a per-joint clip bends the hand off the commanded Cartesian line (it left the workspace
+        # by up to 0.11 m under fast corner-to-corner commands, and dipped into the table).
+        step = q - self.q_ref
+        step *= min(1.0, float(np.min(QD_MAX * self.control_dt / np.maximum(np.abs(step), 1e-12))))
         q_new = np.clip(self.q_ref + step, self.lo, self.hi)
-        q_new = self._cap_tcp_speed(q_new)
-        self.qd_ref = (q_new - self.q_ref) / self.control_dt
+        q_new = self._cap_tcp_speed(q_new, pos)
+        qd_new = (q_new - self.q_ref) / self.control_dt
+        qdd = (qd_new - self.qd_ref) / self.control_dt
+        self.qd_ref = qd_new
         self.q_ref = q_new
         self.d.ctrl[self.act] = self.q_ref
         # Velocity feed-forward cancels the servo damping term kv * qdot at the reference speed.
-        self.d.qfrc_applied[self.dadr] = self.kv * self.qd_ref
+        # With the inertia feed-forward M(q)·(change of the reference speed), the servos need no
+        # position error to accelerate the arm, so the hand follows the reference's path.
+        ff = self.kv * self.qd_ref
+        if self.cfg.inertia_feedforward:
+            mujoco.mj_fullM(self.m, self.d, self._M)
+            ff = ff + self._M[np.ix_(self.dadr, self.dadr)] @ qdd
+        self.d.qfrc_applied[self.dadr] = ff
         self.d.ctrl[self.fact] = float(np.clip(gripper, 0.0, 1.0)) * FINGER_MAX
 
-    def _cap_tcp_speed(self, q_new: np.ndarray) -> np.ndarray:
-        """Shorten the reference's step so the TCP moves at most ``max_tcp_speed`` and turns at
-        most ``max_tcp_rot_speed`` over the control tick (a first-order scaling: the step is small)."""
+    def _cap_tcp_speed(self, q_new: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Shorten the reference's step so the TCP moves at most ``max_tcp_speed``, turns at most
+        ``max_tcp_rot_speed`` and closes on the position ``target`` (relative to the target's own
+        motion since the previous tick) no faster than it can stop at it at
+        ``max_tcp_close_decel``, over the control tick (a first-order scaling: the step is small)."""
         cfg = self.cfg
+        h = self.control_dt
+        target = np.asarray(target, dtype=np.float64)
         p0, R0 = self.fk(self.q_ref)
         p1, R1 = self.fk(q_new)
         dist = float(np.linalg.norm(p1 - p0))
         ang = float(np.arccos(np.clip((np.trace(R0.T @ R1) - 1.0) / 2.0, -1.0, 1.0)))
-        scale = min(1.0, cfg.max_tcp_speed * self.control_dt / max(dist, 1e-12),
-                    cfg.max_tcp_rot_speed * self.control_dt / max(ang, 1e-12))
+        scale = min(1.0, cfg.max_tcp_speed * h / max(dist, 1e-12),
+                    cfg.max_tcp_rot_speed * h / max(ang, 1e-12))
+        prev, self._target_prev = self._target_prev, target.copy()
+        gap = target - p0
+        d = float(np.linalg.norm(gap))
+        if d > 1e-9:
+            u = gap / d
+            toward = float(u @ (p1 - p0))  # the step's motion toward the target, m
+            own = 0.0 if prev is None else float(u @ (target - prev))  # the target's, m
+            ah = cfg.max_tcp_close_decel * h
+            close = (-ah + np.sqrt(ah * ah + 2.0 * cfg.max_tcp_close_decel * d)) * h  # m per tick
+            if toward > max(own, 0.0) + close:
+                scale = min(scale, (max(own, 0.0) + close) / toward)
         if scale >= 1.0:
             return q_new
         return self.q_ref + scale * (q_new - self.q_ref)
