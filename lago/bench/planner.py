@@ -518,12 +518,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"planner: r_ee {algo.scene.r_ee:g} m, s_m {algo.scene.s_m:g} m, grid {algo.scene.resolution:g} m, "
           f"v_max {algo.limits.v_max:g} m/s, a_max {algo.limits.a_max:g} m/s^2 (from {config['stack']})")
-    print(f"{'class':<12}{'scenes':>7}{'feasible':>9}{'success':>9}{'p50 ms':>9}{'p95 ms':>9}"
+    print(f"{'class':<12}{'scenes':>7}{'feasible':>9}{'success':>9}{'p50 ms':>9}{'p95 ms':>9}{'CPU p95':>9}"
           f"{'refused':>9}{'refuse p95':>11}{'unsafe':>7}")
     for cls, c in r["classes"].items():
         print(f"{cls:<12}{c['scenes']:>7}{c['feasible']:>9}{c['success_rate']:>9.3f}{c['p50_ms']:>9.1f}"
-              f"{c['p95_ms']:>9.1f}{c['refused']:>5}/{c['scenes'] - c['feasible']:<3}{c['refuse_p95_ms']:>11.1f}"
-              f"{c['unsafe']:>7}")
+              f"{c['p95_ms']:>9.1f}{c['cpu_p95_ms']:>9.1f}{c['refused']:>5}/{c['scenes'] - c['feasible']:<3}"
+              f"{c['refuse_p95_ms']:>11.1f}{c['unsafe']:>7}")
     for cls, c in r["classes"].items():
         extra = f"; from rest {c['rest_success_rate']:.3f}" if "rest_success_rate" in c else ""
         print(f"  {cls}: " + ", ".join(f"{k}={v}" for k, v in c["outcomes"].items())

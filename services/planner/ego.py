@@ -12,8 +12,8 @@ Pipeline of :func:`plan`:
    along that ray (EGO-Planner's ``initControlPoints``).
 3. L-BFGS (scipy L-BFGS-B, analytic gradients) on lambda_s J_s + lambda_c J_c + lambda_f J_f
    (+ a workspace-box hinge) over the free control points.
-   Pairs of the first free control points (``_EARLY`` after the three fixed by the start
-   state) take the local distance gradient as direction instead: from a moving start these
+   From a moving start, pairs of the first free control points (``_EARLY`` after the three
+   fixed by the start state) take the local distance gradient as direction instead: these
    points follow its momentum, and a guide-path direction (sideways round the obstacle) can ask
    for more acceleration than the limits give, where moving straight away from the surface
    (braking included) is open.
@@ -377,8 +377,10 @@ def _make_pairs(
     prm: EgoParams,
     stats: dict,
     deadline: "_Deadline | None" = None,
+    early: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pairs for control points inside runs of bad control-polygon segments (notes A4)."""
+    """Pairs for control points inside runs of bad control-polygon segments (notes A4); the
+    first ``early`` free control points get distance-gradient pairs (a moving start)."""
     N = Q.shape[0]
     grid = scene.grid
     res = grid.resolution
@@ -389,7 +391,7 @@ def _make_pairs(
         lo_i, hi_i = a, b + 1
         if hi_i - lo_i < 2:
             lo_i, hi_i = lo_i - 1, hi_i + 1
-        elif a <= free_lo + _EARLY:
+        elif early and a <= free_lo + early:
             # near the start Q_a gets a pair too: there the fixed start state leaves the first
             # free points as the only levers on the curve
             lo_i -= 1
@@ -461,18 +463,20 @@ def _make_pairs(
     if not all_idx:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
     idx, pp, vv = np.concatenate(all_idx), np.concatenate(all_p), np.concatenate(all_v)
-    early = idx < free_lo + _EARLY
-    if early.any():
+    first = idx < free_lo + early
+    if first.any():
         # the first free control points follow the start's momentum: a guide-path direction
         # (sideways around the obstacle) can ask for more acceleration than the limits give,
         # while moving straight away from the surface (braking included) is always open
-        gj, gp, gv = _gradient_pairs(scene, Q, np.unique(idx[early]))
-        idx, pp, vv = np.concatenate([idx[~early], gj]), np.concatenate([pp[~early], gp]), np.concatenate([vv[~early], gv])
+        gj, gp, gv = _gradient_pairs(scene, Q, np.unique(idx[first]))
+        idx, pp, vv = np.concatenate([idx[~first], gj]), np.concatenate([pp[~first], gp]), np.concatenate([vv[~first], gv])
     return idx, pp, vv
 
 
-#: control points after the fixed start ones that get distance-gradient pairs
+#: control points after the fixed start ones that get distance-gradient pairs from a start
+#: moving faster than _EARLY_MIN_SPEED (m/s, per axis); from rest the guide-path pairs do better
 _EARLY = 3
+_EARLY_MIN_SPEED = 0.02
 
 
 class _Deadline:
@@ -784,6 +788,7 @@ def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: di
     Q = sp.ctrl.copy()
     N = Q.shape[0]
     free_lo, free_hi = 3, N - 4  # decision variables Q_3..Q_{N-4}
+    early = _EARLY if float(np.max(np.abs(v0))) > _EARLY_MIN_SPEED else 0
     pairs = Pairs()
     lam_c = prm.lambda_c
     v_lim = prm.limit_margin * lim.v_max
@@ -796,7 +801,7 @@ def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: di
     # Initial pairs from the (possibly colliding) initial curve.
     if len(scene):
         bad_seg = scene.polyline_clearance(Q, 0.5 * scene.grid.resolution) < thr
-        idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats, deadline)
+        idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats, deadline, early)
         pairs.extend(idx, pp, vv)
         if "astar_fatal" in stats:
             return fail("no_path" if stats["astar_fatal"] == "no_path" else "astar_budget", sp)
@@ -831,7 +836,7 @@ def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: di
             seg_of_t = np.minimum((bad_t / dt).astype(np.int64), N - 4) + 1  # middle polygon segment
             bad_seg = scene.polyline_clearance(Q, 0.5 * scene.grid.resolution) < thr
             bad_seg[np.unique(seg_of_t)] = True
-            idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats, deadline)
+            idx, pp, vv = _make_pairs(Q, scene, bad_seg, free_lo, free_hi, thr, prm, stats, deadline, early)
             if "astar_fatal" in stats:
                 break
             if idx.size:
