@@ -581,9 +581,13 @@ class _FusedCost:
         self.Kt = self.K.T.copy()
         self.n3 = D3.shape[0]
         self.lim = np.concatenate([np.full(D1.shape[0], v_lim), np.full(D2.shape[0], a_lim)])[:, None]
+        self.lim_all = np.concatenate([np.zeros((self.n3, 1)), self.lim])
+        self.w = np.concatenate([np.full((self.n3, 1), lam[0]), np.full((self.lim.shape[0], 1), lam[2])])
         self.lam = lam
         self.s_f = s_f
         self.lo, self.hi = lo, hi
+        self.mid = 0.5 * (np.asarray(lo, float) + np.asarray(hi, float))
+        self.half = 0.5 * (np.asarray(hi, float) - np.asarray(lo, float))
         self.np = len(pairs)
         if self.np:
             # d_p = v_p . X[i_p] - p_p . v_p = C[p] . y - pdot[p]
@@ -591,6 +595,7 @@ class _FusedCost:
             self.C = (rows[:, :, None] * pairs.v[:, None, :]).reshape(self.np, nf * 3)
             self.Ct = self.C.T.copy()
             self.pdot = np.einsum("pk,pk->p", pairs.p, pairs.v)
+            self.cp0 = s_f + self.pdot  # c = s_f - d = cp0 - C y
         self.n_evals = 0
 
     def to_y(self, X: np.ndarray) -> np.ndarray:
@@ -600,37 +605,34 @@ class _FusedCost:
         return (self.M @ y.reshape(-1, 3)).ravel()
 
     def __call__(self, y: np.ndarray) -> tuple[float, np.ndarray]:
+        # J_s rows are the hinge rows with limit 0 (|J| - 0 = |J|, sign(J) |J| = J): one pass
         self.n_evals += 1
-        lam = self.lam
         Y = y.reshape(self.nf, 3)
         R = self.R0 + self.K @ Y
-        J = R[: self.n3]
-        Hd = R[self.n3 :]
-        E = np.abs(Hd) - self.lim
+        E = np.abs(R)
+        E -= self.lim_all
         np.maximum(E, 0.0, out=E)
-        f = lam[0] * float((J * J).sum()) + lam[2] * float((E * E).sum())
-        Z = np.empty_like(R)
-        Z[: self.n3] = (2 * lam[0]) * J
-        Z[self.n3 :] = (2 * lam[2]) * E * np.sign(Hd)
-        G = self.Kt @ Z
+        WE = self.w * E
+        f = float((WE * E).sum())
+        G = self.Kt @ np.copysign(2.0 * WE, R)
         X = self.M @ Y
-        el = self.lo - X
-        eh = X - self.hi
-        if (el > 0).any() or (eh > 0).any():
-            np.maximum(el, 0.0, out=el)
-            np.maximum(eh, 0.0, out=eh)
-            f += lam[3] * float((el * el).sum() + (eh * eh).sum())
-            G += self.Mt @ ((2 * lam[3]) * (eh - el))
+        ex = np.abs(X - self.mid)
+        ex -= self.half
+        if ex.max() > 0.0:
+            np.maximum(ex, 0.0, out=ex)
+            f += self.lam[3] * float((ex * ex).sum())
+            G += self.Mt @ np.copysign((2 * self.lam[3]) * ex, X - self.mid)
         g = G.ravel()
         if self.np:
-            c = self.s_f - (self.C @ y - self.pdot)
-            sf = self.s_f
-            cp = np.maximum(c, 0.0)
-            quad = c > sf
-            val = np.where(quad, 3 * sf * c * c - 3 * sf * sf * c + sf**3, cp**3)
-            der = np.where(quad, 6 * sf * c - 3 * sf * sf, 3 * cp * cp)
-            f += lam[1] * float(val.sum())
-            g = g + self.Ct @ (-lam[1] * der)
+            c = self.cp0 - self.C @ y
+            if c.max() > 0.0:
+                sf = self.s_f
+                cp = np.maximum(c, 0.0)
+                quad = c > sf
+                val = np.where(quad, 3 * sf * c * c - 3 * sf * sf * c + sf**3, cp**3)
+                der = np.where(quad, 6 * sf * c - 3 * sf * sf, 3 * cp * cp)
+                f += self.lam[1] * float(val.sum())
+                g = g + self.Ct @ (-self.lam[1] * der)
         return f, g
 
 
