@@ -100,8 +100,9 @@ class LimitsConfig(_Strict):
     #: an arm lags its commands, so it must be asked to stop sooner than a_max would allow
     a_face: float = Field(0.5, gt=0)
     #: the commands keep this far inside the box (m): the arm's path between commands is not
-    #: straight, and no deceleration covers that
-    face_margin: float = Field(0.003, ge=0)
+    #: straight, and no deceleration covers that; 6 mm is the smallest tried that held the
+    #: simulated hand inside over 30 seeds (reports/reliability.md)
+    face_margin: float = Field(0.006, ge=0)
     #: the commanded orientation turns at most this fast (rad/s; the demonstrations peak at 1.25)
     w_max: float = Field(2.0, gt=0)
     #: following-error stop: the measured end effector more than ``following_error_m`` from the
