@@ -45,9 +45,11 @@ demo: venv
 test: venv
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/pytest -q
 
-# the rules in pyproject.toml [tool.ruff]; CI runs it before the tests
+# the rules and layout in pyproject.toml [tool.ruff]; CI runs it before the tests
+# (`ruff format common services lago tests scripts` fixes the layout)
 lint: venv
 	$(VENV)/bin/ruff check common services lago tests scripts
+	$(VENV)/bin/ruff format --check common services lago tests scripts
 
 bench: venv
 	$(VENV)/bin/lago bench transport

@@ -33,7 +33,9 @@ class ArraySpec:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_dt", np.dtype(self.dtype))
-        object.__setattr__(self, "_checked", self._dt.kind in "fiu" and (self.finite or self.lo is not None or self.hi is not None))
+        object.__setattr__(
+            self, "_checked", self._dt.kind in "fiu" and (self.finite or self.lo is not None or self.hi is not None)
+        )
         # with finite=True the open bounds are the largest finite floats, so +-Inf fails the check
         big = float(np.finfo(np.float64).max) if self.finite else np.inf
         object.__setattr__(self, "_lo", -big if self.lo is None else float(self.lo))
@@ -48,11 +50,17 @@ class ArraySpec:
             arr = value
             if arr.dtype != want:
                 if wire:  # on the wire the dtype is part of the contract
-                    raise PydanticCustomError("array_dtype", "dtype {got} where {want} is required",
-                                              {"got": str(arr.dtype), "want": str(want)})
+                    raise PydanticCustomError(
+                        "array_dtype",
+                        "dtype {got} where {want} is required",
+                        {"got": str(arr.dtype), "want": str(want)},
+                    )
                 if arr.dtype.kind not in "biuf" or (want.kind in "iu" and arr.dtype.kind == "f"):
-                    raise PydanticCustomError("array_dtype", "dtype {got} where {want} is required",
-                                              {"got": str(arr.dtype), "want": str(want)})
+                    raise PydanticCustomError(
+                        "array_dtype",
+                        "dtype {got} where {want} is required",
+                        {"got": str(arr.dtype), "want": str(want)},
+                    )
                 arr = arr.astype(want)
         elif isinstance(value, (list, tuple, np.ndarray)) and not wire:
             try:
@@ -69,7 +77,9 @@ class ArraySpec:
                 raise self._shape_error(shape)
         size = arr.size
         if size > self.max_elements:
-            raise PydanticCustomError("array_size", "{n} elements exceed the limit of {m}", {"n": size, "m": self.max_elements})
+            raise PydanticCustomError(
+                "array_size", "{n} elements exceed the limit of {m}", {"n": size, "m": self.max_elements}
+            )
         if size and self._checked:
             lo, hi = self._lo, self._hi
             if size <= 256:
@@ -83,13 +93,19 @@ class ArraySpec:
             if want.kind == "f" and self.finite and not (np.isfinite(mn) and np.isfinite(mx)):
                 raise PydanticCustomError("array_finite", "contains NaN or Inf", {})
             if mn < lo:
-                raise PydanticCustomError("array_bounds", "value {v} below the bound {b}", {"v": float(mn), "b": self.lo})
+                raise PydanticCustomError(
+                    "array_bounds", "value {v} below the bound {b}", {"v": float(mn), "b": self.lo}
+                )
             if mx > hi:
-                raise PydanticCustomError("array_bounds", "value {v} above the bound {b}", {"v": float(mx), "b": self.hi})
+                raise PydanticCustomError(
+                    "array_bounds", "value {v} above the bound {b}", {"v": float(mx), "b": self.hi}
+                )
         return arr
 
     def _shape_error(self, shape: tuple) -> PydanticCustomError:
-        return PydanticCustomError("array_shape", "shape {got} where {want} is required", {"got": shape, "want": self._shape_str()})
+        return PydanticCustomError(
+            "array_shape", "shape {got} where {want} is required", {"got": shape, "want": self._shape_str()}
+        )
 
     def _shape_str(self) -> str:
         return "(" + ", ".join("*" if n is None else str(n) for n in self.shape) + ")"
@@ -101,7 +117,14 @@ class ArraySpec:
         )
 
 
-def Array(dtype: str, shape: tuple[int | None, ...], *, finite: bool = True, lo: float | None = None,
-          hi: float | None = None, max_elements: int = MAX_ELEMENTS) -> Any:
+def Array(
+    dtype: str,
+    shape: tuple[int | None, ...],
+    *,
+    finite: bool = True,
+    lo: float | None = None,
+    hi: float | None = None,
+    max_elements: int = MAX_ELEMENTS,
+) -> Any:
     """An ndarray field type with the given dtype and shape (None = free axis)."""
     return Annotated[np.ndarray, ArraySpec(dtype, tuple(shape), finite, lo, hi, max_elements)]

@@ -140,8 +140,9 @@ class SteppedClock(StepClock):
 
     mode = "stepped"
 
-    def __init__(self, dt: float = _DT, control_hz: float = _HZ, *,
-                 time_fn: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self, dt: float = _DT, control_hz: float = _HZ, *, time_fn: Callable[[], float] = time.perf_counter
+    ) -> None:
         super().__init__(dt, control_hz)
         self._now = 0.0
         self._time = time_fn  # wall time, for timing calls only: steps never read it

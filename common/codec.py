@@ -139,7 +139,9 @@ def _ext_hook(code: int, data: bytes) -> Any:
     for s in shape:
         count *= s
     if count * dtype.itemsize != len(data) - off:
-        raise DecodeError("", f"array of shape {tuple(shape)} {dtype.str} needs {count * dtype.itemsize} bytes, has {len(data) - off}")
+        raise DecodeError(
+            "", f"array of shape {tuple(shape)} {dtype.str} needs {count * dtype.itemsize} bytes, has {len(data) - off}"
+        )
     return np.ndarray(shape, dtype, buffer=data, offset=off)  # a read-only view, no copy
 
 

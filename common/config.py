@@ -211,7 +211,7 @@ def env_overrides(env: dict[str, str] | None = None, defaults: dict[str, Any] | 
     for key, raw in env.items():
         if not key.upper().startswith(ENV_PREFIX) or key.upper() in ("LAGO_CONFIG",):
             continue
-        path = [p.lower() for p in key[len(ENV_PREFIX):].split("__") if p]
+        path = [p.lower() for p in key[len(ENV_PREFIX) :].split("__") if p]
         if not path or path[0] not in StackConfig.model_fields:
             continue  # another LAGO_* variable (LAGO_LOG, LAGO_SLOW, ...), not a config key
         # timing keys keep their case (T_p, ...)

@@ -35,11 +35,28 @@ __all__ = ["SCHEMA_VERSION", "EpisodeLog", "as_episode_log", "episode_paths"]
 SCHEMA_VERSION = 2
 
 #: field -> (on-disk key, dtype) per command tick and per boundary
-_COMMAND = {"t": np.float64, "tau": np.float64, "step": np.int64, "cmd": np.float64, "ee_pos": np.float64,
-            "chunk": np.int64, "flags": np.int64}
-_BOUNDARY = {"request_id": np.int64, "obs_step": np.int64, "effect": np.int64, "delta": np.int64, "accepted": bool,
-             "committed": np.float64, "new": np.float64, "source": str, "trigger": str, "goal": np.float64,
-             "refined": bool}
+_COMMAND = {
+    "t": np.float64,
+    "tau": np.float64,
+    "step": np.int64,
+    "cmd": np.float64,
+    "ee_pos": np.float64,
+    "chunk": np.int64,
+    "flags": np.int64,
+}
+_BOUNDARY = {
+    "request_id": np.int64,
+    "obs_step": np.int64,
+    "effect": np.int64,
+    "delta": np.int64,
+    "accepted": bool,
+    "committed": np.float64,
+    "new": np.float64,
+    "source": str,
+    "trigger": str,
+    "goal": np.float64,
+    "refined": bool,
+}
 _REQUIRED = ("cmd", "committed", "new", "delta", "accepted")
 
 
@@ -88,7 +105,9 @@ class EpisodeLog:
             effect=np.array([r.effect_step for r in b], np.int64),
             delta=np.array([r.delta for r in b], np.int64),
             accepted=np.array([r.accepted for r in b], bool),
-            committed=np.array([nan if r.committed is None else r.committed for r in b], np.float64).reshape(-1, T_f, 10),
+            committed=np.array([nan if r.committed is None else r.committed for r in b], np.float64).reshape(
+                -1, T_f, 10
+            ),
             new=np.array([r.new for r in b], np.float64).reshape(-1, T_f, 10),
             source=np.array([str(r.meta.get("source", "")) for r in b], dtype=str),
             trigger=np.array([str(r.meta.get("trigger", "")) for r in b], dtype=str),

@@ -99,8 +99,16 @@ def initial_command(action: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.nd
 
 
 def limit(
-    p0: np.ndarray, v0: np.ndarray, p_des: np.ndarray | None, anchor: np.ndarray | None, dt: float,
-    lo: np.ndarray, hi: np.ndarray, v_max: float, a_max: float, a_face: float | None = None,
+    p0: np.ndarray,
+    v0: np.ndarray,
+    p_des: np.ndarray | None,
+    anchor: np.ndarray | None,
+    dt: float,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    v_max: float,
+    a_max: float,
+    a_face: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Next commanded position under the per-axis limits; returns (p, v, flags).
 
@@ -279,8 +287,7 @@ class CommandStream:
         """The command for tick ``n`` of the stop after a fault: brake to rest within the limits,
         from the command stream alone (orientation and gripper held)."""
         v0 = self.v
-        p, v, _ = limit(self.cmd[0:3], v0, None, None, dt, self._lo, self._hi, self._v_max, self._a_max,
-                     self._a_face)
+        p, v, _ = limit(self.cmd[0:3], v0, None, None, dt, self._lo, self._hi, self._v_max, self._a_max, self._a_face)
         cmd = self.cmd.copy()
         cmd[0:3] = p
         self.a = (v - v0) / dt

@@ -37,15 +37,23 @@ def finite_state(st) -> bool:
         g = float(st.gripper)
     except (AttributeError, TypeError, ValueError):
         return False
-    return (pos.shape == (3,) and r6.shape == (6,) and vel.shape == (3,) and bool(np.all(np.isfinite(pos)))
-            and bool(np.all(np.isfinite(r6))) and bool(np.all(np.isfinite(vel))) and math.isfinite(g))
+    return (
+        pos.shape == (3,)
+        and r6.shape == (6,)
+        and vel.shape == (3,)
+        and bool(np.all(np.isfinite(pos)))
+        and bool(np.all(np.isfinite(r6)))
+        and bool(np.all(np.isfinite(vel)))
+        and math.isfinite(g)
+    )
 
 
 def describe(st) -> str:
     """A measurement in one short line, for a fault's reason."""
     try:
-        return (f"ee_pos={np.asarray(st.ee_pos).tolist()} ee_vel={np.asarray(st.ee_vel).tolist()} "
-                f"gripper={st.gripper!r}")[:200]
+        return (
+            f"ee_pos={np.asarray(st.ee_pos).tolist()} ee_vel={np.asarray(st.ee_vel).tolist()} gripper={st.gripper!r}"
+        )[:200]
     except Exception:  # noqa: BLE001 - only for the message
         return repr(st)[:200]
 
@@ -87,7 +95,12 @@ class DriverGuard:
     """
 
     def __init__(
-        self, cfg: ExecutorConfig, clock: StepClock, lock, counters: dict[str, int], simulated: bool,
+        self,
+        cfg: ExecutorConfig,
+        clock: StepClock,
+        lock,
+        counters: dict[str, int],
+        simulated: bool,
         on_fault: Callable[[str, str, str], None],
     ) -> None:
         self.cfg = cfg
@@ -124,8 +137,13 @@ class DriverGuard:
                 if self.fault is None:
                     self._on_fault(name, "raised", f"{name}() raised {type(exc).__name__}: {exc}")
                 else:
-                    log.error("episode %d: %s() raised %s during the stop: %s", self.fault.episode, name,
-                              type(exc).__name__, exc)
+                    log.error(
+                        "episode %d: %s() raised %s during the stop: %s",
+                        self.fault.episode,
+                        name,
+                        type(exc).__name__,
+                        exc,
+                    )
                 if name in ("command", "advance"):
                     self.end_stop()  # the driver no longer takes commands: what it last accepted is the hold
             return FAILED
@@ -147,9 +165,15 @@ class DriverGuard:
                 now = self._clock.monotonic()
                 if now - self._last_warn >= 1.0:
                     self._last_warn = now
-                    log.warning("driver watchdog: %s() took %.1f ms, over the %.1f ms budget (%d calls over it so far; "
-                                "policy %s)", name, ms, self.cfg.driver_budget_ms, sum(self._over_by_call.values()),
-                                self.cfg.watchdog_policy)
+                    log.warning(
+                        "driver watchdog: %s() took %.1f ms, over the %.1f ms budget (%d calls over it so far; "
+                        "policy %s)",
+                        name,
+                        ms,
+                        self.cfg.driver_budget_ms,
+                        sum(self._over_by_call.values()),
+                        self.cfg.watchdog_policy,
+                    )
 
     def begin_tick(self) -> None:
         self._tick_over = None
@@ -160,11 +184,19 @@ class DriverGuard:
         over = self._tick_over
         self._over_streak = self._over_streak + 1 if over is not None else 0
         cfg = self.cfg
-        if (over is not None and self.fault is None and cfg.watchdog_policy == "abort" and cfg.mode == "realtime"
-                and self._over_streak >= cfg.watchdog_abort_after):
-            self._on_fault(over[0], "over_budget",
-                           f"watchdog: {over[0]}() took {over[1]:.1f} ms, over the {cfg.driver_budget_ms:g} ms budget, "
-                           f"on {self._over_streak} consecutive ticks")
+        if (
+            over is not None
+            and self.fault is None
+            and cfg.watchdog_policy == "abort"
+            and cfg.mode == "realtime"
+            and self._over_streak >= cfg.watchdog_abort_after
+        ):
+            self._on_fault(
+                over[0],
+                "over_budget",
+                f"watchdog: {over[0]}() took {over[1]:.1f} ms, over the {cfg.driver_budget_ms:g} ms budget, "
+                f"on {self._over_streak} consecutive ticks",
+            )
 
     def following_error(self, ee_pos, cmd_pos: np.ndarray) -> bool:
         """The servo controller's following-error check: True (and latched) once the measured end
@@ -184,10 +216,13 @@ class DriverGuard:
         if now - self._follow_since < cfg.following_error_s:
             return False
         self._counters["following_error_stops"] += 1
-        self._on_fault("following", "following_error",
-                       f"following error: the end effector was {err:.3f} m from the command (up to "
-                       f"{self._follow_max:.3f} m), over the {cfg.following_error_m:g} m bound for "
-                       f"{now - self._follow_since:.2f} s")
+        self._on_fault(
+            "following",
+            "following_error",
+            f"following error: the end effector was {err:.3f} m from the command (up to "
+            f"{self._follow_max:.3f} m), over the {cfg.following_error_m:g} m bound for "
+            f"{now - self._follow_since:.2f} s",
+        )
         return True
 
     # ------------------------------------------------------------------ the latch
@@ -229,9 +264,14 @@ class DriverGuard:
             out = {}
             for c, d in self._call_s.items():
                 a = np.asarray(d, dtype=np.float64) * 1e3
-                p50, p99 = (np.percentile(a, [50, 99]) if a.size else (0.0, 0.0))
-                out[c] = {"n": float(a.size), "p50_ms": float(p50), "p99_ms": float(p99),
-                          "max_ms": float(a.max()) if a.size else 0.0, "over_budget": float(self._over_by_call[c])}
+                p50, p99 = np.percentile(a, [50, 99]) if a.size else (0.0, 0.0)
+                out[c] = {
+                    "n": float(a.size),
+                    "p50_ms": float(p50),
+                    "p99_ms": float(p99),
+                    "max_ms": float(a.max()) if a.size else 0.0,
+                    "over_budget": float(self._over_by_call[c]),
+                }
             return out
 
     def pop_samples(self) -> dict[str, list[float]]:

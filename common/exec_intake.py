@@ -35,8 +35,7 @@ def within_horizon(traj: Trajectory, obs_step: int, T_p: int) -> bool:
     """A chunk's trajectory starts within its own steps (obs_step - 1 .. obs_step + T_p) and
     lasts at most ``4 T_p`` steps: the refiner's start at the splice step and its length."""
     t0, t_end = float(traj.t0), float(traj.t_end)
-    return (math.isfinite(t0) and math.isfinite(t_end) and obs_step - 1 <= t0 <= obs_step + T_p
-            and t_end <= t0 + 4 * T_p)
+    return math.isfinite(t0) and math.isfinite(t_end) and obs_step - 1 <= t0 <= obs_step + T_p and t_end <= t0 + 4 * T_p
 
 
 def check_chunk(

@@ -25,8 +25,9 @@ class TickLog:
         self.flags: list[int] = []
         self.boundaries: list[BoundaryRecord] = []
 
-    def append(self, t: float, tau: float, step: int, cmd: np.ndarray, ee_pos: np.ndarray, chunk: int,
-               flags: int) -> None:
+    def append(
+        self, t: float, tau: float, step: int, cmd: np.ndarray, ee_pos: np.ndarray, chunk: int, flags: int
+    ) -> None:
         """One commanded tick; ``cmd`` and ``ee_pos`` are kept as given (not copied)."""
         self.t.append(t)
         self.tau.append(tau)

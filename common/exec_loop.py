@@ -52,8 +52,14 @@ class ControlLoop:
     """
 
     def __init__(
-        self, cfg: ExecutorConfig, robot: Robot, clock: StepClock, lock, arrived: threading.Condition,
-        counters: dict[str, int], requests: RequestSchedule,
+        self,
+        cfg: ExecutorConfig,
+        robot: Robot,
+        clock: StepClock,
+        lock,
+        arrived: threading.Condition,
+        counters: dict[str, int],
+        requests: RequestSchedule,
     ) -> None:
         self.cfg = cfg
         self.robot = robot
@@ -91,8 +97,9 @@ class ControlLoop:
             self.reset(episode)
             st = g.call("read_state", self.robot.read_state)
             if st is not FAILED and not finite_state(st):
-                self.latch("read_state", "nonfinite",
-                           f"read_state() returned a non-finite state at the start: {describe(st)}")
+                self.latch(
+                    "read_state", "nonfinite", f"read_state() returned a non-finite state at the start: {describe(st)}"
+                )
             if g.fault is not None:
                 g.end_stop()  # nothing commanded yet: nothing to brake
                 raise DriverFaultError(g.fault)
@@ -262,8 +269,9 @@ class ControlLoop:
         return pva if pva is not None else self.stream.pva()
 
     # ------------------------------------------------------------------ the loop
-    def run(self, tick: Callable[[], TickResult], n_ticks: int | None, stop: threading.Event | None,
-            wait_timeout: float) -> int:
+    def run(
+        self, tick: Callable[[], TickResult], n_ticks: int | None, stop: threading.Event | None, wait_timeout: float
+    ) -> int:
         """Run ``tick`` ``n_ticks`` times (or until ``stop`` is set, or the stop after a fault is
         complete), paced on the realtime clock; returns the ticks that advanced."""
         done = 0

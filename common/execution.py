@@ -165,8 +165,15 @@ class Executor:
                 raise DriverFaultError(self._guard.fault)
             self._loop.start(int(episode))
 
-    def submit_chunk(self, request_id: int, obs_step: int, actions: np.ndarray | None = None,
-                     trajectory=None, goal: np.ndarray | None = None, meta: dict | None = None) -> str:
+    def submit_chunk(
+        self,
+        request_id: int,
+        obs_step: int,
+        actions: np.ndarray | None = None,
+        trajectory=None,
+        goal: np.ndarray | None = None,
+        meta: dict | None = None,
+    ) -> str:
         """Hand in the answer to a request (any thread). Never raises on bad data.
 
         ``actions`` (T_p, 10) for steps obs_step..obs_step+T_p-1 and/or a refined
@@ -190,8 +197,17 @@ class Executor:
                 self._arrived.notify_all()
                 return "invalid"
             p.answered = True
-            self._loop.inbox.append(Arrival(q.request_id, q.obs_step, acts, trajectory, g,
-                                            dict(meta) if isinstance(meta, dict) else {}, self._loop.step_time_now()))
+            self._loop.inbox.append(
+                Arrival(
+                    q.request_id,
+                    q.obs_step,
+                    acts,
+                    trajectory,
+                    g,
+                    dict(meta) if isinstance(meta, dict) else {},
+                    self._loop.step_time_now(),
+                )
+            )
             self._arrived.notify_all()
             return "queued"
 
@@ -219,7 +235,9 @@ class Executor:
         complete (:attr:`stopped`), whatever ``n_ticks`` says.
         """
         cfg = self.cfg
-        fifo = set_thread_realtime_priority(cfg.rt_priority) if cfg.mode == "realtime" and cfg.rt_priority > 0 else False
+        fifo = (
+            set_thread_realtime_priority(cfg.rt_priority) if cfg.mode == "realtime" and cfg.rt_priority > 0 else False
+        )
         self.sched_fifo = fifo
         try:
             return self._loop.run(self.tick, n_ticks, stop, wait_timeout)
@@ -275,8 +293,9 @@ class Executor:
     def stream_position(self) -> StreamPosition:
         """Where the executor's stream is, for the chunk filter in front of :meth:`submit_chunk`."""
         with self._lock:
-            return StreamPosition(self._loop.episode, self._loop.n // self._R, self._requests.last_id,
-                                  time.monotonic_ns())
+            return StreamPosition(
+                self._loop.episode, self._loop.n // self._R, self._requests.last_id, time.monotonic_ns()
+            )
 
     def waiting_for_chunk(self) -> bool:
         """True when the next tick cannot run until the pending chunk arrives (stepped mode)."""
@@ -312,13 +331,28 @@ class Executor:
             ee_pos, ee_vel, grip = lp.measured.snapshot()
             cmd = stream.cmd if stream.cmd is not None else np.zeros(ACTION_DIM)
             return ExecutorState(
-                episode=lp.episode, step=step, step_time=lp.n / self._R, ee_pos=ee_pos, ee_vel=ee_vel,
-                ee_acc=lp.measured.ee_acc.copy(), gripper=grip, cmd_pos=cmd[0:3].copy(), cmd_vel=stream.v.copy(),
-                cmd_acc=stream.a.copy(), committed_start_step=step, committed=plan.rows(step, horizon),
-                committed_traj=plan.trajectory_of(stream.chunk), active_chunk=stream.chunk,
-                delta_last=rq.delay.last, t_d=rq.delay.t_d, delta_hist=list(rq.delay.hist),
-                goal=None if plan.goal is None else plan.goal.copy(), waiting=rq.waiting(step),
-                in_flight=rq.in_flight, counters=dict(self._counters), last_request_id=rq.last_id,
+                episode=lp.episode,
+                step=step,
+                step_time=lp.n / self._R,
+                ee_pos=ee_pos,
+                ee_vel=ee_vel,
+                ee_acc=lp.measured.ee_acc.copy(),
+                gripper=grip,
+                cmd_pos=cmd[0:3].copy(),
+                cmd_vel=stream.v.copy(),
+                cmd_acc=stream.a.copy(),
+                committed_start_step=step,
+                committed=plan.rows(step, horizon),
+                committed_traj=plan.trajectory_of(stream.chunk),
+                active_chunk=stream.chunk,
+                delta_last=rq.delay.last,
+                t_d=rq.delay.t_d,
+                delta_hist=list(rq.delay.hist),
+                goal=None if plan.goal is None else plan.goal.copy(),
+                waiting=rq.waiting(step),
+                in_flight=rq.in_flight,
+                counters=dict(self._counters),
+                last_request_id=rq.last_id,
                 fault=self._guard.fault,
             )
 

@@ -45,8 +45,9 @@ def topic_pattern(robot_id: str, pattern: str) -> str:
     chunks = (pattern or "").split("/")
     for c in chunks:
         if c not in WILDCARDS and not _ID.match(c):
-            raise ValueError(f"bad topic pattern {pattern!r}: chunk {c!r} must be '*', '**' or 1-64 characters "
-                             "of [A-Za-z0-9_.-]")
+            raise ValueError(
+                f"bad topic pattern {pattern!r}: chunk {c!r} must be '*', '**' or 1-64 characters of [A-Za-z0-9_.-]"
+            )
     if any(a == b == "**" for a, b in zip(chunks, chunks[1:])):
         raise ValueError(f"bad topic pattern {pattern!r}: '**/**' is not a canonical key expression")
     return f"{PREFIX}/{robot_id}/{pattern}"

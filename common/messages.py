@@ -263,8 +263,13 @@ class ExecState(Message):
             return pva
         if self.cmd_pos is not None:
             zero = np.zeros(3)
-            return command_pva(fallback, self.cmd_pos, zero if self.cmd_vel is None else self.cmd_vel,
-                               zero if self.cmd_acc is None else self.cmd_acc, dt)
+            return command_pva(
+                fallback,
+                self.cmd_pos,
+                zero if self.cmd_vel is None else self.cmd_vel,
+                zero if self.cmd_acc is None else self.cmd_acc,
+                dt,
+            )
         return command_pva(fallback, self.ee_pos, self.ee_vel, np.zeros(3), dt)
 
 
@@ -384,6 +389,16 @@ class Telemetry(Message):
 #: topic name -> message type, for tools that subscribe by name
 TOPICS: dict[str, type[Message]] = {
     m.TOPIC: m
-    for m in (PolicyRequest, PolicyChunk, PlannedChunk, ExecChunk, ExecState, Scene, EpisodeEvent, Telemetry, FaultStatus,
-              ClearFault)
+    for m in (
+        PolicyRequest,
+        PolicyChunk,
+        PlannedChunk,
+        ExecChunk,
+        ExecState,
+        Scene,
+        EpisodeEvent,
+        Telemetry,
+        FaultStatus,
+        ClearFault,
+    )
 }

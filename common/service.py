@@ -162,8 +162,13 @@ def service_argparser(name: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
-def run_service(service_cls: type[Service], argv: Sequence[str] | None = None, *,
-                parser: argparse.ArgumentParser | None = None, grace_s: float = 3.0) -> int:
+def run_service(
+    service_cls: type[Service],
+    argv: Sequence[str] | None = None,
+    *,
+    parser: argparse.ArgumentParser | None = None,
+    grace_s: float = 3.0,
+) -> int:
     """Parse ``--config``, build the service and run it until SIGINT/SIGTERM. Returns the exit code.
 
     ``parser`` may add service-specific flags; the parsed namespace lands in ``params['_args']``.

@@ -69,8 +69,7 @@ class Trajectory:
         coeffs = _as_float_array(self.coeffs, "coeffs", 3)
         if coeffs.shape[0] != durations.shape[0]:
             raise ValueError(
-                f"coeffs: first axis ({coeffs.shape[0]}) must equal the number of durations "
-                f"({durations.shape[0]})"
+                f"coeffs: first axis ({coeffs.shape[0]}) must equal the number of durations ({durations.shape[0]})"
             )
         if coeffs.shape[1] < 1:
             raise ValueError("coeffs: dimension axis is empty")

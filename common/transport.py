@@ -28,11 +28,21 @@ from common.messages import Message
 log = logging.getLogger("lago.transport")
 M = TypeVar("M", bound=Message)
 
-__all__ = ["Transport", "TypedPublisher", "AsyncSubscription", "StampOrder", "ChunkOrder", "Refusal", "zenoh_config", "open_session"]
+__all__ = [
+    "Transport",
+    "TypedPublisher",
+    "AsyncSubscription",
+    "StampOrder",
+    "ChunkOrder",
+    "Refusal",
+    "zenoh_config",
+    "open_session",
+]
 
 
-def zenoh_config(zc: ZenohConfig, *, mode: str | None = None, listen: list[str] | None = None,
-                 connect: list[str] | None = None) -> zenoh.Config:
+def zenoh_config(
+    zc: ZenohConfig, *, mode: str | None = None, listen: list[str] | None = None, connect: list[str] | None = None
+) -> zenoh.Config:
     """Build a ``zenoh.Config`` from our typed settings (file first, then keys, then extras)."""
     conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
     mode = mode or zc.mode
@@ -105,8 +115,12 @@ class Refusal:
 
 
 _OLD, _DUPLICATE, _AHEAD = Refusal("old"), Refusal("duplicate"), Refusal("stamp_ahead")
-_EPISODE_AHEAD, _STEP_AHEAD, _ID_AHEAD, _LATE = (Refusal("episode_ahead"), Refusal("step_ahead"), Refusal("id_ahead"),
-                                                 Refusal("late"))
+_EPISODE_AHEAD, _STEP_AHEAD, _ID_AHEAD, _LATE = (
+    Refusal("episode_ahead"),
+    Refusal("step_ahead"),
+    Refusal("id_ahead"),
+    Refusal("late"),
+)
 
 
 class StampOrder:
@@ -131,8 +145,15 @@ class StampOrder:
     first), under the filter's lock. ``clock`` returns ns (tests pass a stepped one).
     """
 
-    def __init__(self, on_accept: Callable[[Any, Any], None] | None = None, *, max_lead_s: float = 1.0,
-                 resync_s: float = 0.5, resync_n: int = 3, clock: Callable[[], int] = time.monotonic_ns):
+    def __init__(
+        self,
+        on_accept: Callable[[Any, Any], None] | None = None,
+        *,
+        max_lead_s: float = 1.0,
+        resync_s: float = 0.5,
+        resync_n: int = 3,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ):
         self._lock = threading.Lock()
         self.newest: Any = None
         self._on_accept = on_accept
@@ -207,8 +228,9 @@ class ChunkOrder:
     restarted (its episodes and request ids begin again).
     """
 
-    def __init__(self, usable: int | None, state: Callable[[], Any] | None = None, *, step_lead: int = 64,
-                 id_lead: int = 2):
+    def __init__(
+        self, usable: int | None, state: Callable[[], Any] | None = None, *, step_lead: int = 64, id_lead: int = 2
+    ):
         self._lock = threading.Lock()
         self._usable = None if usable is None else int(usable)  # None: no lateness check
         self._state = state
@@ -246,9 +268,13 @@ class ChunkOrder:
         with self._lock:
             # the newest is forgotten once a state newer than it still does not confirm it (a
             # state that merely lagged the chunk is not evidence), and only for a chunk it does
-            if (st is not None and self._newest is not None and getattr(st, "stamp_ns", 0) > self._newest_state
-                    and not self._confirmed(self._newest, st.episode, last_id)
-                    and self._confirmed(key, st.episode, last_id)):
+            if (
+                st is not None
+                and self._newest is not None
+                and getattr(st, "stamp_ns", 0) > self._newest_state
+                and not self._confirmed(self._newest, st.episode, last_id)
+                and self._confirmed(key, st.episode, last_id)
+            ):
                 self._newest, self._stamps = None, set()
                 self.resyncs += 1
             if self._newest is not None:
@@ -360,8 +386,16 @@ class AsyncSubscription(Generic[M]):
 class Transport:
     """One Zenoh session of one service, bound to a robot id."""
 
-    def __init__(self, config: StackConfig | ZenohConfig, robot_id: str | None = None, service: str = "anon",
-                 *, mode: str | None = None, listen: list[str] | None = None, connect: list[str] | None = None):
+    def __init__(
+        self,
+        config: StackConfig | ZenohConfig,
+        robot_id: str | None = None,
+        service: str = "anon",
+        *,
+        mode: str | None = None,
+        listen: list[str] | None = None,
+        connect: list[str] | None = None,
+    ):
         zc = config.zenoh if isinstance(config, StackConfig) else config
         self.robot_id = robot_id or (config.robot_id if isinstance(config, StackConfig) else "r1")
         self.service = service
@@ -376,16 +410,18 @@ class Transport:
         return topic_key(self.robot_id, topic)
 
     # ------------------------------------------------------------------ publish
-    def publisher(self, msg_type: type[M], topic: str | None = None, *, express: bool = True,
-                  block: bool = False) -> TypedPublisher[M]:
+    def publisher(
+        self, msg_type: type[M], topic: str | None = None, *, express: bool = True, block: bool = False
+    ) -> TypedPublisher[M]:
         """A typed publisher; ``block=True`` waits for a congested route instead of dropping."""
         pub = TypedPublisher(self, msg_type, self.key(topic or msg_type.TOPIC), express=express, block=block)
         self._entities.append(pub)
         return pub
 
     # ------------------------------------------------------------------ subscribe
-    def _decoder(self, msg_type: type[M], deliver: Callable[[M], None], topic: str,
-                 accept: Callable[[M], bool] | None = None) -> Callable[[zenoh.Sample], None]:
+    def _decoder(
+        self, msg_type: type[M], deliver: Callable[[M], None], topic: str, accept: Callable[[M], bool] | None = None
+    ) -> Callable[[zenoh.Sample], None]:
         counters = self.counters
         put = zenoh.SampleKind.PUT
         rx, rejected, errors = f"rx/{topic}", f"rejected/{topic}", f"handler_errors/{topic}"
@@ -409,8 +445,13 @@ class Transport:
                 return
             except Exception as exc:  # a decoder gap must cost one payload, never the callback thread
                 counters.inc(rejected)
-                self._log_limited(str(sample.key_expr), "rejected payload on %s: %s: %s", str(sample.key_expr),
-                                  type(exc).__name__, exc)
+                self._log_limited(
+                    str(sample.key_expr),
+                    "rejected payload on %s: %s: %s",
+                    str(sample.key_expr),
+                    type(exc).__name__,
+                    exc,
+                )
                 return
             if msg.robot_id != robot_id:
                 counters.inc(rejected)
@@ -448,8 +489,13 @@ class Transport:
             self._log_times[key] = now
             log.warning(fmt, *args)
 
-    def subscribe(self, msg_type: type[M], callback: Callable[[M], None], topic: str | None = None,
-                  accept: Callable[[M], bool] | None = None) -> Any:
+    def subscribe(
+        self,
+        msg_type: type[M],
+        callback: Callable[[M], None],
+        topic: str | None = None,
+        accept: Callable[[M], bool] | None = None,
+    ) -> Any:
         """Call ``callback(msg)`` on Zenoh's thread for each valid message (keep it short, never block).
 
         ``accept(msg)``, when given, runs first on the same thread; a message it refuses (a falsy
@@ -461,9 +507,16 @@ class Transport:
         self._entities.append(sub)
         return sub
 
-    def subscribe_async(self, msg_type: type[M], loop: asyncio.AbstractEventLoop | None = None, topic: str | None = None,
-                        *, maxsize: int = 64, latest_only: bool | None = None,
-                        accept: Callable[[M], bool] | None = None) -> AsyncSubscription[M]:
+    def subscribe_async(
+        self,
+        msg_type: type[M],
+        loop: asyncio.AbstractEventLoop | None = None,
+        topic: str | None = None,
+        *,
+        maxsize: int = 64,
+        latest_only: bool | None = None,
+        accept: Callable[[M], bool] | None = None,
+    ) -> AsyncSubscription[M]:
         t = topic or msg_type.TOPIC
         loop = loop or asyncio.get_running_loop()
         latest = msg_type.LATEST_ONLY if latest_only is None else latest_only

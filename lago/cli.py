@@ -78,9 +78,11 @@ def serve(argv: Sequence[str] | None = None) -> int:
 def bench(argv: Sequence[str] | None = None) -> int:
     argv = list(argv or [])
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHES:
-        print("usage: lago bench {" + ",".join(BENCHES) + "} [--json] [--config FILE] [--param SERVICE.KEY=VALUE] "
-              "[options]\n\nEach measures the stack file's deployed configuration unless told otherwise; "
-              "lago bench NAME --help for each.")
+        print(
+            "usage: lago bench {" + ",".join(BENCHES) + "} [--json] [--config FILE] [--param SERVICE.KEY=VALUE] "
+            "[options]\n\nEach measures the stack file's deployed configuration unless told otherwise; "
+            "lago bench NAME --help for each."
+        )
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     return int(_load(BENCHES[argv[0]])(argv[1:]) or 0)
 

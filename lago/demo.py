@@ -47,11 +47,23 @@ def full_demo(args: argparse.Namespace) -> int:
 
     run_dir = ROOT / "runs" / "demo"
     run_dir.mkdir(parents=True, exist_ok=True)
-    spec = EvalSpec(task=args.task, checkpoint=args.checkpoint or str(DEFAULT_CHECKPOINT), planner="goal", refiner="on",
-                    clock=args.clock, episodes=args.episodes, seed=2000, obstacles=True, name="demo",
-                    record=None if args.no_video else str(run_dir / "demo.mp4"))
-    print(f"LAGO demo: {spec.task} with unseen obstacles, {spec.episodes} episodes, {spec.clock} clock, "
-          f"checkpoint {Path(spec.checkpoint).name}; stack output in runs/demo/stack.log", flush=True)
+    spec = EvalSpec(
+        task=args.task,
+        checkpoint=args.checkpoint or str(DEFAULT_CHECKPOINT),
+        planner="goal",
+        refiner="on",
+        clock=args.clock,
+        episodes=args.episodes,
+        seed=2000,
+        obstacles=True,
+        name="demo",
+        record=None if args.no_video else str(run_dir / "demo.mp4"),
+    )
+    print(
+        f"LAGO demo: {spec.task} with unseen obstacles, {spec.episodes} episodes, {spec.clock} clock, "
+        f"checkpoint {Path(spec.checkpoint).name}; stack output in runs/demo/stack.log",
+        flush=True,
+    )
     try:
         agg, _, out = run_eval(spec, ROOT / "runs", live=True, command="lago demo")
     except (FileNotFoundError, RuntimeError) as exc:
@@ -90,7 +102,11 @@ def report_lines(run_dir: Path, record: str | Path | None, episodes: int) -> lis
     run_dir = Path(run_dir)
     lines = []
     summary = run_dir / "summary.md"
-    lines.append(f"summary: {_shown(summary)}" if summary.exists() else f"summary: not written (see {_shown(run_dir / 'stack.log')})")
+    lines.append(
+        f"summary: {_shown(summary)}"
+        if summary.exists()
+        else f"summary: not written (see {_shown(run_dir / 'stack.log')})"
+    )
     plots = sorted(run_dir.glob("*.png"))
     if plots:
         lines.append("plots: " + ", ".join(_shown(q) for q in plots))
@@ -102,7 +118,9 @@ def report_lines(run_dir: Path, record: str | Path | None, episodes: int) -> lis
     if there:
         lines.append("video: " + ", ".join(_shown(v) for v in there))
     if len(there) < len(videos):
-        lines.append(f"video: {len(videos) - len(there)} of {len(videos)} not written (see {_shown(run_dir / 'stack.log')})")
+        lines.append(
+            f"video: {len(videos) - len(there)} of {len(videos)} not written (see {_shown(run_dir / 'stack.log')})"
+        )
     return lines
 
 

@@ -40,8 +40,9 @@ class ProcSpec:
     env: dict[str, str] = field(default_factory=dict)
 
 
-def stack_commands(cfg: StackConfig, config_path: str | None, only: Sequence[str] | None = None,
-                   router: bool | None = None) -> list[ProcSpec]:
+def stack_commands(
+    cfg: StackConfig, config_path: str | None, only: Sequence[str] | None = None, router: bool | None = None
+) -> list[ProcSpec]:
     """The processes of the stack, in start order, as ``lago`` sub-command argument lists."""
     cfg_args = ["--config", str(config_path)] if config_path else []
     specs: list[ProcSpec] = []
@@ -69,17 +70,30 @@ class Child:
     def start(self) -> None:
         # one BLAS thread per process: on a small machine BLAS thread pools in every service fight
         # over the same cores (scipy's L-BFGS went from ~7 ms to ~170 ms per plan)
-        env = {"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **os.environ, **self.spec.env, "PYTHONUNBUFFERED": "1"}
+        env = {
+            "OPENBLAS_NUM_THREADS": "1",
+            "MKL_NUM_THREADS": "1",
+            **os.environ,
+            **self.spec.env,
+            "PYTHONUNBUFFERED": "1",
+        }
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "lago.cli", *self.spec.argv],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            text=True, bufsize=1, env=env, start_new_session=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+            env=env,
+            start_new_session=True,
         )
         self.started_at = time.monotonic()
         threading.Thread(target=self._pump, args=(self.proc,), daemon=True).start()
 
     def _pump(self, proc: subprocess.Popen[str]) -> None:
-        prefix = f"\x1b[3{self.color}m{self.spec.name:>12}\x1b[0m | " if self.out.isatty() else f"{self.spec.name:>12} | "
+        prefix = (
+            f"\x1b[3{self.color}m{self.spec.name:>12}\x1b[0m | " if self.out.isatty() else f"{self.spec.name:>12} | "
+        )
         assert proc.stdout is not None
         for line in proc.stdout:
             self.out.write(prefix + line)
@@ -122,8 +136,15 @@ def wait_for_port(endpoint: str, timeout: float) -> bool:
 class Launcher:
     """Runs a set of processes, restarting crashed ones, until asked to stop."""
 
-    def __init__(self, specs: list[ProcSpec], router_listen: list[str] | None = None, out: IO[str] | None = None,
-                 max_backoff: float = 10.0, exit_with: str | None = None, min_backoff: float = 0.5):
+    def __init__(
+        self,
+        specs: list[ProcSpec],
+        router_listen: list[str] | None = None,
+        out: IO[str] | None = None,
+        max_backoff: float = 10.0,
+        exit_with: str | None = None,
+        min_backoff: float = 0.5,
+    ):
         # min_backoff: the wait before the first restart of a crashed process (it doubles per crash
         # up to max_backoff and is forgotten after 30 s of health)
         if not (0.0 < min_backoff <= max_backoff):
@@ -236,7 +257,10 @@ class Launcher:
         if not any(c.alive() for c in self.children):
             return
         # services first, so they close their sessions while the router still runs
-        for group in ([c for c in self.children if c.spec.name != ROUTER], [c for c in self.children if c.spec.name == ROUTER]):
+        for group in (
+            [c for c in self.children if c.spec.name != ROUTER],
+            [c for c in self.children if c.spec.name == ROUTER],
+        ):
             for c in group:
                 c.signal(signal.SIGTERM)
             deadline = time.monotonic() + timeout
@@ -266,8 +290,9 @@ def open_probe(cfg: StackConfig, name: str, launcher: Launcher, timeout_s: float
         return None
 
 
-def clear_fault(cfg: StackConfig, operator: str, note: str = "", timeout_s: float = 10.0,
-                out: IO[str] | None = None) -> int:
+def clear_fault(
+    cfg: StackConfig, operator: str, note: str = "", timeout_s: float = 10.0, out: IO[str] | None = None
+) -> int:
     """Ask robot_sim to clear its latched driver fault; 0 once it reports the latch clear.
 
     Returns 0 (cleared, or nothing was latched), 1 (no answer from robot_sim within

@@ -92,8 +92,9 @@ def plot(samples: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def run_soak(minutes: float, interval_s: float, out_json: Path, out_png: Path, checkpoint: str | None,
-             progress: bool = True) -> dict:
+def run_soak(
+    minutes: float, interval_s: float, out_json: Path, out_png: Path, checkpoint: str | None, progress: bool = True
+) -> dict:
     from tqdm import tqdm
 
     from common.config import load_config
@@ -110,17 +111,22 @@ def run_soak(minutes: float, interval_s: float, out_json: Path, out_png: Path, c
     samples: list[dict] = []
     duration = minutes * 60.0
     with open(work / "stack.log", "w") as out:
-        launcher = Launcher(stack_commands(cfg, str(cfg_path)), router_listen=cfg.router.listen, out=out,
-                            exit_with="robot_sim")
+        launcher = Launcher(
+            stack_commands(cfg, str(cfg_path)), router_listen=cfg.router.listen, out=out, exit_with="robot_sim"
+        )
         with launcher.background() as th:
             t0 = time.monotonic()
             bar = tqdm(total=int(duration), unit="s", desc="soak", file=sys.stderr, disable=not progress)
             shown = 0
             while th.is_alive() and not launcher.interrupted.is_set():
                 now = time.monotonic() - t0
-                samples.append({"t_s": round(now, 2),
-                                "rss_mb": {c.spec.name: rss_mb(c.pid if c.alive() else None) for c in launcher.children},
-                                "pids": {c.spec.name: c.pid for c in launcher.children}})
+                samples.append(
+                    {
+                        "t_s": round(now, 2),
+                        "rss_mb": {c.spec.name: rss_mb(c.pid if c.alive() else None) for c in launcher.children},
+                        "pids": {c.spec.name: c.pid for c in launcher.children},
+                    }
+                )
                 if now >= duration:
                     break
                 step = min(interval_s, duration - now)
@@ -146,20 +152,31 @@ def run_soak(minutes: float, interval_s: float, out_json: Path, out_png: Path, c
             continue
         # start = the first sample after the service is fully up (inference loads its model)
         warm = [v for t, v in vals if t >= min(30.0, wall / 4)] or [v for _, v in vals]
-        per[name] = {"rss_start_mb": round(warm[0], 1), "rss_end_mb": round(vals[-1][1], 1),
-                     "growth_mb": round(vals[-1][1] - warm[0], 1), "rss_max_mb": round(max(v for _, v in vals), 1),
-                     "restarts": restarts.get(name, 0)}
+        per[name] = {
+            "rss_start_mb": round(warm[0], 1),
+            "rss_end_mb": round(vals[-1][1], 1),
+            "growth_mb": round(vals[-1][1] - warm[0], 1),
+            "rss_max_mb": round(max(v for _, v in vals), 1),
+            "restarts": restarts.get(name, 0),
+        }
     n_eps, events, ticks = starvation(ep_dir) if ep_dir.exists() else (0, 0, 0)
     err = period_errors(ep_dir, 1.0 / cfg.timing.control_hz) if ep_dir.exists() else np.zeros(0)
     report = {
-        "minutes": minutes, "wall_s": wall, "sample_interval_s": interval_s, "episodes": n_eps,
+        "minutes": minutes,
+        "wall_s": wall,
+        "sample_interval_s": interval_s,
+        "episodes": n_eps,
         "services": per,
-        "starvation_events": events, "starvation_ticks": ticks,
-        "period_error_ms": {"n": int(err.size),
-                            "p50": None if not err.size else round(float(np.percentile(err, 50)) * 1e3, 3),
-                            "p99": None if not err.size else round(float(np.percentile(err, 99)) * 1e3, 3),
-                            "max": None if not err.size else round(float(err.max()) * 1e3, 3)},
-        "samples": samples, "stack_dir": str(work),
+        "starvation_events": events,
+        "starvation_ticks": ticks,
+        "period_error_ms": {
+            "n": int(err.size),
+            "p50": None if not err.size else round(float(np.percentile(err, 50)) * 1e3, 3),
+            "p99": None if not err.size else round(float(np.percentile(err, 99)) * 1e3, 3),
+            "max": None if not err.size else round(float(err.max()) * 1e3, 3),
+        },
+        "samples": samples,
+        "stack_dir": str(work),
     }
     out_json.parent.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(report, indent=1))
@@ -189,11 +206,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps(summary))
     else:
         for name, s in rep["services"].items():
-            print(f"{name:>10}: RSS {s['rss_start_mb']:.1f} -> {s['rss_end_mb']:.1f} MB ({s['growth_mb']:+.1f}), "
-                  f"restarts {s['restarts']}")
+            print(
+                f"{name:>10}: RSS {s['rss_start_mb']:.1f} -> {s['rss_end_mb']:.1f} MB ({s['growth_mb']:+.1f}), "
+                f"restarts {s['restarts']}"
+            )
         pe = rep["period_error_ms"]
-        print(f"episodes {rep['episodes']}, starvation {rep['starvation_events']} events / {rep['starvation_ticks']} ticks, "
-              f"period error p50 {pe['p50']} ms p99 {pe['p99']} ms")
+        print(
+            f"episodes {rep['episodes']}, starvation {rep['starvation_events']} events / {rep['starvation_ticks']} ticks, "
+            f"period error p50 {pe['p50']} ms p99 {pe['p99']} ms"
+        )
         print(f"report: {args.out}, plot: {args.plot}")
     return 0
 

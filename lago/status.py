@@ -68,14 +68,21 @@ def snapshot(config_path: str | None = None, wait_s: float = 1.2) -> dict[str, d
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="lago status", description="List live services (liveliness tokens; the router "
-                                "when this client reaches it) and their telemetry. With --service, exit 0 if that service "
-                                "is alive and 1 otherwise (the docker-compose healthcheck). Exits 1 when no router answers "
-                                "within 5 s.")
+    p = argparse.ArgumentParser(
+        prog="lago status",
+        description="List live services (liveliness tokens; the router "
+        "when this client reaches it) and their telemetry. With --service, exit 0 if that service "
+        "is alive and 1 otherwise (the docker-compose healthcheck). Exits 1 when no router answers "
+        "within 5 s.",
+    )
     p.add_argument("--config", help="stack config (default: $LAGO_CONFIG or config/stack.yaml)")
     p.add_argument("--service", help="check one service only (e.g. planner, or router)")
-    p.add_argument("--wait", type=float, default=1.2,
-                   help="seconds to collect telemetry (default 1.2; --service checks liveliness only)")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=1.2,
+        help="seconds to collect telemetry (default 1.2; --service checks liveliness only)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
     if not (args.wait >= 0):
@@ -120,10 +127,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 def watchdog_line(tele: dict) -> str:
     """The executor's driver watchdog from robot_sim's telemetry: per driver call p50/p99, the
     over-budget count, and a latched fault; "" for a service without one."""
-    lat = {k[len("driver_"):]: v for k, v in (tele.get("latency") or {}).items() if k.startswith("driver_")}
+    lat = {k[len("driver_") :]: v for k, v in (tele.get("latency") or {}).items() if k.startswith("driver_")}
     if not lat:
         return ""
     calls = ", ".join(f"{c} {v['p50_ms']:.2f}/{v['p99_ms']:.2f}ms" for c, v in sorted(lat.items()))
     over = (tele.get("counters") or {}).get("driver_over_budget", 0)
     latched = (tele.get("gauges") or {}).get("fault_latched", 0.0) > 0
-    return f"driver watchdog (p50/p99): {calls}; over budget {over}" + ("; FAULT LATCHED (lago clear-fault)" if latched else "")
+    return f"driver watchdog (p50/p99): {calls}; over budget {over}" + (
+        "; FAULT LATCHED (lago clear-fault)" if latched else ""
+    )

@@ -32,8 +32,18 @@ class Talker(Service):
             actions[:, 1] = 0.1 * np.cos(t)
             actions[:, 2] = 0.2
             actions[:, 3], actions[:, 7], actions[:, 9] = 1.0, 1.0, 1.0
-            pub.put(PolicyChunk(request_id=k, episode=0, obs_step=k, actions=actions, goal=actions[-1, :3].copy(),
-                                variant="demo", model_id="demo", inference_ms=0.0))
+            pub.put(
+                PolicyChunk(
+                    request_id=k,
+                    episode=0,
+                    obs_step=k,
+                    actions=actions,
+                    goal=actions[-1, :3].copy(),
+                    variant="demo",
+                    model_id="demo",
+                    inference_ms=0.0,
+                )
+            )
             k += 1
             try:
                 await asyncio.wait_for(ctx.stopping.wait(), 1.0 / rate)
@@ -58,8 +68,12 @@ class Listener(Service):
                 ctx.latency.add("transport", ms)
             if time.monotonic() - last >= 1.0:
                 if lat:
-                    log.info("received %d chunks/s, one-way latency p50 %.3f ms (last request %d)",
-                             n, float(np.median(lat)), msg.request_id if msg else -1)
+                    log.info(
+                        "received %d chunks/s, one-way latency p50 %.3f ms (last request %d)",
+                        n,
+                        float(np.median(lat)),
+                        msg.request_id if msg else -1,
+                    )
                 else:
                     log.info("waiting for chunks on %s", ctx.transport.key(PolicyChunk.TOPIC))
                 n, lat, last = 0, [], time.monotonic()

@@ -36,8 +36,17 @@ USERS: tuple[str, ...] = (*SERVICES, MONITOR, OPERATOR)
 #: restarts the robot: one sender (operator), one receiver (robot_sim)
 CLEAR_FAULT = "control/clear_fault"
 #: every topic (lago/<robot>/<topic>) but telemetry/<service>
-TOPICS: tuple[str, ...] = ("policy/request", "chunk/policy", "chunk/planned", "chunk/exec", "exec/state", "scene",
-                           "episode", "fault", CLEAR_FAULT)
+TOPICS: tuple[str, ...] = (
+    "policy/request",
+    "chunk/policy",
+    "chunk/planned",
+    "chunk/exec",
+    "exec/state",
+    "scene",
+    "episode",
+    "fault",
+    CLEAR_FAULT,
+)
 #: who publishes what, besides each service's telemetry/<service> (the services' publishers)
 OUTPUTS: dict[str, tuple[str, ...]] = {
     "robot_sim": ("policy/request", "exec/state", "scene", "episode", "fault"),
@@ -89,8 +98,15 @@ def build(robots: Sequence[str] = ("*",)) -> dict:
     robots = _check(robots)
     # a client sends a put only once it knows of a matching subscriber: announcing every LAGO
     # subscription to every user lets even a denied put reach the router, whose check drops it
-    rules = [_rule("see_subscribers", ["egress"], ["declare_subscriber"], ["lago/*/**"],
-                   "every user learns which keys have subscribers, so its puts reach the router's check")]
+    rules = [
+        _rule(
+            "see_subscribers",
+            ["egress"],
+            ["declare_subscriber"],
+            ["lago/*/**"],
+            "every user learns which keys have subscribers, so its puts reach the router's check",
+        )
+    ]
     subjects = [{"id": "lago_users", "usernames": [user_name(u, r) for r in robots for u in USERS]}]
     policies = [{"rules": ["see_subscribers"], "subjects": ["lago_users"]}]
     for robot in robots:
@@ -103,32 +119,79 @@ def build(robots: Sequence[str] = ("*",)) -> dict:
         # reading: a subscriber may be declared anywhere under lago/<robot>; what the router
         # delivers to it is the egress put rule of each user below
         rules += [
-            _rule(f"{tag}declare_subscriber", ["ingress"], ["declare_subscriber"], [key("**")],
-                  f"subscribe{here}: what a subscriber receives is up to the deliver rules"),
-            _rule(f"{tag}watch_liveliness", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"],
-                  [key("alive/*")], f"watch and query which services are alive{here}"),
-            _rule(f"{tag}deliver_liveliness", ["egress"], ["liveliness_token"], [key("alive/*")],
-                  f"the router passes the (accepted) tokens on to the watchers{here}"),
+            _rule(
+                f"{tag}declare_subscriber",
+                ["ingress"],
+                ["declare_subscriber"],
+                [key("**")],
+                f"subscribe{here}: what a subscriber receives is up to the deliver rules",
+            ),
+            _rule(
+                f"{tag}watch_liveliness",
+                ["ingress"],
+                ["declare_liveliness_subscriber", "liveliness_query"],
+                [key("alive/*")],
+                f"watch and query which services are alive{here}",
+            ),
+            _rule(
+                f"{tag}deliver_liveliness",
+                ["egress"],
+                ["liveliness_token"],
+                [key("alive/*")],
+                f"the router passes the (accepted) tokens on to the watchers{here}",
+            ),
         ]
         subjects.append({"id": f"{tag}watchers", "usernames": [user_name(u, robot) for u in WATCHERS]})
-        policies.append({"rules": [f"{tag}declare_subscriber", f"{tag}watch_liveliness", f"{tag}deliver_liveliness"],
-                         "subjects": [f"{tag}watchers"]})
+        policies.append(
+            {
+                "rules": [f"{tag}declare_subscriber", f"{tag}watch_liveliness", f"{tag}deliver_liveliness"],
+                "subjects": [f"{tag}watchers"],
+            }
+        )
         for user in USERS:
             own = []
             if publishes(user):
-                rules.append(_rule(f"{tag}{user}_publish", ["ingress"], ["put"], [key(t) for t in publishes(user)],
-                                   f"{user} publishes{here}"))
+                rules.append(
+                    _rule(
+                        f"{tag}{user}_publish",
+                        ["ingress"],
+                        ["put"],
+                        [key(t) for t in publishes(user)],
+                        f"{user} publishes{here}",
+                    )
+                )
                 own.append(f"{tag}{user}_publish")
             if user in SERVICES:
-                rules.append(_rule(f"{tag}{user}_token", ["ingress"], ["liveliness_token"], [key(f"alive/{user}")],
-                                   f"{user}'s own liveliness token, no other{here}"))
+                rules.append(
+                    _rule(
+                        f"{tag}{user}_token",
+                        ["ingress"],
+                        ["liveliness_token"],
+                        [key(f"alive/{user}")],
+                        f"{user}'s own liveliness token, no other{here}",
+                    )
+                )
                 own.append(f"{tag}{user}_token")
             if user == OPERATOR:  # the services may subscribe anywhere (above); the operator only here
-                rules.append(_rule(f"{tag}{user}_subscribe", ["ingress"], ["declare_subscriber"],
-                                   [key(t) for t in READS[user]], f"{user} subscribes{here}"))
+                rules.append(
+                    _rule(
+                        f"{tag}{user}_subscribe",
+                        ["ingress"],
+                        ["declare_subscriber"],
+                        [key(t) for t in READS[user]],
+                        f"{user} subscribes{here}",
+                    )
+                )
                 own.append(f"{tag}{user}_subscribe")
-            rules.append(_rule(f"{tag}{user}_deliver", ["egress"], ["put"], [key(t) for t in READS[user]],
-                               f"the router delivers to {user}{here}"))
+            rules.append(
+                _rule(
+                    f"{tag}{user}_deliver",
+                    ["egress"],
+                    ["put"],
+                    [key(t) for t in READS[user]],
+                    f"the router delivers to {user}{here}",
+                )
+            )
             own.append(f"{tag}{user}_deliver")
             subjects.append({"id": f"{tag}{user}", "usernames": [user_name(user, robot)]})
             policies.append({"rules": own, "subjects": [f"{tag}{user}"]})
@@ -146,9 +209,11 @@ def _table() -> list[str]:
             read = f"every topic but {CLEAR_FAULT}"
         else:
             read = ", ".join(READS[u]) + " only"
-        text = (f"publishes {', '.join(publishes(u)) or 'nothing'}; "
-                f"{f'token alive/{u}' if u in SERVICES else 'no token'}; receives {read}"
-                f"{'' if u in WATCHERS else '; no liveliness'}")
+        text = (
+            f"publishes {', '.join(publishes(u)) or 'nothing'}; "
+            f"{f'token alive/{u}' if u in SERVICES else 'no token'}; receives {read}"
+            f"{'' if u in WATCHERS else '; no liveliness'}"
+        )
         out += textwrap.wrap(text, 96, initial_indent=f"//   {u:<10} ", subsequent_indent="//" + " " * 14)
     return out
 
@@ -156,15 +221,19 @@ def _table() -> list[str]:
 def header(robots: Sequence[str]) -> str:
     robots = _check(robots)
     if robots == ["*"]:
-        scope = ["// Robot ids: these rules match every robot id (lago/*/...), so each user may act on any robot.",
-                 "// Zenoh cannot tie a rule's key to the sender's user. To keep robots apart, give each robot's",
-                 "// services their own user names and rules:",
-                 "//   python scripts/acl_config.py r1 r2 -o acl_fleet.json5",
-                 "// writes users <service>@<robot_id> (inference@r1, ...) with rules on lago/<robot_id>/... only."]
+        scope = [
+            "// Robot ids: these rules match every robot id (lago/*/...), so each user may act on any robot.",
+            "// Zenoh cannot tie a rule's key to the sender's user. To keep robots apart, give each robot's",
+            "// services their own user names and rules:",
+            "//   python scripts/acl_config.py r1 r2 -o acl_fleet.json5",
+            "// writes users <service>@<robot_id> (inference@r1, ...) with rules on lago/<robot_id>/... only.",
+        ]
     else:
-        scope = [f"// Robot ids: {', '.join(robots)}. Users are <service>@<robot_id> (inference@{robots[0]}, ...), and",
-                 "// each one's rules name lago/<robot_id>/... only: no user may publish, receive or declare a",
-                 "// token on another robot's keys (it only learns which of them have subscribers)."]
+        scope = [
+            f"// Robot ids: {', '.join(robots)}. Users are <service>@<robot_id> (inference@{robots[0]}, ...), and",
+            "// each one's rules name lago/<robot_id>/... only: no user may publish, receive or declare a",
+            "// token on another robot's keys (it only learns which of them have subscribers).",
+        ]
     lines = [
         "// Router config with access control: least privilege, default deny. Written by",
         f"// scripts/acl_config.py{'' if robots == ['*'] else ' ' + ' '.join(robots)}; change the script's tables and "
@@ -211,15 +280,28 @@ def render(robots: Sequence[str] = ("*",), dictionary_file: str = "certs/usrpwd.
     """The whole router config file, as JSON5 text."""
     acl = build(robots)
     j = json.dumps
-    out = [header(robots).rstrip("\n"), "{",
-           "  transport: {", "    auth: {", "      usrpwd: {", f"        dictionary_file: {j(dictionary_file)},",
-           "      },", "    },", "  },",
-           "  access_control: {", "    enabled: true,", '    default_permission: "deny",', "    rules: ["]
+    out = [
+        header(robots).rstrip("\n"),
+        "{",
+        "  transport: {",
+        "    auth: {",
+        "      usrpwd: {",
+        f"        dictionary_file: {j(dictionary_file)},",
+        "      },",
+        "    },",
+        "  },",
+        "  access_control: {",
+        "    enabled: true,",
+        '    default_permission: "deny",',
+        "    rules: [",
+    ]
     for r in acl["rules"]:
         out += textwrap.wrap(r["note"], 96, initial_indent="      // ", subsequent_indent="      // ")
-        out += [f"      {{ id: {j(r['id'])}, permission: \"allow\", flows: {j(r['flows'])},",
-                f"        messages: {j(r['messages'])},",
-                *_wrapped("        key_exprs: [", [j(k) for k in r["key_exprs"]], "] },")]
+        out += [
+            f'      {{ id: {j(r["id"])}, permission: "allow", flows: {j(r["flows"])},',
+            f"        messages: {j(r['messages'])},",
+            *_wrapped("        key_exprs: [", [j(k) for k in r["key_exprs"]], "] },"),
+        ]
     out += ["    ],", "    subjects: ["]
     for sub in acl["subjects"]:
         out += _wrapped(f"      {{ id: {j(sub['id'])}, usernames: [", [j(u) for u in sub["usernames"]], "] },")
@@ -232,8 +314,9 @@ def render(robots: Sequence[str] = ("*",), dictionary_file: str = "certs/usrpwd.
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Write the Zenoh router's ACL config for the given robot ids.")
-    ap.add_argument("robots", nargs="*", default=["*"],
-                    help="robot ids (default: *, every robot id with the plain user names)")
+    ap.add_argument(
+        "robots", nargs="*", default=["*"], help="robot ids (default: *, every robot id with the plain user names)"
+    )
     ap.add_argument("-o", "--out", help="write here (default: stdout)")
     ap.add_argument("--dictionary-file", default="certs/usrpwd.txt", help="the user/password dictionary's path")
     args = ap.parse_args(argv)

@@ -58,7 +58,7 @@ def hostile_plan(kind: str, rng: np.random.Generator, n_steps: int, lo, hi, v_ma
             hold = int(rng.integers(8, 20))
             seg = a + np.outer(np.arange(hold) * DEFAULT_TIMING.dt, vel)
         m = min(hold, n_steps - k)
-        out[k:k + m] = seg[:m]
+        out[k : k + m] = seg[:m]
         k += m
     return out
 
@@ -114,8 +114,17 @@ def run_episode(sim: SimRobot, cfg: ExecutorConfig, kind: str, seed: int, second
     return {"cmd": max(worst_cmd, 0.0), "ee": worst_ee, "where": where}
 
 
-def measure(a_face, per_joint_clip: bool, seeds, seconds: float, kinds=KINDS, task="pick_place",
-            close_decel: float | None = None, margin: float | None = None, feedforward: bool = True) -> dict:
+def measure(
+    a_face,
+    per_joint_clip: bool,
+    seeds,
+    seconds: float,
+    kinds=KINDS,
+    task="pick_place",
+    close_decel: float | None = None,
+    margin: float | None = None,
+    feedforward: bool = True,
+) -> dict:
     """{kind: (worst measured TCP distance outside, worst command distance outside, seed)}."""
     upd = {"a_face": DEFAULT_LIMITS.a_max if a_face is None else a_face}
     if margin is not None:
@@ -149,11 +158,16 @@ def measure(a_face, per_joint_clip: bool, seeds, seconds: float, kinds=KINDS, ta
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--a-face", default=None,
-                    help="face braking deceleration, m/s^2 ('none': a_max; default: limits.a_face)")
+    ap.add_argument(
+        "--a-face", default=None, help="face braking deceleration, m/s^2 ('none': a_max; default: limits.a_face)"
+    )
     ap.add_argument("--per-joint-clip", action="store_true", help="the old arm: each joint's step clipped alone")
-    ap.add_argument("--close-decel", type=float, default=None,
-                    help="the arm's ArmConfig.max_tcp_close_decel, m/s^2 (1e9: off; default: ArmConfig's)")
+    ap.add_argument(
+        "--close-decel",
+        type=float,
+        default=None,
+        help="the arm's ArmConfig.max_tcp_close_decel, m/s^2 (1e9: off; default: ArmConfig's)",
+    )
     ap.add_argument("--margin", type=float, default=None, help="limits.face_margin, m (default: the shipped one)")
     ap.add_argument("--no-feedforward", action="store_true", help="the arm without its inertia feed-forward")
     ap.add_argument("--seeds", type=int, default=10)
@@ -166,12 +180,21 @@ def main(argv=None) -> int:
     else:
         a_face = float(args.a_face)
     t0 = time.monotonic()
-    res = measure(a_face, args.per_joint_clip, range(args.seeds), args.seconds, close_decel=args.close_decel,
-                  margin=args.margin, feedforward=not args.no_feedforward)
+    res = measure(
+        a_face,
+        args.per_joint_clip,
+        range(args.seeds),
+        args.seconds,
+        close_decel=args.close_decel,
+        margin=args.margin,
+        feedforward=not args.no_feedforward,
+    )
     cd = arm_mod.ArmConfig().max_tcp_close_decel if args.close_decel is None else args.close_decel
-    print(f"arm: {'per-joint clip' if args.per_joint_clip else 'whole step scaled'}, close decel {cd:g}, "
-          f"inertia feed-forward {'off' if args.no_feedforward else 'on'}, "
-          f"a_face: {'a_max' if a_face is None else a_face}, margin {args.margin}, {args.seeds} seeds x {args.seconds:g} s per kind")
+    print(
+        f"arm: {'per-joint clip' if args.per_joint_clip else 'whole step scaled'}, close decel {cd:g}, "
+        f"inertia feed-forward {'off' if args.no_feedforward else 'on'}, "
+        f"a_face: {'a_max' if a_face is None else a_face}, margin {args.margin}, {args.seeds} seeds x {args.seconds:g} s per kind"
+    )
     for kind, (ee, cmd, seed) in res.items():
         print(f"  {kind:8s} TCP outside {ee * 1000:7.2f} mm (seed {seed}), command outside {cmd * 1000:.3f} mm")
     print(f"  worst TCP outside {max(r[0] for r in res.values()) * 1000:.2f} mm  ({time.monotonic() - t0:.0f} s)")
@@ -180,4 +203,3 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-

@@ -54,8 +54,9 @@ def router():
     from lago.launcher import wait_for_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(lago_cmd("router", "--listen", endpoint), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        lago_cmd("router", "--listen", endpoint), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     assert wait_for_port(endpoint, 15.0), "router did not start"
     yield endpoint
     proc.terminate()
@@ -72,8 +73,13 @@ def stack_file(tmp_path):
     def make(endpoint: str, services: dict | None = None, **extra) -> Path:
         import yaml
 
-        cfg = {"robot_id": "t1", "zenoh": {"mode": "client", "connect": [endpoint]},
-               "router": {"listen": [endpoint]}, "services": services or {}, **extra}
+        cfg = {
+            "robot_id": "t1",
+            "zenoh": {"mode": "client", "connect": [endpoint]},
+            "router": {"listen": [endpoint]},
+            "services": services or {},
+            **extra,
+        }
         p = tmp_path / "stack.yaml"
         p.write_text(yaml.safe_dump(cfg))
         return p
@@ -100,15 +106,22 @@ class ServiceProc:
         from common.transport import Transport
 
         self.name = name
-        self.proc = subprocess.Popen(lago_cmd("serve", name, "--config", str(cfg_path)), cwd=ROOT,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                     env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+        self.proc = subprocess.Popen(
+            lago_cmd("serve", name, "--config", str(cfg_path)),
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
+        )
         self.probe = Transport(ZenohConfig(connect=[endpoint]), robot_id="t1", service="probe")
         self.telemetry: list = []
         self.probe.subscribe(Telemetry, self.telemetry.append, topic=f"telemetry/{name}")
 
     def wait_up(self, timeout: float = 60) -> None:
-        assert wait_until(lambda: bool(self.telemetry) or self.proc.poll() is not None, timeout), f"{self.name} did not start"
+        assert wait_until(lambda: bool(self.telemetry) or self.proc.poll() is not None, timeout), (
+            f"{self.name} did not start"
+        )
         assert self.proc.poll() is None, f"{self.name} exited: {self.proc.stderr.read()[-2000:]}"
 
     def counter(self, key: str) -> int:

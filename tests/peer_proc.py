@@ -41,7 +41,11 @@ def main() -> None:
                     cv.wait(0.05)
                     items, outbox[:] = list(outbox), []
                 for m in items:
-                    d = {k: getattr(m, k) for k in PolicyChunk.model_fields if k not in ("schema_version", "robot_id", "seq", "stamp_ns")}
+                    d = {
+                        k: getattr(m, k)
+                        for k in PolicyChunk.model_fields
+                        if k not in ("schema_version", "robot_id", "seq", "stamp_ns")
+                    }
                     pub.put(PlannedChunk(**d, source="planner", trigger="echo", plan_ms=0.0))
         else:
             t.declare_alive("victim")

@@ -11,8 +11,20 @@ from hypothesis.extra.numpy import arrays
 
 from common.codec import DecodeError, decode, encode
 from common.messages import (
-    TOPICS, ClearFault, EpisodeEvent, ExecChunk, ExecState, FaultStatus, LatencyStats, Obstacle, PlannedChunk,
-    PolicyChunk, PolicyRequest, Scene, Telemetry, TrajectoryMsg,
+    TOPICS,
+    ClearFault,
+    EpisodeEvent,
+    ExecChunk,
+    ExecState,
+    FaultStatus,
+    LatencyStats,
+    Obstacle,
+    PlannedChunk,
+    PolicyChunk,
+    PolicyRequest,
+    Scene,
+    Telemetry,
+    TrajectoryMsg,
 )
 
 f32 = st.floats(-5, 5, width=32, allow_nan=False)
@@ -26,13 +38,31 @@ def acts(n_min=1, n_max=16):
 
 
 vec3 = arrays(np.float64, 3, elements=f64)
-traj = st.integers(1, 8).flatmap(lambda n: st.builds(
-    TrajectoryMsg, t0=st.floats(0, 1e4), durations=arrays(np.float64, n, elements=st.floats(0.1, 3)),
-    coeffs=arrays(np.float64, (n, 10, 6), elements=f64)))
-chunk_kw = dict(request_id=ints, episode=ints, obs_step=ints, actions=acts(), goal=arrays(np.float32, 3, elements=f32),
-                variant=name, model_id=name, inference_ms=st.floats(0, 1e3))
-planned_kw = dict(chunk_kw, source=st.sampled_from(["policy", "planner", "local_filter"]), trigger=name,
-                  plan_ms=st.floats(0, 1e3), plan_failed=st.booleans())
+traj = st.integers(1, 8).flatmap(
+    lambda n: st.builds(
+        TrajectoryMsg,
+        t0=st.floats(0, 1e4),
+        durations=arrays(np.float64, n, elements=st.floats(0.1, 3)),
+        coeffs=arrays(np.float64, (n, 10, 6), elements=f64),
+    )
+)
+chunk_kw = dict(
+    request_id=ints,
+    episode=ints,
+    obs_step=ints,
+    actions=acts(),
+    goal=arrays(np.float32, 3, elements=f32),
+    variant=name,
+    model_id=name,
+    inference_ms=st.floats(0, 1e3),
+)
+planned_kw = dict(
+    chunk_kw,
+    source=st.sampled_from(["policy", "planner", "local_filter"]),
+    trigger=name,
+    plan_ms=st.floats(0, 1e3),
+    plan_failed=st.booleans(),
+)
 
 
 def unit_quat():
@@ -40,38 +70,106 @@ def unit_quat():
 
 
 obstacle = st.one_of(
-    st.builds(Obstacle, kind=st.just("box"), pos=vec3, quat=unit_quat(), size=arrays(np.float64, 3, elements=st.floats(0.01, 1))),
-    st.builds(Obstacle, kind=st.just("sphere"), pos=vec3, quat=unit_quat(), size=arrays(np.float64, 1, elements=st.floats(0.01, 1))),
-    st.builds(Obstacle, kind=st.sampled_from(["cylinder", "capsule"]), pos=vec3, quat=unit_quat(),
-              size=arrays(np.float64, 2, elements=st.floats(0.01, 1))),
+    st.builds(
+        Obstacle,
+        kind=st.just("box"),
+        pos=vec3,
+        quat=unit_quat(),
+        size=arrays(np.float64, 3, elements=st.floats(0.01, 1)),
+    ),
+    st.builds(
+        Obstacle,
+        kind=st.just("sphere"),
+        pos=vec3,
+        quat=unit_quat(),
+        size=arrays(np.float64, 1, elements=st.floats(0.01, 1)),
+    ),
+    st.builds(
+        Obstacle,
+        kind=st.sampled_from(["cylinder", "capsule"]),
+        pos=vec3,
+        quat=unit_quat(),
+        size=arrays(np.float64, 2, elements=st.floats(0.01, 1)),
+    ),
 )
 
 STRATEGIES = {
     PolicyRequest: st.builds(
-        PolicyRequest, request_id=ints, episode=ints, obs_step=ints,
+        PolicyRequest,
+        request_id=ints,
+        episode=ints,
+        obs_step=ints,
         obs=st.integers(1, 4).flatmap(lambda t: arrays(np.float32, (t, 20), elements=f32)),
         images=st.dictionaries(st.sampled_from(["ext0", "wrist"]), arrays(np.uint8, (2, 8, 8, 3)), max_size=2),
-        future_actions=st.none() | acts(4, 4), deadline_step=ints),
+        future_actions=st.none() | acts(4, 4),
+        deadline_step=ints,
+    ),
     PolicyChunk: st.builds(PolicyChunk, **chunk_kw),
     PlannedChunk: st.builds(PlannedChunk, **planned_kw),
-    ExecChunk: st.builds(ExecChunk, **planned_kw, trajectory=st.none() | traj, samples=acts(), refine_ms=st.floats(0, 1e3),
-                         refine_failed=st.booleans()),
-    ExecState: st.builds(ExecState, episode=ints, step=ints, ee_pos=vec3, ee_vel=vec3, ee_acc=vec3, gripper=st.floats(0, 1),
-                         committed_start_step=ints, committed=acts(0, 16), committed_traj=st.none() | traj,
-                         active_chunk=st.integers(-1, 100), delta_last=st.integers(-1, 10), t_d=st.integers(0, 8),
-                         delta_hist=st.lists(st.integers(0, 100), max_size=8),
-                         counters=st.dictionaries(name, st.integers(0, 10**9), max_size=4)),
-    Scene: st.builds(Scene, scene_id=ints, obstacles=st.lists(obstacle, max_size=4), workspace_lo=vec3.map(lambda v: v / 2 - 2.6), workspace_hi=vec3.map(lambda v: v / 2 + 2.6)),
-    EpisodeEvent: st.builds(EpisodeEvent, event=st.sampled_from(["start", "end"]), episode=ints, task=name,
-                            seed=st.integers(-100, 100), outcome=st.none() | st.sampled_from(["success", "aborted"]),
-                            metrics=st.dictionaries(name, f64, max_size=4), reason=st.none() | st.text(max_size=300)),
-    FaultStatus: st.builds(FaultStatus, latched=st.booleans(), call=st.none() | name, kind=st.none() | name,
-                           reason=st.text(max_size=300), episode=st.integers(-1, 100)),
+    ExecChunk: st.builds(
+        ExecChunk,
+        **planned_kw,
+        trajectory=st.none() | traj,
+        samples=acts(),
+        refine_ms=st.floats(0, 1e3),
+        refine_failed=st.booleans(),
+    ),
+    ExecState: st.builds(
+        ExecState,
+        episode=ints,
+        step=ints,
+        ee_pos=vec3,
+        ee_vel=vec3,
+        ee_acc=vec3,
+        gripper=st.floats(0, 1),
+        committed_start_step=ints,
+        committed=acts(0, 16),
+        committed_traj=st.none() | traj,
+        active_chunk=st.integers(-1, 100),
+        delta_last=st.integers(-1, 10),
+        t_d=st.integers(0, 8),
+        delta_hist=st.lists(st.integers(0, 100), max_size=8),
+        counters=st.dictionaries(name, st.integers(0, 10**9), max_size=4),
+    ),
+    Scene: st.builds(
+        Scene,
+        scene_id=ints,
+        obstacles=st.lists(obstacle, max_size=4),
+        workspace_lo=vec3.map(lambda v: v / 2 - 2.6),
+        workspace_hi=vec3.map(lambda v: v / 2 + 2.6),
+    ),
+    EpisodeEvent: st.builds(
+        EpisodeEvent,
+        event=st.sampled_from(["start", "end"]),
+        episode=ints,
+        task=name,
+        seed=st.integers(-100, 100),
+        outcome=st.none() | st.sampled_from(["success", "aborted"]),
+        metrics=st.dictionaries(name, f64, max_size=4),
+        reason=st.none() | st.text(max_size=300),
+    ),
+    FaultStatus: st.builds(
+        FaultStatus,
+        latched=st.booleans(),
+        call=st.none() | name,
+        kind=st.none() | name,
+        reason=st.text(max_size=300),
+        episode=st.integers(-1, 100),
+    ),
     ClearFault: st.builds(ClearFault, operator=name, note=st.text(max_size=256)),
-    Telemetry: st.builds(Telemetry, service=name, pid=ints, uptime_s=st.floats(0, 1e5), counters=st.dictionaries(name, ints, max_size=4),
-                         gauges=st.dictionaries(name, f64, max_size=3),
-                         latency=st.dictionaries(name, st.builds(LatencyStats, n=ints, p50_ms=st.floats(0, 10),
-                                                                 p95_ms=st.floats(0, 10), p99_ms=st.floats(0, 10)), max_size=2)),
+    Telemetry: st.builds(
+        Telemetry,
+        service=name,
+        pid=ints,
+        uptime_s=st.floats(0, 1e5),
+        counters=st.dictionaries(name, ints, max_size=4),
+        gauges=st.dictionaries(name, f64, max_size=3),
+        latency=st.dictionaries(
+            name,
+            st.builds(LatencyStats, n=ints, p50_ms=st.floats(0, 10), p95_ms=st.floats(0, 10), p99_ms=st.floats(0, 10)),
+            max_size=2,
+        ),
+    ),
 }
 
 
@@ -104,8 +202,16 @@ def test_round_trip(cls):
 
 
 def _chunk(**kw) -> PolicyChunk:
-    base = dict(request_id=1, episode=0, obs_step=0, actions=np.zeros((16, 10), np.float32), goal=np.zeros(3, np.float32),
-                variant="la_cfg", model_id="m", inference_ms=1.0)
+    base = dict(
+        request_id=1,
+        episode=0,
+        obs_step=0,
+        actions=np.zeros((16, 10), np.float32),
+        goal=np.zeros(3, np.float32),
+        variant="la_cfg",
+        model_id="m",
+        inference_ms=1.0,
+    )
     base.update(kw)
     return PolicyChunk(**base)
 
@@ -127,13 +233,16 @@ def test_arrays_decode_without_copy_and_read_only():
     assert not back.actions.flags.writeable  # a view into the received bytes
 
 
-@pytest.mark.parametrize("payload,field", [
-    (b"", ""),
-    (b"\xc1garbage", ""),
-    (msgpack.packb([1, 2, 3]), ""),
-    (msgpack.packb({"_type": "PolicyChunk", "schema": 2}), "schema"),
-    (msgpack.packb({"_type": "ExecState", "schema": 1}), "_type"),
-])
+@pytest.mark.parametrize(
+    "payload,field",
+    [
+        (b"", ""),
+        (b"\xc1garbage", ""),
+        (msgpack.packb([1, 2, 3]), ""),
+        (msgpack.packb({"_type": "PolicyChunk", "schema": 2}), "schema"),
+        (msgpack.packb({"_type": "ExecState", "schema": 1}), "_type"),
+    ],
+)
 def test_garbage_gives_decode_error(payload, field):
     with pytest.raises(DecodeError) as ei:
         decode(payload, PolicyChunk)
@@ -147,20 +256,23 @@ def test_truncated_payloads_all_rejected():
             decode(b[:cut], PolicyChunk)
 
 
-@pytest.mark.parametrize("mutate,field", [
-    (lambda d: d.update(actions=np.zeros((16, 9), np.float32)), "actions"),
-    (lambda d: d.update(actions=np.zeros((16, 10), np.float64)), "actions"),
-    (lambda d: d.update(actions=np.full((16, 10), np.nan, np.float32)), "actions"),
-    (lambda d: d.update(actions=np.full((16, 10), np.inf, np.float32)), "actions"),
-    (lambda d: d.update(actions=np.full((16, 10), 1e9, np.float32)), "actions"),
-    (lambda d: d.update(actions=np.zeros((10000, 10), np.float32)), "actions"),
-    (lambda d: d.update(goal="north"), "goal"),
-    (lambda d: d.update(request_id=-1), "request_id"),
-    (lambda d: d.update(request_id="1"), "request_id"),
-    (lambda d: d.update(inference_ms=float("nan")), "inference_ms"),
-    (lambda d: d.pop("actions"), "actions"),
-    (lambda d: d.update(extra_field=1), "extra_field"),
-])
+@pytest.mark.parametrize(
+    "mutate,field",
+    [
+        (lambda d: d.update(actions=np.zeros((16, 9), np.float32)), "actions"),
+        (lambda d: d.update(actions=np.zeros((16, 10), np.float64)), "actions"),
+        (lambda d: d.update(actions=np.full((16, 10), np.nan, np.float32)), "actions"),
+        (lambda d: d.update(actions=np.full((16, 10), np.inf, np.float32)), "actions"),
+        (lambda d: d.update(actions=np.full((16, 10), 1e9, np.float32)), "actions"),
+        (lambda d: d.update(actions=np.zeros((10000, 10), np.float32)), "actions"),
+        (lambda d: d.update(goal="north"), "goal"),
+        (lambda d: d.update(request_id=-1), "request_id"),
+        (lambda d: d.update(request_id="1"), "request_id"),
+        (lambda d: d.update(inference_ms=float("nan")), "inference_ms"),
+        (lambda d: d.pop("actions"), "actions"),
+        (lambda d: d.update(extra_field=1), "extra_field"),
+    ],
+)
 def test_bad_fields_are_named(mutate, field):
     d = _raw(_chunk())
     mutate(d)

@@ -18,8 +18,13 @@ def test_defaults_without_file(tmp_path):
 def test_yaml_and_env_overrides(tmp_path):
     p = tmp_path / "s.yaml"
     p.write_text("robot_id: a1\nzenoh: {connect: ['tcp/127.0.0.1:1']}\nservices: {planner: {params: {mode: local}}}\n")
-    env = {"LAGO_ZENOH__CONNECT": "tcp/10.0.0.5:7447,tcp/10.0.0.6:7447", "LAGO_TIMING__T_A": "6",
-           "LAGO_SERVICES__PLANNER__PARAMS__MODE": "goal", "LAGO_ZENOH__MULTICAST_SCOUTING": "true", "OTHER": "x"}
+    env = {
+        "LAGO_ZENOH__CONNECT": "tcp/10.0.0.5:7447,tcp/10.0.0.6:7447",
+        "LAGO_TIMING__T_A": "6",
+        "LAGO_SERVICES__PLANNER__PARAMS__MODE": "goal",
+        "LAGO_ZENOH__MULTICAST_SCOUTING": "true",
+        "OTHER": "x",
+    }
     cfg = load_config(p, env=env)
     assert cfg.robot_id == "a1"
     assert cfg.zenoh.connect == ["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]
@@ -55,4 +60,7 @@ def test_other_lago_variables_are_not_config_keys(tmp_path):
 
 
 def test_env_overrides_shape():
-    assert env_overrides({"LAGO_ROBOT_ID": "x", "LAGO_ZENOH__MODE": "peer"}) == {"robot_id": "x", "zenoh": {"mode": "peer"}}
+    assert env_overrides({"LAGO_ROBOT_ID": "x", "LAGO_ZENOH__MODE": "peer"}) == {
+        "robot_id": "x",
+        "zenoh": {"mode": "peer"},
+    }

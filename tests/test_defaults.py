@@ -23,20 +23,25 @@ PACKAGES = ("common", "services", "lago")
 #: names that several classes define with literal defaults of their own, because they mean
 #: different things there: name -> (the classes allowed, why)
 OWN_MEANING = {
-    "seed": ({"RobotSimParams", "TrainConfig", "RegressorConfig", "EvalSpec"},
-             "each seeds its own generator: episodes from 0, training, held-out rollouts from 1000"),
-    "episodes": ({"RobotSimParams", "EvalSpec", "StudySettings"},
-                 "a service run (1), a quick eval (10), a study point (50)"),
+    "seed": (
+        {"RobotSimParams", "TrainConfig", "RegressorConfig", "EvalSpec"},
+        "each seeds its own generator: episodes from 0, training, held-out rollouts from 1000",
+    ),
+    "episodes": (
+        {"RobotSimParams", "EvalSpec", "StudySettings"},
+        "a service run (1), a quick eval (10), a study point (50)",
+    ),
     "steps": ({"TrainConfig", "RegressorConfig"}, "the diffusion policy's and the regressor's budgets"),
     "batch": ({"TrainConfig", "RegressorConfig"}, "the diffusion policy's and the regressor's batches"),
     "lr": ({"TrainConfig", "RegressorConfig"}, "the diffusion policy's and the regressor's rates"),
-    "delay": ({"RobotSimParams", "EvalSpec", "StudySettings"},
-              "0 = none for a run; the studies' δ = 3 is the paper's"),
+    "delay": ({"RobotSimParams", "EvalSpec", "StudySettings"}, "0 = none for a run; the studies' δ = 3 is the paper's"),
     "shift": ({"RobotSimParams", "EvalSpec"}, "0 = no forced shift"),
     "check_step": ({"EgoParams", "TriggerParams"}, "the plan's fine check and the kept plan's re-check"),
     "limit_margin": ({"ArmConfig", "EgoParams"}, "joint-range margin (rad) and a fraction of v/a limits"),
-    "rt_priority": ({"ExecutorConfig", "RobotSimParams"},
-                    "the executor as a library runs without realtime priority; robot_sim's loop asks for 10"),
+    "rt_priority": (
+        {"ExecutorConfig", "RobotSimParams"},
+        "the executor as a library runs without realtime priority; robot_sim's loop asks for 10",
+    ),
     "v_max": ({"LimitsConfig", "ExpertConfig"}, "the expert plans below the executor's limit"),
     "a_max": ({"LimitsConfig", "ExpertConfig"}, "the expert plans below the executor's limit"),
 }
@@ -77,7 +82,9 @@ def _defaults():
                 elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                     a = node.args
                     pos = a.posonlyargs + a.args
-                    pairs = list(zip(pos[len(pos) - len(a.defaults):], a.defaults)) + list(zip(a.kwonlyargs, a.kw_defaults))
+                    pairs = list(zip(pos[len(pos) - len(a.defaults) :], a.defaults)) + list(
+                        zip(a.kwonlyargs, a.kw_defaults)
+                    )
                     for arg, d in pairs:
                         v = _literal(d)
                         if v is not None:
@@ -107,13 +114,17 @@ def test_no_parameter_has_a_second_literal_default_in_another_class():
 
 
 def test_shared_timing_and_limits_are_written_only_in_the_stack_config():
-    stray = [f"{name} = {v!r} in {owner} ({where})" for name, owner, v, where in _defaults()
-             if name in SHARED and owner not in SHARED_OWNERS]
+    stray = [
+        f"{name} = {v!r} in {owner} ({where})"
+        for name, owner, v, where in _defaults()
+        if name in SHARED and owner not in SHARED_OWNERS
+    ]
     assert not stray, "use common.config.DEFAULT_TIMING / DEFAULT_LIMITS:\n" + "\n".join(stray)
 
 
-@pytest.mark.parametrize("stack", [StackConfig(), load_config(ROOT / "config" / "stack.yaml", env={})],
-                         ids=["defaults", "config/stack.yaml"])
+@pytest.mark.parametrize(
+    "stack", [StackConfig(), load_config(ROOT / "config" / "stack.yaml", env={})], ids=["defaults", "config/stack.yaml"]
+)
 def test_algorithm_objects_built_alone_are_the_ones_the_services_run(stack):
     from services.planner.collision import SceneParams
     from services.planner.ego import EgoParams, Limits
@@ -131,8 +142,9 @@ def test_algorithm_objects_built_alone_are_the_ones_the_services_run(stack):
 
 def test_the_executor_takes_every_limit_it_has_from_the_stack():
     limits = LimitsConfig(**{name: getattr(DEFAULT_LIMITS, name) for name in LimitsConfig.model_fields})
-    changed = limits.model_copy(update={"v_max": 0.3, "w_max": 1.0, "following_error_m": 0.2,
-                                        "workspace_hi": (0.7, 0.4, 0.5)})
+    changed = limits.model_copy(
+        update={"v_max": 0.3, "w_max": 1.0, "following_error_m": 0.2, "workspace_hi": (0.7, 0.4, 0.5)}
+    )
     cfg = ExecutorConfig.from_stack(DEFAULT_TIMING, changed)
     own = {f.name for f in dataclasses.fields(ExecutorConfig)}
     for name in set(LimitsConfig.model_fields) & own:

@@ -20,8 +20,14 @@ def _episode(ticks: int = 400) -> tuple[Executor, ExecutorConfig]:
 
 def test_an_executed_episode_round_trips(tmp_path):
     ex, cfg = _episode()
-    obstacles = [{"kind": "box", "pos": np.array([0.5, 0.0, 0.1]), "quat": np.array([1.0, 0, 0, 0]),
-                  "size": np.array([0.05, 0.05, 0.1])}]
+    obstacles = [
+        {
+            "kind": "box",
+            "pos": np.array([0.5, 0.0, 0.1]),
+            "quat": np.array([1.0, 0, 0, 0]),
+            "size": np.array([0.05, 0.05, 0.1]),
+        }
+    ]
     log = EpisodeLog.from_executor(ex.executed_log(), ex.boundaries, cfg.T_f, obstacles)
     assert log.n_commands == 400 and log.n_boundaries == len(ex.boundaries) > 3
     assert log.cmd.shape == (400, 10) and log.committed.shape == (log.n_boundaries, cfg.T_f, 10)
@@ -29,13 +35,30 @@ def test_an_executed_episode_round_trips(tmp_path):
     log.save(tmp_path / "episode_0000.npz")
     back = EpisodeLog.load(tmp_path / "episode_0000.npz")
     assert back.schema == SCHEMA_VERSION
-    for name in ("t", "tau", "step", "cmd", "ee_pos", "chunk", "flags", "request_id", "obs_step", "effect", "delta",
-                 "accepted", "new", "goal", "refined"):
+    for name in (
+        "t",
+        "tau",
+        "step",
+        "cmd",
+        "ee_pos",
+        "chunk",
+        "flags",
+        "request_id",
+        "obs_step",
+        "effect",
+        "delta",
+        "accepted",
+        "new",
+        "goal",
+        "refined",
+    ):
         a, b = getattr(log, name), getattr(back, name)
         assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), name
     assert np.array_equal(log.committed, back.committed, equal_nan=True)
     assert back.source.tolist() == log.source.tolist()
-    assert back.obstacles == [{"kind": "box", "pos": [0.5, 0.0, 0.1], "quat": [1.0, 0, 0, 0], "size": [0.05, 0.05, 0.1]}]
+    assert back.obstacles == [
+        {"kind": "box", "pos": [0.5, 0.0, 0.1], "quat": [1.0, 0, 0, 0], "size": [0.05, 0.05, 0.1]}
+    ]
 
 
 def test_old_logs_load_and_newer_ones_are_refused_by_name(tmp_path):

@@ -27,8 +27,17 @@ ROT0 = np.array([1.0, 0, 0, 0, 1.0, 0])
 
 
 def lim(p0, v0, p_des, anchor, dt=H):
-    return limit(np.asarray(p0, float), np.asarray(v0, float), None if p_des is None else np.asarray(p_des, float),
-                 None if anchor is None else np.asarray(anchor, float), dt, LO, HI, VM, AM)
+    return limit(
+        np.asarray(p0, float),
+        np.asarray(v0, float),
+        None if p_des is None else np.asarray(p_des, float),
+        None if anchor is None else np.asarray(anchor, float),
+        dt,
+        LO,
+        HI,
+        VM,
+        AM,
+    )
 
 
 def test_a_command_on_the_plan_stays_on_it():
@@ -162,9 +171,13 @@ def test_the_orientation_turns_at_most_its_rate_toward_any_target(seed):
     def random_rot6d():
         q = rng.normal(size=4)
         w, x, y, z = q / np.linalg.norm(q)
-        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        R = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         return matrix_to_rot6d(R)
 
     r = random_rot6d()

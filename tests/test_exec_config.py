@@ -15,7 +15,10 @@ def test_defaults_are_the_stack_config_defaults():
     for name in ("workspace_lo", "workspace_hi", "v_max", "a_max", "following_error_m", "following_error_s"):
         assert getattr(cfg, name) == getattr(limits, name), name
     assert (cfg.driver_budget_ms, cfg.watchdog_policy, cfg.watchdog_abort_after) == (
-        wd.budget_ms, wd.policy, wd.abort_after)
+        wd.budget_ms,
+        wd.policy,
+        wd.abort_after,
+    )
     assert cfg == ExecutorConfig.from_stack(timing, limits, wd)
     assert isinstance(cfg.workspace_lo, tuple) and isinstance(cfg.workspace_hi, tuple)
 
@@ -33,13 +36,24 @@ def test_from_stack_takes_overrides():
     assert (cfg.T_a, cfg.v_max, cfg.mode, cfg.stepped_delay) == (6, 0.3, "stepped", 2)
 
 
-@pytest.mark.parametrize("kw, field", [
-    ({"T_p": 1}, "T_p"), ({"T_a": 17}, "T_a"), ({"T_f": 0}, "T_f"), ({"workspace_lo": (0.0, 0.0)}, "workspace_lo"),
-    ({"workspace_hi": (0.25, 0.45, 0.60)}, "workspace_hi"), ({"v_max": 0.0}, "v_max"),
-    ({"usable_len": 16}, "usable_len"), ({"td_initial": 8}, "td_initial"), ({"mode": "fast"}, "mode"),
-    ({"stepped_delay": 16}, "stepped_delay"), ({"forced_shift": 13}, "forced_shift"),
-    ({"watchdog_policy": "ignore"}, "watchdog_policy"), ({"control_hz": 95.0}, "control_hz"),
-])
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        ({"T_p": 1}, "T_p"),
+        ({"T_a": 17}, "T_a"),
+        ({"T_f": 0}, "T_f"),
+        ({"workspace_lo": (0.0, 0.0)}, "workspace_lo"),
+        ({"workspace_hi": (0.25, 0.45, 0.60)}, "workspace_hi"),
+        ({"v_max": 0.0}, "v_max"),
+        ({"usable_len": 16}, "usable_len"),
+        ({"td_initial": 8}, "td_initial"),
+        ({"mode": "fast"}, "mode"),
+        ({"stepped_delay": 16}, "stepped_delay"),
+        ({"forced_shift": 13}, "forced_shift"),
+        ({"watchdog_policy": "ignore"}, "watchdog_policy"),
+        ({"control_hz": 95.0}, "control_hz"),
+    ],
+)
 def test_a_bad_value_is_refused_by_name(kw, field):
     with pytest.raises(ValueError, match=field):
         ExecutorConfig(**kw)

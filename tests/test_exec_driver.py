@@ -30,6 +30,7 @@ def slow(mt: ManualTime, s: float, value=None):
     def fn(*args):
         mt.advance(s)
         return value
+
     return fn
 
 

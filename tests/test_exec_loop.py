@@ -26,8 +26,9 @@ def make(mode: str = "stepped", robot=None, **kw):
         clock = RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
     lock = threading.RLock()
     counters = dict.fromkeys(COUNTER_NAMES, 0)
-    loop = ControlLoop(cfg, robot or TrackerRobot(), clock, lock, threading.Condition(lock), counters,
-                       RequestSchedule(cfg, counters))
+    loop = ControlLoop(
+        cfg, robot or TrackerRobot(), clock, lock, threading.Condition(lock), counters, RequestSchedule(cfg, counters)
+    )
     return loop, counters, mt
 
 

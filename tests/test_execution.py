@@ -182,8 +182,14 @@ def drive_manual(ex: Executor, n_ticks: int, latency_s, make_chunk, log: list | 
                 due.append((now + lat, res.request))
 
 
-def check_limits(cmds: np.ndarray, start: np.ndarray, cfg: ExecutorConfig, times: np.ndarray | None = None,
-                 t_start: float = 0.0, acc: bool = True) -> None:
+def check_limits(
+    cmds: np.ndarray,
+    start: np.ndarray,
+    cfg: ExecutorConfig,
+    times: np.ndarray | None = None,
+    t_start: float = 0.0,
+    acc: bool = True,
+) -> None:
     """Box, per-axis |v| <= v_max and |Δv| <= a_max·Δt between consecutive commands, gripper in
     [0, 1], orthonormal rot6d, all finite. ``times``: when each command was sent (s, the same
     clock as ``t_start``, the start hold at rest); without it, one control period apart.
@@ -295,7 +301,9 @@ def test_delta_within_one_step_real_clock():
 
     def on_request(q):
         t = threading.Timer(
-            latency, ex.submit_chunk, args=(q.request_id, q.obs_step, tagged_chunk(q.obs_step, q.request_id), None, np.zeros(3), {})
+            latency,
+            ex.submit_chunk,
+            args=(q.request_id, q.obs_step, tagged_chunk(q.obs_step, q.request_id), None, np.zeros(3), {}),
         )
         timers.append(t)
         t.start()
@@ -387,7 +395,9 @@ def test_future_actions_are_the_committed_actions(shift):
         assert q.future_actions.dtype == np.float32
         np.testing.assert_allclose(q.future_actions, want, atol=1e-6)
         # the tags say which steps these are: t+s .. t+s+3
-        np.testing.assert_allclose((q.future_actions[:, 0] - 0.3) / 0.001, np.arange(t + shift, t + shift + 4), atol=1e-3)
+        np.testing.assert_allclose(
+            (q.future_actions[:, 0] - 0.3) / 0.001, np.arange(t + shift, t + shift + 4), atol=1e-3
+        )
     # boundary records compare the aligned committed actions (never shifted) with the new chunk
     bs = {b.request_id: b for b in ex.boundaries}
     for prev, q in zip(reqs[:-1], reqs[1:]):
@@ -467,7 +477,9 @@ def test_splice_replaces_plan_from_effect_step():
 
 def test_plain_chunk_followed_with_linear_interpolation():
     ex, robot = stepped(0)
-    drive_stepped(ex, 10 * 40, lambda q: line_chunk(q.obs_step, START + np.array([0.005, 0, 0]) * q.obs_step, [0.005, 0.0, 0.0]))
+    drive_stepped(
+        ex, 10 * 40, lambda q: line_chunk(q.obs_step, START + np.array([0.005, 0, 0]) * q.obs_step, [0.005, 0.0, 0.0])
+    )
     lg = ex.executed_log()
     tau = lg["tau"]
     sel = tau >= 4.0  # past the start-up acceleration
@@ -533,12 +545,15 @@ def test_jump_is_followed_smoothly_without_overshoot():
 
 
 def test_plan_through_a_workspace_face_brakes_inside():
-    """A plan running at 0.5 m/s out through the x face: the command brakes and stops on it."""
+    """A plan running at 0.5 m/s out through the x face: the command brakes and stops on it
+    (at the face_margin inside it)."""
     ex, robot = stepped(0)
-    drive_stepped(ex, 10 * 40, lambda q: line_chunk(q.obs_step, START + np.array([0.05, 0, 0]) * q.obs_step, [0.05, 0, 0]))
+    drive_stepped(
+        ex, 10 * 40, lambda q: line_chunk(q.obs_step, START + np.array([0.05, 0, 0]) * q.obs_step, [0.05, 0, 0])
+    )
     cmds = np.array(robot.commands)
     check_limits(cmds, START, ex.cfg)
-    assert cmds[-1, 0] == pytest.approx(HI[0], abs=1e-9)
+    assert cmds[-1, 0] == pytest.approx(HI[0] - ex.cfg.face_margin, abs=1e-9)
     vx = np.diff(cmds[:, 0]) / 0.01
     assert vx.max() > 0.45  # it did run at the plan's speed before braking
     assert ex.counters["clamps"] > 0
@@ -580,7 +595,9 @@ def test_rot6d_is_orthonormalized_and_degenerate_held():
 @given(
     seed=st.integers(0, 2**31 - 1),
     d=st.integers(0, 4),
-    kinds=st.lists(st.sampled_from(["random", "nan", "huge", "jump", "traj", "wild_traj", "ok"]), min_size=3, max_size=8),
+    kinds=st.lists(
+        st.sampled_from(["random", "nan", "huge", "jump", "traj", "wild_traj", "ok"]), min_size=3, max_size=8
+    ),
 )
 def test_limits_hold_for_any_chunk(seed, d, kinds):
     rng = np.random.default_rng(seed)
@@ -642,7 +659,9 @@ def test_huge_and_nan_chunks_rejected_and_counted():
 def test_stale_chunk_rejected_and_counted():
     ex, robot, mt = manual_realtime(usable_len=3)
     # request 1 is answered after 0.45 s (δ = 5 > usable_len = 3), every other after 0.05 s
-    drive_manual(ex, 10 * 40, lambda q: 0.45 if q.request_id == 1 else 0.05, lambda q: tagged_chunk(q.obs_step, q.request_id))
+    drive_manual(
+        ex, 10 * 40, lambda q: 0.45 if q.request_id == 1 else 0.05, lambda q: tagged_chunk(q.obs_step, q.request_id)
+    )
     bs = {b.request_id: b for b in ex.boundaries}
     assert bs[1].delta == 5 and not bs[1].accepted
     assert ex.counters["chunks_stale"] == 1
@@ -681,7 +700,10 @@ def test_unknown_duplicate_old_and_malformed_chunks_never_raise():
     big = Trajectory.from_keypoints(q.obs_step, np.full((16, 10), 50.0))
     assert ex.submit_chunk(q.request_id, q.obs_step, None, big, np.zeros(3), {}) == "invalid"  # |x| > 10
     q = next_request(ex)
-    assert ex.submit_chunk(q.request_id, q.obs_step, tagged_chunk(q.obs_step, 0), None, np.zeros(3), "not a dict") == "queued"
+    assert (
+        ex.submit_chunk(q.request_id, q.obs_step, tagged_chunk(q.obs_step, 0), None, np.zeros(3), "not a dict")
+        == "queued"
+    )
     assert ex.submit_chunk(q.request_id, q.obs_step, tagged_chunk(q.obs_step, 0), None, np.zeros(3), {}) == "duplicate"
     c = ex.counters
     assert c["rejected_unknown"] == 1 and c["rejected_duplicate"] == 1 and c["rejected_invalid"] == 7

@@ -78,8 +78,14 @@ def drive(ex: Executor, n_ticks: int) -> int:
             break
         done += ex.run(n_ticks=1)
         for q in ex.pop_requests():
-            ex.submit_chunk(q.request_id, q.obs_step, line_chunk(q.obs_step, START + [V * q.obs_step, 0, 0], [V, 0, 0]),
-                            None, np.zeros(3), {})
+            ex.submit_chunk(
+                q.request_id,
+                q.obs_step,
+                line_chunk(q.obs_step, START + [V * q.obs_step, 0, 0], [V, 0, 0]),
+                None,
+                np.zeros(3),
+                {},
+            )
     return done
 
 
@@ -100,7 +106,7 @@ def test_unreadable_driver_brakes_to_rest_within_limits_and_latches(call, how):
         assert robot.n["read_state"] == at + 1  # call 0 is start_episode's read, call `at` failed
     log = ex.executed_log()
     stop = (log["flags"] & FLAG_FAULT) != 0
-    assert stop.any() and np.all(stop[np.argmax(stop):])  # every tick after the fault is a stop tick
+    assert stop.any() and np.all(stop[np.argmax(stop) :])  # every tick after the fault is a stop tick
     cmds = np.array(robot.commands)
     assert len(cmds) == len(log["t"])
     # the robot was moving; the stop braked it within the limits (wall time) and came to rest
@@ -108,7 +114,7 @@ def test_unreadable_driver_brakes_to_rest_within_limits_and_latches(call, how):
     k = int(np.argmax(stop))
     v_before = (cmds[k - 1, 0] - cmds[k - 2, 0]) / 0.01
     assert v_before > 0.3
-    assert np.all(np.diff(cmds[k - 1:, 0]) >= -1e-12)  # no reversal: a stop, not a move
+    assert np.all(np.diff(cmds[k - 1 :, 0]) >= -1e-12)  # no reversal: a stop, not a move
     assert np.allclose(cmds[-1], cmds[-2])  # at rest
     assert ex.state().cmd_vel.tolist() == [0.0, 0.0, 0.0]
     n_brake = int(stop.sum())

@@ -130,8 +130,14 @@ def test_a_stall_is_followed_without_a_catch_up_burst():
     for _ in range(130):
         ex.run(n_ticks=1)
         for r in ex.pop_requests():
-            ex.submit_chunk(r.request_id, r.obs_step, line_chunk(r.obs_step, START + [0.06 * r.obs_step, 0, 0],
-                                                                  [0.06, 0, 0]), None, np.zeros(3), {})
+            ex.submit_chunk(
+                r.request_id,
+                r.obs_step,
+                line_chunk(r.obs_step, START + [0.06 * r.obs_step, 0, 0], [0.06, 0, 0]),
+                None,
+                np.zeros(3),
+                {},
+            )
     times = np.array(robot.times) - t_start
     x = np.array(robot.commands)[:, 0]
     check_limits(np.array(robot.commands), START, cfg, times=times)

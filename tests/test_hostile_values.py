@@ -31,14 +31,36 @@ S = 10**9  # ns per second
 
 
 def state(step=0, stamp=0, episode=0, last_request_id=-1):
-    return M.ExecState(episode=episode, step=step, ee_pos=np.zeros(3), ee_vel=np.zeros(3), ee_acc=np.zeros(3),
-                       gripper=0.5, committed_start_step=step, committed=np.zeros((0, 10), np.float32),
-                       active_chunk=-1, delta_last=-1, t_d=1, stamp_ns=stamp, last_request_id=last_request_id)
+    return M.ExecState(
+        episode=episode,
+        step=step,
+        ee_pos=np.zeros(3),
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=0.5,
+        committed_start_step=step,
+        committed=np.zeros((0, 10), np.float32),
+        active_chunk=-1,
+        delta_last=-1,
+        t_d=1,
+        stamp_ns=stamp,
+        last_request_id=last_request_id,
+    )
 
 
 def chunk(rid=0, obs=0, stamp=0, episode=0, **kw):
-    return M.PolicyChunk(request_id=rid, episode=episode, obs_step=obs, actions=np.zeros((16, 10), np.float32),
-                         goal=np.zeros(3, np.float32), variant="x", model_id="m", inference_ms=0.0, stamp_ns=stamp, **kw)
+    return M.PolicyChunk(
+        request_id=rid,
+        episode=episode,
+        obs_step=obs,
+        actions=np.zeros((16, 10), np.float32),
+        goal=np.zeros(3, np.float32),
+        variant="x",
+        model_id="m",
+        inference_ms=0.0,
+        stamp_ns=stamp,
+        **kw,
+    )
 
 
 def _wire(msg: M.Message, edit=None, **fields) -> bytes:
@@ -52,8 +74,7 @@ def _wire(msg: M.Message, edit=None, **fields) -> bytes:
     obj.update(fields)
     if edit is not None:
         edit(obj)
-    return msgpack.packb(obj, default=lambda o: _ext_array(o) if isinstance(o, np.ndarray) else None,
-                         use_bin_type=True)
+    return msgpack.packb(obj, default=lambda o: _ext_array(o) if isinstance(o, np.ndarray) else None, use_bin_type=True)
 
 
 @pytest.mark.parametrize("field", ["episode", "request_id", "obs_step"])
@@ -72,9 +93,15 @@ def test_stamps_beyond_int64_are_refused(field):
 
 def test_a_trajectory_at_step_1e300_is_refused():
     tr = M.TrajectoryMsg(t0=0.0, durations=np.ones(1), coeffs=np.zeros((1, 10, 6)))
-    ex = M.ExecChunk(**chunk().model_dump(exclude={"schema_version", "robot_id", "seq", "stamp_ns"}),
-                     source="policy", trigger="t", plan_ms=0.0, trajectory=tr,
-                     samples=np.zeros((16, 10), np.float32), refine_ms=0.0)
+    ex = M.ExecChunk(
+        **chunk().model_dump(exclude={"schema_version", "robot_id", "seq", "stamp_ns"}),
+        source="policy",
+        trigger="t",
+        plan_ms=0.0,
+        trajectory=tr,
+        samples=np.zeros((16, 10), np.float32),
+        refine_ms=0.0,
+    )
     bad = _wire(ex, edit=lambda o: o["trajectory"].update(t0=1e300))
     with pytest.raises(DecodeError) as e:
         decode(bad, M.ExecChunk)
@@ -163,8 +190,11 @@ def test_chunk_order_refuses_answers_to_nothing_asked_and_recovers():
     st = {"s": state(step=10, stamp=100, episode=2, last_request_id=7)}
     f = ChunkOrder(15, state=lambda: st["s"])
     assert f(chunk(rid=7, obs=9, stamp=1, episode=2))
-    for bad, reason in [(dict(episode=2**31 - 1), "episode_ahead"), (dict(rid=2**31 - 1), "id_ahead"),
-                        (dict(obs=2**31 - 1), "step_ahead")]:
+    for bad, reason in [
+        (dict(episode=2**31 - 1), "episode_ahead"),
+        (dict(rid=2**31 - 1), "id_ahead"),
+        (dict(obs=2**31 - 1), "step_ahead"),
+    ]:
         kw = dict(rid=7, obs=9, stamp=2, episode=2) | bad
         r = f(chunk(**kw))
         assert not r and r.reason == reason
@@ -270,8 +300,14 @@ def _drive(robot, n=400, v=0.03):
             break
         ex.run(n_ticks=1)
         for q in ex.pop_requests():  # a line along y at 0.3 m/s (1.5 s to the workspace face)
-            ex.submit_chunk(q.request_id, q.obs_step, line_chunk(q.obs_step, START + [0, v * q.obs_step, 0], [0, v, 0]),
-                            None, np.zeros(3), {})
+            ex.submit_chunk(
+                q.request_id,
+                q.obs_step,
+                line_chunk(q.obs_step, START + [0, v * q.obs_step, 0], [0, v, 0]),
+                None,
+                np.zeros(3),
+                {},
+            )
     return ex, np.array(robot.commands), np.array(times), t_start
 
 
@@ -292,7 +328,7 @@ def test_a_robot_that_stops_following_is_braked_and_latched():
     assert 0 < (k - first_over) * 0.01 <= ex.cfg.following_error_s + 0.02
     # the stop brakes the command stream within the limits, and then holds
     check_limits(cmds, START, ex.cfg, times=times, t_start=t0)
-    assert np.all(np.diff(cmds[k - 1:, 1]) >= -1e-12) and np.allclose(cmds[-1], cmds[-2])
+    assert np.all(np.diff(cmds[k - 1 :, 1]) >= -1e-12) and np.allclose(cmds[-1], cmds[-2])
     assert ex.stopped
 
 
@@ -340,7 +376,7 @@ def test_an_older_answer_arriving_in_the_same_tick_as_a_newer_one_never_replaces
     q1 = None
     for _ in range(50):
         ex.run(n_ticks=1)
-        if (rs := ex.pop_requests()):
+        if rs := ex.pop_requests():
             q1 = rs[0]
             break
     assert q1 is not None and q1.request_id > q0.request_id

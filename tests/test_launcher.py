@@ -26,7 +26,9 @@ def _pid_alive(pid: int) -> bool:
 
 
 def test_stack_commands_follow_config(stack_file):
-    p = stack_file("tcp/127.0.0.1:1", {"demo_talker": {"args": ["--log-level", "DEBUG"]}, "demo_listener": {"enabled": False}})
+    p = stack_file(
+        "tcp/127.0.0.1:1", {"demo_talker": {"args": ["--log-level", "DEBUG"]}, "demo_listener": {"enabled": False}}
+    )
     specs = stack_commands(load_config(p, env={}), str(p))
     assert [s.name for s in specs] == ["router", "demo_talker"]
     assert specs[1].argv == ["serve", "demo_talker", "--config", str(p), "--log-level", "DEBUG"]
@@ -35,8 +37,14 @@ def test_stack_commands_follow_config(stack_file):
 def test_up_restarts_a_killed_service_and_stops_cleanly(stack_file):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = stack_file(endpoint, {"demo_talker": {"params": {"rate_hz": 20}}, "demo_listener": {}})
-    up = subprocess.Popen(lago_cmd("up", "--config", str(cfg)), cwd=ROOT, stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    up = subprocess.Popen(
+        lago_cmd("up", "--config", str(cfg)),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     pids: dict[str, int] = {}
     try:
         from lago.launcher import wait_for_port

@@ -14,8 +14,7 @@ def _spec():
 
 def test_a_crashed_process_restarts_after_min_backoff_then_doubles():
     # a real child that exits non-zero at once (argparse refuses the sub-command)
-    la = Launcher([ProcSpec(name="x", argv=["no-such-command"])], min_backoff=2.0, max_backoff=10.0,
-                  out=io.StringIO())
+    la = Launcher([ProcSpec(name="x", argv=["no-such-command"])], min_backoff=2.0, max_backoff=10.0, out=io.StringIO())
     c = la.child("x")
     try:
         c.start()

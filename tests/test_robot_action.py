@@ -17,12 +17,15 @@ def test_a_good_action_comes_back_as_a_float64_copy():
     assert src[0] == 0.5  # the caller's array is never aliased
 
 
-@pytest.mark.parametrize("bad, match", [
-    (GOOD[:9], "shape"),
-    (np.where(np.arange(10) == 2, np.nan, GOOD), "non-finite"),
-    (np.where(np.arange(10) == 0, np.inf, GOOD), "non-finite"),
-    (np.concatenate([GOOD[:3], np.zeros(3), GOOD[6:]]), "rot6d"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (GOOD[:9], "shape"),
+        (np.where(np.arange(10) == 2, np.nan, GOOD), "non-finite"),
+        (np.where(np.arange(10) == 0, np.inf, GOOD), "non-finite"),
+        (np.concatenate([GOOD[:3], np.zeros(3), GOOD[6:]]), "rot6d"),
+    ],
+)
 def test_bad_actions_are_refused_with_a_clear_error(bad, match):
     with pytest.raises(ValueError, match=match):
         check_action(bad)

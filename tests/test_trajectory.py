@@ -19,8 +19,12 @@ def _manual(traj: Trajectory, t: float, order: int) -> np.ndarray:
     i = min(int(np.searchsorted(knots, rel, side="right") - 1), traj.n_pieces - 1)
     tau = rel - knots[i]
     poly = np.polynomial.polynomial
-    return np.array([poly.polyval(tau, poly.polyder(traj.coeffs[i, d], order)) if order else
-                     poly.polyval(tau, traj.coeffs[i, d]) for d in range(traj.dim)])
+    return np.array(
+        [
+            poly.polyval(tau, poly.polyder(traj.coeffs[i, d], order)) if order else poly.polyval(tau, traj.coeffs[i, d])
+            for d in range(traj.dim)
+        ]
+    )
 
 
 def test_derived_properties():
@@ -87,8 +91,7 @@ def test_from_keypoints_linear_and_cubic():
     np.testing.assert_allclose(cub.sample_steps(), kp, atol=1e-12)
     knots = 10.0 + np.arange(1, 6)
     for order in (1, 2):  # C² at the interior knots
-        np.testing.assert_allclose(cub.evaluate(knots - 1e-9, order), cub.evaluate(knots + 1e-9, order),
-                                   atol=1e-6)
+        np.testing.assert_allclose(cub.evaluate(knots - 1e-9, order), cub.evaluate(knots + 1e-9, order), atol=1e-6)
     np.testing.assert_allclose(cub.evaluate(10.0, 2), 0.0, atol=1e-12)  # natural ends
     np.testing.assert_allclose(cub.evaluate(16.0, 2), 0.0, atol=1e-12)
     assert np.max(np.abs(cub.coeffs[..., 4:])) == 0.0

@@ -24,14 +24,33 @@ PEER = str(Path(__file__).resolve().parent / "peer_proc.py")
 
 def chunk(i: int) -> PolicyChunk:
     a = np.full((16, 10), i / 100, np.float32)
-    return PolicyChunk(request_id=i, episode=0, obs_step=i, actions=a, goal=a[0, :3].copy(), variant="la_cfg",
-                       model_id="m", inference_ms=1.0)
+    return PolicyChunk(
+        request_id=i,
+        episode=0,
+        obs_step=i,
+        actions=a,
+        goal=a[0, :3].copy(),
+        variant="la_cfg",
+        model_id="m",
+        inference_ms=1.0,
+    )
 
 
 def state(step: int) -> ExecState:
     z = np.zeros(3)
-    return ExecState(episode=0, step=step, ee_pos=z, ee_vel=z, ee_acc=z, gripper=1.0, committed_start_step=step,
-                     committed=np.zeros((0, 10), np.float32), active_chunk=-1, delta_last=-1, t_d=0)
+    return ExecState(
+        episode=0,
+        step=step,
+        ee_pos=z,
+        ee_vel=z,
+        ee_acc=z,
+        gripper=1.0,
+        committed_start_step=step,
+        committed=np.zeros((0, 10), np.float32),
+        active_chunk=-1,
+        delta_last=-1,
+        t_d=0,
+    )
 
 
 @pytest.fixture
@@ -48,7 +67,9 @@ def test_two_processes_exchange_typed_messages(router, client):
         client.subscribe(PlannedChunk, got.append)
         pub = client.publisher(PolicyChunk)
         # the peer announces itself with a liveliness token once it is subscribed
-        assert wait_until(lambda: any(True for _ in client.session.liveliness().get("lago/t1/alive/echo", timeout=0.3)), 20)
+        assert wait_until(
+            lambda: any(True for _ in client.session.liveliness().get("lago/t1/alive/echo", timeout=0.3)), 20
+        )
         for i in range(20):
             pub.put(chunk(i))
             time.sleep(0.005)
@@ -72,17 +93,24 @@ def test_subscriber_survives_garbage_and_counts_it(router, client):
         from common.codec import encode
 
         good = encode(chunk(1), robot_id="t1")
-        bad = [b"", b"\x00\x01", good[:-3], good.replace(b"la_cfg", b"la_cfX")[:50],
-               encode(chunk(1), robot_id="t1").replace(b"\xa6schema\x01", b"\xa6schema\x02"),
-               encode(state(0), robot_id="t1"),  # the wrong type on this key
-               encode(chunk(1), robot_id="zz")]  # another robot's message on our key
+        bad = [
+            b"",
+            b"\x00\x01",
+            good[:-3],
+            good.replace(b"la_cfg", b"la_cfX")[:50],
+            encode(chunk(1), robot_id="t1").replace(b"\xa6schema\x01", b"\xa6schema\x02"),
+            encode(state(0), robot_id="t1"),  # the wrong type on this key
+            encode(chunk(1), robot_id="zz"),
+        ]  # another robot's message on our key
         nan_chunk = chunk(1).model_copy(update={"actions": np.full((16, 10), np.nan, np.float32)})
         bad.append(encode(nan_chunk, robot_id="t1"))
         for b in bad:
             sender.session.put(key, b)
         pub.put(chunk(7))
         assert wait_until(lambda: any(m.request_id == 7 for m in got), 10)
-        assert wait_until(lambda: client.counters.get("rejected/chunk/policy") == len(bad), 5), client.counters.snapshot()
+        assert wait_until(lambda: client.counters.get("rejected/chunk/policy") == len(bad), 5), (
+            client.counters.snapshot()
+        )
         assert all(np.isfinite(m.actions).all() for m in got)
     finally:
         sender.close()
@@ -91,7 +119,8 @@ def test_subscriber_survives_garbage_and_counts_it(router, client):
 def test_liveliness_delete_within_one_second_of_sigkill(router, client):
     events: list[tuple[str, float]] = []
     client.session.liveliness().declare_subscriber(
-        "lago/t1/alive/*", lambda s: events.append((str(s.kind), time.monotonic())), history=True)
+        "lago/t1/alive/*", lambda s: events.append((str(s.kind), time.monotonic())), history=True
+    )
     peer = subprocess.Popen([sys.executable, PEER, "alive", router], stdout=subprocess.PIPE, text=True)
     try:
         assert peer.stdout.readline().strip() == "ready"
@@ -134,8 +163,9 @@ def test_async_bridge_latest_only_and_bounded_fifo(router, client):
             cpub.put(chunk(i))
         # let the callback thread hand everything over without consuming
         deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and (client.counters.get("rx/chunk/policy") < base_rx + 10
-                                                or client.counters.get("rx/exec/state") < base + 50):
+        while time.monotonic() < deadline and (
+            client.counters.get("rx/chunk/policy") < base_rx + 10 or client.counters.get("rx/exec/state") < base + 50
+        ):
             await asyncio.sleep(0.01)
         # ExecState is published with congestion control "drop": on a loaded machine the end of a
         # 50-put burst can be dropped at the sender. Re-send the newest until one arrives, so the

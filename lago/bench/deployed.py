@@ -24,11 +24,19 @@ def add_config_args(p: argparse.ArgumentParser, services: str) -> None:
     """``--config`` and ``--param`` (``services``: which services' params apply, for the help)."""
     from lago.eval.run import parse_param
 
-    p.add_argument("--config", help="stack config whose service params are measured (default: $LAGO_CONFIG or "
-                                    "config/stack.yaml, with LAGO_* overrides, as the services load it)")
-    p.add_argument("--param", action="append", default=[], metavar="SERVICE.KEY=VALUE", type=parse_param,
-                   help=f"override one service parameter ({services}), e.g. planner.r_ee=0.05 "
-                        "(YAML value; repeatable)")
+    p.add_argument(
+        "--config",
+        help="stack config whose service params are measured (default: $LAGO_CONFIG or "
+        "config/stack.yaml, with LAGO_* overrides, as the services load it)",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        type=parse_param,
+        help=f"override one service parameter ({services}), e.g. planner.r_ee=0.05 (YAML value; repeatable)",
+    )
 
 
 def stack_from_args(args: argparse.Namespace) -> StackConfig:
@@ -80,7 +88,11 @@ def config_source(args: argparse.Namespace) -> str:
 
     from common.config import DEFAULT_STACK
 
-    path = getattr(args, "config", None) or os.environ.get("LAGO_CONFIG") or (str(DEFAULT_STACK) if DEFAULT_STACK.exists() else None)
+    path = (
+        getattr(args, "config", None)
+        or os.environ.get("LAGO_CONFIG")
+        or (str(DEFAULT_STACK) if DEFAULT_STACK.exists() else None)
+    )
     if path is None:
         return "defaults"
     try:

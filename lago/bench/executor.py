@@ -37,7 +37,9 @@ _ROT0 = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
 class LagRobot(Robot):
     """Kinematic end effector following its target with a first-order lag (time constant tau_s)."""
 
-    def __init__(self, control_hz: float = DEFAULT_TIMING.control_hz, tau_s: float = 0.03, start=(0.5, 0.0, 0.3)) -> None:
+    def __init__(
+        self, control_hz: float = DEFAULT_TIMING.control_hz, tau_s: float = 0.03, start=(0.5, 0.0, 0.3)
+    ) -> None:
         self.control_hz = float(control_hz)
         self._alpha = 1.0 - math.exp(-1.0 / (self.control_hz * tau_s))
         self._h = 1.0 / self.control_hz
@@ -98,16 +100,27 @@ def deployed_config(stack=None, **overrides) -> ExecutorConfig:
 
     stack = stack if stack is not None else load_config()
     p = service_params(stack, "robot_sim", RobotSimParams)
-    return ExecutorConfig.from_stack(stack.timing, stack.limits, stack.watchdog,
-                                     **{"mode": "realtime", "rt_priority": p.rt_priority, **overrides})
+    return ExecutorConfig.from_stack(
+        stack.timing, stack.limits, stack.watchdog, **{"mode": "realtime", "rt_priority": p.rt_priority, **overrides}
+    )
 
 
-def run_bench(seconds: float = 60.0, spin_ms: float | None = None, load: bool = True, feed_s: float = 0.8,
-              rt_priority: int | None = None, progress: bool = True, cfg: ExecutorConfig | None = None) -> dict:
+def run_bench(
+    seconds: float = 60.0,
+    spin_ms: float | None = None,
+    load: bool = True,
+    feed_s: float = 0.8,
+    rt_priority: int | None = None,
+    progress: bool = True,
+    cfg: ExecutorConfig | None = None,
+) -> dict:
     """``cfg``: the executor's config (default :func:`deployed_config`); ``spin_ms`` and
     ``rt_priority`` override it where given."""
-    over = {k: v for k, v in (("spin_s", None if spin_ms is None else spin_ms * 1e-3), ("rt_priority", rt_priority))
-            if v is not None}
+    over = {
+        k: v
+        for k, v in (("spin_s", None if spin_ms is None else spin_ms * 1e-3), ("rt_priority", rt_priority))
+        if v is not None
+    }
     import dataclasses
 
     cfg = dataclasses.replace(cfg, **over) if cfg is not None else deployed_config(**over)
@@ -124,8 +137,14 @@ def run_bench(seconds: float = 60.0, spin_ms: float | None = None, load: bool = 
             if reqs:
                 latest = reqs[-1]
             if latest is not None:
-                ex.submit_chunk(latest.request_id, latest.obs_step, _circle_chunk(latest.obs_step, cfg.T_p, cfg.dt),
-                                None, np.array([0.5, 0.0, 0.3]), {"source": "bench"})
+                ex.submit_chunk(
+                    latest.request_id,
+                    latest.obs_step,
+                    _circle_chunk(latest.obs_step, cfg.T_p, cfg.dt),
+                    None,
+                    np.array([0.5, 0.0, 0.3]),
+                    {"source": "bench"},
+                )
                 latest = None
 
     proc = None
@@ -187,12 +206,19 @@ def main(argv: list[str] | None = None) -> int:
         description="Time the executor's realtime control loop (100 Hz) under CPU load on another core.",
     )
     ap.add_argument("--seconds", type=float, default=60.0, help="how long to run the loop (default 60)")
-    ap.add_argument("--spin-ms", type=float, default=None,
-                    help="spin this long before each deadline instead of sleeping (0 = plain sleep; "
-                         "default: the executor's, 1)")
-    ap.add_argument("--rt-priority", type=int, default=None,
-                    help="SCHED_FIFO priority of the control thread (1..99; 0 = ordinary scheduler; "
-                         "default: the stack's robot_sim rt_priority)")
+    ap.add_argument(
+        "--spin-ms",
+        type=float,
+        default=None,
+        help="spin this long before each deadline instead of sleeping (0 = plain sleep; default: the executor's, 1)",
+    )
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority of the control thread (1..99; 0 = ordinary scheduler; "
+        "default: the stack's robot_sim rt_priority)",
+    )
     ap.add_argument("--no-load", action="store_true", help="do not start the busy subprocess")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     from lago.bench.deployed import add_config_args, config_source, describe, stack_from_args
@@ -210,8 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"lago bench executor: {exc}", file=sys.stderr)
         return 2
-    res = run_bench(args.seconds, args.spin_ms, load=not args.no_load, rt_priority=args.rt_priority,
-                    progress=not args.json, cfg=cfg)
+    res = run_bench(
+        args.seconds, args.spin_ms, load=not args.no_load, rt_priority=args.rt_priority, progress=not args.json, cfg=cfg
+    )
     extra = res.pop("_extra")
     config = {"stack": config_source(args), "executor": describe(res.pop("_config"))}
     if args.json:

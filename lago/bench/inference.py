@@ -51,8 +51,16 @@ def deployed_params(cfg=None):
     return p.model_copy(update={"checkpoint": str(ck)}), ModelConfig.from_json(meta["model"]), steps
 
 
-def _policy(variant: str, down_dims, obs_dim: int, action_dim: int, seed: int, device: str,
-            model: ModelConfig | None = None, num_steps: int = 8) -> Policy:
+def _policy(
+    variant: str,
+    down_dims,
+    obs_dim: int,
+    action_dim: int,
+    seed: int,
+    device: str,
+    model: ModelConfig | None = None,
+    num_steps: int = 8,
+) -> Policy:
     torch.manual_seed(seed)
     if model is not None:
         mc = dataclasses.replace(model, variant=variant, down_dims=tuple(down_dims))
@@ -115,7 +123,7 @@ def run(
 
         bar = tqdm(total=warmup + iters, desc="bench inference", file=sys.stderr)
     for r in range(warmup + iters):
-        order = names[r % len(names):] + names[: r % len(names)]
+        order = names[r % len(names) :] + names[: r % len(names)]
         for n in order:
             sync()
             t0 = time.perf_counter()
@@ -147,14 +155,22 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="lago bench inference",
         description="Per-chunk latency (DDIM) of dp vs la_cfg (w=1, batched CFG, naive CFG) at the deployed "
-                    "policy's size, threads and device.",
+        "policy's size, threads and device.",
     )
-    p.add_argument("--down-dims", default=None, help="U-Net widths, e.g. 64,128,256 (default: the deployed checkpoint's)")
+    p.add_argument(
+        "--down-dims", default=None, help="U-Net widths, e.g. 64,128,256 (default: the deployed checkpoint's)"
+    )
     p.add_argument("--iters", type=int, default=30, help="timed iterations per case (after warmup)")
     p.add_argument("--warmup", type=int, default=5)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the stack's inference threads)")
-    p.add_argument("--w", type=float, default=None,
-                   help="guidance scale of the CFG cases (default: the stack's guidance, or 1.5 where that is 1)")
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: the stack's inference threads)"
+    )
+    p.add_argument(
+        "--w",
+        type=float,
+        default=None,
+        help="guidance scale of the CFG cases (default: the stack's guidance, or 1.5 where that is 1)",
+    )
     p.add_argument("--device", default=None, help="default: the stack's inference device (auto: CUDA when present)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     add_config_args(p, "inference")
@@ -165,13 +181,20 @@ def main(argv: list[str] | None = None) -> int:
         w = a.w if a.w is not None else (ip.guidance if ip.guidance != 1.0 else 1.5)
         threads = a.threads if a.threads is not None else ip.threads
         device = a.device or ip.device
-        res = run(dims, a.iters, a.warmup, threads, w=w, device=device, progress=not a.json, model=model, num_steps=steps)
+        res = run(
+            dims, a.iters, a.warmup, threads, w=w, device=device, progress=not a.json, model=model, num_steps=steps
+        )
     except (ValueError, FileNotFoundError) as e:
         print(f"lago bench inference: error: {e}", file=sys.stderr)
         return 2
     res["deployed_case"] = "la_cfg_w1_ms" if ip.guidance == 1.0 else ("la_cfg_batched_ms" if w == ip.guidance else None)
-    res["config"] = {"stack": config_source(a), "inference": describe(ip), "obs_dim": model.obs_dim,
-                     "action_dim": model.action_dim, "checkpoint_down_dims": list(model.down_dims)}
+    res["config"] = {
+        "stack": config_source(a),
+        "inference": describe(ip),
+        "obs_dim": model.obs_dim,
+        "action_dim": model.action_dim,
+        "checkpoint_down_dims": list(model.down_dims),
+    }
     if a.json:
         print(json.dumps(res))
     else:

@@ -55,14 +55,19 @@ def bench_stack(cfg, port: int) -> dict:
     return data
 
 
-def match_chunks(policy: list[tuple[int, object]], planned: list[tuple[int, object]],
-                 exec_: list[tuple[int, object]], since_ns: int = 0) -> list[dict]:
+def match_chunks(
+    policy: list[tuple[int, object]],
+    planned: list[tuple[int, object]],
+    exec_: list[tuple[int, object]],
+    since_ns: int = 0,
+) -> list[dict]:
     """Per chunk answered once: the stamps of its three messages and the ExecChunk's arrival.
 
     Each list holds ``(arrival_ns, message)``. A chunk is keyed by (episode, request_id); one
     with more than one PolicyChunk (a re-sent request answered twice) is left out, since its
     ExecChunk cannot be told apart. Only chunks whose PolicyChunk left at or after ``since_ns``.
     """
+
     def by_key(items):
         out: dict[tuple[int, int], list] = {}
         for t, m in items:
@@ -79,17 +84,19 @@ def match_chunks(policy: list[tuple[int, object]], planned: list[tuple[int, obje
         t_arr, ec = exe[key][0]
         if pc.stamp_ns < since_ns:
             continue
-        rows.append({
-            "key": key,
-            "added_ms": (t_arr - pc.stamp_ns) / 1e6,
-            "to_planned_ms": (pl.stamp_ns - pc.stamp_ns) / 1e6,   # hop 1 + planning
-            "to_exec_ms": (ec.stamp_ns - pl.stamp_ns) / 1e6,      # hop 2 + refinement
-            "last_hop_ms": (t_arr - ec.stamp_ns) / 1e6,           # hop 3
-            "plan_ms": float(ec.plan_ms),
-            "refine_ms": float(ec.refine_ms),
-            "inference_ms": float(ec.inference_ms),
-            "source": ec.source,
-        })
+        rows.append(
+            {
+                "key": key,
+                "added_ms": (t_arr - pc.stamp_ns) / 1e6,
+                "to_planned_ms": (pl.stamp_ns - pc.stamp_ns) / 1e6,  # hop 1 + planning
+                "to_exec_ms": (ec.stamp_ns - pl.stamp_ns) / 1e6,  # hop 2 + refinement
+                "last_hop_ms": (t_arr - ec.stamp_ns) / 1e6,  # hop 3
+                "plan_ms": float(ec.plan_ms),
+                "refine_ms": float(ec.refine_ms),
+                "inference_ms": float(ec.inference_ms),
+                "source": ec.source,
+            }
+        )
     return rows
 
 
@@ -100,8 +107,9 @@ def _pcts(values) -> dict:
     return {"p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95))}
 
 
-def run(cfg, seconds: float = 45.0, startup_timeout_s: float = 240.0, progress: bool = True,
-        workdir: Path | None = None) -> dict:
+def run(
+    cfg, seconds: float = 45.0, startup_timeout_s: float = 240.0, progress: bool = True, workdir: Path | None = None
+) -> dict:
     """Start the stack, measure for ``seconds`` after the first refined chunk, stop it; the JSON dict."""
     from common.config import load_config
     from common.messages import ExecChunk, PlannedChunk, PolicyChunk
@@ -125,6 +133,7 @@ def run(cfg, seconds: float = 45.0, startup_timeout_s: float = 240.0, progress: 
             t = time.monotonic_ns()
             with lock:
                 recs[name].append((t, m))
+
         return f
 
     log_path = wd / "stack.log"
@@ -143,8 +152,11 @@ def run(cfg, seconds: float = 45.0, startup_timeout_s: float = 240.0, progress: 
                     probe.subscribe(ExecChunk, rec("exec"))
                     t_start = time.monotonic()
                     if progress:
-                        print("starting the stack (router, robot_sim, inference, planner, refiner)...", file=sys.stderr,
-                              flush=True)
+                        print(
+                            "starting the stack (router, robot_sim, inference, planner, refiner)...",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                     while not recs["exec"]:
                         if not th.is_alive() or launcher.interrupted.is_set():
                             raise RuntimeError(f"the stack stopped; see {log_path}")
@@ -156,8 +168,9 @@ def run(cfg, seconds: float = 45.0, startup_timeout_s: float = 240.0, progress: 
                     if progress:
                         from tqdm import tqdm
 
-                        bar = tqdm(total=int(math.ceil(seconds)), unit="s", desc="bench pipeline", file=sys.stderr,
-                                   leave=False)
+                        bar = tqdm(
+                            total=int(math.ceil(seconds)), unit="s", desc="bench pipeline", file=sys.stderr, leave=False
+                        )
                     t_end = time.monotonic() + seconds
                     while (left := t_end - time.monotonic()) > 0:
                         if not th.is_alive() or launcher.interrupted.is_set():
@@ -199,8 +212,11 @@ def run(cfg, seconds: float = 45.0, startup_timeout_s: float = 240.0, progress: 
                 "inference": _pcts([r["inference_ms"] for r in rows]),
             },
             "sources": srcs,
-            "config": {"services": {k: v.get("params", {}) for k, v in data["services"].items()},
-                       "timing": data["timing"], "limits": data["limits"]},
+            "config": {
+                "services": {k: v.get("params", {}) for k, v in data["services"].items()},
+                "timing": data["timing"],
+                "limits": data["limits"],
+            },
         }
     finally:
         if tmp is not None:
@@ -213,13 +229,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="lago bench pipeline",
         description="Added latency from the inference answer leaving (PolicyChunk stamp) to the refined chunk "
-                    "reaching the executor (planner + refiner + three hops), p50/p95, in the deployed stack run "
-                    "on loopback with the realtime clock.",
+        "reaching the executor (planner + refiner + three hops), p50/p95, in the deployed stack run "
+        "on loopback with the realtime clock.",
     )
-    p.add_argument("--seconds", type=float, default=45.0,
-                   help="measure for this long after the first refined chunk (default 45; startup not included)")
-    p.add_argument("--startup-timeout", type=float, default=240.0,
-                   help="give up when no refined chunk arrives within this many seconds of the start (default 240)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=45.0,
+        help="measure for this long after the first refined chunk (default 45; startup not included)",
+    )
+    p.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=240.0,
+        help="give up when no refined chunk arrives within this many seconds of the start (default 240)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout (progress stays on stderr)")
     add_config_args(p, "robot_sim, inference, planner, refiner")
     args = p.parse_args(argv)
@@ -242,9 +266,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{res['n']} chunks in {res['seconds']:.0f} s (stack {res['config']['stack']}, realtime clock)")
     print(f"{'':<34}{'p50 ms':>9}{'p95 ms':>9}")
     print(f"{'added (policy stamp -> executor)':<34}{res['added_p50_ms']:>9.2f}{res['added_p95_ms']:>9.2f}")
-    for name, label in (("to_planned", "  hop 1 + planning"), ("to_exec", "  hop 2 + refinement"), ("last_hop", "  hop 3"),
-                        ("plan", "  plan_ms (planner's own)"), ("refine", "  refine_ms (refiner's own)"),
-                        ("inference", "inference_ms (not in added)")):
+    for name, label in (
+        ("to_planned", "  hop 1 + planning"),
+        ("to_exec", "  hop 2 + refinement"),
+        ("last_hop", "  hop 3"),
+        ("plan", "  plan_ms (planner's own)"),
+        ("refine", "  refine_ms (refiner's own)"),
+        ("inference", "inference_ms (not in added)"),
+    ):
         print(f"{label:<34}{b[name]['p50_ms']:>9.2f}{b[name]['p95_ms']:>9.2f}")
     print("chunk sources: " + ", ".join(f"{k}={v}" for k, v in sorted(res["sources"].items())))
     return 0

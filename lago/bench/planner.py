@@ -178,8 +178,15 @@ def _gen_narrow_gap(rng, sp: SceneParams, lo, hi):
         perp = np.array([-d[1], d[0], 0.0])
         perp /= max(np.linalg.norm(perp), 1e-9)
         r = rng.uniform(0.02, 0.05)
-        obs = [{"kind": "cylinder", "pos": (m + s * perp * (width / 2 + r)).tolist(), "quat": [1.0, 0.0, 0.0, 0.0],
-                "size": [float(r), 0.4]} for s in (-1, 1)]
+        obs = [
+            {
+                "kind": "cylinder",
+                "pos": (m + s * perp * (width / 2 + r)).tolist(),
+                "quat": [1.0, 0.0, 0.0, 0.0],
+                "size": [float(r), 0.4],
+            }
+            for s in (-1, 1)
+        ]
     return start, goal, obs
 
 
@@ -248,8 +255,12 @@ def feasibility(scene: Scene, start, goal, start_v=None, start_a=None, goal_push
         g = cand[0]
     rest = np.asarray(start, float)
     if start_v is not None and np.any(np.abs(start_v) > 0):
-        path = _stop_path(rest, np.asarray(start_v, float), np.zeros(3) if start_a is None else np.asarray(start_a, float),
-                          0.5 * Limits().a_max)
+        path = _stop_path(
+            rest,
+            np.asarray(start_v, float),
+            np.zeros(3) if start_a is None else np.asarray(start_a, float),
+            0.5 * Limits().a_max,
+        )
         if float(np.min(scene.signed_distance(path))) < thr or not np.all(scene.in_workspace(path)):
             out["why"] = "cannot_brake"
             return out
@@ -263,8 +274,13 @@ def feasibility(scene: Scene, start, goal, start_v=None, start_a=None, goal_push
     return out
 
 
-def make_scene_set(n_per_class: int = 40, seed: int = 0, params: SceneParams | None = None,
-                   goal_push_max: float = EgoParams.goal_push_max, classes=CLASSES) -> list[dict[str, Any]]:
+def make_scene_set(
+    n_per_class: int = 40,
+    seed: int = 0,
+    params: SceneParams | None = None,
+    goal_push_max: float = EgoParams.goal_push_max,
+    classes=CLASSES,
+) -> list[dict[str, Any]]:
     """Deterministic benchmark problems, ``n_per_class`` of each class in ``classes``:
 
     * ``rest``: 1-3 obstacles across the start-goal line, start at rest (as :func:`make_scenes`);
@@ -285,8 +301,13 @@ def make_scene_set(n_per_class: int = 40, seed: int = 0, params: SceneParams | N
     lo = np.asarray(sp.lo) + 0.08
     hi = np.asarray(sp.hi) - 0.08
     out: list[dict[str, Any]] = []
-    gens = {"rest": None, "moving": None, "goal_near": _gen_goal_near, "narrow_gap": _gen_narrow_gap,
-            "clutter": _gen_clutter}
+    gens = {
+        "rest": None,
+        "moving": None,
+        "goal_near": _gen_goal_near,
+        "narrow_gap": _gen_narrow_gap,
+        "clutter": _gen_clutter,
+    }
     for ci, cls in enumerate(CLASSES):
         if cls not in classes:
             continue
@@ -322,15 +343,33 @@ def make_scene_set(n_per_class: int = 40, seed: int = 0, params: SceneParams | N
             f = feasibility(scene, start, goal, v0, a0, goal_push_max if cls == "goal_near" else 0.0)
             if cls in ("rest", "moving") and not f["feasible"]:
                 continue  # as make_scenes: these classes measure solvable problems only
-            out.append({"cls": cls, "start": start, "goal": goal, "start_v": v0, "start_a": a0,
-                        "obstacles": obs, "feasible": bool(f["feasible"]), "why": f["why"]})
+            out.append(
+                {
+                    "cls": cls,
+                    "start": start,
+                    "goal": goal,
+                    "start_v": v0,
+                    "start_a": a0,
+                    "obstacles": obs,
+                    "feasible": bool(f["feasible"]),
+                    "why": f["why"],
+                }
+            )
             got += 1
     return out
 
 
-def verify_plan(res, scene: Scene, start: np.ndarray, goal: np.ndarray, limits: Limits, step: float = 0.002,
-                start_v: np.ndarray | None = None, start_a: np.ndarray | None = None,
-                goal_push_max: float = 0.0) -> dict:
+def verify_plan(
+    res,
+    scene: Scene,
+    start: np.ndarray,
+    goal: np.ndarray,
+    limits: Limits,
+    step: float = 0.002,
+    start_v: np.ndarray | None = None,
+    start_a: np.ndarray | None = None,
+    goal_push_max: float = 0.0,
+) -> dict:
     """Independent fine check of a plan result (see the module docstring). With ``start_v`` /
     ``start_a`` the curve must also start with that velocity and acceleration (a C^2 splice).
     With ``goal_push_max``, a goal inside the clearance may be replaced by an end point with the
@@ -425,13 +464,28 @@ def run(n_scenes: int = 40, seed: int = 0, progress: bool = False, algo=None, cl
             los_times.append(time.perf_counter() - t0)
         moving = bool(np.any(prob["start_v"] != 0) or np.any(prob["start_a"] != 0))
         t0, c0 = time.perf_counter(), time.process_time()
-        res = plan(prob["start"], prob["goal"], scene, start_v=prob["start_v"], start_a=prob["start_a"],
-                   limits=limits, params=eparams)
+        res = plan(
+            prob["start"],
+            prob["goal"],
+            scene,
+            start_v=prob["start_v"],
+            start_a=prob["start_a"],
+            limits=limits,
+            params=eparams,
+        )
         acc["ms"].append((time.perf_counter() - t0) * 1e3)
         acc["cpu"].append((time.process_time() - c0) * 1e3)
         push = eparams.goal_push_max if cls == "goal_near" else 0.0
-        ver = verify_plan(res, scene, prob["start"], prob["goal"], limits, start_v=prob["start_v"],
-                          start_a=prob["start_a"], goal_push_max=push)
+        ver = verify_plan(
+            res,
+            scene,
+            prob["start"],
+            prob["goal"],
+            limits,
+            start_v=prob["start_v"],
+            start_a=prob["start_a"],
+            goal_push_max=push,
+        )
         acc["ok"].append(ver["ok"])
         acc["unsafe"].append(bool(res.success and not ver["ok"]))
         # a verified plan proves the problem feasible even where the grid-based decision (one
@@ -442,8 +496,7 @@ def run(n_scenes: int = 40, seed: int = 0, progress: bool = False, algo=None, cl
         reasons[key] = reasons.get(key, 0) + 1
         if moving:
             r0 = plan(prob["start"], prob["goal"], scene, limits=limits, params=eparams)
-            acc["rest_ok"].append(verify_plan(r0, scene, prob["start"], prob["goal"], limits,
-                                              goal_push_max=push)["ok"])
+            acc["rest_ok"].append(verify_plan(r0, scene, prob["start"], prob["goal"], limits, goal_push_max=push)["ok"])
     out_cls: dict[str, dict] = {}
     all_ms, all_cpu, all_ok = [], [], []
     for cls in CLASSES:
@@ -488,8 +541,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="lago bench planner", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=40, help="scenes per class (default 40)")
     ap.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
-    ap.add_argument("--classes", default=",".join(CLASSES),
-                    help=f"comma-separated scene classes (default all: {','.join(CLASSES)})")
+    ap.add_argument(
+        "--classes", default=",".join(CLASSES), help=f"comma-separated scene classes (default all: {','.join(CLASSES)})"
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     from lago.bench.deployed import add_config_args, config_source, describe, stack_from_args
 
@@ -506,32 +560,63 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lago bench planner: {exc}", file=sys.stderr)
         return 2
     if p.mode != "goal":
-        print(f"note: the stack's planner runs mode {p.mode!r}; this bench times goal-directed planning "
-              "(EGO) with its parameters", file=sys.stderr)
-    config = {"stack": config_source(args), "planner": describe(p), "scene": describe(algo.scene),
-              "limits": describe(algo.limits)}
+        print(
+            f"note: the stack's planner runs mode {p.mode!r}; this bench times goal-directed planning "
+            "(EGO) with its parameters",
+            file=sys.stderr,
+        )
+    config = {
+        "stack": config_source(args),
+        "planner": describe(p),
+        "scene": describe(algo.scene),
+        "limits": describe(algo.limits),
+    }
     r = run(args.scenes, args.seed, progress=not args.json, algo=algo, classes=classes)
     if args.json:
-        print(json.dumps({**{k: r[k] for k in ("p50_ms", "p95_ms", "success_rate", "los_p50_us", "classes")},
-                          "cpu_p50_ms": r["_cpu_p50_ms"], "scenes": args.scenes, "seed": args.seed,
-                          "r_ee": algo.scene.r_ee, "config": config}))
+        print(
+            json.dumps(
+                {
+                    **{k: r[k] for k in ("p50_ms", "p95_ms", "success_rate", "los_p50_us", "classes")},
+                    "cpu_p50_ms": r["_cpu_p50_ms"],
+                    "scenes": args.scenes,
+                    "seed": args.seed,
+                    "r_ee": algo.scene.r_ee,
+                    "config": config,
+                }
+            )
+        )
         return 0
-    print(f"planner: r_ee {algo.scene.r_ee:g} m, s_m {algo.scene.s_m:g} m, grid {algo.scene.resolution:g} m, "
-          f"v_max {algo.limits.v_max:g} m/s, a_max {algo.limits.a_max:g} m/s^2 (from {config['stack']})")
-    print(f"{'class':<12}{'scenes':>7}{'feasible':>9}{'success':>9}{'p50 ms':>9}{'p95 ms':>9}{'CPU p95':>9}"
-          f"{'refused':>9}{'refuse p95':>11}{'unsafe':>7}")
+    print(
+        f"planner: r_ee {algo.scene.r_ee:g} m, s_m {algo.scene.s_m:g} m, grid {algo.scene.resolution:g} m, "
+        f"v_max {algo.limits.v_max:g} m/s, a_max {algo.limits.a_max:g} m/s^2 (from {config['stack']})"
+    )
+    print(
+        f"{'class':<12}{'scenes':>7}{'feasible':>9}{'success':>9}{'p50 ms':>9}{'p95 ms':>9}{'CPU p95':>9}"
+        f"{'refused':>9}{'refuse p95':>11}{'unsafe':>7}"
+    )
     for cls, c in r["classes"].items():
-        print(f"{cls:<12}{c['scenes']:>7}{c['feasible']:>9}{c['success_rate']:>9.3f}{c['p50_ms']:>9.1f}"
-              f"{c['p95_ms']:>9.1f}{c['cpu_p95_ms']:>9.1f}{c['refused']:>5}/{c['scenes'] - c['feasible']:<3}"
-              f"{c['refuse_p95_ms']:>11.1f}{c['unsafe']:>7}")
+        print(
+            f"{cls:<12}{c['scenes']:>7}{c['feasible']:>9}{c['success_rate']:>9.3f}{c['p50_ms']:>9.1f}"
+            f"{c['p95_ms']:>9.1f}{c['cpu_p95_ms']:>9.1f}{c['refused']:>5}/{c['scenes'] - c['feasible']:<3}"
+            f"{c['refuse_p95_ms']:>11.1f}{c['unsafe']:>7}"
+        )
     for cls, c in r["classes"].items():
         extra = f"; from rest {c['rest_success_rate']:.3f}" if "rest_success_rate" in c else ""
-        print(f"  {cls}: " + ", ".join(f"{k}={v}" for k, v in c["outcomes"].items())
-              + (" | infeasible: " + ", ".join(f"{k}={v}" for k, v in c["refuse_reasons"].items())
-                 if c["refuse_reasons"] else "") + extra)
-    print(f"all: plan p50 {r['p50_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms, max {r['_max_ms']:.1f} ms; "
-          f"CPU p50 {r['_cpu_p50_ms']:.1f} ms, p95 {r['_cpu_p95_ms']:.1f} ms; success {r['success_rate']:.3f}; "
-          f"LOS p50 {r['los_p50_us']:.0f} us")
+        print(
+            f"  {cls}: "
+            + ", ".join(f"{k}={v}" for k, v in c["outcomes"].items())
+            + (
+                " | infeasible: " + ", ".join(f"{k}={v}" for k, v in c["refuse_reasons"].items())
+                if c["refuse_reasons"]
+                else ""
+            )
+            + extra
+        )
+    print(
+        f"all: plan p50 {r['p50_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms, max {r['_max_ms']:.1f} ms; "
+        f"CPU p50 {r['_cpu_p50_ms']:.1f} ms, p95 {r['_cpu_p95_ms']:.1f} ms; success {r['success_rate']:.3f}; "
+        f"LOS p50 {r['los_p50_us']:.0f} us"
+    )
     return 0
 
 

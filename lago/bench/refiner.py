@@ -43,11 +43,11 @@ TIME_MODES = ("fixed", "fixed_total", "free")
 #: the refiner params model's default (a stack file may set another: see deployed_params)
 SERVICE_TIME_MODE = RefinerParams.model_fields["time_mode"].default
 
-T_A = 8        # keypoints per chunk in the library functions' default (the deployed count: deployed_params)
-HISTORY = 2    # preceding steps used for the start state's finite differences
+T_A = 8  # keypoints per chunk in the library functions' default (the deployed count: deployed_params)
+HISTORY = 2  # preceding steps used for the start state's finite differences
 WINDOW = HISTORY + T_A
-POS_SIGMA = 0.002   # m
-ROT_SIGMA = 0.005   # rot6d units
+POS_SIGMA = 0.002  # m
+ROT_SIGMA = 0.005  # rot6d units
 DEMO_LO = np.array([0.32, -0.35, 0.05])
 DEMO_HI = np.array([0.72, 0.35, 0.45])
 
@@ -55,7 +55,7 @@ DEMO_HI = np.array([0.72, 0.35, 0.45])
 def _min_jerk(p0: np.ndarray, p1: np.ndarray, n_steps: int) -> np.ndarray:
     """n_steps samples (excluding p0, including p1) of a rest-to-rest minimum-jerk segment."""
     u = np.arange(1, n_steps + 1) / n_steps
-    s = 10 * u ** 3 - 15 * u ** 4 + 6 * u ** 5
+    s = 10 * u**3 - 15 * u**4 + 6 * u**5
     return p0 + s[:, None] * (p1 - p0)
 
 
@@ -100,7 +100,7 @@ def make_demo(rng: np.random.Generator, dt: float = DEFAULT_TIMING.dt) -> np.nda
             seg = _min_jerk(route[i - 1], route[i], n)
         pos.append(seg)
         u = np.arange(1, n + 1) / n
-        s = 10 * u ** 3 - 15 * u ** 4 + 6 * u ** 5
+        s = 10 * u**3 - 15 * u**4 + 6 * u**5
         rot.append(yaws[i - 1] + s * (yaws[i] - yaws[i - 1]))
         g.append(np.full(n, grip[i]))
     p = np.concatenate(pos)
@@ -135,7 +135,7 @@ def make_windows(n: int, seed: int = 0, keypoints: int = T_A) -> np.ndarray:
         n_win = max(1, demo.shape[0] // window)
         for _ in range(n_win):
             s = int(rng.integers(0, demo.shape[0] - window + 1))
-            out.append(demo[s: s + window])
+            out.append(demo[s : s + window])
             if len(out) == n:
                 break
     return np.stack(out)
@@ -158,17 +158,19 @@ def windows_from_dataset(path: str, n: int, seed: int = 0, keypoints: int = T_A)
     for _ in range(n):
         s, e = valid[int(rng.integers(len(valid)))]
         k = int(rng.integers(s, e - window + 1))
-        out.append(actions[k: k + window])
+        out.append(actions[k : k + window])
     return np.stack(out)
 
 
 def _chunk_problem(window: np.ndarray, rng: np.random.Generator):
     """Noisy keypoints (8, D) and the clean start state (3, D) of one window."""
-    start = np.stack([
-        window[HISTORY],
-        window[HISTORY] - window[HISTORY - 1],
-        window[HISTORY] - 2 * window[HISTORY - 1] + window[HISTORY - 2],
-    ])
+    start = np.stack(
+        [
+            window[HISTORY],
+            window[HISTORY] - window[HISTORY - 1],
+            window[HISTORY] - 2 * window[HISTORY - 1] + window[HISTORY - 2],
+        ]
+    )
     kp = window[HISTORY:].copy()
     d = kp.shape[1]
     sig = np.zeros(d)
@@ -183,8 +185,13 @@ def _chunk_problem(window: np.ndarray, rng: np.random.Generator):
     return kp, start
 
 
-def run(chunks: np.ndarray | None = None, n: int = 200, seed: int = 0, params: RefineParams | None = None,
-        progress: bool = False) -> dict:
+def run(
+    chunks: np.ndarray | None = None,
+    n: int = 200,
+    seed: int = 0,
+    params: RefineParams | None = None,
+    progress: bool = False,
+) -> dict:
     """Refine ``n`` chunks; returns ``p50_ms``, ``p95_ms``, ``bounds_ok_rate`` (plus ``_``-prefixed extras).
 
     ``chunks``: optional (M, 2 + K, D) windows of consecutive clean actions (two history steps
@@ -239,8 +246,14 @@ def run(chunks: np.ndarray | None = None, n: int = 200, seed: int = 0, params: R
     }
 
 
-def compare_modes(chunks: np.ndarray, seed: int = 0, modes: tuple[str, ...] = TIME_MODES,
-                  rounds: int = 5, waypoint_weight: float | None = None, base: RefineParams | None = None) -> dict[str, dict]:
+def compare_modes(
+    chunks: np.ndarray,
+    seed: int = 0,
+    modes: tuple[str, ...] = TIME_MODES,
+    rounds: int = 5,
+    waypoint_weight: float | None = None,
+    base: RefineParams | None = None,
+) -> dict[str, dict]:
     """Every mode on the same chunks, in ``rounds`` interleaved slices so that a noisy neighbour
     on the machine slows all of them alike; returns :func:`run`'s figures per mode. ``base``: the
     other parameters (default: the deployed refiner's), with ``waypoint_weight``."""
@@ -268,13 +281,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="lago bench refiner", description=__doc__.split("\n\n")[0])
     ap.add_argument("--chunks", type=int, default=200, help="number of chunks (default 200)")
     ap.add_argument("--seed", type=int, default=0, help="seed for chunks and noise (default 0)")
-    ap.add_argument("--dataset", type=str, default=None,
-                    help="zarr dataset to draw action windows from (default: synthetic demos)")
-    ap.add_argument("--time-mode", default=None, choices=[*TIME_MODES, "all"],
-                    help="MINCO time handling (default: the stack's refiner time_mode); "
-                         "'all' compares the three on the same chunks")
-    ap.add_argument("--waypoint-weight", type=float, default=None,
-                    help="soft waypoint weight (default: the stack's refiner waypoint_weight); 0: hard waypoints")
+    ap.add_argument(
+        "--dataset", type=str, default=None, help="zarr dataset to draw action windows from (default: synthetic demos)"
+    )
+    ap.add_argument(
+        "--time-mode",
+        default=None,
+        choices=[*TIME_MODES, "all"],
+        help="MINCO time handling (default: the stack's refiner time_mode); "
+        "'all' compares the three on the same chunks",
+    )
+    ap.add_argument(
+        "--waypoint-weight",
+        type=float,
+        default=None,
+        help="soft waypoint weight (default: the stack's refiner waypoint_weight); 0: hard waypoints",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     add_config_args(ap, "refiner")
     args = ap.parse_args(argv)
@@ -286,8 +308,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lago bench refiner: {exc}", file=sys.stderr)
         return 2
     if p.mode != "minco":
-        print(f"lago bench refiner: the stack's refiner runs mode {p.mode!r} (no refinement to time); "
-              "pass --param refiner.mode=minco", file=sys.stderr)
+        print(
+            f"lago bench refiner: the stack's refiner runs mode {p.mode!r} (no refinement to time); "
+            "pass --param refiner.mode=minco",
+            file=sys.stderr,
+        )
         return 2
     if args.waypoint_weight is not None:
         params = dataclasses.replace(params, waypoint_weight=args.waypoint_weight if args.waypoint_weight > 0 else None)
@@ -297,28 +322,48 @@ def main(argv: list[str] | None = None) -> int:
     chunks = windows_from_dataset(args.dataset, args.chunks, args.seed, keypoints) if args.dataset else None
     if chunks is None:
         chunks = make_windows(args.chunks, args.seed, keypoints)
-    config = {"stack": config_source(args), "refiner": describe(p), "keypoints": keypoints,
-              "refine": {k: describe(getattr(params, k)) for k in ("time_mode", "waypoint_weight", "lambda_time", "dt",
-                                                                 "vel_max", "acc_max", "pos_lo", "pos_hi")}}
+    config = {
+        "stack": config_source(args),
+        "refiner": describe(p),
+        "keypoints": keypoints,
+        "refine": {
+            k: describe(getattr(params, k))
+            for k in ("time_mode", "waypoint_weight", "lambda_time", "dt", "vel_max", "acc_max", "pos_lo", "pos_hi")
+        },
+    }
     if args.time_mode == "all":
         res = compare_modes(chunks, seed=args.seed, waypoint_weight=ww, base=params)
         if args.json:
             out = {m: {k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")} for m, r in res.items()}
             print(json.dumps({**out, "config": config}))
             return 0
-        print(f"keypoints: {keypoints}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'} (from {config['stack']})")
+        print(
+            f"keypoints: {keypoints}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'} (from {config['stack']})"
+        )
         print(f"{'time_mode':<13}{'p50 ms':>9}{'p95 ms':>9}{'bounds ok':>11}{'iters':>8}{'steps':>8}")
         for m, r in res.items():
-            print(f"{m:<13}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['bounds_ok_rate']:>11.3f}"
-                  f"{r['_mean_iterations']:>8.1f}{r['_mean_duration_steps']:>8.2f}")
+            print(
+                f"{m:<13}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['bounds_ok_rate']:>11.3f}"
+                f"{r['_mean_iterations']:>8.1f}{r['_mean_duration_steps']:>8.2f}"
+            )
         return 0
     r = run(chunks, n=args.chunks, seed=args.seed, params=params, progress=not args.json)
     if args.json:
-        print(json.dumps({**{k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")}, "cpu_p50_ms": r["_cpu_p50_ms"],
-                          "chunks": args.chunks, "config": config}))
+        print(
+            json.dumps(
+                {
+                    **{k: r[k] for k in ("p50_ms", "p95_ms", "bounds_ok_rate")},
+                    "cpu_p50_ms": r["_cpu_p50_ms"],
+                    "chunks": args.chunks,
+                    "config": config,
+                }
+            )
+        )
         return 0
-    print(f"time_mode: {params.time_mode}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'}, "
-          f"keypoints: {keypoints} (from {config['stack']})")
+    print(
+        f"time_mode: {params.time_mode}, waypoints: {'hard' if ww is None else f'soft, w = {ww:g}'}, "
+        f"keypoints: {keypoints} (from {config['stack']})"
+    )
     print(f"{'metric':<22}{'value':>10}")
     print(f"{'refine p50 (ms)':<22}{r['p50_ms']:>10.2f}")
     print(f"{'refine p95 (ms)':<22}{r['p95_ms']:>10.2f}")

@@ -61,8 +61,9 @@ def run(
     cfg = ModelConfig(variant=variant, obs_dim=obs_dim, down_dims=tuple(down_dims))
     net = PolicyNet(cfg)
     ema = EMA(net)
-    opt = torch.optim.AdamW(net.parameters(), lr=TrainConfig.lr, betas=TrainConfig.betas,
-                            weight_decay=TrainConfig.weight_decay)
+    opt = torch.optim.AdamW(
+        net.parameters(), lr=TrainConfig.lr, betas=TrainConfig.betas, weight_decay=TrainConfig.weight_decay
+    )
     schedule, spec = DDPMSchedule(), TrainSpec()
     gen = torch.Generator().manual_seed(seed)
     data = {B: _batch(cfg, B, spec.delta_max, gen) for B in batches}
@@ -85,7 +86,7 @@ def run(
     net.train()
     try:
         for r in range(warmup + iters):
-            order = names[r % len(names):] + names[: r % len(names)]
+            order = names[r % len(names) :] + names[: r % len(names)]
             for B, conv in order:
                 t0 = time.perf_counter()
                 step(B, conv == "gemm")
@@ -100,14 +101,29 @@ def run(
     cases = {}
     for (B, conv), v in times.items():
         med = statistics.median(v)
-        cases[f"b{B}_{conv}"] = {"batch": B, "conv": conv, "ms_per_step": round(med * 1e3, 1),
-                                 "samples_per_s": round(B / med, 1)}
-    speedup = {str(B): round(cases[f"b{B}_native"]["ms_per_step"] / cases[f"b{B}_gemm"]["ms_per_step"], 3)
-               for B in batches}
-    return {"cases": cases, "gemm_speedup": speedup, "params_m": round(count_params(net) / 1e6, 3),
-            "threads": torch.get_num_threads(), "iters": iters,
-            "config": {"variant": variant, "down_dims": list(down_dims), "obs_dim": obs_dim,
-                       "horizon": cfg.horizon, "n_obs_steps": cfg.n_obs_steps}}
+        cases[f"b{B}_{conv}"] = {
+            "batch": B,
+            "conv": conv,
+            "ms_per_step": round(med * 1e3, 1),
+            "samples_per_s": round(B / med, 1),
+        }
+    speedup = {
+        str(B): round(cases[f"b{B}_native"]["ms_per_step"] / cases[f"b{B}_gemm"]["ms_per_step"], 3) for B in batches
+    }
+    return {
+        "cases": cases,
+        "gemm_speedup": speedup,
+        "params_m": round(count_params(net) / 1e6, 3),
+        "threads": torch.get_num_threads(),
+        "iters": iters,
+        "config": {
+            "variant": variant,
+            "down_dims": list(down_dims),
+            "obs_dim": obs_dim,
+            "horizon": cfg.horizon,
+            "n_obs_steps": cfg.n_obs_steps,
+        },
+    }
 
 
 def _ints(s: str) -> tuple[int, ...]:
@@ -118,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="lago bench training",
         description="Training step time (loss, backward, AdamW, EMA) of a policy variant per batch size, with the "
-                    "CPU convolution as one GEMM and as PyTorch's native kernel, interleaved in one run.",
+        "CPU convolution as one GEMM and as PyTorch's native kernel, interleaved in one run.",
     )
     p.add_argument("--batches", type=_ints, default=(TrainConfig.batch, 256), help="batch sizes (default 64,256)")
     p.add_argument("--variant", default=TrainConfig.variant, choices=["dp", "sail", "cfg", "la_cfg"])

@@ -42,8 +42,16 @@ def _free_port() -> int:
 def _chunk():
     from common.messages import PolicyChunk
 
-    return PolicyChunk(request_id=1, episode=0, obs_step=0, actions=np.random.default_rng(0).uniform(-1, 1, (16, 10)).astype(np.float32),
-                       goal=np.zeros(3, np.float32), variant="la_cfg", model_id="bench", inference_ms=1.0)
+    return PolicyChunk(
+        request_id=1,
+        episode=0,
+        obs_step=0,
+        actions=np.random.default_rng(0).uniform(-1, 1, (16, 10)).astype(np.float32),
+        goal=np.zeros(3, np.float32),
+        variant="la_cfg",
+        model_id="bench",
+        inference_ms=1.0,
+    )
 
 
 def _timed(fn, times: list):  # noqa: ANN001, ANN202
@@ -67,8 +75,16 @@ def _unvalidated_decode(data, cls):  # noqa: ANN001, ANN202
     return cls.model_construct(**obj)
 
 
-def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.Queue, mode: str = "full",
-              zenoh_cfg: dict | None = None, robot_id: str = "bench") -> None:
+def _receiver(
+    endpoint: str,
+    n_lat: int,
+    n_burst: int,
+    ready: mp.Event,
+    out: mp.Queue,
+    mode: str = "full",
+    zenoh_cfg: dict | None = None,
+    robot_id: str = "bench",
+) -> None:
     import common.transport as ct
     from common.config import ZenohConfig
     from common.messages import PolicyChunk
@@ -113,8 +129,15 @@ def _receiver(endpoint: str, n_lat: int, n_burst: int, ready: mp.Event, out: mp.
         while not done.wait(0.1) and time.monotonic() < deadline:
             if burst["n"] and time.perf_counter() - burst["t1"] > 1.0:
                 break
-        out.put({"typed": typed_lat, "raw": raw_lat, "burst_n": burst["n"],
-                 "burst_s": max(burst["t1"] - burst["t0"], 1e-9), "decode_ns": decode_ns[:n_lat]})
+        out.put(
+            {
+                "typed": typed_lat,
+                "raw": raw_lat,
+                "burst_n": burst["n"],
+                "burst_s": max(burst["t1"] - burst["t0"], 1e-9),
+                "decode_ns": decode_ns[:n_lat],
+            }
+        )
     finally:
         t.close()
 
@@ -140,11 +163,16 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
 
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-m", "lago.cli", "router", "--listen", endpoint],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = subprocess.Popen(
+        [sys.executable, "-m", "lago.cli", "router", "--listen", endpoint],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     ctx = mp.get_context("spawn")
     ready, out = ctx.Event(), ctx.Queue()
-    rx = ctx.Process(target=_receiver, args=(endpoint, n, burst, ready, out, mode, zc_dump, stack.robot_id), daemon=True)
+    rx = ctx.Process(
+        target=_receiver, args=(endpoint, n, burst, ready, out, mode, zc_dump, stack.robot_id), daemon=True
+    )
     encode_ns: list[int] = []
     plain_encode = ct.encode
     if mode == "breakdown":
@@ -200,7 +228,9 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
             router.kill()
     typed, raw = np.asarray(res["typed"]), np.asarray(res["raw"])
     if len(typed) < n * 0.5 or len(raw) < n * 0.5:
-        raise RuntimeError(f"lost most messages (typed {len(typed)}/{n}, raw {len(raw)}/{n}): is the machine overloaded?")
+        raise RuntimeError(
+            f"lost most messages (typed {len(typed)}/{n}, raw {len(raw)}/{n}): is the machine overloaded?"
+        )
     out_d = {
         "typed_p50_us": float(np.percentile(typed, 50)),
         "typed_p99_us": float(np.percentile(typed, 99)),
@@ -215,8 +245,12 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
         "burst_received": int(res["burst_n"]),
         "burst_sent": burst,
         "mode": mode,
-        "config": {"robot_id": stack.robot_id, "zenoh": {k: v for k, v in zc_dump.items() if k not in ("connect", "listen")},
-                   "chunk_congestion": "block" if block else "drop", "express": True},
+        "config": {
+            "robot_id": stack.robot_id,
+            "zenoh": {k: v for k, v in zc_dump.items() if k not in ("connect", "listen")},
+            "chunk_congestion": "block" if block else "drop",
+            "express": True,
+        },
     }
     if mode == "breakdown":
         out_d["encode_p50_us"] = float(np.percentile(encode_ns[:n], 50) / 1e3) if encode_ns else float("nan")
@@ -233,10 +267,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=1000.0, help="send rate of the latency phase, Hz")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--breakdown", action="store_true", help="also time encode (sender) and decode (receiver) in place")
-    g.add_argument("--floor", action="store_true",
-                   help="diagnostic: the receiver parses without validating (the floor a validating codec can reach)")
-    p.add_argument("--config", help="stack config whose zenoh settings are used (default: $LAGO_CONFIG or "
-                                    "config/stack.yaml, as the services load it)")
+    g.add_argument(
+        "--floor",
+        action="store_true",
+        help="diagnostic: the receiver parses without validating (the floor a validating codec can reach)",
+    )
+    p.add_argument(
+        "--config",
+        help="stack config whose zenoh settings are used (default: $LAGO_CONFIG or "
+        "config/stack.yaml, as the services load it)",
+    )
     args = p.parse_args(argv)
     from common.config import load_config
 
@@ -245,7 +285,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"lago bench transport: {exc}", file=sys.stderr)
         return 2
-    r = run(args.n, args.burst, args.rate, "breakdown" if args.breakdown else "floor" if args.floor else "full", stack=stack)
+    r = run(
+        args.n, args.burst, args.rate, "breakdown" if args.breakdown else "floor" if args.floor else "full", stack=stack
+    )
     r["config"]["stack"] = args.config or os.environ.get("LAGO_CONFIG") or "config/stack.yaml"
     if args.json:
         print(json.dumps(r))
@@ -258,6 +300,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"encode p50 {r['encode_p50_us']:.1f} us (sender), decode p50 {r['decode_p50_us']:.1f} us (receiver)")
         if r["mode"] == "floor":
             print("floor mode: the typed path was NOT validated")
-        print(f"ratio p50 {r['ratio_p50']:.2f}; typed throughput {r['msgs_per_s']:.0f} msg/s "
-              f"({r['burst_received']}/{r['burst_sent']} received)")
+        print(
+            f"ratio p50 {r['ratio_p50']:.2f}; typed throughput {r['msgs_per_s']:.0f} msg/s "
+            f"({r['burst_received']}/{r['burst_sent']} received)"
+        )
     return 0

@@ -51,8 +51,9 @@ class RegressorConfig:
 class RegressorPolicy:
     """MLP chunk regressor with the Policy.predict interface (the condition is ignored)."""
 
-    def __init__(self, net: nn.Module, normalizer: Normalizer, cfg: RegressorConfig, obs_dim: int, action_dim: int,
-                 obs_keys=()):
+    def __init__(
+        self, net: nn.Module, normalizer: Normalizer, cfg: RegressorConfig, obs_dim: int, action_dim: int, obs_keys=()
+    ):
         self.net, self.normalizer, self.rcfg = net.eval(), normalizer, cfg
         self.obs_dim, self.action_dim, self.obs_keys = obs_dim, action_dim, obs_keys
 
@@ -96,8 +97,9 @@ def train_regressor(
 ) -> tuple[RegressorPolicy, dict]:
     """Train on the windows of ``data`` (optionally only ``episodes``); returns the policy and stats."""
     torch.manual_seed(cfg.seed)
-    ds = ReplayDataset(data, cfg.n_obs_steps, cfg.horizon, n_action_steps=8, episodes=episodes,
-                       obs_features=cfg.obs_features)
+    ds = ReplayDataset(
+        data, cfg.n_obs_steps, cfg.horizon, n_action_steps=8, episodes=episodes, obs_features=cfg.obs_features
+    )
     raw_dim = int(ds.attrs.get("obs_dim", ds.obs_dim))
     normalizer = ds.fit_normalizer(cfg.norm)
     net = _mlp(cfg.n_obs_steps * ds.obs_dim, cfg.horizon * ds.action_dim, cfg.hidden, cfg.depth)
@@ -130,9 +132,16 @@ def train_regressor(
                 bar.set_postfix(loss=f"{loss:.4f}")
     if bar is not None:
         bar.close()
-    stats = {"steps": cfg.steps, "first_loss": first, "final_loss": loss, "train_s": round(time.monotonic() - t0, 1),
-             "windows": len(ds), "episodes": len(ds.train_episodes), "norm": cfg.norm,
-             "obs_features": cfg.obs_features}
+    stats = {
+        "steps": cfg.steps,
+        "first_loss": first,
+        "final_loss": loss,
+        "train_s": round(time.monotonic() - t0, 1),
+        "windows": len(ds),
+        "episodes": len(ds.train_episodes),
+        "norm": cfg.norm,
+        "obs_features": cfg.obs_features,
+    }
     return RegressorPolicy(net, normalizer, cfg, raw_dim, ds.action_dim, ds.attrs.get("obs_keys", ())), stats
 
 
@@ -146,11 +155,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=RegressorConfig.lr)
     p.add_argument("--norm", choices=NORM_MODES, default=RegressorConfig.norm, help="normalization mode")
     p.add_argument("--obs-features", choices=OBS_FEATURES, default=RegressorConfig.obs_features)
-    p.add_argument("--train-episodes", type=int, default=0,
-                   help="train on the first N demonstrations only (0: all); for the overfit check")
+    p.add_argument(
+        "--train-episodes",
+        type=int,
+        default=0,
+        help="train on the first N demonstrations only (0: all); for the overfit check",
+    )
     p.add_argument("--episodes", type=int, default=10, help="closed-loop rollouts (0: skip)")
-    p.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="closed loop: seed of the first episode (default %(default)s)")
-    p.add_argument("--t-a", type=int, default=DEFAULT_TIMING.T_a, help="closed loop: actions executed per chunk (default %(default)s)")
+    p.add_argument(
+        "--seed", type=int, default=HELD_OUT_SEED, help="closed loop: seed of the first episode (default %(default)s)"
+    )
+    p.add_argument(
+        "--t-a",
+        type=int,
+        default=DEFAULT_TIMING.T_a,
+        help="closed loop: actions executed per chunk (default %(default)s)",
+    )
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     import zarr
@@ -158,15 +178,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     from lago.eval.policy_check import closed_loop
 
     torch.set_num_threads(1)
-    cfg = RegressorConfig(steps=args.steps, batch=args.batch, hidden=args.hidden, lr=args.lr, norm=args.norm,
-                          obs_features=args.obs_features)
+    cfg = RegressorConfig(
+        steps=args.steps,
+        batch=args.batch,
+        hidden=args.hidden,
+        lr=args.lr,
+        norm=args.norm,
+        obs_features=args.obs_features,
+    )
     eps = list(range(args.train_episodes)) if args.train_episodes > 0 else None
     policy, stats = train_regressor(args.data, cfg, eps, progress=not args.no_progress)
     out = {"data": args.data, "train": stats}
     task = args.task or str(zarr.open_group(args.data, mode="r").attrs["task"])
     if args.episodes:
-        out["closed_loop"] = closed_loop(policy, task, args.episodes, seed=args.seed, T_a=args.t_a,
-                                         progress=not args.no_progress)
+        out["closed_loop"] = closed_loop(
+            policy, task, args.episodes, seed=args.seed, T_a=args.t_a, progress=not args.no_progress
+        )
     print(json.dumps(out))
     return 0
 

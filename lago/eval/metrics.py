@@ -338,8 +338,9 @@ def _str_array(a) -> list[str]:
     return [str(x) for x in a.reshape(-1)] if a.size else []
 
 
-def episode_metrics(log: "EpisodeLog | dict", summary: dict, scale=None, dt_control: float | None = 0.01,
-                    dt_action: float = 0.1) -> dict:
+def episode_metrics(
+    log: "EpisodeLog | dict", summary: dict, scale=None, dt_control: float | None = 0.01, dt_action: float = 0.1
+) -> dict:
     """Metrics of one rollout from its log (an :class:`EpisodeLog`, or its on-disk arrays) and
     summary (``summary``).
 
@@ -421,8 +422,12 @@ def _jerk_metrics(cmd: np.ndarray, ee: np.ndarray, step, t, keep: np.ndarray, dt
     """isj, isj_action, isj_ee and isj_dropped of one log (see :func:`episode_metrics`)."""
     if t is None:  # old log: one sample per control period
         stride = max(1, round(dt_action / dt_control))
-        return {"isj": isj(cmd[:, :3], dt_control), "isj_action": isj(cmd[::stride, :3], dt_action),
-                "isj_ee": isj(ee, dt_control) if ee.size else 0.0, "isj_dropped": 0}
+        return {
+            "isj": isj(cmd[:, :3], dt_control),
+            "isj_action": isj(cmd[::stride, :3], dt_action),
+            "isj_ee": isj(ee, dt_control) if ee.size else 0.0,
+            "isj_dropped": 0,
+        }
     dropped = int(keep.size - keep.sum())
     if keep.size >= 4 > keep.size - dropped:  # a log long enough to measure, without usable times
         return {"isj": float("nan"), "isj_action": float("nan"), "isj_ee": float("nan"), "isj_dropped": dropped}
@@ -436,8 +441,12 @@ def _jerk_metrics(cmd: np.ndarray, ee: np.ndarray, step, t, keep: np.ndarray, dt
         period = dt_control if dt_control is not None else (float(np.median(np.diff(t))) if t.size > 1 else dt_action)
         first = np.zeros(c.shape[0], dtype=bool)
         first[:: max(1, round(dt_action / period))] = True
-    return {"isj": isj(c, t=t), "isj_action": isj(c[first], t=t[first]),
-            "isj_ee": isj(ee[keep], t=t) if ee.size else 0.0, "isj_dropped": dropped}
+    return {
+        "isj": isj(c, t=t),
+        "isj_action": isj(c[first], t=t[first]),
+        "isj_ee": isj(ee[keep], t=t) if ee.size else 0.0,
+        "isj_dropped": dropped,
+    }
 
 
 def _mean_finite(values) -> float:

@@ -47,11 +47,17 @@ def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
         errs.append(np.linalg.norm(a[:horizon, :3] - act[t : t + horizon, :3], axis=1).mean())
         jit.append(np.linalg.norm(np.diff(a[:horizon, :3], 2, axis=0), axis=1).mean())
     demo_jit = float(np.linalg.norm(np.diff(act[:, :3], 2, axis=0), axis=1).mean())
-    return {"pos_err_m": float(np.mean(errs)), "jitter_m": float(np.mean(jit)), "demo_jitter_m": demo_jit, "windows": len(errs)}
+    return {
+        "pos_err_m": float(np.mean(errs)),
+        "jitter_m": float(np.mean(jit)),
+        "demo_jitter_m": demo_jit,
+        "windows": len(errs),
+    }
 
 
-def closed_loop(policy, task: str, episodes: int, seed: int = HELD_OUT_SEED, T_a: int = DEFAULT_TIMING.T_a,
-                progress: bool = False) -> dict:
+def closed_loop(
+    policy, task: str, episodes: int, seed: int = HELD_OUT_SEED, T_a: int = DEFAULT_TIMING.T_a, progress: bool = False
+) -> dict:
     """Synchronous rollouts; besides the success rate, how far the normalized observations the
     policy saw left the training range [-1, 1]: per observation component, the largest |x_n|
     over all rollouts, and the fraction of steps with any |x_n| > 1.1."""
@@ -76,7 +82,7 @@ def closed_loop(policy, task: str, episodes: int, seed: int = HELD_OUT_SEED, T_a
             hist = [sim.observe().lowdim] * policy.n_obs_steps
             step = 0
             while not sim.done():
-                acts, _ = policy.predict(np.stack(hist[-policy.n_obs_steps:]), None, seed=seed + step)
+                acts, _ = policy.predict(np.stack(hist[-policy.n_obs_steps :]), None, seed=seed + step)
                 for a in acts[:T_a]:
                     execute_step(sim, prev, a, ticks)
                     prev, step = a, step + 1
@@ -92,14 +98,17 @@ def closed_loop(policy, task: str, episodes: int, seed: int = HELD_OUT_SEED, T_a
         if bar is not None:
             bar.close()
         sim.close()
-    out = {"episodes": episodes, "sr": float(np.mean(outcomes)) if outcomes else float("nan"),
-           "successes": int(np.sum(outcomes))}
+    out = {
+        "episodes": episodes,
+        "sr": float(np.mean(outcomes)) if outcomes else float("nan"),
+        "successes": int(np.sum(outcomes)),
+    }
     if seen:
         allv = np.concatenate(seen)
         out["obs_out_of_range_frac"] = round(float(np.mean(allv.max(axis=1) > 1.1)), 4)
         i, worst = 0, {}
         for k, n in keys:
-            worst[k] = round(float(allv[:, i:i + n].max()), 2)
+            worst[k] = round(float(allv[:, i : i + n].max()), 2)
             i += n
         out["obs_max_abs_norm"] = worst
     return out
@@ -120,8 +129,10 @@ def replay_demos(data: str, episodes: int, task: str | None = None) -> dict:
     ends = np.asarray(g["meta/episode_ends"])
     starts = np.concatenate([[0], ends[:-1]])
     if int(g.attrs.get("attempts", len(ends))) != len(ends):
-        raise ValueError(f"data: {data} kept {len(ends)} of {g.attrs.get('attempts')} attempts, "
-                         "so episode i is not seed + i; replay needs an all-success collection")
+        raise ValueError(
+            f"data: {data} kept {len(ends)} of {g.attrs.get('attempts')} attempts, "
+            "so episode i is not seed + i; replay needs an all-success collection"
+        )
     seed0 = int(g.attrs.get("seed", 0))
     sim = SimRobot(task or str(g.attrs["task"]), seed=seed0)
     ticks = int(round(sim.control_hz * 0.1))
@@ -130,7 +141,7 @@ def replay_demos(data: str, episodes: int, task: str | None = None) -> dict:
         for e in range(min(episodes, len(ends))):
             sim.reset(seed0 + e)
             prev = sim.read_state().as_action()
-            for a in act[starts[e]:ends[e]]:
+            for a in act[starts[e] : ends[e]]:
                 execute_step(sim, prev, a, ticks)
                 prev = a
                 if sim.done():
@@ -151,11 +162,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--task", default=None, help="task for the closed-loop check (default: the dataset's)")
     p.add_argument("--episodes", type=int, default=0, help="closed-loop rollouts (0: skip)")
     p.add_argument("--windows", type=int, default=30)
-    p.add_argument("--t-a", type=int, default=DEFAULT_TIMING.T_a, help="closed loop: actions executed per chunk (default %(default)s)")
-    p.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="closed loop: seed of the first episode (default %(default)s)")
+    p.add_argument(
+        "--t-a",
+        type=int,
+        default=DEFAULT_TIMING.T_a,
+        help="closed loop: actions executed per chunk (default %(default)s)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=HELD_OUT_SEED, help="closed loop: seed of the first episode (default %(default)s)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--replay-demos", type=int, default=0,
-                   help="also replay the first N demonstrations of --data on their own seeds (0: skip)")
+    p.add_argument(
+        "--replay-demos",
+        type=int,
+        default=0,
+        help="also replay the first N demonstrations of --data on their own seeds (0: skip)",
+    )
     args = p.parse_args(argv)
     import torch
 
@@ -183,8 +205,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not 1 <= args.t_a <= policy.cfg.horizon:
             print(f"--t-a must be in 1..{policy.cfg.horizon}", file=sys.stderr)
             return 2
-        out["closed_loop"] = closed_loop(policy, task, args.episodes, seed=args.seed, T_a=args.t_a,
-                                         progress=not args.no_progress)
+        out["closed_loop"] = closed_loop(
+            policy, task, args.episodes, seed=args.seed, T_a=args.t_a, progress=not args.no_progress
+        )
         out["closed_loop"]["t_a"] = args.t_a
     print(json.dumps(out))
     return 0

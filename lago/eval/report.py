@@ -97,8 +97,12 @@ def _markdown(episodes: Sequence[dict], agg: dict, title: str, command: str, plo
     L = [f"# {title}", "", "Produced by:", "", "```", command, "```", "", "## Aggregate", ""]
     L += ["| metric | value |", "|---|---|"]
     L += [f"| {label} | {_fmt(agg.get(k), spec)} |" for k, label, spec in _AGG_ROWS]
-    for k, label in (("con_success", "CON (successful)"), ("con_pos_m_success", "CON pos [m] (successful)"),
-                     ("isj_success", "ISJ (successful)"), ("isj_ee", "ISJ measured EE")):
+    for k, label in (
+        ("con_success", "CON (successful)"),
+        ("con_pos_m_success", "CON pos [m] (successful)"),
+        ("isj_success", "ISJ (successful)"),
+        ("isj_ee", "ISJ measured EE"),
+    ):
         if k in agg:
             L.append(f"| {label} | {_fmt(agg[k])} |")
     if "outcomes" in agg:
@@ -126,9 +130,14 @@ def _markdown(episodes: Sequence[dict], agg: dict, title: str, command: str, plo
     if "delta_hist" in agg:
         h = agg["delta_hist"]
         top = agg.get("delta_max_bin", len(h) - 1)
-        L += ["", "## δ histogram (steps)", "", "| δ | " + " | ".join(
-            (f">={i}" if i == top else str(i)) for i in range(len(h))) + " |",
-              "|" + "---|" * (len(h) + 1), "| count | " + " | ".join(str(c) for c in h) + " |"]
+        L += [
+            "",
+            "## δ histogram (steps)",
+            "",
+            "| δ | " + " | ".join((f">={i}" if i == top else str(i)) for i in range(len(h))) + " |",
+            "|" + "---|" * (len(h) + 1),
+            "| count | " + " | ".join(str(c) for c in h) + " |",
+        ]
     if plots:
         L += ["", "## Plots", ""]
         L += [f"![{name}]({Path(p).name})" for name, p in plots.items()]
@@ -294,8 +303,11 @@ def _plot_chunk_overlay(log: EpisodeLog, summary: dict, path: Path, max_boundari
     T_f = com.shape[1] if com.ndim == 3 else 0
     # a readable window: the first boundaries that have a committed block (all of them if few)
     full = [b for b in range(acc.size) if np.all(np.isfinite(com[b]))]
-    show = list(range(acc.size)) if len(full) <= max_boundaries else [
-        b for b in range(acc.size) if full[0] <= b <= full[max_boundaries - 1]]
+    show = (
+        list(range(acc.size))
+        if len(full) <= max_boundaries
+        else [b for b in range(acc.size) if full[0] <= b <= full[max_boundaries - 1]]
+    )
     window = None
     if show and len(show) < acc.size:
         ts0 = _step_times(log, obs[show[0]] + np.arange(T_f))
@@ -323,7 +335,9 @@ def _plot_chunk_overlay(log: EpisodeLog, summary: dict, path: Path, max_boundari
         if window is not None:
             ax.set_xlim(*window)
             m = (t >= window[0]) & (t <= window[1])
-            vals = [cmd[m, i]] + [com[b, :, i] for b in show if np.all(np.isfinite(com[b]))] + [new[b, :, i] for b in show]
+            vals = (
+                [cmd[m, i]] + [com[b, :, i] for b in show if np.all(np.isfinite(com[b]))] + [new[b, :, i] for b in show]
+            )
             v = np.concatenate([np.ravel(x) for x in vals]) if vals else np.zeros(1)
             pad = max(0.02, 0.05 * float(np.ptp(v)))
             ax.set_ylim(float(v.min()) - pad, float(v.max()) + pad)
@@ -375,9 +389,11 @@ def _plot_trajectory(eps: Sequence[tuple[dict, dict]], path: Path) -> None:
         ax.set_ylabel(yl)
         ax.grid(alpha=0.3)
     handles = [Line2D([], [], color=SOURCE_COLORS.get(s, _OTHER_COLOR), lw=2, label=s) for s in sorted(used)]
-    handles += [Line2D([], [], color="k", marker="^", ls="", label="start"),
-                Line2D([], [], color="k", marker="o", ls="", label="end (success)"),
-                Line2D([], [], color="k", marker="x", ls="", label="end (other)")]
+    handles += [
+        Line2D([], [], color="k", marker="^", ls="", label="start"),
+        Line2D([], [], color="k", marker="o", ls="", label="end (success)"),
+        Line2D([], [], color="k", marker="x", ls="", label="end (other)"),
+    ]
     if seen_obs and any(s != "[]" for s in seen_obs):
         handles.append(Patch(fc="gold", ec="0.3", alpha=0.45, label="obstacle"))
     axes[1].legend(handles=handles, fontsize=7, loc="best")
@@ -388,8 +404,16 @@ def _plot_trajectory(eps: Sequence[tuple[dict, dict]], path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- entry point
-def write_report(run_dir, episodes_metrics: Sequence[dict], aggregate: dict, title: str, command: str,
-                 out_dir=None, overlay_episode: int | None = None, max_trajectories: int = 4) -> dict[str, Path]:
+def write_report(
+    run_dir,
+    episodes_metrics: Sequence[dict],
+    aggregate: dict,
+    title: str,
+    command: str,
+    out_dir=None,
+    overlay_episode: int | None = None,
+    max_trajectories: int = 4,
+) -> dict[str, Path]:
     """Write ``summary.md``, ``summary.json`` and the plots for a run; returns {name: path}.
 
     ``run_dir`` holds the episode logs the plots read; files go to ``out_dir`` (default

@@ -71,8 +71,16 @@ class EvalSpec:
 def stack_config(spec: EvalSpec, port: int, log_dir: Path) -> dict:
     """The stack file of one evaluation: the same services ``lago up`` runs, on a private port."""
     endpoint = f"tcp/127.0.0.1:{port}"
-    sim = {"task": spec.task, "obstacles": spec.obstacles, "episodes": spec.episodes, "seed": spec.seed,
-           "clock": spec.clock, "delay": spec.delay, "shift": spec.shift, "log_dir": str(log_dir)}
+    sim = {
+        "task": spec.task,
+        "obstacles": spec.obstacles,
+        "episodes": spec.episodes,
+        "seed": spec.seed,
+        "clock": spec.clock,
+        "delay": spec.delay,
+        "shift": spec.shift,
+        "log_dir": str(log_dir),
+    }
     if spec.record:
         sim["record"] = spec.record
     cfg = {
@@ -81,8 +89,14 @@ def stack_config(spec: EvalSpec, port: int, log_dir: Path) -> dict:
         "router": {"listen": [endpoint]},
         "services": {
             "robot_sim": {"params": sim},
-            "inference": {"params": {"checkpoint": spec.checkpoint, "guidance": spec.guidance, "device": spec.device,
-                                     "inject_latency_ms": spec.inject_latency_ms}},
+            "inference": {
+                "params": {
+                    "checkpoint": spec.checkpoint,
+                    "guidance": spec.guidance,
+                    "device": spec.device,
+                    "inject_latency_ms": spec.inject_latency_ms,
+                }
+            },
             "planner": {"params": {"mode": spec.planner}},
             "refiner": {"params": {"mode": "minco" if spec.refiner == "on" else "bypass"}},
         },
@@ -114,7 +128,9 @@ class StatusLine:
         if s is not None:
             parts.append(f"ep {s.episode} step {s.step:3d} δ {s.delta_last:2d} T_d {s.t_d}")
         if c is not None:
-            parts.append(f"inference {c.inference_ms:5.1f} ms plan {c.plan_ms:4.1f} ms refine {c.refine_ms:4.1f} ms source {c.source}")
+            parts.append(
+                f"inference {c.inference_ms:5.1f} ms plan {c.plan_ms:4.1f} ms refine {c.refine_ms:4.1f} ms source {c.source}"
+            )
         return " | ".join(parts)
 
     def show(self) -> None:
@@ -127,7 +143,9 @@ class StatusLine:
         self._last = line.split(" | ")[0]
 
 
-def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, command: str = "") -> tuple[dict, list, Path]:
+def run_eval(
+    spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, command: str = ""
+) -> tuple[dict, list, Path]:
     """Run the rollouts; returns (aggregate metrics, per-episode metrics, run directory)."""
     from lago.eval.metrics import aggregate, episode_metrics, load_run
 
@@ -148,7 +166,9 @@ def run_eval(spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, 
     cfg_path.write_text(yaml.safe_dump(stack_config(spec, port, ep_dir), sort_keys=False))
     cfg = load_config(cfg_path)
     with open(run_dir / "stack.log", "w") as out:
-        launcher = Launcher(stack_commands(cfg, str(cfg_path)), router_listen=cfg.router.listen, out=out, exit_with="robot_sim")
+        launcher = Launcher(
+            stack_commands(cfg, str(cfg_path)), router_listen=cfg.router.listen, out=out, exit_with="robot_sim"
+        )
         probe = None
         with launcher.background() as th:
             try:
@@ -200,12 +220,18 @@ def _json_num(v):
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lago eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default=EvalSpec.task)
-    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT.relative_to(ROOT)), help="checkpoint or run directory")
+    p.add_argument(
+        "--checkpoint", default=str(DEFAULT_CHECKPOINT.relative_to(ROOT)), help="checkpoint or run directory"
+    )
     p.add_argument("--planner", choices=["none", "local", "goal"], default=EvalSpec.planner)
     p.add_argument("--refiner", choices=["on", "off"], default=EvalSpec.refiner)
     p.add_argument("--clock", choices=["stepped", "realtime"], default=EvalSpec.clock)
-    p.add_argument("--delay", type=int, default=EvalSpec.delay, help="stepped clock: chunk for step t takes effect at t + d")
-    p.add_argument("--shift", type=int, default=EvalSpec.shift, help="force a shift of the future-action condition by s steps")
+    p.add_argument(
+        "--delay", type=int, default=EvalSpec.delay, help="stepped clock: chunk for step t takes effect at t + d"
+    )
+    p.add_argument(
+        "--shift", type=int, default=EvalSpec.shift, help="force a shift of the future-action condition by s steps"
+    )
     p.add_argument("--episodes", type=int, default=EvalSpec.episodes)
     p.add_argument("--seed", type=int, default=EvalSpec.seed, help="seed of the first episode (demonstrations use 0..)")
     p.add_argument("--obstacles", action="store_true", help="the unseen-obstacles variant")
@@ -216,8 +242,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--name", help="run name (default: from the settings)")
     p.add_argument("--runs-dir", default=str(ROOT / "runs"))
     p.add_argument("--json", action="store_true", help="print the aggregate metrics as one JSON object")
-    p.add_argument("--param", action="append", default=[], metavar="SERVICE.KEY=VALUE", type=parse_param,
-                   help="override one service parameter, e.g. refiner.time_mode=fixed (YAML value; repeatable)")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        type=parse_param,
+        help="override one service parameter, e.g. refiner.time_mode=fixed (YAML value; repeatable)",
+    )
     return p
 
 
@@ -244,8 +276,10 @@ def check_params(extra: dict) -> None:
         model = getattr(importlib.import_module(mod), cls)
         for key, value in params.items():
             if key not in model.model_fields:
-                raise ValueError(f"--param {svc}.{key}: {svc} has no parameter {key!r} "
-                                 f"(it has: {', '.join(sorted(model.model_fields))})")
+                raise ValueError(
+                    f"--param {svc}.{key}: {svc} has no parameter {key!r} "
+                    f"(it has: {', '.join(sorted(model.model_fields))})"
+                )
             try:
                 model.__pydantic_validator__.validate_assignment(model.model_construct(), key, value)
             except ValidationError as exc:
@@ -273,10 +307,23 @@ def parse_param(text: str) -> tuple[str, str, object]:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
-    spec = EvalSpec(task=args.task, checkpoint=args.checkpoint, planner=args.planner, refiner=args.refiner, clock=args.clock,
-                    delay=args.delay, shift=args.shift, episodes=args.episodes, seed=args.seed, obstacles=args.obstacles,
-                    guidance=args.guidance, inject_latency_ms=args.inject_latency_ms, device=args.device,
-                    record=args.record, name=args.name)
+    spec = EvalSpec(
+        task=args.task,
+        checkpoint=args.checkpoint,
+        planner=args.planner,
+        refiner=args.refiner,
+        clock=args.clock,
+        delay=args.delay,
+        shift=args.shift,
+        episodes=args.episodes,
+        seed=args.seed,
+        obstacles=args.obstacles,
+        guidance=args.guidance,
+        inject_latency_ms=args.inject_latency_ms,
+        device=args.device,
+        record=args.record,
+        name=args.name,
+    )
     for svc, key, value in args.param:
         spec.extra_params.setdefault(svc, {})[key] = value
     try:

@@ -35,8 +35,16 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Normalizer", "ReplayDataset", "RANGE_EPS", "NORM_MODES", "OBS_FEATURES", "rotation_dims", "derive_obs",
-           "derived_obs_keys"]
+__all__ = [
+    "Normalizer",
+    "ReplayDataset",
+    "RANGE_EPS",
+    "NORM_MODES",
+    "OBS_FEATURES",
+    "rotation_dims",
+    "derive_obs",
+    "derived_obs_keys",
+]
 
 RANGE_EPS = 1e-4
 NORM_MODES = ("limits", "rot_identity")
@@ -70,7 +78,7 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     for name, n in obs_keys:
         n = int(n)
         if _task_position(str(name), n):
-            extra.append(obs[..., i:i + 3] - ee)
+            extra.append(obs[..., i : i + 3] - ee)
         i += n
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
 
@@ -183,8 +191,12 @@ class ReplayDataset:
     ):
         import zarr
 
-        for name, v in (("n_obs_steps", n_obs_steps), ("horizon", horizon), ("n_action_steps", n_action_steps),
-                        ("n_future_steps", n_future_steps)):
+        for name, v in (
+            ("n_obs_steps", n_obs_steps),
+            ("horizon", horizon),
+            ("n_action_steps", n_action_steps),
+            ("n_future_steps", n_future_steps),
+        ):
             if v < 1:
                 raise ValueError(f"{name} must be >= 1, got {v}")
         if delta_max < 0:
@@ -259,9 +271,7 @@ class ReplayDataset:
         training default is TrainConfig.norm)."""
         if mode not in NORM_MODES:
             raise ValueError(f"norm: expected one of {NORM_MODES}, got {mode!r}")
-        rows = np.concatenate(
-            [np.arange(self.episode_starts[e], self.episode_ends[e]) for e in self.train_episodes]
-        )
+        rows = np.concatenate([np.arange(self.episode_starts[e], self.episode_ends[e]) for e in self.train_episodes])
         identity = {}
         if mode == "rot_identity":
             if "obs_keys" not in self.attrs:

@@ -60,7 +60,9 @@ class DDPMSchedule:
 class DDIMSampler:
     """Deterministic DDIM (eta = 0) over a :class:`DDPMSchedule`."""
 
-    def __init__(self, schedule: DDPMSchedule, num_steps: int = DDIM_STEPS, clip_sample: bool = True, clip_range: float = 1.0):
+    def __init__(
+        self, schedule: DDPMSchedule, num_steps: int = DDIM_STEPS, clip_sample: bool = True, clip_range: float = 1.0
+    ):
         n = schedule.num_train_steps
         if not 1 <= num_steps <= n:
             raise ValueError(f"num_steps must be in [1, {n}], got {num_steps}")

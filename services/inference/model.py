@@ -92,9 +92,7 @@ class ModelConfig:
         if len(self.down_dims) < 1:
             raise ValueError("down_dims must not be empty")
         if self.horizon % (2 ** (len(self.down_dims) - 1)) != 0:
-            raise ValueError(
-                f"horizon {self.horizon} must be divisible by 2**(len(down_dims)-1)"
-            )
+            raise ValueError(f"horizon {self.horizon} must be divisible by 2**(len(down_dims)-1)")
         for d in self.down_dims:
             if d % self.n_groups != 0:
                 raise ValueError(f"down_dims entries must be divisible by n_groups={self.n_groups}")
@@ -258,9 +256,15 @@ class ConditionalUnet1D(nn.Module):
                     ]
                 )
             )
-        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], k, ng), nn.Conv1d(down_dims[0], input_dim, 1))
+        self.final = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], k, ng), nn.Conv1d(down_dims[0], input_dim, 1)
+        )
         self.goal_head = nn.Sequential(
-            nn.Linear(mid, goal_hidden), nn.Mish(), nn.Linear(goal_hidden, goal_hidden), nn.Mish(), nn.Linear(goal_hidden, goal_dim)
+            nn.Linear(mid, goal_hidden),
+            nn.Mish(),
+            nn.Linear(goal_hidden, goal_hidden),
+            nn.Mish(),
+            nn.Linear(goal_hidden, goal_dim),
         )
 
     def _blocks(self) -> list[ConditionalResidualBlock1D]:

@@ -73,7 +73,9 @@ class Policy:
         state = load_file(str(ck / "model.safetensors"))
         missing, unexpected = net.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise ValueError(f"path: weights in {ck} do not match the config (missing {missing[:3]}, unexpected {unexpected[:3]})")
+            raise ValueError(
+                f"path: weights in {ck} do not match the config (missing {missing[:3]}, unexpected {unexpected[:3]})"
+            )
         normalizer = Normalizer.load(ck / "normalizer.json")
         return cls(
             net,

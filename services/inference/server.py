@@ -57,8 +57,12 @@ class InferenceService(Service):
     def __init__(self, config, params=None):
         super().__init__(config, params)
         args = self.params.pop("_args", None)
-        for flag, key in (("checkpoint", "checkpoint"), ("device", "device"), ("guidance", "guidance"),
-                          ("inject_latency_ms", "inject_latency_ms")):
+        for flag, key in (
+            ("checkpoint", "checkpoint"),
+            ("device", "device"),
+            ("guidance", "guidance"),
+            ("inject_latency_ms", "inject_latency_ms"),
+        ):
             v = getattr(args, flag, None) if args is not None else None
             if v is not None:
                 self.params[key] = v
@@ -73,21 +77,38 @@ class InferenceService(Service):
         if not ck.exists():
             raise FileNotFoundError(f"checkpoint {self.p.checkpoint} does not exist (train one with `lago train`)")
         self.policy = Policy.load(self.p.checkpoint, device=self.p.device)
-        log.info("loaded %s (%s, %.1f M params) on %s", self.policy.model_id, self.policy.variant,
-                 self.policy.params / 1e6, self.policy.device)
+        log.info(
+            "loaded %s (%s, %.1f M params) on %s",
+            self.policy.model_id,
+            self.policy.variant,
+            self.policy.params / 1e6,
+            self.policy.device,
+        )
 
     def answer(self, req: PolicyRequest) -> PolicyChunk:
         """Run the policy for one request (raises ValueError on shapes the checkpoint cannot take)."""
         t0 = time.perf_counter()
         actions, goal = self.policy.predict(
-            req.obs, req.future_actions, w=self.p.guidance,
+            req.obs,
+            req.future_actions,
+            w=self.p.guidance,
             seed=req.request_id if self.p.seeded else None,
-            images=dict(req.images) if req.images else None, num_steps=self.p.num_steps,
+            images=dict(req.images) if req.images else None,
+            num_steps=self.p.num_steps,
         )
         ms = (time.perf_counter() - t0) * 1e3
-        return PolicyChunk(request_id=req.request_id, episode=req.episode, obs_step=req.obs_step, actions=actions,
-                           goal=goal, variant=self.policy.variant, model_id=self.policy.model_id[:128], inference_ms=ms,
-                           effect_step=req.effect_step, effect_pva=req.effect_pva)
+        return PolicyChunk(
+            request_id=req.request_id,
+            episode=req.episode,
+            obs_step=req.obs_step,
+            actions=actions,
+            goal=goal,
+            variant=self.policy.variant,
+            model_id=self.policy.model_id[:128],
+            inference_ms=ms,
+            effect_step=req.effect_step,
+            effect_pva=req.effect_pva,
+        )
 
     async def run(self, ctx: ServiceContext) -> None:
         # a replayed or reordered request must not displace the newest one (latest-only slot)

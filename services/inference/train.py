@@ -235,8 +235,9 @@ def _prune(out: Path, keep: int) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
-def build_model_config(cfg: TrainConfig, obs_dim: int, action_dim: int, image_hw: tuple[int, int] | None = None,
-                       obs_keys=()) -> ModelConfig:
+def build_model_config(
+    cfg: TrainConfig, obs_dim: int, action_dim: int, image_hw: tuple[int, int] | None = None, obs_keys=()
+) -> ModelConfig:
     image = {}
     if image_hw is not None:
         # DP crops 84 of 96 px (random in training, centre in eval): keep that ratio
@@ -268,8 +269,15 @@ def train(config: TrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     ds = ReplayDataset(
-        cfg.data, cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps, cfg.n_future_steps, cfg.delta_max, cfg.cameras,
-        episodes=None if cfg.train_episodes is None else range(cfg.train_episodes), obs_features=cfg.obs_features,
+        cfg.data,
+        cfg.n_obs_steps,
+        cfg.horizon,
+        cfg.n_action_steps,
+        cfg.n_future_steps,
+        cfg.delta_max,
+        cfg.cameras,
+        episodes=None if cfg.train_episodes is None else range(cfg.train_episodes),
+        obs_features=cfg.obs_features,
     )
     task_attr = ds.attrs.get("task")
     if task_attr is not None and str(task_attr) != cfg.task:
@@ -326,9 +334,7 @@ def train(config: TrainConfig) -> Path:
             g["lr"] = cfg.lr * _lr_factor(step, warmup, cfg.steps)
         idx = torch.randint(0, len(ds), (cfg.batch,), generator=gen).numpy()
         nb = ds.get_batch(idx, normalizer)
-        batch = {
-            k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in nb.items() if k != "t"
-        }
+        batch = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in nb.items() if k != "t"}
         loss, info = compute_loss(net, schedule, batch, spec, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -378,7 +384,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default=TrainConfig.device, help="auto (CUDA if present), cpu, cuda, cuda:1, ...")
     p.add_argument("--out", default=None, help="run directory (default checkpoints/<task>/<variant>)")
     p.add_argument("--down-dims", type=_ints, default=TrainConfig.down_dims, help="U-Net widths, e.g. 64,128,256")
-    p.add_argument("--cameras", type=_names, default=TrainConfig.cameras, help="cameras to use, e.g. ext0,wrist (default: low-dim only)")
+    p.add_argument(
+        "--cameras",
+        type=_names,
+        default=TrainConfig.cameras,
+        help="cameras to use, e.g. ext0,wrist (default: low-dim only)",
+    )
     p.add_argument("--seed", type=int, default=TrainConfig.seed)
     p.add_argument("--resume", action="store_true", help="continue from <out>/latest.json (optimizer state too)")
     p.add_argument("--lr", type=float, default=TrainConfig.lr, help="peak learning rate (default %(default)s)")
@@ -387,12 +398,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--delta-max", type=int, default=TrainConfig.delta_max, help="la_cfg: delta ~ uniform{0..delta_max}")
     p.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--norm", choices=NORM_MODES, default=TrainConfig.norm,
-                   help="normalization: limits (min-max per dimension) or rot_identity (rot6d left unscaled)")
-    p.add_argument("--obs-features", choices=OBS_FEATURES, default=TrainConfig.obs_features,
-                   help="absolute (as the robot sends them) or relative (task positions minus the hand appended)")
-    p.add_argument("--train-episodes", type=int, default=None,
-                   help="train on the first N demonstrations only (default: all)")
+    p.add_argument(
+        "--norm",
+        choices=NORM_MODES,
+        default=TrainConfig.norm,
+        help="normalization: limits (min-max per dimension) or rot_identity (rot6d left unscaled)",
+    )
+    p.add_argument(
+        "--obs-features",
+        choices=OBS_FEATURES,
+        default=TrainConfig.obs_features,
+        help="absolute (as the robot sends them) or relative (task positions minus the hand appended)",
+    )
+    p.add_argument(
+        "--train-episodes", type=int, default=None, help="train on the first N demonstrations only (default: all)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object with the result on stdout")
     a = p.parse_args(argv)
@@ -400,10 +420,26 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     try:
         cfg = TrainConfig(
-            task=a.task, variant=a.variant, data=a.data, out=a.out, steps=a.steps, batch=a.batch, lr=a.lr,
-            down_dims=a.down_dims, cameras=a.cameras, p_drop=a.p_drop, lambda_goal=a.lambda_goal,
-            delta_max=a.delta_max, ckpt_every=a.ckpt_every, seed=a.seed, device=a.device, resume=a.resume,
-            progress=not a.no_progress, norm=a.norm, train_episodes=a.train_episodes, obs_features=a.obs_features,
+            task=a.task,
+            variant=a.variant,
+            data=a.data,
+            out=a.out,
+            steps=a.steps,
+            batch=a.batch,
+            lr=a.lr,
+            down_dims=a.down_dims,
+            cameras=a.cameras,
+            p_drop=a.p_drop,
+            lambda_goal=a.lambda_goal,
+            delta_max=a.delta_max,
+            ckpt_every=a.ckpt_every,
+            seed=a.seed,
+            device=a.device,
+            resume=a.resume,
+            progress=not a.no_progress,
+            norm=a.norm,
+            train_episodes=a.train_episodes,
+            obs_features=a.obs_features,
         )
         path = train(cfg)
     except ValueError as e:

@@ -128,7 +128,9 @@ def compute_loss(
     images = {c: batch[f"img_{c}"] for c in net.cfg.cameras}
     feat = net.obs_features(batch["obs"], images)
     if variant.uses_condition:
-        ac, valid, _ = make_condition(batch["ac_src"], batch["ac_src_inside"], variant, spec, net.cfg.n_future_steps, generator)
+        ac, valid, _ = make_condition(
+            batch["ac_src"], batch["ac_src_inside"], variant, spec, net.cfg.n_future_steps, generator
+        )
         g = net.encode(feat, ac, valid)
     else:
         g = net.encode(feat)

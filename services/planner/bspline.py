@@ -15,9 +15,7 @@ import numpy as np
 __all__ = ["UniformBSpline", "boundary_control_points", "fit_bspline", "BASIS"]
 
 # Power-basis matrix of the uniform cubic B-spline segment: p(s) = [1 s s^2 s^3] @ BASIS @ Q[k:k+4].
-BASIS = np.array(
-    [[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]
-) / 6.0
+BASIS = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
 
 
 @dataclass

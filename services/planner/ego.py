@@ -403,8 +403,14 @@ def _make_pairs(
         js = np.arange(max(lo_i + 1, free_lo), min(hi_i - 1, free_hi) + 1)
         if js.size == 0:
             continue
-        res_a = astar_world(grid, Q[lo_i], Q[hi_i], prm.astar, snap_radius=prm.snap_radius,
-                            budget=None if deadline is None else deadline.passed)
+        res_a = astar_world(
+            grid,
+            Q[lo_i],
+            Q[hi_i],
+            prm.astar,
+            snap_radius=prm.snap_radius,
+            budget=None if deadline is None else deadline.passed,
+        )
         if deadline is not None:
             deadline.check()
         stats["astar_expansions"] = stats.get("astar_expansions", 0) + res_a.expansions
@@ -469,7 +475,11 @@ def _make_pairs(
         # (sideways around the obstacle) can ask for more acceleration than the limits give,
         # while moving straight away from the surface (braking included) is always open
         gj, gp, gv = _gradient_pairs(scene, Q, np.unique(idx[first]))
-        idx, pp, vv = np.concatenate([idx[~first], gj]), np.concatenate([pp[~first], gp]), np.concatenate([vv[~first], gv])
+        idx, pp, vv = (
+            np.concatenate([idx[~first], gj]),
+            np.concatenate([pp[~first], gp]),
+            np.concatenate([vv[~first], gv]),
+        )
     return idx, pp, vv
 
 
@@ -644,8 +654,9 @@ def _validate_vec(x, name: str) -> np.ndarray:
     return a
 
 
-def push_out(scene: Scene, p: np.ndarray, clearance: float, max_push: float, iters: int = 8,
-             step: float = 0.005) -> np.ndarray | None:
+def push_out(
+    scene: Scene, p: np.ndarray, clearance: float, max_push: float, iters: int = 8, step: float = 0.005
+) -> np.ndarray | None:
     """A point near ``p`` with at least ``clearance`` to every obstacle, inside the workspace and
     at most ``max_push`` from ``p``; None if there is none (an enclosed goal).
 
@@ -739,12 +750,31 @@ def plan(
         stats["work_cap"] = exc.cap
         stats["work_cap_need"] = exc.need
         g = np.clip(g_in, scene.lo, scene.hi)
-        return PlanResult(False, "work_cap", np.zeros((0, 3)), np.zeros(0), None, p0, g,
-                          goal_clipped=bool(np.any(np.abs(g - g_in) > 1e-12)), info=stats)
+        return PlanResult(
+            False,
+            "work_cap",
+            np.zeros((0, 3)),
+            np.zeros(0),
+            None,
+            p0,
+            g,
+            goal_clipped=bool(np.any(np.abs(g - g_in) > 1e-12)),
+            info=stats,
+        )
 
 
-def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: dict, deadline: _Deadline,
-          brake_first: bool = False) -> PlanResult:
+def _plan(
+    p0,
+    v0,
+    a0,
+    g_in,
+    scene: Scene,
+    lim: Limits,
+    prm: EgoParams,
+    stats: dict,
+    deadline: _Deadline,
+    brake_first: bool = False,
+) -> PlanResult:
     """:func:`plan` after input validation; raises :class:`WorkCapExceeded` past a cap."""
     g = np.clip(g_in, scene.lo, scene.hi)
     clipped = bool(np.any(np.abs(g - g_in) > 1e-12))
@@ -812,8 +842,17 @@ def _plan(p0, v0, a0, g_in, scene: Scene, lim: Limits, prm: EgoParams, stats: di
         deadline.check()
         if free_hi >= free_lo:
             cost = _FusedCost(
-                Q, free_lo, free_hi, dt, pairs, s_f,
-                (prm.lambda_s, lam_c, prm.lambda_f, prm.lambda_b), v_lim, a_lim, scene.lo, scene.hi,
+                Q,
+                free_lo,
+                free_hi,
+                dt,
+                pairs,
+                s_f,
+                (prm.lambda_s, lam_c, prm.lambda_f, prm.lambda_b),
+                v_lim,
+                a_lim,
+                scene.lo,
+                scene.hi,
             )
             r = minimize(
                 cost,

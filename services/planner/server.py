@@ -72,15 +72,27 @@ class PlannerAlgoParams(NamedTuple):
 def algorithm_params(config, p: PlannerParams) -> PlannerAlgoParams:
     """Collision scene, limits, trigger and EGO parameters from the stack config and the service's
     params (the service and ``lago bench planner`` both call this)."""
-    scene = SceneParams(r_ee=p.r_ee, s_m=p.s_m, resolution=p.resolution,
-                        lo=tuple(config.limits.workspace_lo), hi=tuple(config.limits.workspace_hi))
+    scene = SceneParams(
+        r_ee=p.r_ee,
+        s_m=p.s_m,
+        resolution=p.resolution,
+        lo=tuple(config.limits.workspace_lo),
+        hi=tuple(config.limits.workspace_hi),
+    )
     limits = Limits(v_max=config.limits.v_max, a_max=config.limits.a_max)
-    trigger = TriggerParams(d_th=p.d_th, replan_goal_tol=p.replan_goal_tol, dt=config.timing.dt,
-                            approach_height=p.approach_height, finish_plan=p.finish_plan)
+    trigger = TriggerParams(
+        d_th=p.d_th,
+        replan_goal_tol=p.replan_goal_tol,
+        dt=config.timing.dt,
+        approach_height=p.approach_height,
+        finish_plan=p.finish_plan,
+    )
     return PlannerAlgoParams(scene, limits, trigger, EgoParams())
 
 
-def splice_state(chunk: PolicyChunk, state: ExecState | None, step: int, dt: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+def splice_state(
+    chunk: PolicyChunk, state: ExecState | None, step: int, dt: float
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
     """Position, velocity (m/s) and acceleration (m/s²) where the chunk takes effect
     (:meth:`PolicyChunk.start_pva`: announced by the request, else from ``exec/state``); no
     position without either."""
@@ -132,9 +144,12 @@ class PlannerService(Service):
     def _build_filter_scene(self, msg: SceneMsg | None):
         if self.p.mode != "goal" or self.p.policy_filter_clearance is None:
             return None
-        lo, hi = (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
-        params = dataclasses.replace(self.scene_params, r_ee=self.p.policy_filter_clearance, s_m=0.0,
-                                     lo=tuple(lo), hi=tuple(hi))
+        lo, hi = (
+            (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
+        )
+        params = dataclasses.replace(
+            self.scene_params, r_ee=self.p.policy_filter_clearance, s_m=0.0, lo=tuple(lo), hi=tuple(hi)
+        )
         return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
 
     def set_scene(self, msg: SceneMsg) -> None:
@@ -170,7 +185,11 @@ class PlannerService(Service):
         if chunk.episode != self.episode:
             self.trigger.reset()
             self.episode = chunk.episode
-        base = {k: getattr(chunk, k) for k in PolicyChunk.model_fields if k not in ("schema_version", "robot_id", "seq", "stamp_ns")}
+        base = {
+            k: getattr(chunk, k)
+            for k in PolicyChunk.model_fields
+            if k not in ("schema_version", "robot_id", "seq", "stamp_ns")
+        }
         acts = np.asarray(chunk.actions, dtype=np.float64)
         if state is not None and state.episode != chunk.episode:
             state = None
@@ -191,8 +210,9 @@ class PlannerService(Service):
             elif self.p.mode == "goal":
                 # the trigger indexes chunks from the splice step: pad the tail to keep T_p rows
                 ahead = np.concatenate([acts[i0:], np.repeat(acts[-1:], i0, axis=0)])
-                res = self.trigger.step(splice * self.dt, p_s, np.asarray(chunk.goal, np.float64), self.scene, ahead,
-                                        v_ee=v_s, a_ee=a_s)
+                res = self.trigger.step(
+                    splice * self.dt, p_s, np.asarray(chunk.goal, np.float64), self.scene, ahead, v_ee=v_s, a_ee=a_s
+                )
                 out = np.concatenate([acts[:i0], res.chunk[: len(acts) - i0]])
                 source, trigger, failed = res.source, res.reason, res.flagged
                 if res.flagged and res.plan_reason:
@@ -216,13 +236,23 @@ class PlannerService(Service):
         for cap in sorted(caps):
             self.counters.inc(f"work_cap_{cap}")
         try:
-            msg = PlannedChunk(**{**base, "actions": out.astype(np.float32)}, source=source, trigger=trigger[:64],
-                               plan_ms=(time.perf_counter() - t0) * 1e3, plan_failed=failed)
+            msg = PlannedChunk(
+                **{**base, "actions": out.astype(np.float32)},
+                source=source,
+                trigger=trigger[:64],
+                plan_ms=(time.perf_counter() - t0) * 1e3,
+                plan_failed=failed,
+            )
         except ValueError as exc:  # a plan the wire cannot carry (beyond its bounds): pass through, flagged
             log.warning("chunk %d: planned chunk not sendable: %s", chunk.request_id, str(exc).splitlines()[-1])
             failed = True
-            msg = PlannedChunk(**{**base, "actions": acts.astype(np.float32)}, source="policy", trigger="error",
-                               plan_ms=(time.perf_counter() - t0) * 1e3, plan_failed=True)
+            msg = PlannedChunk(
+                **{**base, "actions": acts.astype(np.float32)},
+                source="policy",
+                trigger="error",
+                plan_ms=(time.perf_counter() - t0) * 1e3,
+                plan_failed=True,
+            )
         return msg, failed
 
     async def run(self, ctx: ServiceContext) -> None:

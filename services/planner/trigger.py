@@ -219,7 +219,11 @@ class GoalTrigger:
             tp = t - self.plan_t0
             if not self._kept_plan_cause(tp, g, scene, expired=tp >= self.plan.duration):
                 return TriggerOutput(
-                    "planner", "finish_plan", self._chunk_from_plan(self.plan, tp, pc), d_goal=d, los_free=los,
+                    "planner",
+                    "finish_plan",
+                    self._chunk_from_plan(self.plan, tp, pc),
+                    d_goal=d,
+                    los_free=los,
                     plan=self.plan,
                 )
         if not do_plan:
@@ -228,27 +232,31 @@ class GoalTrigger:
 
         cause = "new"
         if self.plan is not None and self.plan_goal is not None:
-            tp = (t - self.plan_t0)
+            tp = t - self.plan_t0
             cause = self._kept_plan_cause(tp, g, scene, expired=tp > self.plan.duration + prm.dt)
             if not cause:
                 chunk = self._chunk_from_plan(self.plan, tp, pc)
-                return TriggerOutput(
-                    "planner", "keep_plan", chunk, d_goal=d, los_free=los, plan=self.plan
-                )
+                return TriggerOutput("planner", "keep_plan", chunk, d_goal=d, los_free=los, plan=self.plan)
             # Start the new plan from the kept plan's state when we were following it (continuity).
             if v_ee is None and cause != "plan_expired":
                 tp_c = min(max(tp, 0.0), self.plan.duration)
                 v_ee = self.plan.velocity_at(tp_c)
                 a_ee = self.plan.acceleration_at(tp_c)
         g_plan = np.clip(g + np.array([0.0, 0.0, prm.approach_height]), scene.lo, scene.hi)
-        res = self._planner(
-            p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self.ego_params
-        )
+        res = self._planner(p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self.ego_params)
         if not res.success:
             self.reset()
             return TriggerOutput(
-                "policy", "plan_failed", pc.copy(), flagged=True, replanned=True, replan_cause=cause,
-                plan_reason=res.reason, d_goal=d, los_free=los, plan=res,
+                "policy",
+                "plan_failed",
+                pc.copy(),
+                flagged=True,
+                replanned=True,
+                replan_cause=cause,
+                plan_reason=res.reason,
+                d_goal=d,
+                los_free=los,
+                plan=res,
             )
         self.plan = res
         self.plan_t0 = float(t)

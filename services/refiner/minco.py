@@ -101,8 +101,7 @@ _EQ2_COEF = np.concatenate([_EQ_COEF, _EQD_COEF])
 _EQ2_POW = np.concatenate([_EQ_POW, _EQD_POW])
 
 
-def energy_and_grad(coeffs: np.ndarray, durations: np.ndarray, weights: np.ndarray,
-                    per_piece: bool = False):
+def energy_and_grad(coeffs: np.ndarray, durations: np.ndarray, weights: np.ndarray, per_piece: bool = False):
     """Σ_d w_d E_d and its partials w.r.t. coeffs (N, 6, D) and durations (N,), in one pass.
 
     With ``per_piece`` the energy is returned per piece, (N,), instead of as a float.
@@ -149,8 +148,17 @@ class MincoS3:
         self.tail = tail
         n = self.n
         self._size = 6 * n
-        (self._junction_dorders, self._tail_dorders, self._q_rows, self._ab_template,
-         self._b_rows, self._b_cols, self._b_src, self._adj_src, self._adj_piece) = _pattern(n, tail)
+        (
+            self._junction_dorders,
+            self._tail_dorders,
+            self._q_rows,
+            self._ab_template,
+            self._b_rows,
+            self._b_cols,
+            self._b_src,
+            self._adj_src,
+            self._adj_piece,
+        ) = _pattern(n, tail)
         self._lu = None
         self._piv = None
         self.coeffs = None  # (N, 6, D) after solve
@@ -172,8 +180,9 @@ class MincoS3:
         return ab
 
     # ----------------------------------------------------------------- solve
-    def solve(self, head: np.ndarray, waypoints: np.ndarray, durations: np.ndarray,
-              tail_va: np.ndarray | None = None) -> np.ndarray:
+    def solve(
+        self, head: np.ndarray, waypoints: np.ndarray, durations: np.ndarray, tail_va: np.ndarray | None = None
+    ) -> np.ndarray:
         """Coefficients (N, 6, D) of the minimum-jerk spline.
 
         head : (3, D) start position, velocity, acceleration.
@@ -206,7 +215,7 @@ class MincoS3:
             tail_va = np.asarray(tail_va, dtype=np.float64)
             if tail_va.shape != (2, d):
                 raise ValueError(f"tail_va: expected shape (2, {d}), got {tail_va.shape}")
-            b[6 * n - 2: 6 * n] = tail_va
+            b[6 * n - 2 : 6 * n] = tail_va
         return b
 
     def solve_rhs(self, durations: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -241,8 +250,7 @@ class MincoS3:
         grad_head = G[0:3].copy()
         ends = (self._basis @ self.coeffs).reshape(n * 6, d)  # derivatives at piece ends
         contrib = (G[3:] * ends[self._adj_src]).sum(axis=1)
-        grad_t_total = np.asarray(grad_t, dtype=np.float64) - np.bincount(
-            self._adj_piece, weights=contrib, minlength=n)
+        grad_t_total = np.asarray(grad_t, dtype=np.float64) - np.bincount(self._adj_piece, weights=contrib, minlength=n)
         return grad_q, grad_t_total, grad_head
 
 
@@ -256,13 +264,20 @@ def _pattern(n: int, tail: str):
     rows, cols, const, dorder, piece = [], [], [], [], []
 
     def add_const(r, c, v):
-        rows.append(r); cols.append(c); const.append(v); dorder.append(-1); piece.append(0)
+        rows.append(r)
+        cols.append(c)
+        const.append(v)
+        dorder.append(-1)
+        piece.append(0)
 
     def add_basis(r, i, order):
         # row r gets d^order/dτ^order β(τ) at τ = T_i over piece i's 6 columns
         for k in range(order, 6):  # lower powers vanish after differentiation
-            rows.append(r); cols.append(6 * i + k); const.append(0.0)
-            dorder.append(order * 6 + k); piece.append(i)
+            rows.append(r)
+            cols.append(6 * i + k)
+            const.append(0.0)
+            dorder.append(order * 6 + k)
+            piece.append(i)
 
     add_const(0, 0, 1.0)
     add_const(1, 1, 1.0)
@@ -270,12 +285,17 @@ def _pattern(n: int, tail: str):
     for i in range(n - 1):
         r0 = 6 * i + 3
         nxt = 6 * (i + 1)
-        add_basis(r0 + 0, i, 3); add_const(r0 + 0, nxt + 3, -6.0)
-        add_basis(r0 + 1, i, 4); add_const(r0 + 1, nxt + 4, -24.0)
+        add_basis(r0 + 0, i, 3)
+        add_const(r0 + 0, nxt + 3, -6.0)
+        add_basis(r0 + 1, i, 4)
+        add_const(r0 + 1, nxt + 4, -24.0)
         add_basis(r0 + 2, i, 0)
-        add_basis(r0 + 3, i, 0); add_const(r0 + 3, nxt + 0, -1.0)
-        add_basis(r0 + 4, i, 1); add_const(r0 + 4, nxt + 1, -1.0)
-        add_basis(r0 + 5, i, 2); add_const(r0 + 5, nxt + 2, -2.0)
+        add_basis(r0 + 3, i, 0)
+        add_const(r0 + 3, nxt + 0, -1.0)
+        add_basis(r0 + 4, i, 1)
+        add_const(r0 + 4, nxt + 1, -1.0)
+        add_basis(r0 + 5, i, 2)
+        add_const(r0 + 5, nxt + 2, -2.0)
     r0 = 6 * n - 3
     if tail == "fixed":
         tail_orders = (0, 1, 2)
@@ -309,8 +329,7 @@ def _pattern(n: int, tail: str):
     orders = np.concatenate([np.tile(junction_dorders, n - 1), tail_dorders])
     pieces = np.concatenate([np.repeat(np.arange(n - 1), 6), np.full(3, n - 1)])
     adj_src = pieces * 6 + orders  # index into the (N*6) rows of basis @ c
-    out = (junction_dorders, tail_dorders, q_rows, ab_template, b_rows, b_cols, b_src, adj_src,
-           pieces)
+    out = (junction_dorders, tail_dorders, q_rows, ab_template, b_rows, b_cols, b_src, adj_src, pieces)
     for arr in out:
         arr.flags.writeable = False  # shared between instances through the cache
     return out

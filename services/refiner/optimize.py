@@ -98,10 +98,19 @@ from common.config import DEFAULT_LIMITS, DEFAULT_TIMING
 from common.trajectory import Trajectory
 from services.refiner.minco import MincoS3, SingularSystemError, energy, energy_and_grad
 
-__all__ = ["RefineParams", "RefineResult", "WorkCapExceeded", "refine", "lbfgs", "time_map",
-           "time_map_inverse", "bounded_time_map", "bounded_time_map_inverse", "duration_bounds",
-           "check_bounds"]
-
+__all__ = [
+    "RefineParams",
+    "RefineResult",
+    "WorkCapExceeded",
+    "refine",
+    "lbfgs",
+    "time_map",
+    "time_map_inverse",
+    "bounded_time_map",
+    "bounded_time_map_inverse",
+    "duration_bounds",
+    "check_bounds",
+]
 
 
 class WorkCapExceeded(ValueError):
@@ -124,27 +133,27 @@ class RefineParams:
     ``time_mode="free", waypoint_weight=None``.
     """
 
-    lambda_energy: float = 1.0          # λ_E on ∫‖jerk‖² (SI)
-    lambda_time: float = 5000.0         # λ_T on total duration (s); see the module docstring
-    lambda_penalty: float = 1.0e6       # λ_P on the normalized limit penalty
-    dt: float = DEFAULT_TIMING.dt       # seconds per step
+    lambda_energy: float = 1.0  # λ_E on ∫‖jerk‖² (SI)
+    lambda_time: float = 5000.0  # λ_T on total duration (s); see the module docstring
+    lambda_penalty: float = 1.0e6  # λ_P on the normalized limit penalty
+    dt: float = DEFAULT_TIMING.dt  # seconds per step
     pos_lo: tuple = tuple(DEFAULT_LIMITS.workspace_lo)  # workspace box on dims pos_dims
     pos_hi: tuple = tuple(DEFAULT_LIMITS.workspace_hi)
     pos_dims: tuple = (0, 1, 2)
     vel_max: float = DEFAULT_LIMITS.v_max  # per axis on pos_dims
     acc_max: float = DEFAULT_LIMITS.a_max  # per axis on pos_dims
-    gripper_dim: int | None = 9         # used only when dim > gripper_dim
+    gripper_dim: int | None = 9  # used only when dim > gripper_dim
     gripper_range: tuple = (0.0, 1.0)
     gripper_rest_to_rest: bool = True
     energy_weights: tuple | None = None  # (D,) weights of each dim's jerk energy; None: see docs
-    rot_length: float = 0.1             # m; default rot6d energy weight is rot_length**2
-    pos_scale: float = 0.002            # m; normalizes box violations
-    margin: float = 0.03                # fraction of v/a limits held back inside the penalty
-    pos_margin: float = 0.002           # m held back inside the box in the penalty
-    kappa: int = 8                      # penalty samples per piece (κ intervals)
-    check_samples: int = 32             # samples per piece for the final bounds check
-    init_duration: float = 1.0          # steps, initial guess for every piece
-    min_duration: float = 0.5           # steps, T_min of the duration map
+    rot_length: float = 0.1  # m; default rot6d energy weight is rot_length**2
+    pos_scale: float = 0.002  # m; normalizes box violations
+    margin: float = 0.03  # fraction of v/a limits held back inside the penalty
+    pos_margin: float = 0.002  # m held back inside the box in the penalty
+    kappa: int = 8  # penalty samples per piece (κ intervals)
+    check_samples: int = 32  # samples per piece for the final bounds check
+    init_duration: float = 1.0  # steps, initial guess for every piece
+    min_duration: float = 0.5  # steps, T_min of the duration map
     # T_max of the duration map (steps) = clip(slack × the longest piece's need at the v/a
     # limits, max_duration, max_duration_cap); see duration_bounds(). 8 steps is far above the
     # free-mode optimum of noisy chunks (T* grows as the keypoint noise^(1/3): ~1 step at 2 mm),
@@ -153,7 +162,7 @@ class RefineParams:
     max_duration: float = 8.0
     max_duration_slack: float = 3.0
     max_duration_cap: float = 500.0
-    max_iter: int = 20                  # L-BFGS iterations per solve
+    max_iter: int = 20  # L-BFGS iterations per solve
     # work caps (docs/ARCHITECTURE.md, "Work caps"). Pieces: a chunk on the wire has at most 64
     # actions (63 pieces), the service refines at most 64 keypoints; each evaluation costs one
     # banded solve of 6 N rows. Evaluations per refine() call, all penalty retries together:
@@ -166,8 +175,8 @@ class RefineParams:
     # ∞-norm cap on each line search's first trial step in the optimizer's variables (τ, and
     # waypoints in m): 2 in τ moves a one-step piece to at most ~3.5 steps or down to ~0.6
     max_move: float = 2.0
-    rel_tol: float = 1e-3               # relative cost decrease over 2 iterations to stop
-    tail: str = "free"                  # "free" or "stop"
+    rel_tol: float = 1e-3  # relative cost decrease over 2 iterations to stop
+    tail: str = "free"  # "free" or "stop"
     #: "fixed" (T = T_init): one step per piece, so the arm is at action k at step k as in the
     #: demonstrations, and MINCO only shapes the path (C² at the splice, minimum jerk between);
     #: "fixed_total" (ΣT = ΣT_init): keep the chunk's duration, redistribute it between pieces
@@ -183,9 +192,19 @@ class RefineParams:
     penalty_retries: int = 2
 
     def __post_init__(self) -> None:
-        pos_floats = ("lambda_penalty", "dt", "vel_max", "acc_max", "pos_scale", "init_duration",
-                      "min_duration", "max_duration", "max_duration_slack", "max_duration_cap",
-                      "max_move")
+        pos_floats = (
+            "lambda_penalty",
+            "dt",
+            "vel_max",
+            "acc_max",
+            "pos_scale",
+            "init_duration",
+            "min_duration",
+            "max_duration",
+            "max_duration_slack",
+            "max_duration_cap",
+            "max_move",
+        )
         for name in pos_floats:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -236,7 +255,7 @@ class RefineParams:
         """
         w = np.ones(dim)
         if dim == 10:
-            w[3:9] = self.rot_length ** 2
+            w[3:9] = self.rot_length**2
         gd = self.gripper_dim
         if gd is not None and gd < dim:
             w[gd] = 0.0
@@ -252,7 +271,7 @@ class RefineParams:
             if d < dim:
                 lo[d], hi[d] = self.pos_lo[j], self.pos_hi[j]
                 vmax[d] = self.vel_max * self.dt
-                amax[d] = self.acc_max * self.dt ** 2
+                amax[d] = self.acc_max * self.dt**2
         gd = self.gripper_dim
         if gd is not None and gd < dim and gd not in self.pos_dims:
             lo[gd], hi[gd] = self.gripper_range
@@ -279,11 +298,11 @@ class RefineResult:
     cost: float
     reason: str
     durations: np.ndarray
-    start_gap: float                    # ‖keypoints[0] - start position‖ over pos_dims (m)
+    start_gap: float  # ‖keypoints[0] - start position‖ over pos_dims (m)
     max_excess: dict = field(default_factory=dict)  # SI excess per limit kind (0 when met)
     converged: bool = False
     duration_bounds: tuple = (0.0, math.inf)
-    work_cap: str = ""                  # the cap that ended the solve early ("evaluations"), if any
+    work_cap: str = ""  # the cap that ended the solve early ("evaluations"), if any
 
 
 # ----------------------------------------------------------------------------- time map
@@ -303,8 +322,9 @@ def time_map(tau: np.ndarray):
 
 def time_map_inverse(t: np.ndarray) -> np.ndarray:
     t = np.asarray(t, dtype=np.float64)
-    return np.where(t > 1.0, np.sqrt(np.maximum(2.0 * t - 1.0, 0.0)) - 1.0,
-                    1.0 - np.sqrt(np.maximum(2.0 / t - 1.0, 0.0)))
+    return np.where(
+        t > 1.0, np.sqrt(np.maximum(2.0 * t - 1.0, 0.0)) - 1.0, 1.0 - np.sqrt(np.maximum(2.0 / t - 1.0, 0.0))
+    )
 
 
 def bounded_time_map(tau: np.ndarray, t_min: float, t_max: float):
@@ -354,8 +374,7 @@ def duration_bounds(keypoints, params: RefineParams, start=None) -> tuple[float,
             # largest per-piece move on each limited axis (step units); x/inf = 0 where only
             # one of the two limits is set
             d = np.max(np.abs(np.diff(pts[:, lim], axis=0)), axis=0)
-            need = max(float(np.max(_R2R_VEL * d / vmax[lim])),
-                       float(np.max(np.sqrt(_R2R_ACC * d / amax[lim]))))
+            need = max(float(np.max(_R2R_VEL * d / vmax[lim])), float(np.max(np.sqrt(_R2R_ACC * d / amax[lim]))))
     if not math.isfinite(need):  # moves too large to represent: the cap decides
         need = math.inf
     t_max = min(max(params.max_duration, params.max_duration_slack * need), params.max_duration_cap)
@@ -380,16 +399,26 @@ def _rest_to_rest(head: np.ndarray, q: np.ndarray, durations: np.ndarray) -> np.
     c[:, 0] = p0
     c[:, 1] = v0
     c[:, 2] = 0.5 * a0
-    c[:, 3] = (20.0 * dp - 12.0 * v0 * t - 3.0 * a0 * t ** 2) / (2.0 * t ** 3)
-    c[:, 4] = (-30.0 * dp + 16.0 * v0 * t + 3.0 * a0 * t ** 2) / (2.0 * t ** 4)
-    c[:, 5] = (12.0 * dp - 6.0 * v0 * t - a0 * t ** 2) / (2.0 * t ** 5)
+    c[:, 3] = (20.0 * dp - 12.0 * v0 * t - 3.0 * a0 * t**2) / (2.0 * t**3)
+    c[:, 4] = (-30.0 * dp + 16.0 * v0 * t + 3.0 * a0 * t**2) / (2.0 * t**4)
+    c[:, 5] = (12.0 * dp - 6.0 * v0 * t - a0 * t**2) / (2.0 * t**5)
     return c
 
 
 # ----------------------------------------------------------------------------- L-BFGS
-def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float = 1e-6,
-          past: int = 3, max_ls: int = 16, g_tol: float = 1e-10, precond=None,
-          max_move: float = math.inf, max_eval: int | None = None):
+def lbfgs(
+    fun,
+    x0: np.ndarray,
+    max_iter: int = 40,
+    mem: int = 6,
+    rel_tol: float = 1e-6,
+    past: int = 3,
+    max_ls: int = 16,
+    g_tol: float = 1e-10,
+    precond=None,
+    max_move: float = math.inf,
+    max_eval: int | None = None,
+):
     """Minimize ``fun(x) -> (f, grad)`` by L-BFGS with a Lewis-Overton weak-Wolfe line search.
 
     The structure follows LBFGS-Lite as GCOPTER uses it (notes B8): bracketing/bisecting line
@@ -435,7 +464,9 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
     while it < max_iter:
         gd = float(g @ d)
         if not gd < 0.0:  # not a descent direction (or NaN): restart from steepest descent
-            s_hist.clear(); y_hist.clear(); rho_hist.clear()
+            s_hist.clear()
+            y_hist.clear()
+            rho_hist.clear()
             d = -g
             gd = -float(g @ g)
             step = 1.0 / math.sqrt(-gd)
@@ -479,7 +510,9 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
             if best is None:
                 if (s_hist or precond is not None) and not restarted:
                     # Retry once along the plain gradient with fresh memory.
-                    s_hist.clear(); y_hist.clear(); rho_hist.clear()
+                    s_hist.clear()
+                    y_hist.clear()
+                    rho_hist.clear()
                     restarted = True
                     precond = None
                     hinv = None
@@ -498,8 +531,12 @@ def lbfgs(fun, x0: np.ndarray, max_iter: int = 40, mem: int = 6, rel_tol: float 
         sy = float(s_vec @ y_vec)
         if sy > 1e-12 * float(s_vec @ s_vec) * max(1.0, math.sqrt(float(g @ g))):
             if len(s_hist) == mem:
-                s_hist.pop(0); y_hist.pop(0); rho_hist.pop(0)
-            s_hist.append(s_vec); y_hist.append(y_vec); rho_hist.append(1.0 / sy)
+                s_hist.pop(0)
+                y_hist.pop(0)
+                rho_hist.pop(0)
+            s_hist.append(s_vec)
+            y_hist.append(y_vec)
+            rho_hist.append(1.0 / sy)
         if float(np.max(np.abs(g))) <= g_tol * max(1.0, float(np.max(np.abs(x)))):
             return x, f, it, True, "gradient below tolerance"
         if len(f_hist) > past:
@@ -565,7 +602,7 @@ def _excess(c: np.ndarray, t: np.ndarray, params: RefineParams, n_s: int) -> dic
     with np.errstate(invalid="ignore"):
         ex_p = max(float(np.max(p - hi, initial=0.0)), float(np.max(lo - p, initial=0.0)))
         ex_v = float(np.max(np.abs(v) - vmax, initial=0.0)) / params.dt
-        ex_a = float(np.max(np.abs(a) - amax, initial=0.0)) / params.dt ** 2
+        ex_a = float(np.max(np.abs(a) - amax, initial=0.0)) / params.dt**2
     return {"position": ex_p, "velocity": ex_v, "acceleration": ex_a}
 
 
@@ -592,6 +629,7 @@ def _penalty_tables(kappa: int):
         arr.flags.writeable = False
     return out
 
+
 class _Problem:
     """Cost and gradient of the refinement problem for one chunk (step-time internals)."""
 
@@ -610,13 +648,16 @@ class _Problem:
         self.rest = np.array(rest, dtype=int)
         self.spl = np.array([d for d in range(dim) if d not in rest], dtype=int)
         self.minco = MincoS3(n, len(self.spl), "free" if params.tail == "free" else "fixed")
-        ew = params.default_energy_weights(dim) if params.energy_weights is None else \
-            np.asarray(params.energy_weights, float)
+        ew = (
+            params.default_energy_weights(dim)
+            if params.energy_weights is None
+            else np.asarray(params.energy_weights, float)
+        )
         if ew.shape != (dim,):
             raise ValueError(f"energy_weights: expected length {dim}, got {ew.shape[0]}")
         dtv = params.dt
         # SI scaling of step-time quantities: E_SI = E_step / dt^5, T_SI = dt T_step.
-        self.w_energy = params.lambda_energy * ew[self.spl] / dtv ** 5
+        self.w_energy = params.lambda_energy * ew[self.spl] / dtv**5
         self.fixed_total = params.time_mode == "fixed_total"
         self.fixed = params.time_mode == "fixed"
         self.t_fixed = np.full(n, float(params.init_duration))  # replaced by refine()
@@ -698,6 +739,7 @@ class _Problem:
 
             def chain(g):  # the durations are not decision variables
                 return np.zeros_like(g)
+
             self.unpack_dt_dtau = np.zeros(n)
         elif self.fixed_total:
             e = np.exp(x[:n] - np.max(x[:n]))
@@ -707,12 +749,14 @@ class _Problem:
 
             def chain(g):  # dT_i/dτ_j = r u_i (δ_ij − u_j)
                 return r * u * (g - float(g @ u))
+
             self.unpack_dt_dtau = r * u
         else:
             t, dtdtau = bounded_time_map(x[:n], self.t_min, self.t_max)
 
             def chain(g):
                 return g * dtdtau
+
             self.unpack_dt_dtau = dtdtau
         q = x[n:].reshape(n, len(self.spl)) if self.soft else self.q_fixed
         return t, chain, q
@@ -763,8 +807,12 @@ class _Problem:
             return math.inf, np.full_like(x, np.nan)
         # Squared norms are finite only if every entry is (a norm past 1e154 is rejected too:
         # no sane point has one); cheaper than np.isfinite on each array.
-        if not (math.isfinite(cost) and math.isfinite(float(grad @ grad))
-                and math.isfinite(float(hdiag @ hdiag)) and math.isfinite(float(dtdtau @ dtdtau))):
+        if not (
+            math.isfinite(cost)
+            and math.isfinite(float(grad @ grad))
+            and math.isfinite(float(hdiag @ hdiag))
+            and math.isfinite(float(dtdtau @ dtdtau))
+        ):
             return math.inf, np.full_like(x, np.nan)
         # kept only for finite points, so precond() never sees a rejected trial's values
         self.last_hdiag_t, self.last_t, self.last_dt_dtau = hdiag, t, dtdtau
@@ -804,13 +852,13 @@ class _Problem:
 
     def precond(self) -> np.ndarray:
         """Inverse diagonal Hessian estimate at the last evaluated point with a finite cost."""
-        h = self.last_hdiag_t * self.last_dt_dtau ** 2
+        h = self.last_hdiag_t * self.last_dt_dtau**2
         h_floor = 1e-3 * max(float(np.max(h)), 1e-12) + 1e-12
         h = 1.0 / np.maximum(h, h_floor)
         if not self.soft:
             return h
         t_mean = float(np.mean(self.last_t))
-        hq = 2.0 * self.w_q + self.q_curv[:, None] * self.w_energy[None, :] * t_mean ** -5
+        hq = 2.0 * self.w_q + self.q_curv[:, None] * self.w_energy[None, :] * t_mean**-5
         return np.concatenate([h, 1.0 / np.maximum(hq, 1e-12).ravel()])
 
     def build(self, x) -> tuple[np.ndarray, np.ndarray]:
@@ -840,8 +888,7 @@ def _validate(keypoints, start_pva, t0, init_durations, max_duration):
     else:
         head = np.asarray(start_pva, dtype=np.float64)
         if head.shape != (3, kp.shape[1]):
-            raise ValueError(f"start_pva: expected shape (3, {kp.shape[1]}) (p, v, a in step time), "
-                             f"got {head.shape}")
+            raise ValueError(f"start_pva: expected shape (3, {kp.shape[1]}) (p, v, a in step time), got {head.shape}")
         if not np.all(np.isfinite(head)):
             raise ValueError("start_pva: contains NaN or Inf")
     try:
@@ -858,13 +905,15 @@ def _validate(keypoints, start_pva, t0, init_durations, max_duration):
         if not np.all(np.isfinite(durs)):
             raise ValueError("init_durations: contains NaN or Inf")
         if np.any(durs <= 0) or np.any(durs > max_duration):
-            raise ValueError(f"init_durations: every duration must be > 0 and <= "
-                             f"params.max_duration_cap ({max_duration:g} steps)")
+            raise ValueError(
+                f"init_durations: every duration must be > 0 and <= params.max_duration_cap ({max_duration:g} steps)"
+            )
     return kp, head, t0f, durs
 
 
-def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: float = 0.0,
-           init_durations=None) -> tuple[Trajectory, RefineResult]:
+def refine(
+    keypoints, start_pva=None, params: RefineParams | None = None, t0: float = 0.0, init_durations=None
+) -> tuple[Trajectory, RefineResult]:
     """Refine one chunk. See the module docstring.
 
     keypoints : (K, D) actions for steps t0 .. t0+K-1 (K >= 2).
@@ -891,8 +940,7 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     elif prob.fixed_total:
         prob.t_total = float(np.sum(durs))
         if prob.t_total <= n * params.min_duration:
-            raise ValueError("init_durations: total must exceed (K-1) * params.min_duration in "
-                             "fixed_total mode")
+            raise ValueError("init_durations: total must exceed (K-1) * params.min_duration in fixed_total mode")
         x = np.log(np.maximum(durs - params.min_duration, 1e-9))
         bounds = (params.min_duration, prob.t_total - (n - 1) * params.min_duration)
     else:
@@ -930,17 +978,23 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
         if evals_left < 2:  # the start point and one trial
             work_cap = "evaluations"
             break
-        prob.lam_p = lam0 * (10.0 ** attempt)
+        prob.lam_p = lam0 * (10.0**attempt)
         # A retry is for the penalty alone, which is a small part of a cost that soft waypoints
         # dominate: the relative-decrease stop tightens with λ_P, or it ends the retry before
         # the limits are met.
-        rel_tol = params.rel_tol * 0.1 ** attempt
+        rel_tol = params.rel_tol * 0.1**attempt
         # overflow at a trial point shows up as a non-finite cost, which fun() rejects
         with np.errstate(all="ignore"):
-            x_new, f_new, nit, conv, msg = lbfgs(prob.fun, x, max_iter=params.max_iter,
-                                                 rel_tol=rel_tol, past=2,
-                                                 precond=prob.precond, max_move=params.max_move,
-                                                 max_eval=evals_left)
+            x_new, f_new, nit, conv, msg = lbfgs(
+                prob.fun,
+                x,
+                max_iter=params.max_iter,
+                rel_tol=rel_tol,
+                past=2,
+                precond=prob.precond,
+                max_move=params.max_move,
+                max_eval=evals_left,
+            )
         iterations += nit
         if msg == "evaluation limit":
             work_cap = "evaluations"
@@ -971,11 +1025,20 @@ def refine(keypoints, start_pva=None, params: RefineParams | None = None, t0: fl
     bounds_ok = all(v <= 1e-9 for v in excess.values())
     if success and not bounds_ok:
         reason = _infeasibility_reason(kp, head, params, excess, prob.soft)
-    return traj, RefineResult(success=success, bounds_ok=bounds_ok, iterations=iterations,
-                              evaluations=prob.n_eval, cost=cost, reason=reason,
-                              durations=np.array(traj.durations), start_gap=start_gap,
-                              max_excess=excess, converged=converged,
-                              duration_bounds=(float(bounds[0]), float(bounds[1])), work_cap=work_cap)
+    return traj, RefineResult(
+        success=success,
+        bounds_ok=bounds_ok,
+        iterations=iterations,
+        evaluations=prob.n_eval,
+        cost=cost,
+        reason=reason,
+        durations=np.array(traj.durations),
+        start_gap=start_gap,
+        max_excess=excess,
+        converged=converged,
+        duration_bounds=(float(bounds[0]), float(bounds[1])),
+        work_cap=work_cap,
+    )
 
 
 def _build_finite(prob: "_Problem", x):
@@ -1010,8 +1073,10 @@ def _infeasibility_reason(kp, head, params, excess, soft) -> str:
     if not soft:
         outside = np.nonzero(np.any((kp[1:] > hi) | (kp[1:] < lo), axis=1))[0]
         if outside.size:
-            parts.append(f"keypoints {list((outside + 1).tolist())} lie outside the action bounds "
-                         "(hard waypoints cannot be moved)")
+            parts.append(
+                f"keypoints {list((outside + 1).tolist())} lie outside the action bounds "
+                "(hard waypoints cannot be moved)"
+            )
     if np.any(head[0] > hi) or np.any(head[0] < lo):
         parts.append("start position lies outside the action bounds")
     if np.any(np.abs(head[1]) > vmax):

@@ -57,8 +57,13 @@ def refine_params(config, p: RefinerParams):
     the service's params (the service and ``lago bench refiner`` both call this)."""
     lim = config.limits
     return RefineParams(
-        dt=config.timing.dt, pos_lo=tuple(lim.workspace_lo), pos_hi=tuple(lim.workspace_hi),
-        vel_max=lim.v_max, acc_max=lim.a_max, time_mode=p.time_mode, lambda_time=p.lambda_time,
+        dt=config.timing.dt,
+        pos_lo=tuple(lim.workspace_lo),
+        pos_hi=tuple(lim.workspace_hi),
+        vel_max=lim.v_max,
+        acc_max=lim.a_max,
+        time_mode=p.time_mode,
+        lambda_time=p.lambda_time,
         waypoint_weight=p.waypoint_weight,
     )
 
@@ -91,7 +96,11 @@ class RefinerService(Service):
         caps count ``work_cap_<cap>`` in ``self.counters``)."""
         t0 = time.perf_counter()
         acts = np.asarray(chunk.actions, dtype=np.float64)
-        base = {k: getattr(chunk, k) for k in PlannedChunk.model_fields if k not in ("schema_version", "robot_id", "seq", "stamp_ns")}
+        base = {
+            k: getattr(chunk, k)
+            for k in PlannedChunk.model_fields
+            if k not in ("schema_version", "robot_id", "seq", "stamp_ns")
+        }
         if self.p.mode == "bypass":
             traj = Trajectory.from_keypoints(float(chunk.obs_step), acts, "linear")
             return self._msg(base, traj, chunk.actions, t0, False), "bypass"
@@ -128,8 +137,13 @@ class RefinerService(Service):
     @staticmethod
     def _msg(base: dict, traj: Trajectory | None, samples: np.ndarray, t0: float, failed: bool) -> ExecChunk:
         tm = None if traj is None else TrajectoryMsg.from_trajectory(traj)
-        return ExecChunk(**base, trajectory=tm, samples=np.asarray(samples, np.float32),
-                         refine_ms=(time.perf_counter() - t0) * 1e3, refine_failed=failed)
+        return ExecChunk(
+            **base,
+            trajectory=tm,
+            samples=np.asarray(samples, np.float32),
+            refine_ms=(time.perf_counter() - t0) * 1e3,
+            refine_failed=failed,
+        )
 
     async def run(self, ctx: ServiceContext) -> None:
         chunks = ctx.transport.subscribe_async(PlannedChunk, maxsize=16, accept=self.chunk_order)

@@ -154,7 +154,7 @@ def arm_xml(cfg: ArmConfig = ArmConfig()) -> tuple[str, str]:
             f'rgba=".2 .2 .2 1" {ROBOT_COLLISION}/>'
             f'<geom name="finger_{side}_pad" type="box" size="0.01 0.004 0.022" pos="0 {sgn * 0.005} {HAND_TCP - 0.058 - 0.010}" '
             f'rgba=".15 .15 .15 1" friction="2.0 0.02 0.002" condim="4" solref="0.01 1" solimp="0.95 0.99 0.001" '
-            f'{ROBOT_COLLISION}/>'
+            f"{ROBOT_COLLISION}/>"
             "</body>"
         )
     body_close.append("</body>")  # hand
@@ -183,8 +183,9 @@ class ArmController:
     removes the damping lag.
     """
 
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, cfg: ArmConfig = ArmConfig(),
-                 control_dt: float = 0.01):
+    def __init__(
+        self, model: mujoco.MjModel, data: mujoco.MjData, cfg: ArmConfig = ArmConfig(), control_dt: float = 0.01
+    ):
         self.m, self.d, self.cfg = model, data, cfg
         self.control_dt = float(control_dt)
         self.kin = mujoco.MjData(model)
@@ -266,7 +267,7 @@ class ArmController:
         ep *= min(1.0, cfg.max_pos_step / max(float(np.linalg.norm(ep)), 1e-12))
         er *= min(1.0, cfg.max_rot_step / max(float(np.linalg.norm(er)), 1e-12))
         e = np.concatenate([ep, cfg.rot_weight * er])
-        JJt = J @ J.T + (cfg.ik_damping ** 2) * np.eye(6)
+        JJt = J @ J.T + (cfg.ik_damping**2) * np.eye(6)
         Jpinv = J.T @ np.linalg.solve(JJt, np.eye(6))
         dq = Jpinv @ e
         # Null-space pull toward home keeps the redundant DoF away from the joint limits.
@@ -313,8 +314,7 @@ class ArmController:
         p1, R1 = self.fk(q_new)
         dist = float(np.linalg.norm(p1 - p0))
         ang = float(np.arccos(np.clip((np.trace(R0.T @ R1) - 1.0) / 2.0, -1.0, 1.0)))
-        scale = min(1.0, cfg.max_tcp_speed * h / max(dist, 1e-12),
-                    cfg.max_tcp_rot_speed * h / max(ang, 1e-12))
+        scale = min(1.0, cfg.max_tcp_speed * h / max(dist, 1e-12), cfg.max_tcp_rot_speed * h / max(ang, 1e-12))
         prev, self._target_prev = self._target_prev, target.copy()
         gap = target - p0
         d = float(np.linalg.norm(gap))

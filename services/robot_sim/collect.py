@@ -62,10 +62,21 @@ def goal_labels(action: np.ndarray, ee_pos: np.ndarray, episode_ends: np.ndarray
     return goal
 
 
-def collect(task: str, episodes: int, out: str | Path, images: bool = False, expert: str = "scripted",
-            seed: int = 0, force: bool = False, obstacles: bool = False, max_attempts: int | None = None,
-            cameras: tuple[str, ...] = CAMERAS, progress: bool = True, perturb: float = PERTURB_DEFAULT,
-            clean_frac: float = 0.0) -> dict:
+def collect(
+    task: str,
+    episodes: int,
+    out: str | Path,
+    images: bool = False,
+    expert: str = "scripted",
+    seed: int = 0,
+    force: bool = False,
+    obstacles: bool = False,
+    max_attempts: int | None = None,
+    cameras: tuple[str, ...] = CAMERAS,
+    progress: bool = True,
+    perturb: float = PERTURB_DEFAULT,
+    clean_frac: float = 0.0,
+) -> dict:
     """Collect ``episodes`` successful demonstrations of ``task`` into the zarr group at ``out``.
 
     ``perturb``: position noise (m per axis) for demonstrations with recoveries (see the module
@@ -107,8 +118,12 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
         arrs["executed"] = root.create_array("data/executed", shape=(0, 10), dtype="float32", chunks=(4096, 10))
     if images:
         for c in cameras:
-            arrs[f"img_{c}"] = root.create_array(f"data/img_{c}", shape=(0, sim.image_size, sim.image_size, 3),
-                                                 dtype="uint8", chunks=(128, sim.image_size, sim.image_size, 3))
+            arrs[f"img_{c}"] = root.create_array(
+                f"data/img_{c}",
+                shape=(0, sim.image_size, sim.image_size, 3),
+                dtype="uint8",
+                chunks=(128, sim.image_size, sim.image_size, 3),
+            )
     ends: list[int] = []
     actions, ee_all = [], []
     attempts, total = 0, 0
@@ -158,18 +173,36 @@ def collect(task: str, episodes: int, out: str | Path, images: bool = False, exp
         goal = np.zeros((0, 3), np.float32)
     root.create_array("data/goal", data=goal.astype(np.float32), chunks=(4096, 3))
     root.create_array("meta/episode_ends", data=ends_arr, chunks=(max(len(ends_arr), 1),))
-    root.attrs.update({
-        "task": task, "obs_dim": int(D), "action_dim": 10, "dt": DT, "expert": expert,
-        "obstacles": bool(obstacles), "obs_keys": [[k, int(n)] for k, n in sim.obs_keys],
-        "attempts": int(attempts), "seed": int(seed),
-        "cameras": list(cameras) if images else [],
-        "perturb": float(perturb), "clean_frac": float(clean_frac), "perturbed_episodes": int(perturbed),
+    root.attrs.update(
+        {
+            "task": task,
+            "obs_dim": int(D),
+            "action_dim": 10,
+            "dt": DT,
+            "expert": expert,
+            "obstacles": bool(obstacles),
+            "obs_keys": [[k, int(n)] for k, n in sim.obs_keys],
+            "attempts": int(attempts),
+            "seed": int(seed),
+            "cameras": list(cameras) if images else [],
+            "perturb": float(perturb),
+            "clean_frac": float(clean_frac),
+            "perturbed_episodes": int(perturbed),
+            "dropped": int(dropped),
+        }
+    )
+    return {
+        "episodes": len(ends),
+        "success_rate": len(ends) / max(attempts, 1),
+        "steps": int(total),
+        "attempts": attempts,
+        "out": str(out),
+        "perturbed": int(perturbed),
         "dropped": int(dropped),
-    })
-    return {"episodes": len(ends), "success_rate": len(ends) / max(attempts, 1), "steps": int(total),
-            "attempts": attempts, "out": str(out), "perturbed": int(perturbed), "dropped": int(dropped),
-            "clean_failed": int(clean_failed), "noisy_step_frac": noisy / max(total, 1),
-            "deviation_rms": float(np.sqrt(dev_sq / max(total, 1)))}
+        "clean_failed": int(clean_failed),
+        "noisy_step_frac": noisy / max(total, 1),
+        "deviation_rms": float(np.sqrt(dev_sq / max(total, 1))),
+    }
 
 
 def load_dataset(path: str | Path) -> dict:
@@ -182,51 +215,89 @@ def load_dataset(path: str | Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="lago collect", description="Record scripted expert demonstrations "
-                                "of a simulated task into a zarr dataset (only successful episodes are kept).")
+    p = argparse.ArgumentParser(
+        prog="lago collect",
+        description="Record scripted expert demonstrations "
+        "of a simulated task into a zarr dataset (only successful episodes are kept).",
+    )
     p.add_argument("--task", required=True, choices=TASK_NAMES)
     p.add_argument("--episodes", type=int, required=True, help="number of successful episodes to keep")
     p.add_argument("--images", action="store_true", help="also record 96x96 images of ext0, ext1, wrist")
-    p.add_argument("--expert", default="scripted", choices=STYLES,
-                   help="demonstrator style (keyboard: axis-aligned piecewise, pick_place only)")
+    p.add_argument(
+        "--expert",
+        default="scripted",
+        choices=STYLES,
+        help="demonstrator style (keyboard: axis-aligned piecewise, pick_place only)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the first attempt (attempt i uses seed+i)")
     p.add_argument("--obstacles", action="store_true", help="use the unseen-obstacles variant (not for training)")
     p.add_argument("--out", required=True, help="output directory (zarr group)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
-    p.add_argument("--perturb", type=float, nargs="?", const=PERTURB_SUGGESTED, default=PERTURB_DEFAULT,
-                   metavar="SIGMA",
-                   help="demonstrations with recoveries (DART-style): execute the expert's plan plus smooth "
-                        "position noise of SIGMA m per axis (a new random offset every 4-8 steps, reached along "
-                        "a minimum-jerk profile; none during grasps, releases and the descents onto them) while "
-                        "recording the expert's correction from the perturbed state as the action; perturbed "
-                        f"episodes that fail are dropped and counted. Bare --perturb: {PERTURB_SUGGESTED}; "
-                        f"default {PERTURB_DEFAULT} (clean demonstrations)")
-    p.add_argument("--clean-frac", type=float, default=0.0, metavar="F",
-                   help="with --perturb: share of the attempts collected without noise (default 0)")
-    p.add_argument("--json", action="store_true",
-                   help='print {"episodes", "success_rate", "steps"} on stdout (with --perturb also "perturbed", '
-                        '"dropped", "deviation_rms")')
+    p.add_argument(
+        "--perturb",
+        type=float,
+        nargs="?",
+        const=PERTURB_SUGGESTED,
+        default=PERTURB_DEFAULT,
+        metavar="SIGMA",
+        help="demonstrations with recoveries (DART-style): execute the expert's plan plus smooth "
+        "position noise of SIGMA m per axis (a new random offset every 4-8 steps, reached along "
+        "a minimum-jerk profile; none during grasps, releases and the descents onto them) while "
+        "recording the expert's correction from the perturbed state as the action; perturbed "
+        f"episodes that fail are dropped and counted. Bare --perturb: {PERTURB_SUGGESTED}; "
+        f"default {PERTURB_DEFAULT} (clean demonstrations)",
+    )
+    p.add_argument(
+        "--clean-frac",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="with --perturb: share of the attempts collected without noise (default 0)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help='print {"episodes", "success_rate", "steps"} on stdout (with --perturb also "perturbed", '
+        '"dropped", "deviation_rms")',
+    )
     args = p.parse_args(argv)
     if Path(args.out).exists() and not args.force:
         print(f"error: output {args.out} already exists (use --force to overwrite)", file=sys.stderr)
         return 2
     try:
-        res = collect(args.task, args.episodes, args.out, images=args.images, expert=args.expert, seed=args.seed,
-                      force=args.force, obstacles=args.obstacles, progress=True, perturb=args.perturb,
-                      clean_frac=args.clean_frac)
+        res = collect(
+            args.task,
+            args.episodes,
+            args.out,
+            images=args.images,
+            expert=args.expert,
+            seed=args.seed,
+            force=args.force,
+            obstacles=args.obstacles,
+            progress=True,
+            perturb=args.perturb,
+            clean_frac=args.clean_frac,
+        )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:
-        keys = ["episodes", "success_rate", "steps"] + (["perturbed", "dropped", "deviation_rms"] if args.perturb else [])
+        keys = ["episodes", "success_rate", "steps"] + (
+            ["perturbed", "dropped", "deviation_rms"] if args.perturb else []
+        )
         print(json.dumps({k: res[k] for k in keys}))
     else:
         extra = ""
         if args.perturb:
-            extra = (f"; {res['perturbed']} perturbed, {res['dropped']} perturbed attempts dropped, hand "
-                     f"{res['deviation_rms'] * 100:.1f} cm RMS off the plan")
-        print(f"kept {res['episodes']} episodes ({res['steps']} steps) from {res['attempts']} attempts "
-              f"(success rate {res['success_rate']:.2f}{extra}) -> {res['out']}", file=sys.stderr)
+            extra = (
+                f"; {res['perturbed']} perturbed, {res['dropped']} perturbed attempts dropped, hand "
+                f"{res['deviation_rms'] * 100:.1f} cm RMS off the plan"
+            )
+        print(
+            f"kept {res['episodes']} episodes ({res['steps']} steps) from {res['attempts']} attempts "
+            f"(success rate {res['success_rate']:.2f}{extra}) -> {res['out']}",
+            file=sys.stderr,
+        )
     return 0 if res["episodes"] >= args.episodes else 1
 
 

@@ -91,8 +91,12 @@ class EpisodeRunner:
 
     def scene(self, scene_id: int) -> Scene:
         lim = self.config.limits
-        return Scene(scene_id=scene_id, obstacles=[Obstacle(**o) for o in self.robot.obstacles()],
-                     workspace_lo=np.asarray(lim.workspace_lo, float), workspace_hi=np.asarray(lim.workspace_hi, float))
+        return Scene(
+            scene_id=scene_id,
+            obstacles=[Obstacle(**o) for o in self.robot.obstacles()],
+            workspace_lo=np.asarray(lim.workspace_lo, float),
+            workspace_hi=np.asarray(lim.workspace_hi, float),
+        )
 
     def episode(self, ctx, ex: Executor, ep: int, pub: Publish) -> dict:
         seed = self.p.seed + ep
@@ -160,8 +164,11 @@ class EpisodeRunner:
             reason = f"no chunk for {self.p.chunk_timeout_s:.0f} s"
         elif self.stop.is_set():
             reason = "stopped"
-        outcome = "aborted" if reason else (
-            "success" if self.robot.success() else ("failure" if self.robot.failed() else "timeout"))
+        outcome = (
+            "aborted"
+            if reason
+            else ("success" if self.robot.success() else ("failure" if self.robot.failed() else "timeout"))
+        )
         if self.latch is not None:
             self.latch.ended_cleanly()
         return self._finish(ex, ep, seed, pub, outcome, reason, t_start, frames)
@@ -169,14 +176,23 @@ class EpisodeRunner:
     def _end_aborted(self, ctx, ex: Executor, ep: int, seed: int, pub: Publish, reason: str, t_start: float) -> dict:
         """A driver fault ended the episode: latch it (hardware) or clear it (simulation), report it."""
         f = ex.fault
-        rec = {"state": "fault", "call": None if f is None else f.call, "kind": None if f is None else f.kind,
-               "episode": ep, "reason": reason}
+        rec = {
+            "state": "fault",
+            "call": None if f is None else f.call,
+            "kind": None if f is None else f.kind,
+            "episode": ep,
+            "reason": reason,
+        }
         ctx.counters.inc("driver_faults")
         if self.latch is not None:
             self.latch.latch(rec)
             pub["fault"](self.fault_status())
-            log.error("episode %d aborted by a driver fault: %s. The robot is stopped and the fault latched: no "
-                      "episode starts until `lago clear-fault`", ep, reason)
+            log.error(
+                "episode %d aborted by a driver fault: %s. The robot is stopped and the fault latched: no "
+                "episode starts until `lago clear-fault`",
+                ep,
+                reason,
+            )
         else:
             log.error("episode %d aborted by a driver fault: %s (simulated robot: the next episode starts)", ep, reason)
             if f is not None:
@@ -185,22 +201,36 @@ class EpisodeRunner:
                 ex.clear_fault()
         return self._finish(ex, ep, seed, pub, "aborted", reason, t_start, None)
 
-    def _finish(self, ex: Executor, ep: int, seed: int, pub: Publish, outcome: str, reason: str | None,
-                t_start: float, frames) -> dict:
+    def _finish(
+        self, ex: Executor, ep: int, seed: int, pub: Publish, outcome: str, reason: str | None, t_start: float, frames
+    ) -> dict:
         c = ex.counters
         try:
             t_ep, collisions = float(self.robot.time), float(self.robot.collisions)
         except Exception:  # a broken driver must not hide the episode's end
             t_ep, collisions = float("nan"), float("nan")
         metrics = {
-            "time_s": t_ep, "steps": float(ex.state().step), "collisions": collisions,
-            "starvation": float(c.get("starvation_events", 0)), "stale": float(c.get("chunks_stale", 0)),
-            "chunks": float(c.get("chunks_accepted", 0)), "wall_s": time.monotonic() - t_start,
+            "time_s": t_ep,
+            "steps": float(ex.state().step),
+            "collisions": collisions,
+            "starvation": float(c.get("starvation_events", 0)),
+            "stale": float(c.get("chunks_stale", 0)),
+            "chunks": float(c.get("chunks_accepted", 0)),
+            "wall_s": time.monotonic() - t_start,
             "driver_over_budget": float(c.get("driver_over_budget", 0)),
         }
         metrics = {k: v for k, v in metrics.items() if np.isfinite(v)}
-        pub["episode"](EpisodeEvent(event="end", episode=ep, task=self.p.task, seed=seed, outcome=outcome,
-                                    metrics=metrics, reason=None if reason is None else reason[:300]))
+        pub["episode"](
+            EpisodeEvent(
+                event="end",
+                episode=ep,
+                task=self.p.task,
+                seed=seed,
+                outcome=outcome,
+                metrics=metrics,
+                reason=None if reason is None else reason[:300],
+            )
+        )
         result = {"episode": ep, "seed": seed, "task": self.p.task, "outcome": outcome, **metrics}
         if reason is not None:
             result["reason"] = reason
@@ -211,9 +241,18 @@ class EpisodeRunner:
                 log.error("episode %d: could not write the episode log: %s", ep, exc)
         if frames:
             self.write_video(frames, ep)
-        log.info("episode %d (seed %d): %s%s in %.1f s, %d chunks, %d starvation, %d stale, %d collisions", ep, seed,
-                 outcome, f" ({reason})" if reason else "", metrics.get("time_s", float("nan")), metrics["chunks"],
-                 metrics["starvation"], metrics["stale"], metrics.get("collisions", float("nan")))
+        log.info(
+            "episode %d (seed %d): %s%s in %.1f s, %d chunks, %d starvation, %d stale, %d collisions",
+            ep,
+            seed,
+            outcome,
+            f" ({reason})" if reason else "",
+            metrics.get("time_s", float("nan")),
+            metrics["chunks"],
+            metrics["starvation"],
+            metrics["stale"],
+            metrics.get("collisions", float("nan")),
+        )
         return result
 
     # ------------------------------------------------------------------ recording

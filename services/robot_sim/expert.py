@@ -79,7 +79,7 @@ class ExpertConfig:
 
 def minjerk(s: np.ndarray) -> np.ndarray:
     s = np.clip(s, 0.0, 1.0)
-    return s ** 3 * (10 - 15 * s + 6 * s * s)
+    return s**3 * (10 - 15 * s + 6 * s * s)
 
 
 def yaw_of(R: np.ndarray) -> float:
@@ -163,8 +163,17 @@ class Expert:
         j = self.cfg.speed_jitter
         return self.speed * scale * float(self.rng.uniform(1 - j, 1 + j))
 
-    def _move(self, target, R1=None, speed: float = 1.0, arc: float = 0.0, max_accel: float = 2.0,
-              min_steps: int = 3, quiet: bool = False, quiet_below: float = -np.inf) -> None:
+    def _move(
+        self,
+        target,
+        R1=None,
+        speed: float = 1.0,
+        arc: float = 0.0,
+        max_accel: float = 2.0,
+        min_steps: int = 3,
+        quiet: bool = False,
+        quiet_below: float = -np.inf,
+    ) -> None:
         """Minimum-jerk move to ``target`` (optionally reorienting), with an optional lateral bulge.
         Its steps are not to be perturbed if ``quiet``, or where the path is below ``quiet_below``."""
         p0, R0 = self.pos.copy(), self.R.copy()
@@ -174,8 +183,12 @@ class Expert:
         dist = float(np.linalg.norm(p1 - p0))
         v = self._seg_speed(speed)
         # Min-jerk peak acceleration is 5.77 d / T^2; peak speed 1.875 d / T.
-        T = max(dist / max(v, 1e-3), np.sqrt(5.77 * dist / max_accel), float(np.linalg.norm(w)) / self.cfg.rot_speed,
-                min_steps * DT)
+        T = max(
+            dist / max(v, 1e-3),
+            np.sqrt(5.77 * dist / max_accel),
+            float(np.linalg.norm(w)) / self.cfg.rot_speed,
+            min_steps * DT,
+        )
         n = int(np.ceil(T / DT))
         d = p1 - p0
         side = np.array([-d[1], d[0], 0.0])
@@ -190,8 +203,9 @@ class Expert:
                 break
             n += 1
         for k in range(1, n + 1):
-            self._emit(path[k], axis_angle_to_matrix(float(s[k, 0]) * w) @ R0, self.g,
-                       quiet or path[k][2] < quiet_below)
+            self._emit(
+                path[k], axis_angle_to_matrix(float(s[k, 0]) * w) @ R0, self.g, quiet or path[k][2] < quiet_below
+            )
 
     def _grip(self, g1: float) -> None:
         n = int(self.rng.integers(self.cfg.grip_steps[0], self.cfg.grip_steps[1] + 1))
@@ -325,14 +339,22 @@ class Expert:
             pp = place_point()
             side = 1.0 if rng.random() < 0.5 else -1.0
             arc = side * float(rng.uniform(*job.arc))
-            self._move([pp[0], pp[1], max(lift, pp[2] + job.pre_place)], speed=job.carry_speed, arc=arc,
-                       max_accel=job.max_accel)
+            self._move(
+                [pp[0], pp[1], max(lift, pp[2] + job.pre_place)],
+                speed=job.carry_speed,
+                arc=arc,
+                max_accel=job.max_accel,
+            )
             self._maybe_pause()
 
         def place():
             pp = place_point()  # once, from the current grasp: later self.pos is the plan, not the state
-            self._move([pp[0], pp[1], pp[2] + job.pre_place], speed=job.descend_speed, max_accel=job.max_accel,
-                       quiet_below=pp[2] + NOISE_CLEARANCE)
+            self._move(
+                [pp[0], pp[1], pp[2] + job.pre_place],
+                speed=job.descend_speed,
+                max_accel=job.max_accel,
+                quiet_below=pp[2] + NOISE_CLEARANCE,
+            )
             self._move(pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True)
             self._pause(1, 2, quiet=True)
             self._grip(1.0)
@@ -360,8 +382,7 @@ class PositionNoise:
     :meth:`Expert.perturbable`), so grasps, releases and the descents onto them are not perturbed.
     """
 
-    def __init__(self, sigma: float, rng: np.random.Generator, hold: tuple[int, int] = (4, 8),
-                 ramp_steps: int = 3):
+    def __init__(self, sigma: float, rng: np.random.Generator, hold: tuple[int, int] = (4, 8), ramp_steps: int = 3):
         if sigma < 0:
             raise ValueError(f"sigma must be >= 0, got {sigma}")
         if hold[0] < 1 or hold[1] < hold[0]:
@@ -383,8 +404,9 @@ class PositionNoise:
         return self.gate * off
 
 
-def rollout(sim, expert: Expert, max_steps: int | None = None, images: bool = False,
-            noise: PositionNoise | None = None) -> dict:
+def rollout(
+    sim, expert: Expert, max_steps: int | None = None, images: bool = False, noise: PositionNoise | None = None
+) -> dict:
     """Run one expert episode at 10 Hz; 100 Hz control interpolates linearly between actions.
 
     With ``noise``, the executed position is the expert's plan plus ``noise``'s offset, while the

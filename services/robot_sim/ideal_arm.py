@@ -95,20 +95,40 @@ class IdealArm(TaskEpisode, Robot):
         time_limit_s: episode time limit; default the task's (shorter runs for smoke tests).
     """
 
-    def __init__(self, task_name: str, seed: int = 0, obstacles: bool = False, images: bool = False,
-                 n_obstacles: int = 1, command_latency_s: float = 0.03, tracking_tau_s: float = 0.05,
-                 gripper_tau_s: float = 0.05, grasp_radius_m: float = 0.02, grasp_close: float = 0.5,
-                 grasp_release: float = 0.6, tcp_radius_m: float = 0.02, control_hz: float = DEFAULT_TIMING.control_hz,
-                 cameras: tuple[str, ...] = CAMERAS, image_size: int = 96, time_limit_s: float | None = None):
-        for name, v in (("command_latency_s", command_latency_s), ("tracking_tau_s", tracking_tau_s),
-                        ("gripper_tau_s", gripper_tau_s), ("tcp_radius_m", tcp_radius_m)):
+    def __init__(
+        self,
+        task_name: str,
+        seed: int = 0,
+        obstacles: bool = False,
+        images: bool = False,
+        n_obstacles: int = 1,
+        command_latency_s: float = 0.03,
+        tracking_tau_s: float = 0.05,
+        gripper_tau_s: float = 0.05,
+        grasp_radius_m: float = 0.02,
+        grasp_close: float = 0.5,
+        grasp_release: float = 0.6,
+        tcp_radius_m: float = 0.02,
+        control_hz: float = DEFAULT_TIMING.control_hz,
+        cameras: tuple[str, ...] = CAMERAS,
+        image_size: int = 96,
+        time_limit_s: float | None = None,
+    ):
+        for name, v in (
+            ("command_latency_s", command_latency_s),
+            ("tracking_tau_s", tracking_tau_s),
+            ("gripper_tau_s", gripper_tau_s),
+            ("tcp_radius_m", tcp_radius_m),
+        ):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         if not (np.isfinite(grasp_radius_m) and grasp_radius_m > 0):
             raise ValueError(f"grasp_radius_m must be > 0, got {grasp_radius_m!r}")
         if not (0.0 <= grasp_close < grasp_release <= 1.0):
-            raise ValueError(f"grasp_close/grasp_release: need 0 <= grasp_close < grasp_release <= 1, "
-                             f"got {grasp_close!r}, {grasp_release!r}")
+            raise ValueError(
+                f"grasp_close/grasp_release: need 0 <= grasp_close < grasp_release <= 1, "
+                f"got {grasp_close!r}, {grasp_release!r}"
+            )
         if not (np.isfinite(control_hz) and control_hz > 0):
             raise ValueError(f"control_hz must be > 0, got {control_hz!r}")
         for c in cameras:
@@ -139,8 +159,11 @@ class IdealArm(TaskEpisode, Robot):
         self.arm = ArmController(self.model, self.data, ArmConfig(), control_dt=self.h)
         self.task.bind(self.model, self.data)
         self._grasp_dz: dict[str, float] = {}
-        self._free = [self.model.body(self.model.jnt_bodyid[j]).name for j in range(self.model.njnt)
-                      if self.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        self._free = [
+            self.model.body(self.model.jnt_bodyid[j]).name
+            for j in range(self.model.njnt)
+            if self.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+        ]
         self._renderer: mujoco.Renderer | None = None
         self._render_size: tuple[int, int] | None = None
         self.reset(seed)
@@ -200,8 +223,12 @@ class IdealArm(TaskEpisode, Robot):
         return True  # advance() integrates the kinematic model itself
 
     def read_state(self) -> RobotState:
-        return RobotState(ee_pos=self._pos.copy(), ee_rot6d=matrix_to_rot6d(self._R), ee_vel=self._vel.copy(),
-                          gripper=float(np.clip(self._grip, 0.0, 1.0)))
+        return RobotState(
+            ee_pos=self._pos.copy(),
+            ee_rot6d=matrix_to_rot6d(self._R),
+            ee_vel=self._vel.copy(),
+            gripper=float(np.clip(self._grip, 0.0, 1.0)),
+        )
 
     def command(self, action: np.ndarray) -> None:
         a = check_action(action)
@@ -267,9 +294,13 @@ class IdealArm(TaskEpisode, Robot):
             self._set_body(part, self._pos + self._R @ p_rel, self._R @ R_rel)
 
     def _count_collision(self, p0: np.ndarray, p1: np.ndarray) -> None:
-        touching = any(segment_box_intersects(p0, p1, np.asarray(o["pos"]), np.asarray(o["quat"]), np.asarray(o["size"]),
-                                              margin=self.tcp_radius_m)
-                       for o in self.task.obstacles() if o["kind"] == "box")
+        touching = any(
+            segment_box_intersects(
+                p0, p1, np.asarray(o["pos"]), np.asarray(o["quat"]), np.asarray(o["size"]), margin=self.tcp_radius_m
+            )
+            for o in self.task.obstacles()
+            if o["kind"] == "box"
+        )
         if touching:
             self.collision_ticks += 1
             if not self._in_contact:
@@ -329,8 +360,15 @@ class ServoArm(IdealArm):
     ``cmd``, ``reset``) by :meth:`close`, for measuring the commanded motion against the wall clock.
     """
 
-    def __init__(self, task_name: str, seed: int = 0, servo_hz: float = 500.0, meas_noise_m: float = 0.0,
-                 record_commands: str | None = None, **kw):
+    def __init__(
+        self,
+        task_name: str,
+        seed: int = 0,
+        servo_hz: float = 500.0,
+        meas_noise_m: float = 0.0,
+        record_commands: str | None = None,
+        **kw,
+    ):
         if not (np.isfinite(servo_hz) and servo_hz > 0):
             raise ValueError(f"servo_hz must be > 0, got {servo_hz!r}")
         if not (np.isfinite(meas_noise_m) and meas_noise_m >= 0):
@@ -425,9 +463,12 @@ class ServoArm(IdealArm):
             if self.record_commands and not self._closed and self._received:
                 path = Path(self.record_commands)
                 path.parent.mkdir(parents=True, exist_ok=True)
-                np.savez_compressed(path, t=np.array([r[0] for r in self._received]),
-                                    cmd=np.stack([r[1] for r in self._received]),
-                                    reset=np.array([r[2] for r in self._received]))
+                np.savez_compressed(
+                    path,
+                    t=np.array([r[0] for r in self._received]),
+                    cmd=np.stack([r[1] for r in self._received]),
+                    reset=np.array([r[2] for r in self._received]),
+                )
             self._closed = True
         super().close()
 

@@ -36,8 +36,13 @@ class FaultLatch:
             rec = {"state": "fault", "reason": f"unreadable fault file {self.path}: {exc}"}
         if rec.get("state") == "running":
             ep = int(rec.get("episode", -1))
-            rec = {"state": "fault", "call": None, "kind": "exited", "episode": ep,
-                   "reason": f"robot_sim exited during episode {ep} without a controlled stop"}
+            rec = {
+                "state": "fault",
+                "call": None,
+                "kind": "exited",
+                "episode": ep,
+                "reason": f"robot_sim exited during episode {ep} without a controlled stop",
+            }
         rec.setdefault("reason", "driver fault")
         return rec
 
@@ -72,5 +77,10 @@ class FaultLatch:
         f = self.latched
         if f is None:
             return FaultStatus(latched=False)
-        return FaultStatus(latched=True, call=f.get("call"), kind=f.get("kind"), reason=str(f.get("reason", ""))[:300],
-                           episode=max(int(f.get("episode", -1)), -1))
+        return FaultStatus(
+            latched=True,
+            call=f.get("call"),
+            kind=f.get("kind"),
+            reason=str(f.get("reason", ""))[:300],
+            episode=max(int(f.get("episode", -1)), -1),
+        )

@@ -37,7 +37,16 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.execution import Executor, ExecutorConfig, ExecutorState, Request
 from common.keys import alive_key, alive_pattern, service_of_alive_key
-from common.messages import ClearFault, EpisodeEvent, ExecChunk, ExecState, FaultStatus, PolicyRequest, Scene, TrajectoryMsg
+from common.messages import (
+    ClearFault,
+    EpisodeEvent,
+    ExecChunk,
+    ExecState,
+    FaultStatus,
+    PolicyRequest,
+    Scene,
+    TrajectoryMsg,
+)
 from common.service import Service, ServiceContext, run_service, service_argparser
 from common.transport import ChunkOrder
 from services.robot_sim.episodes import EpisodeRunner
@@ -79,22 +88,39 @@ class RobotSimParams(BaseModel):
 def state_message(s: ExecutorState) -> ExecState:
     hist = list(s.delta_hist)[:64]
     return ExecState(
-        episode=s.episode, step=s.step, ee_pos=np.asarray(s.ee_pos, np.float64), ee_vel=np.asarray(s.ee_vel, np.float64),
-        ee_acc=np.asarray(s.ee_acc, np.float64), gripper=float(np.clip(s.gripper, 0.0, 1.0)),
-        committed_start_step=s.committed_start_step, committed=np.asarray(s.committed, np.float32).reshape(-1, 10)[:64],
+        episode=s.episode,
+        step=s.step,
+        ee_pos=np.asarray(s.ee_pos, np.float64),
+        ee_vel=np.asarray(s.ee_vel, np.float64),
+        ee_acc=np.asarray(s.ee_acc, np.float64),
+        gripper=float(np.clip(s.gripper, 0.0, 1.0)),
+        committed_start_step=s.committed_start_step,
+        committed=np.asarray(s.committed, np.float32).reshape(-1, 10)[:64],
         committed_traj=None if s.committed_traj is None else TrajectoryMsg.from_trajectory(s.committed_traj),
-        cmd_pos=np.asarray(s.cmd_pos, np.float64), cmd_vel=np.asarray(s.cmd_vel, np.float64),
+        cmd_pos=np.asarray(s.cmd_pos, np.float64),
+        cmd_vel=np.asarray(s.cmd_vel, np.float64),
         cmd_acc=np.asarray(s.cmd_acc, np.float64),
-        active_chunk=s.active_chunk, delta_last=s.delta_last, t_d=s.t_d, delta_hist=hist,
+        active_chunk=s.active_chunk,
+        delta_last=s.delta_last,
+        t_d=s.t_d,
+        delta_hist=hist,
         counters={k: int(v) for k, v in list(s.counters.items())[:64]},
         last_request_id=s.last_request_id,
     )
 
 
 def request_message(r: Request) -> PolicyRequest:
-    return PolicyRequest(request_id=r.request_id, episode=r.episode, obs_step=r.obs_step, obs=r.observations,
-                         images=dict(r.images), future_actions=r.future_actions, deadline_step=r.deadline_step,
-                         effect_step=r.effect_step, effect_pva=r.effect_pva)
+    return PolicyRequest(
+        request_id=r.request_id,
+        episode=r.episode,
+        obs_step=r.obs_step,
+        obs=r.observations,
+        images=dict(r.images),
+        future_actions=r.future_actions,
+        deadline_step=r.deadline_step,
+        effect_step=r.effect_step,
+        effect_pva=r.effect_pva,
+    )
 
 
 def make_robot(p: RobotSimParams):
@@ -142,16 +168,24 @@ class RobotSimService(Service):
         self.p = RobotSimParams(**self.params)
         self.robot = make_robot(self.p)
         self.exec_cfg = ExecutorConfig.from_stack(
-            config.timing, config.limits, config.watchdog, mode=self.p.clock, stepped_delay=self.p.delay,
-            forced_shift=self.p.shift, rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
+            config.timing,
+            config.limits,
+            config.watchdog,
+            mode=self.p.clock,
+            stepped_delay=self.p.delay,
+            forced_shift=self.p.shift,
+            rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
         )
         self.stop = threading.Event()
         latch = None
         if not self.robot.is_simulated:
             latch = FaultLatch(os.path.expanduser(self.p.fault_file.format(robot_id=config.robot_id)))
             if latch.restore() is not None:
-                log.error("driver fault latched from before this process started: %s; no episode starts until "
-                          "`lago clear-fault`", latch.latched["reason"])
+                log.error(
+                    "driver fault latched from before this process started: %s; no episode starts until "
+                    "`lago clear-fault`",
+                    latch.latched["reason"],
+                )
         self.runner = EpisodeRunner(self.robot, self.p, config, self.exec_cfg, latch, self.stop)
 
     @property
@@ -165,8 +199,11 @@ class RobotSimService(Service):
         while want and not ctx.stopping.is_set():
             alive = set()
             for name in want:
-                replies = await asyncio.to_thread(lambda n=name: list(ctx.transport.session.liveliness().get(
-                    alive_key(ctx.transport.robot_id, n), timeout=0.5)))
+                replies = await asyncio.to_thread(
+                    lambda n=name: list(
+                        ctx.transport.session.liveliness().get(alive_key(ctx.transport.robot_id, n), timeout=0.5)
+                    )
+                )
                 if any(r.ok is not None for r in replies):
                     alive.add(name)
             want -= alive
@@ -183,12 +220,14 @@ class RobotSimService(Service):
         # stepped runs must be reproducible: a dropped exec/state moves the planner's and the
         # refiner's splice step, so there requests and states wait for a congested route instead
         stepped = self.p.clock == "stepped"
-        pubs = {"request": ctx.transport.publisher(PolicyRequest, block=stepped),
-                "state": ctx.transport.publisher(ExecState, block=stepped),
-                "scene": ctx.transport.publisher(Scene),
-                # one-shot, at episode boundaries only: never dropped
-                "episode": ctx.transport.publisher(EpisodeEvent, block=True),
-                "fault": ctx.transport.publisher(FaultStatus, block=True)}
+        pubs = {
+            "request": ctx.transport.publisher(PolicyRequest, block=stepped),
+            "state": ctx.transport.publisher(ExecState, block=stepped),
+            "scene": ctx.transport.publisher(Scene),
+            # one-shot, at episode boundaries only: never dropped
+            "episode": ctx.transport.publisher(EpisodeEvent, block=True),
+            "fault": ctx.transport.publisher(FaultStatus, block=True),
+        }
         self.clears = ctx.transport.subscribe_async(ClearFault, maxsize=4)
         last_req: dict = {}
 
@@ -199,8 +238,12 @@ class RobotSimService(Service):
                 # an observation the wire refuses (an object thrown out of the scene by an
                 # unstable contact): no request; the episode ends as a failure at its next check
                 ctx.counters.inc("bad_observations")
-                log.error("episode %d step %d: observation not sendable, request dropped: %s", r.episode, r.obs_step,
-                          str(exc).splitlines()[-1])
+                log.error(
+                    "episode %d step %d: observation not sendable, request dropped: %s",
+                    r.episode,
+                    r.obs_step,
+                    str(exc).splitlines()[-1],
+                )
                 ex.abandon_pending()
                 return
             last_req["msg"], last_req["t"] = msg, time.monotonic()
@@ -212,7 +255,8 @@ class RobotSimService(Service):
         # could evict a fresh chunk. No lateness check here: the executor measures δ of late
         # chunks too. The executor's view never lags, so no slack for ids ahead
         chunks = ctx.transport.subscribe_async(
-            ExecChunk, maxsize=32, accept=ChunkOrder(None, state=ex.stream_position, id_lead=0))
+            ExecChunk, maxsize=32, accept=ChunkOrder(None, state=ex.stream_position, id_lead=0)
+        )
         # A pipeline service that (re)appears has missed the request in flight, or its answer died
         # with the previous process: send that request again at once instead of waiting for its
         # deadline (1.5 s at the defaults). Inference is stateless, so the answer is the same.
@@ -226,7 +270,9 @@ class RobotSimService(Service):
             except ValueError:
                 pass
 
-        alive_sub = ctx.transport.session.liveliness().declare_subscriber(alive_pattern(ctx.transport.robot_id), on_alive)
+        alive_sub = ctx.transport.session.liveliness().declare_subscriber(
+            alive_pattern(ctx.transport.robot_id), on_alive
+        )
         try:
             await self._serve(ctx, ex, pubs, chunks, last_req, back)
         finally:
@@ -235,14 +281,19 @@ class RobotSimService(Service):
             except Exception:  # already gone with the session
                 pass
 
-    async def _serve(self, ctx: ServiceContext, ex: Executor, pubs: dict, chunks, last_req: dict,
-                     back: threading.Event) -> None:
+    async def _serve(
+        self, ctx: ServiceContext, ex: Executor, pubs: dict, chunks, last_req: dict, back: threading.Event
+    ) -> None:
         if not await self._wait_for_services(ctx):
             return
         back.clear()
         runner = self.runner
-        pub = {"state": lambda st: pubs["state"].put(state_message(st)), "scene": pubs["scene"].put,
-               "episode": pubs["episode"].put, "fault": pubs["fault"].put}
+        pub = {
+            "state": lambda st: pubs["state"].put(state_message(st)),
+            "scene": pubs["scene"].put,
+            "episode": pubs["episode"].put,
+            "fault": pubs["fault"].put,
+        }
         control = asyncio.create_task(asyncio.to_thread(runner.control, ctx, ex, pub))
         try:
             while not control.done():
@@ -262,9 +313,20 @@ class RobotSimService(Service):
                         except ValueError as exc:
                             ctx.counters.inc("rejected_trajectories")
                             log.warning("chunk %d: bad trajectory: %s", msg.request_id, exc)
-                    status = ex.submit_chunk(msg.request_id, msg.obs_step, actions=msg.actions, trajectory=traj, goal=msg.goal,
-                                             meta={"source": msg.source, "trigger": msg.trigger, "inference_ms": msg.inference_ms,
-                                                   "plan_ms": msg.plan_ms, "refine_ms": msg.refine_ms})
+                    status = ex.submit_chunk(
+                        msg.request_id,
+                        msg.obs_step,
+                        actions=msg.actions,
+                        trajectory=traj,
+                        goal=msg.goal,
+                        meta={
+                            "source": msg.source,
+                            "trigger": msg.trigger,
+                            "inference_ms": msg.inference_ms,
+                            "plan_ms": msg.plan_ms,
+                            "refine_ms": msg.refine_ms,
+                        },
+                    )
                     ctx.counters.inc(f"chunk_{status}")
                     ctx.latency.add("inference", msg.inference_ms)
                     ctx.latency.add("plan", msg.plan_ms)

@@ -47,9 +47,18 @@ class SimRobot(TaskEpisode, Robot):
     control_hz = 100.0
     physics_per_control = 5
 
-    def __init__(self, task_name: str, seed: int = 0, obstacles: bool = False, images: bool = False,
-                 cameras: tuple[str, ...] = CAMERAS, image_size: int = 96, n_obstacles: int = 1,
-                 arm_cfg: ArmConfig = ArmConfig(), viewer: bool = False):
+    def __init__(
+        self,
+        task_name: str,
+        seed: int = 0,
+        obstacles: bool = False,
+        images: bool = False,
+        cameras: tuple[str, ...] = CAMERAS,
+        image_size: int = 96,
+        n_obstacles: int = 1,
+        arm_cfg: ArmConfig = ArmConfig(),
+        viewer: bool = False,
+    ):
         for c in cameras:
             if c not in CAMERAS:
                 raise ValueError(f"cameras: unknown camera {c!r} (known: {CAMERAS})")
@@ -70,10 +79,13 @@ class SimRobot(TaskEpisode, Robot):
         self._renderer: mujoco.Renderer | None = None
         self._render_size: tuple[int, int] | None = None
         self._viewer = None
-        robot_bodies = {self.model.body(n).id for n in
-                        [f"link{i}" for i in range(1, 8)] + ["hand", "finger_l_body", "finger_r_body"]}
-        self._robot_geoms = np.array([g for g in range(self.model.ngeom)
-                                      if self.model.geom_bodyid[g] in robot_bodies], dtype=int)
+        robot_bodies = {
+            self.model.body(n).id
+            for n in [f"link{i}" for i in range(1, 8)] + ["hand", "finger_l_body", "finger_r_body"]
+        }
+        self._robot_geoms = np.array(
+            [g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in robot_bodies], dtype=int
+        )
         self._robot_geom_mask = np.zeros(self.model.ngeom, bool)
         self._robot_geom_mask[self._robot_geoms] = True
         self._obst_mask = np.zeros(self.model.ngeom, bool)
@@ -107,8 +119,9 @@ class SimRobot(TaskEpisode, Robot):
         return True
 
     def read_state(self) -> RobotState:
-        return RobotState(ee_pos=self.arm.ee_pos(), ee_rot6d=self.arm.ee_rot6d(), ee_vel=self.arm.ee_vel(),
-                          gripper=self.arm.gripper())
+        return RobotState(
+            ee_pos=self.arm.ee_pos(), ee_rot6d=self.arm.ee_rot6d(), ee_vel=self.arm.ee_vel(), gripper=self.arm.gripper()
+        )
 
     def command(self, action: np.ndarray) -> None:
         a = check_action(action)
@@ -150,8 +163,9 @@ class SimRobot(TaskEpisode, Robot):
         return Observation(lowdim=low, images=imgs)
 
     # ------------------------------------------------------------------ rendering
-    def render(self, camera: str = "ext0", width: int | None = None, height: int | None = None,
-               shadows: bool | None = None) -> np.ndarray:
+    def render(
+        self, camera: str = "ext0", width: int | None = None, height: int | None = None, shadows: bool | None = None
+    ) -> np.ndarray:
         """RGB uint8 (H, W, 3) image from a named camera (offscreen).
 
         Shadows default to on only above 128 px: on a software GL they triple the cost of the

@@ -29,11 +29,41 @@ def tiny_checkpoint(base: Path) -> Path:
         return out
     data = base / "tiny_data"
     lago = [sys.executable, "-m", "lago.cli"]
-    subprocess.run([*lago, "collect", "--task", "pick_place", "--episodes", "3", "--out", str(data), "--force", "--json"],
-                   cwd=ROOT, env=_env(), check=True, capture_output=True, timeout=120)
-    subprocess.run([*lago, "train", "--task", "pick_place", "--variant", "la_cfg", "--data", str(data), "--steps", "20",
-                    "--down-dims", "32,64", "--out", str(out), "--threads", "1", "--no-progress", "--json"],
-                   cwd=ROOT, env=_env(), check=True, capture_output=True, timeout=120)
+    subprocess.run(
+        [*lago, "collect", "--task", "pick_place", "--episodes", "3", "--out", str(data), "--force", "--json"],
+        cwd=ROOT,
+        env=_env(),
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    subprocess.run(
+        [
+            *lago,
+            "train",
+            "--task",
+            "pick_place",
+            "--variant",
+            "la_cfg",
+            "--data",
+            str(data),
+            "--steps",
+            "20",
+            "--down-dims",
+            "32,64",
+            "--out",
+            str(out),
+            "--threads",
+            "1",
+            "--no-progress",
+            "--json",
+        ],
+        cwd=ROOT,
+        env=_env(),
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     (out / "done").write_text("ok")
     return out
 
@@ -59,12 +89,14 @@ print(json.dumps({"opened": True, "alive": alive, "s": time.monotonic() - t0}))
 """
 
 
-def probe(config: Path, env: dict[str, str], prefix: list[str] | None = None, cwd: Path | None = None,
-          timeout_ms: int = 3000) -> dict:
+def probe(
+    config: Path, env: dict[str, str], prefix: list[str] | None = None, cwd: Path | None = None, timeout_ms: int = 3000
+) -> dict:
     """Open a session from ``config`` (plus ``LAGO_*`` in ``env``) in a fresh process; list live services."""
     cmd = [*(prefix or []), sys.executable, "-c", PROBE, str(config), str(timeout_ms)]
-    r = subprocess.run(cmd, cwd=cwd or ROOT, env={**_env(), **env}, capture_output=True, text=True,
-                       timeout=timeout_ms / 1000 + 30)
+    r = subprocess.run(
+        cmd, cwd=cwd or ROOT, env={**_env(), **env}, capture_output=True, text=True, timeout=timeout_ms / 1000 + 30
+    )
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
     assert lines, f"probe printed nothing (rc {r.returncode}): {r.stderr[-1500:]}"
     return json.loads(lines[-1])

@@ -60,11 +60,26 @@ from tests.deploy import ROOT, _env
 SHIPPED = ROOT / "config" / "zenoh" / "acl_router.json5"
 GENERATOR = ROOT / "scripts" / "acl_config.py"
 R = "r1"
-USERS = {"robot_sim": "pw-robot", "inference": "pw-inference", "planner": "pw-planner", "refiner": "pw-refiner",
-         "status": "pw-status", "operator": "pw-operator"}
+USERS = {
+    "robot_sim": "pw-robot",
+    "inference": "pw-inference",
+    "planner": "pw-planner",
+    "refiner": "pw-refiner",
+    "status": "pw-status",
+    "operator": "pw-operator",
+}
 SERVICES = ("robot_sim", "inference", "planner", "refiner")
-TOPICS = ("policy/request", "chunk/policy", "chunk/planned", "chunk/exec", "exec/state", "scene", "episode", "fault",
-          "control/clear_fault")
+TOPICS = (
+    "policy/request",
+    "chunk/policy",
+    "chunk/planned",
+    "chunk/exec",
+    "exec/state",
+    "scene",
+    "episode",
+    "fault",
+    "control/clear_fault",
+)
 KEYS = TOPICS + tuple(f"telemetry/{u}" for u in USERS)
 
 # ---- the policy
@@ -99,10 +114,18 @@ def _router(workdir: Path, config: Path, users: dict[str, str]):
     (workdir / "certs").mkdir(parents=True, exist_ok=True)
     (workdir / "certs" / "usrpwd.txt").write_text("".join(f"{u}:{p}\n" for u, p in users.items()))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "lago.cli", "router", "--listen", endpoint, "--zenoh-config", str(config)],
-                            cwd=workdir, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lago.cli", "router", "--listen", endpoint, "--zenoh-config", str(config)],
+        cwd=workdir,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        assert wait_for_port(endpoint, 20.0), f"router did not start: {proc.stderr.read() if proc.poll() is not None else ''}"
+        assert wait_for_port(endpoint, 20.0), (
+            f"router did not start: {proc.stderr.read() if proc.poll() is not None else ''}"
+        )
         yield endpoint
     finally:
         proc.terminate()
@@ -119,7 +142,11 @@ def acl_router(tmp_path_factory):
 
 
 def _session(endpoint: str, user: str | None, password: str | None = None, timeout_ms: int = 5000):
-    up = UsrPwdConfig(user=user, password=password if password is not None else USERS.get(user)) if user else UsrPwdConfig()
+    up = (
+        UsrPwdConfig(user=user, password=password if password is not None else USERS.get(user))
+        if user
+        else UsrPwdConfig()
+    )
     return open_session(ZenohConfig(connect=[endpoint], usrpwd=up, extra={"connect/timeout_ms": timeout_ms}))
 
 
@@ -163,8 +190,9 @@ class Peer:
 
     def publisher(self, key: str) -> zenoh.Publisher:
         if key not in self._pubs:
-            self._pubs[key] = self.session.declare_publisher(key, express=True,
-                                                             congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pubs[key] = self.session.declare_publisher(
+                key, express=True, congestion_control=zenoh.CongestionControl.BLOCK
+            )
         return self._pubs[key]
 
     def put(self, key: str, payload: bytes) -> None:
@@ -205,14 +233,15 @@ class Barrier:
             assert took < 9.0, f"{peer.user}'s liveliness query got no final answer (it timed out)"
         else:  # again until seen: a put before the publisher has a match is not sent (any later one does)
             m, key = self._marker(peer.user), f"lago/{self.robot}/control/clear_fault"
-            assert wait_until(lambda: peer.put(key, m) or self.watcher.has(m), 10.0, interval=0.05), \
+            assert wait_until(lambda: peer.put(key, m) or self.watcher.has(m), 10.0, interval=0.05), (
                 f"{peer.user}'s settle put never reached robot_sim"
+            )
 
     def flush(self) -> None:
         m, key = self._marker("flush"), f"lago/{self.robot}/fault"
-        assert wait_until(lambda: self.executor.put(key, m) or all(p.has(m) for p in self.receivers), 10.0,
-                          interval=0.05), \
-            f"the flush marker never reached {[p.user for p in self.receivers if not p.has(m)]}"
+        assert wait_until(
+            lambda: self.executor.put(key, m) or all(p.has(m) for p in self.receivers), 10.0, interval=0.05
+        ), f"the flush marker never reached {[p.user for p in self.receivers if not p.has(m)]}"
 
 
 # ------------------------------------------------------------------ the experiment
@@ -300,33 +329,41 @@ def matrix(acl_router):
 # ------------------------------------------------------------------ the cells
 @pytest.mark.parametrize("user,key", PUT_CELLS, ids=[f"{u}-put-{k}" for u, k in PUT_CELLS])
 def test_put(matrix, user, key):
-    assert (user, key) not in matrix.unmatched, f"the router never announced a subscriber of {key} to {user}, " \
-                                                "so its put was not even sent"
+    assert (user, key) not in matrix.unmatched, (
+        f"the router never announced a subscriber of {key} to {user}, so its put was not even sent"
+    )
     allowed = key in PUBLISHES[user]
     arrived = (user, key) in matrix.got["robot_sim"]
-    assert arrived == allowed, f"{user} put {key}: {'arrived' if arrived else 'dropped'}, policy says " \
-                               f"{'allow' if allowed else 'deny'}"
+    assert arrived == allowed, (
+        f"{user} put {key}: {'arrived' if arrived else 'dropped'}, policy says {'allow' if allowed else 'deny'}"
+    )
 
 
 @pytest.mark.parametrize("user,key", RECEIVE_CELLS, ids=[f"{u}-receive-{k}" for u, k in RECEIVE_CELLS])
 def test_receive(matrix, user, key):
     allowed = key in READS[user]
     got = (OWNER[key], key) in matrix.got[user]
-    assert got == allowed, f"{user} receiving {key} (from {OWNER[key]}): {'got it' if got else 'nothing'}, " \
-                           f"policy says {'allow' if allowed else 'deny'}"
+    assert got == allowed, (
+        f"{user} receiving {key} (from {OWNER[key]}): {'got it' if got else 'nothing'}, "
+        f"policy says {'allow' if allowed else 'deny'}"
+    )
 
 
 @pytest.mark.parametrize("user", list(USERS))
 def test_nothing_else_reaches_a_subscriber(matrix, user):
     want = {(u, k) for u, k in PUT_CELLS if k in PUBLISHES[u] and k in READS[user]}
-    assert matrix.got[user] == want, f"extra: {sorted(matrix.got[user] - want)}, missing: {sorted(want - matrix.got[user])}"
+    assert matrix.got[user] == want, (
+        f"extra: {sorted(matrix.got[user] - want)}, missing: {sorted(want - matrix.got[user])}"
+    )
 
 
 @pytest.mark.parametrize("user,name", TOKEN_CELLS, ids=[f"{u}-token-alive/{n}" for u, n in TOKEN_CELLS])
 def test_liveliness_token(matrix, user, name):
     key = f"lago/{R}/alive/{name}"
     if own_token(user, name):
-        assert key in matrix.real_seen["robot_sim"], f"{user}'s own token never reached robot_sim's liveliness subscriber"
+        assert key in matrix.real_seen["robot_sim"], (
+            f"{user}'s own token never reached robot_sim's liveliness subscriber"
+        )
     else:
         # declared while no real token existed: whoever saw the key saw the forgery
         seen_by = sorted(v for v, keys in matrix.forged_seen.items() if key in keys)
@@ -354,15 +391,18 @@ def test_sessions_without_valid_credentials_do_not_open(acl_router, user, passwo
 
 # ------------------------------------------------------------------ the generator and per-robot scoping
 def _generate(*args: str) -> str:
-    r = subprocess.run([sys.executable, str(GENERATOR), *args], cwd=ROOT, env=_env(), capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [sys.executable, str(GENERATOR), *args], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0, r.stderr
     return r.stdout
 
 
 def test_the_shipped_file_is_the_generators_output_for_every_robot():
-    assert SHIPPED.read_text() == _generate(), "config/zenoh/acl_router.json5 drifted: regenerate it with " \
-                                               "python scripts/acl_config.py > config/zenoh/acl_router.json5"
+    assert SHIPPED.read_text() == _generate(), (
+        "config/zenoh/acl_router.json5 drifted: regenerate it with "
+        "python scripts/acl_config.py > config/zenoh/acl_router.json5"
+    )
 
 
 def test_every_message_topic_is_in_the_policy():
@@ -382,8 +422,13 @@ def test_a_per_robot_config_keeps_robots_apart(tmp_path):
             return opened[-1]
 
         try:
-            ex1, ex2, inf1, inf2, status1 = (peer("robot_sim", "r1"), peer("robot_sim", "r2"), peer("inference", "r1"),
-                                             peer("inference", "r2"), peer("status", "r1"))
+            ex1, ex2, inf1, inf2, status1 = (
+                peer("robot_sim", "r1"),
+                peer("robot_sim", "r2"),
+                peer("inference", "r1"),
+                peer("inference", "r2"),
+                peer("status", "r1"),
+            )
             rx1, rx2 = peer("robot_sim", "r1"), peer("robot_sim", "r2")
             for r in (rx1, rx2):
                 # both robots' keys: the router refuses the other robot's subscriptions
@@ -395,8 +440,9 @@ def test_a_per_robot_config_keeps_robots_apart(tmp_path):
             b2.settle(rx2)
             # each robot's chunk/policy has a subscriber that both inference users know of: every put is sent
             keys = ["lago/r1/chunk/policy", "lago/r2/chunk/policy"]
-            assert wait_until(lambda: not inf1.unmatched(keys) and not inf2.unmatched(keys), 10.0), \
+            assert wait_until(lambda: not inf1.unmatched(keys) and not inf2.unmatched(keys), 10.0), (
                 f"unmatched: {inf1.unmatched(keys)}, {inf2.unmatched(keys)}"
+            )
             for src in (inf1, inf2):  # each robot's inference on its own robot, and on the other one
                 for rob in ("r1", "r2"):
                     src.put(f"lago/{rob}/chunk/policy", f"{src.user}|{rob}".encode())
@@ -431,8 +477,14 @@ def test_a_per_robot_config_keeps_robots_apart(tmp_path):
 def _lago(args: list[str], stack: Path, cwd: Path, user: str, timeout: float = 60) -> subprocess.CompletedProcess:
     env = {k: v for k, v in _env().items() if not k.startswith("LAGO_")}
     env.update({"LAGO_ZENOH__USRPWD__USER": user, "LAGO_ZENOH__USRPWD__PASSWORD": USERS[user]})
-    return subprocess.run([sys.executable, "-m", "lago.cli", *args, "--config", str(stack)], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "lago.cli", *args, "--config", str(stack)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def test_the_stack_runs_under_the_acl(tmp_path, tmp_path_factory):
@@ -451,8 +503,17 @@ def test_the_stack_runs_under_the_acl(tmp_path, tmp_path_factory):
     cfg["zenoh"]["connect"] = [endpoint]
     cfg["router"] = {"listen": [endpoint], "config_file": str(SHIPPED)}
     cfg["services"]["robot_sim"]["params"].update(
-        driver="ideal", driver_params={"time_limit_s": 3.0}, obstacles=False, clock="stepped", delay=1, episodes=0,
-        seed=1000, log_dir=str(tmp_path / "episodes"), wait_timeout_s=90.0, chunk_timeout_s=30.0)
+        driver="ideal",
+        driver_params={"time_limit_s": 3.0},
+        obstacles=False,
+        clock="stepped",
+        delay=1,
+        episodes=0,
+        seed=1000,
+        log_dir=str(tmp_path / "episodes"),
+        wait_timeout_s=90.0,
+        chunk_timeout_s=30.0,
+    )
     cfg["services"]["inference"]["params"].update(checkpoint=str(ckpt), device="cpu", threads=1)
     for name in SERVICES:
         cfg["services"][name]["env"] = {"LAGO_ZENOH__USRPWD__USER": name, "LAGO_ZENOH__USRPWD__PASSWORD": USERS[name]}
@@ -462,11 +523,18 @@ def test_the_stack_runs_under_the_acl(tmp_path, tmp_path_factory):
     first = tmp_path / "episodes" / "episode_0000.json"
     t0 = time.monotonic()
     log = open(tmp_path / "up.log", "w")
-    up = subprocess.Popen([sys.executable, "-m", "lago.cli", "up", "--config", str(stack)], cwd=tmp_path, env=env,
-                          stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    up = subprocess.Popen(
+        [sys.executable, "-m", "lago.cli", "up", "--config", str(stack)],
+        cwd=tmp_path,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     try:
-        assert wait_until(lambda: first.exists() or up.poll() is not None, 180, interval=0.5) and first.exists(), \
+        assert wait_until(lambda: first.exists() or up.poll() is not None, 180, interval=0.5) and first.exists(), (
             f"no episode finished under the ACL:\n{(tmp_path / 'up.log').read_text()[-4000:]}"
+        )
         summary = json.loads(first.read_text())
         assert summary["outcome"] in ("success", "failure", "timeout"), summary  # finished, not aborted
         assert summary["chunks"] >= 3, summary
@@ -477,8 +545,10 @@ def test_the_stack_runs_under_the_acl(tmp_path, tmp_path_factory):
         assert all((snap[s].get("telemetry") or {}).get("service") == s for s in SERVICES), snap
         cf = _lago(["clear-fault", "--timeout", "20"], stack, tmp_path, "operator")
         assert cf.returncode == 0 and "no fault latched" in cf.stdout, cf.stdout + cf.stderr
-        print(f"stack under the ACL: first episode {summary['outcome']} with {summary['chunks']:.0f} chunks, "
-              f"{time.monotonic() - t0:.1f} s in all")
+        print(
+            f"stack under the ACL: first episode {summary['outcome']} with {summary['chunks']:.0f} chunks, "
+            f"{time.monotonic() - t0:.1f} s in all"
+        )
     finally:
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGTERM)  # lago up stops its services, then the router

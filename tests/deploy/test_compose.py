@@ -37,8 +37,14 @@ def _compose(*files: str) -> dict:
     args = [exe, "--project-directory", str(ROOT)]
     for f in files:
         args += ["-f", str(ROOT / f)]
-    r = subprocess.run([*args, "config"], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                       env={"PATH": "/usr/bin:/bin", "HOME": "/tmp"})  # no LAGO_*/TORCH_* from the caller
+    r = subprocess.run(
+        [*args, "config"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"PATH": "/usr/bin:/bin", "HOME": "/tmp"},
+    )  # no LAGO_*/TORCH_* from the caller
     assert r.returncode == 0, f"docker-compose config failed: {r.stderr}"
     return yaml.safe_load(r.stdout)
 
@@ -98,14 +104,14 @@ def test_environment_keys_are_stack_config_keys(compose):
         for key in svc.get("environment") or {}:
             if not key.startswith("LAGO_") or key == "LAGO_CONFIG":
                 continue
-            path = [p.lower() for p in key[len("LAGO_"):].split("__")]
+            path = [p.lower() for p in key[len("LAGO_") :].split("__")]
             assert path[0] in StackConfig.model_fields, key
             if path[0] == "services" and len(path) == 4 and path[2] == "params" and path[1] in models:
                 assert path[3] in models[path[1]].model_fields, key
     for f in ("docker-compose.yml", "docker-compose.gpu.yml"):
         for var in re.findall(r"\$\{([A-Za-z0-9_]+)", (ROOT / f).read_text()):
             if var.startswith("LAGO_"):
-                assert var[len("LAGO_"):].split("__")[0].lower() in StackConfig.model_fields, (f, var)
+                assert var[len("LAGO_") :].split("__")[0].lower() in StackConfig.model_fields, (f, var)
 
 
 def test_gpu_reservation_only_in_the_override(compose):
@@ -128,8 +134,11 @@ def test_dockerfile_and_dockerignore():
     # package without resolving (so nothing replaces the chosen torch build)
     assert re.search(r"^RUN pip install -r requirements\.lock$", text, re.M)
     assert re.search(r"^RUN pip install --no-deps \. && pip check$", text, re.M)
-    assert text.index('"${TORCH_SPEC}"') < text.index("RUN pip install -r requirements.lock") < text.index(
-        "RUN pip install --no-deps .")
+    assert (
+        text.index('"${TORCH_SPEC}"')
+        < text.index("RUN pip install -r requirements.lock")
+        < text.index("RUN pip install --no-deps .")
+    )
     ignored = (ROOT / ".dockerignore").read_text().split()
     for entry in (".venv", "certs", "*.pem", "data", "runs", ".git"):
         assert entry in ignored, entry

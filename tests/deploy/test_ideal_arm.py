@@ -151,10 +151,24 @@ def test_stepped_episode_through_the_unchanged_services(tmp_path, tmp_path_facto
     from lago.eval.run import EvalSpec, run_eval
 
     ckpt = tiny_checkpoint(tmp_path_factory.getbasetemp())
-    spec = EvalSpec(task="pick_place", checkpoint=str(ckpt), clock="stepped", delay=1, episodes=1, seed=1000,
-                    name="ideal", device="cpu",
-                    extra_params={"robot_sim": {"driver": "ideal", "driver_params": {"time_limit_s": 5.0},
-                                                "chunk_timeout_s": 30.0, "wait_timeout_s": 60.0}})
+    spec = EvalSpec(
+        task="pick_place",
+        checkpoint=str(ckpt),
+        clock="stepped",
+        delay=1,
+        episodes=1,
+        seed=1000,
+        name="ideal",
+        device="cpu",
+        extra_params={
+            "robot_sim": {
+                "driver": "ideal",
+                "driver_params": {"time_limit_s": 5.0},
+                "chunk_timeout_s": 30.0,
+                "wait_timeout_s": 60.0,
+            }
+        },
+    )
     agg, per_ep, run_dir = run_eval(spec, tmp_path, live=False)
     assert agg["episodes"] == 1
     summary = json.loads((run_dir / "episodes" / "episode_0000.json").read_text())

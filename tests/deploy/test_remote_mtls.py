@@ -87,31 +87,69 @@ def test_inference_on_a_remote_host_over_mtls(namespaces, tmp_path, tmp_path_fac
     robot_ns, gpu_ns = namespaces
     ckpt = tiny_checkpoint(tmp_path_factory.getbasetemp())
     work = tmp_path
-    r = subprocess.run(["bash", str(ROOT / "scripts" / "make_certs.sh"), str(work / "certs"),
-                        f"robot-host,localhost,127.0.0.1,{ROBOT_IP}"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            "bash",
+            str(ROOT / "scripts" / "make_certs.sh"),
+            str(work / "certs"),
+            f"robot-host,localhost,127.0.0.1,{ROBOT_IP}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
 
     cfg = yaml.safe_load((ROOT / "config" / "remote_gpu.yaml").read_text())
     cfg["router"]["config_file"] = str(ROOT / cfg["router"]["config_file"])
     cfg["services"]["robot_sim"]["params"].update(
-        driver="ideal", driver_params={"time_limit_s": 4.0}, obstacles=False, clock="stepped", delay=1, episodes=1,
-        seed=1000, log_dir=str(work / "episodes"), wait_timeout_s=90.0, chunk_timeout_s=30.0)
+        driver="ideal",
+        driver_params={"time_limit_s": 4.0},
+        obstacles=False,
+        clock="stepped",
+        delay=1,
+        episodes=1,
+        seed=1000,
+        log_dir=str(work / "episodes"),
+        wait_timeout_s=90.0,
+        chunk_timeout_s=30.0,
+    )
     cfg["services"]["inference"]["params"].update(checkpoint=str(ckpt), device="cpu", threads=1)
     stack = work / "stack.yaml"
     stack.write_text(yaml.safe_dump(cfg, sort_keys=False))
     assert cfg["services"]["inference"]["enabled"] is False  # the robot host does not run it
 
-    gpu_env = {"LAGO_ZENOH__CONNECT": f"tls/{ROBOT_IP}:7447",
-               "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/client-inference.pem",
-               "LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY": "certs/client-inference-key.pem"}
+    gpu_env = {
+        "LAGO_ZENOH__CONNECT": f"tls/{ROBOT_IP}:7447",
+        "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/client-inference.pem",
+        "LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY": "certs/client-inference-key.pem",
+    }
     in_gpu = ["ip", "netns", "exec", gpu_ns]
     up = inf = None
     t0 = time.monotonic()
     try:
         with open(work / "robot.log", "w") as rlog, open(work / "gpu.log", "w") as glog:
-            up = subprocess.Popen(["ip", "netns", "exec", robot_ns, sys.executable, "-m", "lago.cli", "up",
-                                   "--config", str(stack), "--exit-with", "robot_sim"],
-                                  cwd=work, env=_env(), stdout=rlog, stderr=subprocess.STDOUT, start_new_session=True)
+            up = subprocess.Popen(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    robot_ns,
+                    sys.executable,
+                    "-m",
+                    "lago.cli",
+                    "up",
+                    "--config",
+                    str(stack),
+                    "--exit-with",
+                    "robot_sim",
+                ],
+                cwd=work,
+                env=_env(),
+                stdout=rlog,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
             # a valid client certificate from the gpu host: the session opens and sees the robot host
             seen: dict = {}
             deadline = time.monotonic() + 60
@@ -119,32 +157,56 @@ def test_inference_on_a_remote_host_over_mtls(namespaces, tmp_path, tmp_path_fac
                 seen = probe(stack, gpu_env, in_gpu, cwd=work, timeout_ms=10000)
                 if seen["opened"] and any(k.endswith("/robot_sim") for k in seen["alive"]):
                     break
-            assert seen.get("opened") and any(k.endswith("/robot_sim") for k in seen["alive"]), (seen, _tail(work / "robot.log"))
+            assert seen.get("opened") and any(k.endswith("/robot_sim") for k in seen["alive"]), (
+                seen,
+                _tail(work / "robot.log"),
+            )
             # the same from a certificate of another CA, from no client certificate, over plain TCP
-            rogue = probe(stack, {**gpu_env, "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/rogue-client.pem",
-                                  "LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY": "certs/rogue-client-key.pem"},
-                          in_gpu, cwd=work, timeout_ms=2500)
+            rogue = probe(
+                stack,
+                {
+                    **gpu_env,
+                    "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/rogue-client.pem",
+                    "LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY": "certs/rogue-client-key.pem",
+                },
+                in_gpu,
+                cwd=work,
+                timeout_ms=2500,
+            )
             assert rogue["opened"] is False and "Unable to connect" in rogue["error"], rogue
-            nocert = probe(stack, {**gpu_env, "LAGO_ZENOH__TLS__ENABLE_MTLS": "false"}, in_gpu, cwd=work, timeout_ms=2500)
+            nocert = probe(
+                stack, {**gpu_env, "LAGO_ZENOH__TLS__ENABLE_MTLS": "false"}, in_gpu, cwd=work, timeout_ms=2500
+            )
             assert nocert["opened"] is False, nocert
-            plain = probe(stack, {**gpu_env, "LAGO_ZENOH__CONNECT": f"tcp/{ROBOT_IP}:7447"}, in_gpu, cwd=work, timeout_ms=2500)
+            plain = probe(
+                stack, {**gpu_env, "LAGO_ZENOH__CONNECT": f"tcp/{ROBOT_IP}:7447"}, in_gpu, cwd=work, timeout_ms=2500
+            )
             assert plain["opened"] is False, plain
 
-            inf = subprocess.Popen([*in_gpu, sys.executable, "-m", "lago.cli", "serve", "inference", "--config", str(stack)],
-                                   cwd=work, env={**_env(), **gpu_env}, stdout=glog, stderr=subprocess.STDOUT,
-                                   start_new_session=True)
+            inf = subprocess.Popen(
+                [*in_gpu, sys.executable, "-m", "lago.cli", "serve", "inference", "--config", str(stack)],
+                cwd=work,
+                env={**_env(), **gpu_env},
+                stdout=glog,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
             try:
                 rc = up.wait(timeout=150)
             except subprocess.TimeoutExpired:
-                pytest.fail(f"the episode did not finish: {_tail(work / 'robot.log')}\n--- gpu ---\n{_tail(work / 'gpu.log')}")
+                pytest.fail(
+                    f"the episode did not finish: {_tail(work / 'robot.log')}\n--- gpu ---\n{_tail(work / 'gpu.log')}"
+                )
         assert rc == 0, _tail(work / "robot.log")
         summary = json.loads((work / "episodes" / "episode_0000.json").read_text())
         assert summary["outcome"] in ("success", "failure", "timeout"), summary  # finished, not aborted
         assert summary["chunks"] >= 3, summary
         # the chunks were made on the gpu host: its inference answered over the veth link
         assert "Traceback" not in (work / "gpu.log").read_text(), _tail(work / "gpu.log")
-        print(f"remote mTLS episode: {summary['outcome']}, {summary['chunks']:.0f} chunks, "
-              f"{time.monotonic() - t0:.1f} s wall")
+        print(
+            f"remote mTLS episode: {summary['outcome']}, {summary['chunks']:.0f} chunks, "
+            f"{time.monotonic() - t0:.1f} s wall"
+        )
     finally:
         _stop(inf)
         _stop(up)

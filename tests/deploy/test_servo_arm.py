@@ -18,8 +18,11 @@ from tests.test_execution import check_limits, line_chunk
 
 def test_it_moves_by_itself_in_wall_time_after_its_latency(tmp_path):
     rec = tmp_path / "cmds.npz"
-    arm = make_robot(RobotSimParams(driver="servo", task="pick_place",
-                                    driver_params={"command_latency_s": 0.05, "record_commands": str(rec)}))
+    arm = make_robot(
+        RobotSimParams(
+            driver="servo", task="pick_place", driver_params={"command_latency_s": 0.05, "record_commands": str(rec)}
+        )
+    )
     try:
         assert isinstance(arm, ServoArm) and not arm.is_simulated
         p0 = arm.read_state().ee_pos
@@ -67,9 +70,20 @@ def test_realtime_episode_through_the_full_stack(tmp_path):
     from tests.reliability.stack import Stack
 
     rec = tmp_path / "driver_cmds.npz"
-    with Stack(tmp_path, clock="realtime", episodes=1, seed=1000, name="servo", extra_params={"robot_sim": {
-            "driver": "servo", "fault_file": str(tmp_path / "fault.json"),
-            "driver_params": {"time_limit_s": 8.0, "meas_noise_m": 0.001, "record_commands": str(rec)}}}) as s:
+    with Stack(
+        tmp_path,
+        clock="realtime",
+        episodes=1,
+        seed=1000,
+        name="servo",
+        extra_params={
+            "robot_sim": {
+                "driver": "servo",
+                "fault_file": str(tmp_path / "fault.json"),
+                "driver_params": {"time_limit_s": 8.0, "meas_noise_m": 0.001, "record_commands": str(rec)},
+            }
+        },
+    ) as s:
         ends = lambda: [m for _, m in s.rec.episodes if m.event == "end"]  # noqa: E731
         assert wait_until(lambda: bool(ends()), 150, 0.1), s.log_text()[-3000:]
         end: EpisodeEvent = ends()[0]
@@ -79,8 +93,7 @@ def test_realtime_episode_through_the_full_stack(tmp_path):
     assert end.outcome in ("success", "failure", "timeout"), (end.outcome, end.reason)
     assert end.reason is None and end.metrics["chunks"] >= 5
     cfg = ExecutorConfig()
-    check_limits(log.cmd, log.cmd[0, 0:3], cfg, times=log.t, t_start=log.t[0] - 0.01,
-                 acc=False)  # real clock
+    check_limits(log.cmd, log.cmd[0, 0:3], cfg, times=log.t, t_start=log.t[0] - 0.01, acc=False)  # real clock
     assert not (tmp_path / "fault.json").exists()  # a clean end leaves no latch
     # the watchdog's figures reach telemetry (and lago status)
     from lago.status import watchdog_line

@@ -41,19 +41,27 @@ def stack(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("LAGO_")}
-    env.update({
-        "OPENBLAS_NUM_THREADS": "1",
-        "LAGO_ROBOT_ID": f"st{uuid.uuid4().hex[:8]}",
-        "LAGO_ROUTER__LISTEN": endpoint,
-        "LAGO_ZENOH__CONNECT": endpoint,
-        "LAGO_SERVICES__ROBOT_SIM__PARAMS__LOG_DIR": str(tmp_path / "episodes"),
-        "LAGO_SERVICES__INFERENCE__PARAMS__DEVICE": "cpu",
-        "LAGO_SERVICES__INFERENCE__PARAMS__THREADS": "1",
-        f"LAGO_SERVICES__{DISABLED.upper()}__ENABLED": "false",
-    })
+    env.update(
+        {
+            "OPENBLAS_NUM_THREADS": "1",
+            "LAGO_ROBOT_ID": f"st{uuid.uuid4().hex[:8]}",
+            "LAGO_ROUTER__LISTEN": endpoint,
+            "LAGO_ZENOH__CONNECT": endpoint,
+            "LAGO_SERVICES__ROBOT_SIM__PARAMS__LOG_DIR": str(tmp_path / "episodes"),
+            "LAGO_SERVICES__INFERENCE__PARAMS__DEVICE": "cpu",
+            "LAGO_SERVICES__INFERENCE__PARAMS__THREADS": "1",
+            f"LAGO_SERVICES__{DISABLED.upper()}__ENABLED": "false",
+        }
+    )
     log = open(tmp_path / "up.log", "w")
-    up = subprocess.Popen([sys.executable, "-m", "lago.cli", "up", "--config", COMPOSE_CONFIG], cwd=ROOT, env=env,
-                          stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    up = subprocess.Popen(
+        [sys.executable, "-m", "lago.cli", "up", "--config", COMPOSE_CONFIG],
+        cwd=ROOT,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     try:
         yield up, env, tmp_path / "up.log"
     finally:
@@ -76,8 +84,9 @@ def _alive(env: dict) -> dict[str, bool]:
 
 def test_status_table_and_healthchecks_on_a_live_stack(stack):
     up, env, log = stack
-    assert wait_until(lambda: all(_alive(env).get(s) for s in RUNNING) or up.poll() is not None, 120, interval=0.5), \
+    assert wait_until(lambda: all(_alive(env).get(s) for s in RUNNING) or up.poll() is not None, 120, interval=0.5), (
         f"services did not come up:\n{log.read_text()[-3000:]}"
+    )
     assert up.poll() is None, log.read_text()[-3000:]
 
     # the table: one row per live process, the router included; the disabled refiner is absent

@@ -15,8 +15,17 @@ from lago.eval.run import DEFAULT_CHECKPOINT, EvalSpec, run_eval
 
 
 def test_stepped_rollout_through_all_five_processes(tmp_path):
-    spec = EvalSpec(task="pick_place", checkpoint=str(DEFAULT_CHECKPOINT), planner="goal", refiner="on", clock="stepped",
-                    delay=1, episodes=3, seed=1000, name="e2e")
+    spec = EvalSpec(
+        task="pick_place",
+        checkpoint=str(DEFAULT_CHECKPOINT),
+        planner="goal",
+        refiner="on",
+        clock="stepped",
+        delay=1,
+        episodes=3,
+        seed=1000,
+        name="e2e",
+    )
     agg, per_ep, run_dir = run_eval(spec, tmp_path, live=False)
     assert agg["episodes"] == 3
     assert any(e["outcome"] == "success" for e in per_ep), [e["outcome"] for e in per_ep]

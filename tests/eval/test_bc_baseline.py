@@ -50,9 +50,27 @@ def test_closed_loop_check_runs_a_relative_feature_regressor():
     from tests.conftest import ROOT
 
     with tempfile.TemporaryDirectory() as d:
-        subprocess.run([sys.executable, "-m", "lago.cli", "collect", "--task", "pick_place", "--episodes", "1",
-                        "--out", f"{d}/pp"], cwd=ROOT, check=True, capture_output=True, timeout=120)
-        policy, _ = train_regressor(f"{d}/pp", RegressorConfig(steps=20, batch=16, hidden=32, depth=1,
-                                                               norm="rot_identity", obs_features="relative"))
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "lago.cli",
+                "collect",
+                "--task",
+                "pick_place",
+                "--episodes",
+                "1",
+                "--out",
+                f"{d}/pp",
+            ],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
+        policy, _ = train_regressor(
+            f"{d}/pp",
+            RegressorConfig(steps=20, batch=16, hidden=32, depth=1, norm="rot_identity", obs_features="relative"),
+        )
         out = closed_loop(policy, "pick_place", 1, seed=5000)
     assert out["episodes"] == 1 and "cube_pos_rel" in out["obs_max_abs_norm"]

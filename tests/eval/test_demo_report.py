@@ -50,7 +50,12 @@ def test_printed_paths_exist(sim_service, tmp_path, monkeypatch):
         assert "summary.md" in printed and "delta_hist.png" in printed, lines
         for p in printed:
             assert os.path.exists(p), (p, lines)
-    assert sorted(q.name for q in tmp_path.glob("*.mp4")) == ["demo.mp4", "demo_000.mp4", "demo_001.mp4", "demo_002.mp4"]
+    assert sorted(q.name for q in tmp_path.glob("*.mp4")) == [
+        "demo.mp4",
+        "demo_000.mp4",
+        "demo_001.mp4",
+        "demo_002.mp4",
+    ]
 
 
 def test_missing_files_are_reported_not_printed_as_paths(tmp_path):

@@ -19,15 +19,35 @@ def _stack_pids(marker: str) -> list[int]:
 def _ps(pids: list[int]) -> str:
     if not pids:
         return ""
-    return subprocess.run(["ps", "-o", "pid,stat,args", "-p", ",".join(map(str, pids))], capture_output=True, text=True).stdout
+    return subprocess.run(
+        ["ps", "-o", "pid,stat,args", "-p", ",".join(map(str, pids))], capture_output=True, text=True
+    ).stdout
 
 
 @pytest.mark.parametrize("started", [1, 5], ids=["while-starting", "running"])
 def test_sigterm_stops_every_process_of_the_stack(tmp_path, started):
     runs = tmp_path / "runs"
-    proc = subprocess.Popen([sys.executable, "-m", "lago.cli", "eval", "--episodes", "50", "--clock", "stepped",
-                             "--runs-dir", str(runs), "--name", "stopme", "--json"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "lago.cli",
+            "eval",
+            "--episodes",
+            "50",
+            "--clock",
+            "stepped",
+            "--runs-dir",
+            str(runs),
+            "--name",
+            "stopme",
+            "--json",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     marker = str(runs / "stopme" / "stack.yaml")
     try:
         assert wait_until(lambda: len(_stack_pids(marker)) >= started, 60), "stack did not start"

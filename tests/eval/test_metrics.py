@@ -72,7 +72,7 @@ def _skipped_times(rng, dt=0.01, T=6.0, stalls=12, max_skip=15, jitter=0.3):
     n = np.arange(int(round(T / dt)))
     keep = np.ones(n.size, dtype=bool)
     for s in rng.integers(5, n.size - max_skip - 5, size=stalls):
-        keep[s:s + rng.integers(1, max_skip + 1)] = False
+        keep[s : s + rng.integers(1, max_skip + 1)] = False
     return (n[keep] + rng.uniform(0.0, jitter, size=int(keep.sum()))) * dt
 
 
@@ -89,7 +89,7 @@ def test_isj_uniform_times_match_the_period_formula():
 def test_isj_divided_differences_exact_on_a_cubic_at_any_spacing():
     rng = np.random.default_rng(1)
     t = np.cumsum(rng.uniform(0.005, 0.05, size=200))
-    p = np.stack([2.5 * t**3 / 6.0 + 0.3 * t**2, np.zeros_like(t), -t**3], -1)  # |jerk|² = 2.5² + 6²
+    p = np.stack([2.5 * t**3 / 6.0 + 0.3 * t**2, np.zeros_like(t), -(t**3)], -1)  # |jerk|² = 2.5² + 6²
     assert M.isj(p, t=t) == pytest.approx((2.5**2 + 36.0) * (t[-2] - t[1]), rel=1e-6)
 
 
@@ -125,9 +125,16 @@ def _log_of(t, step_period=0.1):
     """episode_metrics inputs for a smooth command at the times ``t`` (no chunk boundaries)."""
     cmd = np.zeros((t.size, 10))
     cmd[:, :3] = _smooth_path(t)
-    arrays = {"log_t": t, "log_step": np.floor(t / step_period + 1e-9).astype(np.int64), "log_cmd": cmd,
-              "log_ee_pos": cmd[:, :3].copy(), "b_committed": np.zeros((0, 4, 10)), "b_new": np.zeros((0, 4, 10)),
-              "b_delta": np.zeros(0, dtype=np.int64), "b_accepted": np.zeros(0, dtype=bool)}
+    arrays = {
+        "log_t": t,
+        "log_step": np.floor(t / step_period + 1e-9).astype(np.int64),
+        "log_cmd": cmd,
+        "log_ee_pos": cmd[:, :3].copy(),
+        "b_committed": np.zeros((0, 4, 10)),
+        "b_new": np.zeros((0, 4, 10)),
+        "b_delta": np.zeros(0, dtype=np.int64),
+        "b_accepted": np.zeros(0, dtype=bool),
+    }
     return arrays, {"outcome": "success", "time_s": float(t[-1])}
 
 
@@ -147,7 +154,9 @@ def test_episode_metrics_uses_the_logged_times():
     # an old log without times: one sample per control period (dt_control), as before
     old = {k: v for k, v in a.items() if k != "log_t"}
     assert M.episode_metrics(old, s)["isj"] == pytest.approx(M.isj(a["log_cmd"][:, :3], dt), rel=1e-9)
-    assert M.episode_metrics(old, s, dt_control=0.02)["isj"] == pytest.approx(M.isj(a["log_cmd"][:, :3], 0.02), rel=1e-9)
+    assert M.episode_metrics(old, s, dt_control=0.02)["isj"] == pytest.approx(
+        M.isj(a["log_cmd"][:, :3], 0.02), rel=1e-9
+    )
     with pytest.raises(ValueError, match="dt_control"):
         M.episode_metrics(old, s, dt_control=None)
 
@@ -259,8 +268,16 @@ def test_delta_histogram_and_percentiles():
 
 
 # ----------------------------------------------------------------------------- episodes
-def synthetic_episode(ep: int = 0, outcome: str = "success", offset: float = 0.02, jerk: float = 0.05,
-                      T_f: int = 4, n_bound: int = 4, stale_last: bool = True, sources=None):
+def synthetic_episode(
+    ep: int = 0,
+    outcome: str = "success",
+    offset: float = 0.02,
+    jerk: float = 0.05,
+    T_f: int = 4,
+    n_bound: int = 4,
+    stale_last: bool = True,
+    sources=None,
+):
     """An episode in the simulator's log layout with known CON (metres) and ISJ."""
     dt = 0.01
     M_ticks = 400
@@ -285,16 +302,38 @@ def synthetic_episode(ep: int = 0, outcome: str = "success", offset: float = 0.0
         committed[-1, :, 1] += 1.0  # a stale boundary must not count
     src = sources or ["policy"] * n_bound
     arrays = {
-        "log_t": t, "log_tau": t / 0.1, "log_step": (t / 0.1 + 1e-9).astype(np.int64), "log_cmd": cmd,
-        "log_ee_pos": cmd[:, :3].copy(), "log_chunk": np.where(t < 0.05, -1, 1).astype(np.int64),
+        "log_t": t,
+        "log_tau": t / 0.1,
+        "log_step": (t / 0.1 + 1e-9).astype(np.int64),
+        "log_cmd": cmd,
+        "log_ee_pos": cmd[:, :3].copy(),
+        "log_chunk": np.where(t < 0.05, -1, 1).astype(np.int64),
         "log_flags": np.zeros(M_ticks, dtype=np.int64),
-        "b_obs_step": obs, "b_effect": obs + 2, "b_delta": np.full(n_bound, 2), "b_accepted": accepted,
-        "b_committed": committed, "b_new": new, "b_source": np.array(src), "b_refined": np.ones(n_bound, dtype=bool),
-        "obstacles": json.dumps([{"kind": "box", "pos": [0.5, 0.1, 0.1], "quat": [1, 0, 0, 0], "size": [0.03, 0.05, 0.1]}]),
+        "b_obs_step": obs,
+        "b_effect": obs + 2,
+        "b_delta": np.full(n_bound, 2),
+        "b_accepted": accepted,
+        "b_committed": committed,
+        "b_new": new,
+        "b_source": np.array(src),
+        "b_refined": np.ones(n_bound, dtype=bool),
+        "obstacles": json.dumps(
+            [{"kind": "box", "pos": [0.5, 0.1, 0.1], "quat": [1, 0, 0, 0], "size": [0.03, 0.05, 0.1]}]
+        ),
     }
-    summary = {"episode": ep, "seed": 100 + ep, "task": "pick_place", "outcome": outcome, "time_s": M_ticks * dt,
-               "steps": 40.0, "collisions": 1.0, "starvation": 2.0, "stale": float(np.sum(~accepted)),
-               "chunks": float(np.sum(accepted)), "wall_s": 1.0}
+    summary = {
+        "episode": ep,
+        "seed": 100 + ep,
+        "task": "pick_place",
+        "outcome": outcome,
+        "time_s": M_ticks * dt,
+        "steps": 40.0,
+        "collisions": 1.0,
+        "starvation": 2.0,
+        "stale": float(np.sum(~accepted)),
+        "chunks": float(np.sum(accepted)),
+        "wall_s": 1.0,
+    }
     expect = {"con_pos_m": math.sqrt(T_f) * offset, "isj": jerk**2 * (M_ticks - 3) * dt}
     return arrays, summary, expect
 

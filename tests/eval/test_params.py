@@ -25,11 +25,14 @@ def test_overrides_reach_the_stack_file():
     assert cfg["services"]["refiner"]["params"] == {"mode": "minco", "time_mode": "fixed_total"}
 
 
-@pytest.mark.parametrize("extra,match", [
-    ({"refiner": {"bogus": 1}}, "no parameter 'bogus'"),
-    ({"refiner": {"time_mode": "retimed"}}, "time_mode"),
-    ({"planner": {"approach_height": -1.0}}, "approach_height"),
-])
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        ({"refiner": {"bogus": 1}}, "no parameter 'bogus'"),
+        ({"refiner": {"time_mode": "retimed"}}, "time_mode"),
+        ({"planner": {"approach_height": -1.0}}, "approach_height"),
+    ],
+)
 def test_bad_overrides_are_refused(extra, match):
     with pytest.raises(ValueError, match=match):
         check_params(extra)

@@ -12,14 +12,60 @@ from tests.conftest import ROOT
 def test_policy_check_reports_open_and_closed_loop(tmp_path):
     data, ck = tmp_path / "d", tmp_path / "ck"
     lago = [sys.executable, "-m", "lago.cli"]
-    subprocess.run([*lago, "collect", "--task", "pick_place", "--episodes", "2", "--out", str(data), "--json"],
-                   cwd=ROOT, check=True, capture_output=True, timeout=120)
-    subprocess.run([*lago, "train", "--task", "pick_place", "--variant", "dp", "--data", str(data), "--steps", "5",
-                    "--down-dims", "16,32", "--out", str(ck), "--threads", "1", "--no-progress", "--json"],
-                   cwd=ROOT, check=True, capture_output=True, timeout=120)
-    r = subprocess.run([sys.executable, "-m", "lago.eval.policy_check", str(ck), "--data", str(data), "--episodes", "1",
-                        "--windows", "5", "--replay-demos", "2", "--no-progress"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    subprocess.run(
+        [*lago, "collect", "--task", "pick_place", "--episodes", "2", "--out", str(data), "--json"],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    subprocess.run(
+        [
+            *lago,
+            "train",
+            "--task",
+            "pick_place",
+            "--variant",
+            "dp",
+            "--data",
+            str(data),
+            "--steps",
+            "5",
+            "--down-dims",
+            "16,32",
+            "--out",
+            str(ck),
+            "--threads",
+            "1",
+            "--no-progress",
+            "--json",
+        ],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lago.eval.policy_check",
+            str(ck),
+            "--data",
+            str(data),
+            "--episodes",
+            "1",
+            "--windows",
+            "5",
+            "--replay-demos",
+            "2",
+            "--no-progress",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     ol = out["open_loop"]

@@ -23,10 +23,10 @@ def _check_png(path) -> tuple[int, int]:
     assert data[:8] == PNG_MAGIC, f"{path.name}: not a PNG"
     pos, types, size = 8, [], None
     while pos < len(data):
-        (n,) = struct.unpack(">I", data[pos:pos + 4])
-        typ = data[pos + 4:pos + 8]
-        body = data[pos + 8:pos + 8 + n]
-        (crc,) = struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])
+        (n,) = struct.unpack(">I", data[pos : pos + 4])
+        typ = data[pos + 4 : pos + 8]
+        body = data[pos + 8 : pos + 8 + n]
+        (crc,) = struct.unpack(">I", data[pos + 8 + n : pos + 12 + n])
         assert zlib.crc32(typ + body) & 0xFFFFFFFF == crc, f"{path.name}: bad CRC in {typ!r}"
         if typ == b"IHDR":
             size = struct.unpack(">II", body[:8])
@@ -84,8 +84,19 @@ def test_write_report_handles_no_success_and_out_dir(tmp_path):
 
 
 def test_print_table_fixed_width():
-    agg = {"episodes": 4, "sr": 0.75, "atr_s": 12.345, "con": 0.0123, "con_pos_m": 0.004, "isj": 25.5,
-           "collisions": 1.0, "starvation": 0.0, "stale": 2.0, "con_space": "normalized", "sources": {"policy": 10}}
+    agg = {
+        "episodes": 4,
+        "sr": 0.75,
+        "atr_s": 12.345,
+        "con": 0.0123,
+        "con_pos_m": 0.004,
+        "isj": 25.5,
+        "collisions": 1.0,
+        "starvation": 0.0,
+        "stale": 2.0,
+        "con_space": "normalized",
+        "sources": {"policy": 10},
+    }
     buf = io.StringIO()
     text = R.print_table(agg, title="demo", file=buf)
     assert buf.getvalue() == text + "\n"
@@ -98,13 +109,21 @@ def test_print_table_fixed_width():
         R.print_table({"sr": 1.0}, file=buf)
 
 
-@pytest.mark.parametrize("ob, axes, expect_w, expect_h", [
-    ({"kind": "box", "pos": [0.5, 0, 0.1], "quat": [1, 0, 0, 0], "size": [0.03, 0.05, 0.1]}, (0, 1), 0.06, 0.10),
-    ({"kind": "box", "pos": [0.5, 0, 0.1], "quat": [2**-0.5, 0, 0, 2**-0.5], "size": [0.03, 0.05, 0.1]}, (0, 1), 0.10, 0.06),
-    ({"kind": "sphere", "pos": [0.5, 0, 0.2], "quat": [1, 0, 0, 0], "size": [0.04]}, (0, 2), 0.08, 0.08),
-    ({"kind": "cylinder", "pos": [0.5, 0, 0.2], "quat": [1, 0, 0, 0], "size": [0.02, 0.15]}, (0, 2), 0.04, 0.30),
-    ({"kind": "capsule", "pos": [0.5, 0, 0.2], "quat": [1, 0, 0, 0], "size": [0.02, 0.1]}, (0, 2), 0.04, 0.24),
-])
+@pytest.mark.parametrize(
+    "ob, axes, expect_w, expect_h",
+    [
+        ({"kind": "box", "pos": [0.5, 0, 0.1], "quat": [1, 0, 0, 0], "size": [0.03, 0.05, 0.1]}, (0, 1), 0.06, 0.10),
+        (
+            {"kind": "box", "pos": [0.5, 0, 0.1], "quat": [2**-0.5, 0, 0, 2**-0.5], "size": [0.03, 0.05, 0.1]},
+            (0, 1),
+            0.10,
+            0.06,
+        ),
+        ({"kind": "sphere", "pos": [0.5, 0, 0.2], "quat": [1, 0, 0, 0], "size": [0.04]}, (0, 2), 0.08, 0.08),
+        ({"kind": "cylinder", "pos": [0.5, 0, 0.2], "quat": [1, 0, 0, 0], "size": [0.02, 0.15]}, (0, 2), 0.04, 0.30),
+        ({"kind": "capsule", "pos": [0.5, 0, 0.2], "quat": [1, 0, 0, 0], "size": [0.02, 0.1]}, (0, 2), 0.04, 0.24),
+    ],
+)
 def test_obstacle_outline_extents(ob, axes, expect_w, expect_h):
     pts = R.obstacle_outline(ob, axes)
     w, h = np.ptp(pts, axis=0)

@@ -22,7 +22,9 @@ def settings(tmp_path):
 
 def test_grids_cover_the_papers_studies(settings):
     q1 = S.q1_points(settings)
-    assert {(p.keys["variant"], p.keys["shift"]) for p in q1} == {(v, s) for v in ("sail", "cfg", "la_cfg") for s in range(5)}
+    assert {(p.keys["variant"], p.keys["shift"]) for p in q1} == {
+        (v, s) for v in ("sail", "cfg", "la_cfg") for s in range(5)
+    }
     assert all(p.spec.delay == 0 and p.spec.planner == "none" and p.spec.shift == p.keys["shift"] for p in q1)
     q2 = S.q2_points(settings)
     assert len(q2) == 12 and {p.keys["method"] for p in q2} == {"dp", "lago", "lago_no_refiner"}
@@ -57,16 +59,28 @@ def test_eval_command_reproduces_the_point(settings):
 
 
 def test_missing_checkpoints_are_reported_not_run_and_cache_is_used(settings, tmp_path):
-    pts = S.q3_points(S.StudySettings(episodes=7, checkpoints=settings.checkpoints, tasks=("pick_place", "cup_transfer")))
+    pts = S.q3_points(
+        S.StudySettings(episodes=7, checkpoints=settings.checkpoints, tasks=("pick_place", "cup_transfer"))
+    )
     # a cached result for one point whose checkpoint exists
     cached = pts[0]
     d = tmp_path / "runs" / "q3" / cached.name
     d.mkdir(parents=True)
-    agg = {"episodes": 7, "sr": 0.5, "atr_s": 12.0, "con": 0.1, "con_pos_m": 0.01, "isj": 5.0, "collisions": 3.0,
-           "starvation": 0.0, "stale": 0.0}
+    agg = {
+        "episodes": 7,
+        "sr": 0.5,
+        "atr_s": 12.0,
+        "con": 0.1,
+        "con_pos_m": 0.01,
+        "isj": 5.0,
+        "collisions": 3.0,
+        "starvation": 0.0,
+        "stale": 0.0,
+    }
     ck_id = S.checkpoint_id(cached.spec.checkpoint)
-    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": S.eval_command(cached.spec),
-                                                "checkpoint_id": ck_id}))
+    (d / "summary.json").write_text(
+        json.dumps({"aggregate": agg, "command": S.eval_command(cached.spec), "checkpoint_id": ck_id})
+    )
     S.run_points(pts, runs_dir=tmp_path / "runs", progress=lambda m: None, cached_only=True)
     assert cached.result["sr"] == 0.5
     # new weights under the same path: the cached result is not reused
@@ -78,7 +92,9 @@ def test_missing_checkpoints_are_reported_not_run_and_cache_is_used(settings, tm
     cup = [p for p in pts if p.keys["task"] == "cup_transfer"]
     assert all(p.result is None and p.note.startswith("not run: no checkpoint") for p in cup)
     # a stale cache (another command) is not reused
-    (d / "summary.json").write_text(json.dumps({"aggregate": agg, "command": "lago eval --other", "checkpoint_id": ck_id}))
+    (d / "summary.json").write_text(
+        json.dumps({"aggregate": agg, "command": "lago eval --other", "checkpoint_id": ck_id})
+    )
     fresh = S.q3_points(settings)
     S.run_points(fresh, runs_dir=tmp_path / "runs", progress=lambda m: None, cached_only=True)
     assert fresh[0].result is None
@@ -88,9 +104,19 @@ def test_reports_put_the_papers_numbers_beside_ours(settings, tmp_path):
     pts = S.q2_points(settings)
     for p in pts:
         if p.keys["task"] == "pick_place":
-            p.result = {"episodes": 7, "sr": 0.25, "atr_s": 10.0, "con": 0.5, "con_pos_m": 0.05, "isj": 2e5,
-                        "isj_action": 30.0, "collisions": 0.0, "starvation": 0.0, "stale": 0.0,
-                        "outcomes": {"success": 2, "failure": 1, "timeout": 4, "aborted": 0}}
+            p.result = {
+                "episodes": 7,
+                "sr": 0.25,
+                "atr_s": 10.0,
+                "con": 0.5,
+                "con_pos_m": 0.05,
+                "isj": 2e5,
+                "isj_action": 30.0,
+                "collisions": 0.0,
+                "starvation": 0.0,
+                "stale": 0.0,
+                "outcomes": {"success": 2, "failure": 1, "timeout": 4, "aborted": 0},
+            }
     path = S.write_report("q2", pts, "lago study q2 --episodes 7", out_dir=tmp_path)
     text = path.read_text()
     row = next(line for line in text.splitlines() if line.startswith("| pick_place | dp |"))
@@ -112,16 +138,24 @@ def test_long_range_report_measures_the_paths(settings, tmp_path):
     pts = S.long_points(settings)
     t = np.linspace(0.0, 1.0, 200)[:, None]
     z = 0.0 * t
-    shapes = {"none": np.concatenate([np.c_[0.3 * t, z, z], np.c_[0.3 + z, 0.2 * t, z]]),  # keyboard staircase
-              "goal": np.c_[0.3 * t, 0.2 * t, z]}  # direct
+    shapes = {
+        "none": np.concatenate([np.c_[0.3 * t, z, z], np.c_[0.3 + z, 0.2 * t, z]]),  # keyboard staircase
+        "goal": np.c_[0.3 * t, 0.2 * t, z],
+    }  # direct
     for p in pts:
         p.run_dir = tmp_path / "runs" / p.name
         ep = p.run_dir / "episodes"
         ep.mkdir(parents=True)
         for i, outcome in enumerate(("success", "timeout")):
             path = shapes[p.spec.planner] + i
-            EpisodeLog(cmd=np.zeros((len(path), 10)), committed=np.zeros((0, 4, 10)), new=np.zeros((0, 4, 10)),
-                       delta=np.zeros(0, int), accepted=np.zeros(0, bool), ee_pos=path).save(ep / f"episode_{i:04d}.npz")
+            EpisodeLog(
+                cmd=np.zeros((len(path), 10)),
+                committed=np.zeros((0, 4, 10)),
+                new=np.zeros((0, 4, 10)),
+                delta=np.zeros(0, int),
+                accepted=np.zeros(0, bool),
+                ee_pos=path,
+            ).save(ep / f"episode_{i:04d}.npz")
             (ep / f"episode_{i:04d}.json").write_text(json.dumps({"outcome": outcome}))
         p.result = {"episodes": 2, "sr": 0.5, "atr_s": 20.0, "isj": 1e4}
     assert S.path_figures(pts[0]) == {"n": 1, "length_m": pytest.approx(0.5, abs=0.01), "aligned_frac": 1.0}

@@ -20,7 +20,23 @@ def test_defaults_come_from_the_stack_file(capsys, monkeypatch):
     assert d["threads"] == ip.threads and d["num_steps"] == 8 and d["deployed_case"] == "la_cfg_w1_ms"
     assert d["config"]["obs_dim"] == model.obs_dim and d["config"]["inference"]["guidance"] == ip.guidance
     assert d["dp_ms"] > 0 and d["la_cfg_w1_ms"] > 0
-    assert main(["--json", "--iters", "1", "--warmup", "0", "--down-dims", "16,32", "--param", "inference.threads=1",
-                 "--param", "inference.num_steps=2"]) == 0
+    assert (
+        main(
+            [
+                "--json",
+                "--iters",
+                "1",
+                "--warmup",
+                "0",
+                "--down-dims",
+                "16,32",
+                "--param",
+                "inference.threads=1",
+                "--param",
+                "inference.num_steps=2",
+            ]
+        )
+        == 0
+    )
     d = json.loads(capsys.readouterr().out)
     assert d["threads"] == 1 and d["num_steps"] == 2

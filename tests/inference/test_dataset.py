@@ -119,8 +119,14 @@ def test_condition_drop_rate(ds_path):
     ds = ReplayDataset(ds_path, 2, 16, 8, 4, 4)
     b = ds.get_batch(np.zeros(4000, dtype=np.int64))  # t = 0: every slice is inside the episode
     gen = torch.Generator().manual_seed(1)
-    ac, valid, _ = make_condition(torch.tensor(b["ac_src"]), torch.tensor(b["ac_src_inside"]),
-                                  get_variant("la_cfg"), TrainSpec(p_drop=0.2), 4, gen)
+    ac, valid, _ = make_condition(
+        torch.tensor(b["ac_src"]),
+        torch.tensor(b["ac_src_inside"]),
+        get_variant("la_cfg"),
+        TrainSpec(p_drop=0.2),
+        4,
+        gen,
+    )
     rate = 1 - float(valid.mean())
     assert abs(rate - 0.2) < 0.03  # ~5 sigma for n = 4000
     assert torch.all(ac[valid == 0] == 0)

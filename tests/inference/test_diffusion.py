@@ -87,8 +87,11 @@ def test_sampler_bad_steps():
 @pytest.fixture(scope="module")
 def cfg_net():
     torch.manual_seed(0)
-    net = PolicyNet(ModelConfig(variant="la_cfg", obs_dim=7, down_dims=(16, 32), step_embed_dim=16,
-                                goal_hidden=32, cond_embed_dim=16)).eval()
+    net = PolicyNet(
+        ModelConfig(
+            variant="la_cfg", obs_dim=7, down_dims=(16, 32), step_embed_dim=16, goal_hidden=32, cond_embed_dim=16
+        )
+    ).eval()
     feat = net.obs_features(torch.randn(2, 2, 7))
     with torch.inference_mode():
         cond = net.encode(feat, torch.randn(2, 4, 10), torch.ones(2))

@@ -10,8 +10,15 @@ VARIANTS = ["dp", "sail", "cfg", "la_cfg"]
 
 
 def tiny_cfg(variant, **kw):
-    base = dict(variant=variant, obs_dim=7, action_dim=10, down_dims=(16, 32), step_embed_dim=16, goal_hidden=32,
-                cond_embed_dim=16)
+    base = dict(
+        variant=variant,
+        obs_dim=7,
+        action_dim=10,
+        down_dims=(16, 32),
+        step_embed_dim=16,
+        goal_hidden=32,
+        cond_embed_dim=16,
+    )
     base.update(kw)
     return ModelConfig(**base)
 
@@ -32,8 +39,15 @@ def test_lowdim_output_shapes(variant):
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_image_output_shapes(variant):
     torch.manual_seed(0)
-    cfg = tiny_cfg(variant, cameras=("ext0", "wrist"), image_size=(32, 32), crop_size=(28, 28),
-                   image_widths=(8, 8, 8, 8), image_keypoints=4, image_feature_dim=8)
+    cfg = tiny_cfg(
+        variant,
+        cameras=("ext0", "wrist"),
+        image_size=(32, 32),
+        crop_size=(28, 28),
+        image_widths=(8, 8, 8, 8),
+        image_keypoints=4,
+        image_feature_dim=8,
+    )
     net = PolicyNet(cfg).eval()
     imgs = {c: torch.randint(0, 256, (1, 2, 32, 32, 3), dtype=torch.uint8) for c in cfg.cameras}
     eps, goal = net(torch.randn(1, 16, 10), torch.tensor([3]), torch.randn(1, 2, 7), torch.randn(1, 4, 10), None, imgs)

@@ -15,9 +15,22 @@ torch.set_num_threads(1)
 
 
 def _cfg(data, out, **kw):
-    base = dict(task="synthetic", variant="la_cfg", data=str(data), out=str(out), steps=8, batch=8,
-                down_dims=(16, 32), step_embed_dim=16, goal_hidden=32, cond_embed_dim=16, ckpt_every=4,
-                log_every=1, progress=False, seed=0)
+    base = dict(
+        task="synthetic",
+        variant="la_cfg",
+        data=str(data),
+        out=str(out),
+        steps=8,
+        batch=8,
+        down_dims=(16, 32),
+        step_embed_dim=16,
+        goal_hidden=32,
+        cond_embed_dim=16,
+        ckpt_every=4,
+        log_every=1,
+        progress=False,
+        seed=0,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -34,8 +47,13 @@ def ckpt(data, tmp_path_factory):
 
 def test_checkpoint_files_are_safetensors_and_json(ckpt):
     names = sorted(p.name for p in ckpt.iterdir())
-    assert names == ["config.json", "model.safetensors", "normalizer.json", "train_state.json",
-                     "train_state.safetensors"]
+    assert names == [
+        "config.json",
+        "model.safetensors",
+        "normalizer.json",
+        "train_state.json",
+        "train_state.safetensors",
+    ]
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["step"] == 8 and cfg["model"]["variant"] == "la_cfg"
     assert json.loads((ckpt.parent / "latest.json").read_text())["checkpoint"] == ckpt.name
@@ -100,10 +118,10 @@ def test_predict_rejects_malformed_inputs(ckpt):
 
 
 def test_image_policy_train_and_predict(tmp_path):
-    data = write_synthetic_dataset(tmp_path / "img.zarr", n_episodes=1, length=20, cameras=("ext0",),
-                                   image_size=32, seed=2)
-    ck = train(_cfg(data, tmp_path / "r", steps=2, batch=2, ckpt_every=2, cameras=("ext0",),
-                    image_widths=(8, 8, 8, 8)))
+    data = write_synthetic_dataset(
+        tmp_path / "img.zarr", n_episodes=1, length=20, cameras=("ext0",), image_size=32, seed=2
+    )
+    ck = train(_cfg(data, tmp_path / "r", steps=2, batch=2, ckpt_every=2, cameras=("ext0",), image_widths=(8, 8, 8, 8)))
     p = Policy.load(ck, device="cpu")
     assert p.cfg.image_size == (32, 32) and p.cfg.crop_size == (28, 28)  # DP's 84/96 ratio
     imgs = {"ext0": np.zeros((2, 32, 32, 3), np.uint8)}
@@ -116,20 +134,59 @@ def test_image_policy_train_and_predict(tmp_path):
 
 
 def test_cli_main(data, tmp_path, capsys):
-    rc = train_main(["--task", "synthetic", "--variant", "dp", "--data", str(data), "--steps", "2", "--batch", "4",
-                     "--down-dims", "16,32", "--out", str(tmp_path / "cli"), "--no-progress", "--json"])
+    rc = train_main(
+        [
+            "--task",
+            "synthetic",
+            "--variant",
+            "dp",
+            "--data",
+            str(data),
+            "--steps",
+            "2",
+            "--batch",
+            "4",
+            "--down-dims",
+            "16,32",
+            "--out",
+            str(tmp_path / "cli"),
+            "--no-progress",
+            "--json",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert Policy.load(out["checkpoint"], device="cpu").variant == "dp"
-    rc = train_main(["--task", "other_task", "--variant", "dp", "--data", str(data), "--steps", "1",
-                     "--out", str(tmp_path / "cli2"), "--no-progress"])
+    rc = train_main(
+        [
+            "--task",
+            "other_task",
+            "--variant",
+            "dp",
+            "--data",
+            str(data),
+            "--steps",
+            "1",
+            "--out",
+            str(tmp_path / "cli2"),
+            "--no-progress",
+        ]
+    )
     assert rc == 2  # task mismatch is a clear error, not a crash
 
 
 def test_bench_keys():
     res = bench_run(down_dims=(16, 32), iters=2, warmup=0)
-    for k in ("dp_ms", "la_cfg_w1_ms", "la_cfg_batched_ms", "naive_cfg_ms", "ratio_w1", "ratio_batched",
-              "params_m", "down_dims"):
+    for k in (
+        "dp_ms",
+        "la_cfg_w1_ms",
+        "la_cfg_batched_ms",
+        "naive_cfg_ms",
+        "ratio_w1",
+        "ratio_batched",
+        "params_m",
+        "down_dims",
+    ):
         assert k in res
     assert res["down_dims"] == [16, 32] and res["dp_ms"] > 0
 
@@ -161,8 +218,22 @@ def test_tiny_model_overfits_one_demonstration(tmp_path):
     data = write_synthetic_dataset(tmp_path / "one.zarr", n_episodes=1, length=20, seed=3)
     # min-max normalization, as when the tolerances below were set: the synthetic rotation is
     # constant, so rot_identity would leave the model an exact +-1 target at the clip boundary
-    ck = train(_cfg(data, tmp_path / "of", steps=400, batch=32, lr=1e-3, down_dims=(64, 128), step_embed_dim=32,
-                    goal_hidden=64, cond_embed_dim=32, warmup=30, ckpt_every=400, norm="limits"))
+    ck = train(
+        _cfg(
+            data,
+            tmp_path / "of",
+            steps=400,
+            batch=32,
+            lr=1e-3,
+            down_dims=(64, 128),
+            step_embed_dim=32,
+            goal_hidden=64,
+            cond_embed_dim=32,
+            warmup=30,
+            ckpt_every=400,
+            norm="limits",
+        )
+    )
     log = [json.loads(x)["l_dp"] for x in (tmp_path / "of" / "log.jsonl").read_text().splitlines()]
     assert np.mean(log[:10]) > 10 * np.mean(log[-20:]), (np.mean(log[:10]), np.mean(log[-20:]))
     g = zarr.open_group(str(data), mode="r")

@@ -76,7 +76,10 @@ def test_feasibility_refuses_a_closed_wall_and_a_start_that_cannot_brake():
     assert feasibility(Scene([], sp), s, g)["feasible"]
     ball = [{"kind": "sphere", "pos": [0.5, 0.0, 0.3], "quat": [1, 0, 0, 0], "size": [0.05]}]
     start = np.array([0.5, -(0.05 + sp.clearance + 0.01), 0.3])
-    assert feasibility(Scene(ball, sp), start, np.array([0.5, -0.3, 0.3]), np.array([0.0, 0.4, 0.0]))["why"] == "cannot_brake"
+    assert (
+        feasibility(Scene(ball, sp), start, np.array([0.5, -0.3, 0.3]), np.array([0.0, 0.4, 0.0]))["why"]
+        == "cannot_brake"
+    )
 
 
 def test_run_reports_every_class():

@@ -36,11 +36,18 @@ def bounded(fn, *args, seconds: float = TIME_S, **kw):
 
 
 def scene_msg(obstacles, lo=LO, hi=HI, scene_id=2) -> SceneMsg:
-    obs = [ObstacleMsg.model_construct(kind=o["kind"], pos=np.asarray(o["pos"], float),
-                                       quat=np.asarray(o["quat"], float), size=np.asarray(o["size"], float))
-           for o in obstacles]
-    return SceneMsg.model_construct(scene_id=scene_id, obstacles=obs, workspace_lo=np.asarray(lo, float),
-                                    workspace_hi=np.asarray(hi, float))
+    obs = [
+        ObstacleMsg.model_construct(
+            kind=o["kind"],
+            pos=np.asarray(o["pos"], float),
+            quat=np.asarray(o["quat"], float),
+            size=np.asarray(o["size"], float),
+        )
+        for o in obstacles
+    ]
+    return SceneMsg.model_construct(
+        scene_id=scene_id, obstacles=obs, workspace_lo=np.asarray(lo, float), workspace_hi=np.asarray(hi, float)
+    )
 
 
 def chunk_msg(actions=None, goal=(0.7, 0.0, 0.15), pva=None) -> PolicyChunk:
@@ -50,9 +57,17 @@ def chunk_msg(actions=None, goal=(0.7, 0.0, 0.15), pva=None) -> PolicyChunk:
         actions[:, 2] = 0.15
         actions[:, 3] = actions[:, 7] = actions[:, 9] = 1.0
     kw = {} if pva is None else {"effect_step": 0, "effect_pva": np.asarray(pva, float)}
-    return PolicyChunk.model_construct(request_id=1, episode=0, obs_step=0, actions=np.asarray(actions, np.float32),
-                                       goal=np.asarray(goal, np.float32), variant="v", model_id="m",
-                                       inference_ms=1.0, **kw)
+    return PolicyChunk.model_construct(
+        request_id=1,
+        episode=0,
+        obs_step=0,
+        actions=np.asarray(actions, np.float32),
+        goal=np.asarray(goal, np.float32),
+        variant="v",
+        model_id="m",
+        inference_ms=1.0,
+        **kw,
+    )
 
 
 def service(mode: str = "goal") -> PlannerService:
@@ -81,8 +96,9 @@ def test_the_shipped_workspace_fits_the_grid_cap_with_margin():
     assert SceneParams(resolution=0.01).grid_cells < sp.max_grid_cells
     # 64 obstacles of 10 cm (the wire's obstacle count) fit the build cap
     rng = np.random.default_rng(0)
-    obs = [{"kind": "box", "pos": rng.uniform(LO, HI), "quat": [1, 0, 0, 0], "size": [0.05, 0.05, 0.05]}
-           for _ in range(64)]
+    obs = [
+        {"kind": "box", "pos": rng.uniform(LO, HI), "quat": [1, 0, 0, 0], "size": [0.05, 0.05, 0.05]} for _ in range(64)
+    ]
     assert bounded(Scene, obs, sp, seconds=WORK_S).grid is not None
 
 

@@ -188,8 +188,10 @@ def test_goal_beside_an_obstacle_is_pushed_out_to_the_clearance():
     assert sc.signed_distance(r.goal) >= sc.params.clearance
     assert np.all(sc.signed_distance(r.positions) >= sc.params.r_ee)
     # deeper than the push limit: still a clear failure
-    assert plan([0.3, 0.0, 0.3], [0.5, 0.0, 0.3 + 0.08 + 0.005], sc, params=EgoParams(goal_push_max=0.02)).reason \
+    assert (
+        plan([0.3, 0.0, 0.3], [0.5, 0.0, 0.3 + 0.08 + 0.005], sc, params=EgoParams(goal_push_max=0.02)).reason
         == "goal_blocked"
+    )
 
 
 def test_start_in_collision_fails_clearly():
@@ -275,8 +277,13 @@ def test_start_state_far_beyond_the_limits_fails_fast_without_blowing_up():
 
     scene = Scene([{"kind": "box", "pos": [0.5, 0.0, 0.15], "quat": [1, 0, 0, 0], "size": [0.03, 0.1, 0.15]}])
     t0 = _time.perf_counter()
-    res = plan(np.array([0.35, 0.0, 0.15]), np.array([0.7, 0.0, 0.15]), scene,
-               start_v=np.array([300.0, -80.0, 50.0]), start_a=np.array([5e4, 0.0, 0.0]))
+    res = plan(
+        np.array([0.35, 0.0, 0.15]),
+        np.array([0.7, 0.0, 0.15]),
+        scene,
+        start_v=np.array([300.0, -80.0, 50.0]),
+        start_a=np.array([5e4, 0.0, 0.0]),
+    )
     assert _time.perf_counter() - t0 < 10.0
     assert res.spline is None or res.spline.duration <= MAX_PLAN_DURATION_S * 4
     assert not res.success or (res.max_vel_ratio <= 1.01 and res.max_acc_ratio <= 1.01)

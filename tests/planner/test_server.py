@@ -10,8 +10,12 @@ from common.messages import Obstacle, PlannedChunk, PolicyChunk, Scene
 from services.planner.server import PlannerService
 from tests.conftest import wait_until
 
-WALL = Scene(scene_id=1, obstacles=[Obstacle(kind="box", pos=[0.5, 0, 0.15], quat=[1, 0, 0, 0], size=[0.03, 0.1, 0.15])],
-             workspace_lo=[0.25, -0.45, 0.02], workspace_hi=[0.8, 0.45, 0.6])
+WALL = Scene(
+    scene_id=1,
+    obstacles=[Obstacle(kind="box", pos=[0.5, 0, 0.15], quat=[1, 0, 0, 0], size=[0.03, 0.1, 0.15])],
+    workspace_lo=[0.25, -0.45, 0.02],
+    workspace_hi=[0.8, 0.45, 0.6],
+)
 
 
 def through_wall(rid: int = 1, goal=(0.7, 0.0, 0.15)) -> PolicyChunk:
@@ -19,11 +23,21 @@ def through_wall(rid: int = 1, goal=(0.7, 0.0, 0.15)) -> PolicyChunk:
     a[:, 0] = np.linspace(0.35, 0.65, 16)
     a[:, 2] = 0.15
     a[:, 3] = a[:, 7] = a[:, 9] = 1.0
-    return PolicyChunk(request_id=rid, episode=0, obs_step=0, actions=a, goal=np.asarray(goal, np.float32), variant="la_cfg",
-                       model_id="m", inference_ms=1.0)
+    return PolicyChunk(
+        request_id=rid,
+        episode=0,
+        obs_step=0,
+        actions=a,
+        goal=np.asarray(goal, np.float32),
+        variant="la_cfg",
+        model_id="m",
+        inference_ms=1.0,
+    )
 
 
-@pytest.mark.parametrize("mode,source,clear", [("none", "policy", False), ("local", "local_filter", True), ("goal", "planner", True)])
+@pytest.mark.parametrize(
+    "mode,source,clear", [("none", "policy", False), ("local", "local_filter", True), ("goal", "planner", True)]
+)
 def test_modes_on_a_chunk_through_a_wall(mode, source, clear):
     svc = PlannerService(StackConfig(), {"mode": mode})
     svc.set_scene(WALL)

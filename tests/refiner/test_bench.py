@@ -53,7 +53,7 @@ def test_dataset_windows(tmp_path, capsys):
     assert w.shape == (6, WINDOW, 10)
     # Every window lies inside one episode: it matches a slice of that episode's actions.
     for win in w:
-        hits = [i for i in range(len(actions) - WINDOW + 1) if np.array_equal(actions[i:i + WINDOW], win)]
+        hits = [i for i in range(len(actions) - WINDOW + 1) if np.array_equal(actions[i : i + WINDOW], win)]
         assert hits
         start = hits[0]
         last = start + WINDOW - 1

@@ -55,9 +55,20 @@ def far_start(v: float = 10.0) -> np.ndarray:
 def planned(actions: np.ndarray, pva=None, rid: int = 1) -> PlannedChunk:
     kw = {} if pva is None else {"effect_step": 0, "effect_pva": np.asarray(pva, float)}
     return PlannedChunk.model_construct(
-        request_id=rid, episode=0, obs_step=0, actions=np.asarray(actions, np.float32),
-        goal=np.asarray(actions[-1, :3], np.float32), variant="v", model_id="m", inference_ms=1.0,
-        source="policy", trigger="none", plan_ms=0.0, plan_failed=False, **kw)
+        request_id=rid,
+        episode=0,
+        obs_step=0,
+        actions=np.asarray(actions, np.float32),
+        goal=np.asarray(actions[-1, :3], np.float32),
+        variant="v",
+        model_id="m",
+        inference_ms=1.0,
+        source="policy",
+        trigger="none",
+        plan_ms=0.0,
+        plan_failed=False,
+        **kw,
+    )
 
 
 MODES = [(tm, w) for tm in ("fixed", "fixed_total", "free") for w in (None, 1e7)]

@@ -11,8 +11,7 @@ from services.refiner.minco import MincoS3, energy, energy_and_grad, energy_grad
 
 def _problem(seed=0, n=5, d=3):
     rng = np.random.default_rng(seed)
-    return (rng.normal(size=(3, d)), rng.normal(size=(n, d)), rng.uniform(0.5, 2.0, n),
-            rng.normal(size=(2, d)))
+    return (rng.normal(size=(3, d)), rng.normal(size=(n, d)), rng.uniform(0.5, 2.0, n), rng.normal(size=(2, d)))
 
 
 def _traj(c, t):
@@ -36,9 +35,8 @@ def test_waypoints_head_tail_and_c4_continuity(tail):
     np.testing.assert_allclose(tr.evaluate_pva(0.0), head, atol=1e-12)
     # C⁴ at interior knots: orders 0..3 from the trajectory, snap from the coefficients.
     for order in range(4):
-        left = np.stack([_traj(c[i:i + 1], t[i:i + 1]).evaluate(t[i], order) for i in range(len(t) - 1)])
-        right = np.stack([_traj(c[i + 1:i + 2], t[i + 1:i + 2]).evaluate(0.0, order)
-                          for i in range(len(t) - 1)])
+        left = np.stack([_traj(c[i : i + 1], t[i : i + 1]).evaluate(t[i], order) for i in range(len(t) - 1)])
+        right = np.stack([_traj(c[i + 1 : i + 2], t[i + 1 : i + 2]).evaluate(0.0, order) for i in range(len(t) - 1)])
         np.testing.assert_allclose(left, right, atol=1e-8)
     snap_end, _ = _snap_crackle_end(c, t)
     np.testing.assert_allclose(snap_end[:-1], 24 * c[1:, 4], atol=1e-8)
@@ -68,12 +66,16 @@ def test_free_tail_is_the_minimum_over_end_states():
 def _hermite5(p0, v0, a0, p1, v1, a1, t):
     """Quintic with the given end states over duration t, coefficients (6, D)."""
     dp = p1 - p0
-    return np.stack([
-        p0, v0, 0.5 * a0,
-        (20 * dp - (8 * v1 + 12 * v0) * t - (3 * a0 - a1) * t ** 2) / (2 * t ** 3),
-        (-30 * dp + (14 * v1 + 16 * v0) * t + (3 * a0 - 2 * a1) * t ** 2) / (2 * t ** 4),
-        (12 * dp - 6 * (v1 + v0) * t - (a0 - a1) * t ** 2) / (2 * t ** 5),
-    ])
+    return np.stack(
+        [
+            p0,
+            v0,
+            0.5 * a0,
+            (20 * dp - (8 * v1 + 12 * v0) * t - (3 * a0 - a1) * t**2) / (2 * t**3),
+            (-30 * dp + (14 * v1 + 16 * v0) * t + (3 * a0 - 2 * a1) * t**2) / (2 * t**4),
+            (12 * dp - 6 * (v1 + v0) * t - (a0 - a1) * t**2) / (2 * t**5),
+        ]
+    )
 
 
 def test_minimum_jerk_beats_other_c2_interpolants():
@@ -96,8 +98,7 @@ def test_minimum_jerk_beats_other_c2_interpolants():
         v2, a2 = v.copy(), a.copy()
         v2[1:-1] += scale * rng.normal(size=v2[1:-1].shape)
         a2[1:-1] += scale * rng.normal(size=a2[1:-1].shape)
-        other = np.stack([_hermite5(p[i], v2[i], a2[i], p[i + 1], v2[i + 1], a2[i + 1], t[i])
-                          for i in range(len(t))])
+        other = np.stack([_hermite5(p[i], v2[i], a2[i], p[i + 1], v2[i + 1], a2[i + 1], t[i]) for i in range(len(t))])
         assert energy(other, t).sum() > e0
 
 
@@ -108,7 +109,7 @@ def test_energy_closed_form_matches_quadrature():
     tr = _traj(c, t)
     ts = np.linspace(0, t.sum(), 200001)
     j = tr.evaluate(ts, 3)
-    quad = np.trapezoid(j ** 2, ts, axis=0)
+    quad = np.trapezoid(j**2, ts, axis=0)
     np.testing.assert_allclose(energy(c, t), quad, rtol=1e-6)
     w = np.array([1.0, 0.3])
     e, gc, gt = energy_and_grad(c, t, w)
@@ -132,8 +133,9 @@ def test_energy_partials_match_finite_differences():
         cp[idx] += h
         cm[idx] -= h
         fd_c[idx] = (energy(cp, t) @ w - energy(cm, t) @ w) / (2 * h)
-    fd_t = np.array([(energy(c, t + h * np.eye(3)[i]) @ w - energy(c, t - h * np.eye(3)[i]) @ w) / (2 * h)
-                     for i in range(3)])
+    fd_t = np.array(
+        [(energy(c, t + h * np.eye(3)[i]) @ w - energy(c, t - h * np.eye(3)[i]) @ w) / (2 * h) for i in range(3)]
+    )
     np.testing.assert_allclose(gc, fd_c, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(gt, fd_t, rtol=1e-6)
 
@@ -148,7 +150,7 @@ def test_adjoint_gradients_match_finite_differences(tail):
 
     def cost(q_, t_, head_):
         c = m.solve(head_, q_, t_, tva)
-        return float(energy(c, t_).sum() + np.sum(wc * c) + 0.5 * np.sum(c ** 2) + wt @ t_ ** 2)
+        return float(energy(c, t_).sum() + np.sum(wc * c) + 0.5 * np.sum(c**2) + wt @ t_**2)
 
     c = m.solve(head, q, t, tva)
     gc, gt = energy_grad(c, t)

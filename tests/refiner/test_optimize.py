@@ -27,7 +27,7 @@ def _chunk(seed=0, v=(0.3, 0.1, -0.05), start=(0.45, -0.1, 0.3), k=8, noise=0.00
     head[0] = kp[0]
     head[0, :3] = start
     head[1, :3] = np.asarray(v) * DT
-    head[1, 3:9] = (kp[1, 3:9] - kp[0, 3:9])
+    head[1, 3:9] = kp[1, 3:9] - kp[0, 3:9]
     return kp, head
 
 
@@ -38,7 +38,7 @@ def _knot_times(traj):
 def _dense_limits(traj, n=200):
     ts = np.linspace(traj.t0, traj.t_end, n * traj.n_pieces + 1)
     p, v, a = (traj.evaluate(ts, o) for o in range(3))
-    return p, v / DT, a / DT ** 2
+    return p, v / DT, a / DT**2
 
 
 def test_hard_waypoints_met():
@@ -50,9 +50,16 @@ def test_hard_waypoints_met():
     np.testing.assert_allclose(traj.evaluate(12.0), head[0], atol=1e-12)
 
 
-@pytest.mark.parametrize("params", [paper_params(), paper_params(waypoint_weight=1e3),
-                                    paper_params(time_mode="fixed_total"), paper_params(time_mode="fixed"),
-                                    paper_params(tail="stop")])
+@pytest.mark.parametrize(
+    "params",
+    [
+        paper_params(),
+        paper_params(waypoint_weight=1e3),
+        paper_params(time_mode="fixed_total"),
+        paper_params(time_mode="fixed"),
+        paper_params(tail="stop"),
+    ],
+)
 def test_c2_continuity_at_the_splice(params):
     kp1, head1 = _chunk(2)
     prev, _ = refine(kp1, head1, params=params, t0=0.0)
@@ -171,9 +178,16 @@ def _fd_check(params, seed):
     return g, fd
 
 
-@pytest.mark.parametrize("params", [paper_params(), paper_params(time_mode="fixed_total"),
-                                    paper_params(tail="stop"), paper_params(waypoint_weight=100.0)],
-                         ids=["free", "fixed_total", "stop", "soft"])
+@pytest.mark.parametrize(
+    "params",
+    [
+        paper_params(),
+        paper_params(time_mode="fixed_total"),
+        paper_params(tail="stop"),
+        paper_params(waypoint_weight=100.0),
+    ],
+    ids=["free", "fixed_total", "stop", "soft"],
+)
 def test_objective_gradient_matches_finite_differences(params):
     g, fd = _fd_check(params, 8)
     n = 7
@@ -218,13 +232,24 @@ def _cubic_clamped_natural(knot_t, y, v0):
         b = np.zeros(4 * n)
         r = 0
         for i in range(n):
-            a[r, 4 * i] = 1; b[r] = y[i, k]; r += 1
-            a[r, 4 * i: 4 * i + 4] = h[i] ** np.arange(4); b[r] = y[i + 1, k]; r += 1
+            a[r, 4 * i] = 1
+            b[r] = y[i, k]
+            r += 1
+            a[r, 4 * i : 4 * i + 4] = h[i] ** np.arange(4)
+            b[r] = y[i + 1, k]
+            r += 1
         for i in range(n - 1):
-            a[r, 4 * i: 4 * i + 4] = [0, 1, 2 * h[i], 3 * h[i] ** 2]; a[r, 4 * i + 5] = -1; r += 1
-            a[r, 4 * i: 4 * i + 4] = [0, 0, 2, 6 * h[i]]; a[r, 4 * i + 6] = -2; r += 1
-        a[r, 1] = 1; b[r] = v0[k]; r += 1
-        a[r, 4 * (n - 1): 4 * n] = [0, 0, 2, 6 * h[-1]]; r += 1
+            a[r, 4 * i : 4 * i + 4] = [0, 1, 2 * h[i], 3 * h[i] ** 2]
+            a[r, 4 * i + 5] = -1
+            r += 1
+            a[r, 4 * i : 4 * i + 4] = [0, 0, 2, 6 * h[i]]
+            a[r, 4 * i + 6] = -2
+            r += 1
+        a[r, 1] = 1
+        b[r] = v0[k]
+        r += 1
+        a[r, 4 * (n - 1) : 4 * n] = [0, 0, 2, 6 * h[-1]]
+        r += 1
         sol = np.linalg.solve(a, b).reshape(n, 4)
         coeffs[:, k, :4] = sol
     return Trajectory(t0=0.0, durations=h, coeffs=coeffs)
@@ -243,14 +268,16 @@ def test_refined_jerk_at_most_cubic_interpolation(seed):
     cubic = _cubic_clamped_natural(knots, y, head[1])
     np.testing.assert_allclose(cubic.evaluate(knots), y, atol=1e-9)
     np.testing.assert_allclose(cubic.evaluate(0.0, 1), head[1], atol=1e-9)
-    isj_ref = energy(np.transpose(traj.coeffs, (0, 2, 1)), traj.durations)[:3].sum() / DT ** 5
-    isj_cub = energy(np.transpose(cubic.coeffs, (0, 2, 1)), cubic.durations)[:3].sum() / DT ** 5
+    isj_ref = energy(np.transpose(traj.coeffs, (0, 2, 1)), traj.durations)[:3].sum() / DT**5
+    isj_cub = energy(np.transpose(cubic.coeffs, (0, 2, 1)), cubic.durations)[:3].sum() / DT**5
     assert isj_ref <= isj_cub
+
     # Finite-difference ISJ at 100 Hz (the metric's definition) agrees in direction.
     def fd_isj(tr):
         p = tr.sample(100.0, DT)[:, :3]
-        j = np.diff(p, 3, axis=0) / 0.01 ** 3
-        return float(np.sum(j ** 2) * 0.01)
+        j = np.diff(p, 3, axis=0) / 0.01**3
+        return float(np.sum(j**2) * 0.01)
+
     assert fd_isj(traj) <= fd_isj(cubic)
 
 
@@ -306,8 +333,9 @@ def test_gripper_step_stays_in_range():
     assert p[:, 9].min() >= 0.0 and p[:, 9].max() <= 1.0
     np.testing.assert_allclose(traj.evaluate(_knot_times(traj))[:, 9], kp[1:, 9], atol=1e-12)
     # Put into MINCO like the other dims, the C⁴ spline overshoots the range.
-    traj_m, res_m = refine(kp, head, params=paper_params(gripper_rest_to_rest=False, penalty_retries=0,
-                                                         lambda_penalty=1e-9))
+    traj_m, res_m = refine(
+        kp, head, params=paper_params(gripper_rest_to_rest=False, penalty_retries=0, lambda_penalty=1e-9)
+    )
     pm, _, _ = _dense_limits(traj_m)
     assert pm[:, 9].min() < 0.0 or pm[:, 9].max() > 1.0
 
@@ -339,8 +367,11 @@ def test_deterministic():
 
 
 def test_check_bounds_reports_si_excess():
-    traj = Trajectory(t0=0.0, durations=np.ones(1),
-                      coeffs=np.array([[[0.5, 0.08, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0], [0.3, 0, 0, 0, 0, 0]]]))
+    traj = Trajectory(
+        t0=0.0,
+        durations=np.ones(1),
+        coeffs=np.array([[[0.5, 0.08, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0], [0.3, 0, 0, 0, 0, 0]]]),
+    )
     ex = check_bounds(traj, paper_params())
     assert ex["velocity"] == pytest.approx(0.2, rel=1e-9)  # 0.08 m/step = 0.8 m/s
     assert ex["position"] == 0.0 and ex["acceleration"] == 0.0

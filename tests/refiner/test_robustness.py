@@ -13,8 +13,14 @@ from hypothesis import strategies as st
 from common.config import StackConfig
 from services.refiner import optimize
 from services.refiner.minco import MincoS3, SingularSystemError
-from services.refiner.optimize import (bounded_time_map, bounded_time_map_inverse,
-                                       check_bounds, duration_bounds, lbfgs, refine)
+from services.refiner.optimize import (
+    bounded_time_map,
+    bounded_time_map_inverse,
+    check_bounds,
+    duration_bounds,
+    lbfgs,
+    refine,
+)
 from tests.refiner.test_optimize import _chunk
 from tests.refiner.test_server import planned
 from tests.refiner import paper_params
@@ -36,14 +42,16 @@ def cases(draw):
     """Random chunks, start states (p, v, a), time modes, tails and waypoint kinds."""
     k = draw(st.integers(2, 17))
     dim = draw(st.sampled_from([3, 10]))
-    params = paper_params(time_mode=draw(st.sampled_from(["free", "fixed_total", "fixed"])),
-                          tail=draw(st.sampled_from(["free", "stop"])),
-                          waypoint_weight=draw(st.sampled_from([None, 1e3, 1e7])))
+    params = paper_params(
+        time_mode=draw(st.sampled_from(["free", "fixed_total", "fixed"])),
+        tail=draw(st.sampled_from(["free", "stop"])),
+        waypoint_weight=draw(st.sampled_from([None, 1e3, 1e7])),
+    )
     step = draw(st.sampled_from([0.0, 0.005, 0.03, 0.1, 0.3]))  # m per step: still .. 3 m/s
     noise = draw(st.sampled_from([0.0, 0.002, 0.02]))
     v0 = draw(st.sampled_from([0.0, 0.03, 0.1, 0.5]))  # m/step: up to 5 m/s at the splice
     a0 = draw(st.sampled_from([0.0, 0.01, 0.05, 0.5]))  # m/step²: up to 50 m/s²
-    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     kp = np.zeros((k, dim))
     p0 = rng.uniform([0.2, -0.5, 0.0], [0.85, 0.5, 0.65])  # mostly in the box, sometimes not
     walk = np.cumsum(rng.normal(size=(k, 3)) * step, axis=0) + noise * rng.normal(size=(k, 3))
@@ -69,13 +77,16 @@ def _sampled_excess(traj, params, n):
     evenly spaced samples per piece, through Trajectory.evaluate (not the refiner's code)."""
     lo, hi, vmax, amax = params.limits(traj.dim)
     fr = np.linspace(0.0, 1.0, n + 1)
-    ts = (traj.t0 + np.concatenate([[0.0], np.cumsum(traj.durations)])[:-1, None]
-          + traj.durations[:, None] * fr).ravel()
+    ts = (
+        traj.t0 + np.concatenate([[0.0], np.cumsum(traj.durations)])[:-1, None] + traj.durations[:, None] * fr
+    ).ravel()
     p, v, a = (traj.evaluate(ts, o) for o in range(3))
     with np.errstate(invalid="ignore"):
-        return (max(float(np.max(p - hi, initial=0.0)), float(np.max(lo - p, initial=0.0))),
-                float(np.max(np.abs(v) - vmax, initial=0.0)) / DT,
-                float(np.max(np.abs(a) - amax, initial=0.0)) / DT ** 2)
+        return (
+            max(float(np.max(p - hi, initial=0.0)), float(np.max(lo - p, initial=0.0))),
+            float(np.max(np.abs(v) - vmax, initial=0.0)) / DT,
+            float(np.max(np.abs(a) - amax, initial=0.0)) / DT**2,
+        )
 
 
 def _check(case):
@@ -221,12 +232,16 @@ def test_bounded_time_map_is_c2_bounded_and_inverts():
     fd = (bounded_time_map(mid + h, t_min, t_max)[0] - bounded_time_map(mid - h, t_min, t_max)[0]) / (2 * h)
     np.testing.assert_allclose(dt, fd, rtol=1e-6)
     # the second derivative is continuous at τ = 0, where φ switches branches
-    d2 = [(bounded_time_map(np.array([x + h]), t_min, t_max)[1]
-           - bounded_time_map(np.array([x - h]), t_min, t_max)[1])[0] / (2 * h) for x in (-1e-4, 1e-4)]
+    d2 = [
+        (bounded_time_map(np.array([x + h]), t_min, t_max)[1] - bounded_time_map(np.array([x - h]), t_min, t_max)[1])[0]
+        / (2 * h)
+        for x in (-1e-4, 1e-4)
+    ]
     assert d2[0] == pytest.approx(d2[1], abs=1e-2)
     # near t_min it is GCOPTER's map shifted by t_min
-    np.testing.assert_allclose(bounded_time_map(np.array([-3.0]), t_min, 1e9)[0],
-                               t_min + optimize.time_map(np.array([-3.0]))[0], rtol=1e-9)
+    np.testing.assert_allclose(
+        bounded_time_map(np.array([-3.0]), t_min, 1e9)[0], t_min + optimize.time_map(np.array([-3.0]))[0], rtol=1e-9
+    )
 
 
 def test_duration_bounds_follow_the_chunk_and_the_limits():
@@ -236,7 +251,7 @@ def test_duration_bounds_follow_the_chunk_and_the_limits():
     fast = kp.copy()
     fast[:, 1] = np.arange(kp.shape[0]) * 0.3  # 3 m/s along y
     t_min, t_max = duration_bounds(fast, params)
-    need = max(15 / 8 * 0.3 / (0.6 * DT), math.sqrt(10 / math.sqrt(3) * 0.3 / (3.0 * DT ** 2)))
+    need = max(15 / 8 * 0.3 / (0.6 * DT), math.sqrt(10 / math.sqrt(3) * 0.3 / (3.0 * DT**2)))
     assert t_max == pytest.approx(params.max_duration_slack * need)
     far = kp.copy()
     far[1:, 0] = 1e9

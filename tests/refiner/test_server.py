@@ -16,17 +16,39 @@ def planned(rid: int = 1, obs_step: int = 0, speed: float = 0.01) -> PlannedChun
     a[:, 0] = 0.5 + speed * np.arange(16)
     a[:, 2] = 0.2
     a[:, 3] = a[:, 7] = a[:, 9] = 1.0
-    return PlannedChunk(request_id=rid, episode=0, obs_step=obs_step, actions=a, goal=a[-1, :3].copy(), variant="la_cfg",
-                        model_id="m", inference_ms=1.0, source="policy", trigger="none", plan_ms=0.0)
+    return PlannedChunk(
+        request_id=rid,
+        episode=0,
+        obs_step=obs_step,
+        actions=a,
+        goal=a[-1, :3].copy(),
+        variant="la_cfg",
+        model_id="m",
+        inference_ms=1.0,
+        source="policy",
+        trigger="none",
+        plan_ms=0.0,
+    )
 
 
 def test_refined_chunk_starts_on_the_committed_state():
     svc = RefinerService(StackConfig(), {})
     prev = svc.process(planned(1, 0, 0.01), None)[0]
     prev_traj = prev.trajectory.to_trajectory()
-    st = ExecState(episode=0, step=4, ee_pos=np.array([0.54, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
-                   committed_start_step=4, committed=prev_traj.evaluate(np.arange(4, 10.0)).astype(np.float32),
-                   committed_traj=TrajectoryMsg.from_trajectory(prev_traj), active_chunk=1, delta_last=0, t_d=1)
+    st = ExecState(
+        episode=0,
+        step=4,
+        ee_pos=np.array([0.54, 0, 0.2]),
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=1.0,
+        committed_start_step=4,
+        committed=prev_traj.evaluate(np.arange(4, 10.0)).astype(np.float32),
+        committed_traj=TrajectoryMsg.from_trajectory(prev_traj),
+        active_chunk=1,
+        delta_last=0,
+        t_d=1,
+    )
     msg, outcome = svc.process(planned(2, 3, 0.012), st)
     assert outcome in ("ok", "bounds_violated") and not msg.refine_failed
     new = msg.trajectory.to_trajectory()
@@ -41,10 +63,20 @@ def test_announced_effect_step_fixes_the_splice_whatever_state_was_seen():
     prev = svc.process(planned(1, 0, 0.01), None)[0].trajectory.to_trajectory()
     starts = []
     for seen in (3, 4, 6):
-        st = ExecState(episode=0, step=seen, ee_pos=np.array([0.54, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3),
-                       gripper=1.0, committed_start_step=seen,
-                       committed=prev.evaluate(np.arange(seen, seen + 6.0)).astype(np.float32),
-                       committed_traj=TrajectoryMsg.from_trajectory(prev), active_chunk=1, delta_last=3, t_d=3)
+        st = ExecState(
+            episode=0,
+            step=seen,
+            ee_pos=np.array([0.54, 0, 0.2]),
+            ee_vel=np.zeros(3),
+            ee_acc=np.zeros(3),
+            gripper=1.0,
+            committed_start_step=seen,
+            committed=prev.evaluate(np.arange(seen, seen + 6.0)).astype(np.float32),
+            committed_traj=TrajectoryMsg.from_trajectory(prev),
+            active_chunk=1,
+            delta_last=3,
+            t_d=3,
+        )
         chunk = planned(2, 3, 0.012).model_copy(update={"effect_step": 6})
         msg = svc.process(chunk, st)[0]
         assert msg.effect_step == 6
@@ -63,9 +95,22 @@ def test_first_chunk_starts_at_the_commanded_hold_whatever_state_was_seen():
     hold = np.array([0.5, 0.0, 0.2])
     starts = []
     for seen, settle in ((0, 0.0), (2, 3e-4)):
-        st = ExecState(episode=1, step=seen, ee_pos=hold + settle, ee_vel=np.full(3, settle), ee_acc=np.zeros(3),
-                       gripper=1.0, committed_start_step=seen, committed=np.zeros((0, 10), np.float32),
-                       active_chunk=-1, delta_last=-1, t_d=3, cmd_pos=hold, cmd_vel=np.zeros(3), cmd_acc=np.zeros(3))
+        st = ExecState(
+            episode=1,
+            step=seen,
+            ee_pos=hold + settle,
+            ee_vel=np.full(3, settle),
+            ee_acc=np.zeros(3),
+            gripper=1.0,
+            committed_start_step=seen,
+            committed=np.zeros((0, 10), np.float32),
+            active_chunk=-1,
+            delta_last=-1,
+            t_d=3,
+            cmd_pos=hold,
+            cmd_vel=np.zeros(3),
+            cmd_acc=np.zeros(3),
+        )
         chunk = planned(1, 0, 0.01).model_copy(update={"episode": 1, "effect_step": 3})
         starts.append(svc.process(chunk, st)[0].trajectory.to_trajectory())
     np.testing.assert_allclose(starts[0].evaluate_pva(3.0)[:, :3], [hold, np.zeros(3), np.zeros(3)], atol=1e-12)
@@ -83,9 +128,19 @@ def test_announced_start_wins_over_any_state():
     pva[1, 0] = 0.004  # m/step
     pva[0, 3] = pva[0, 7] = pva[0, 9] = 1.0
     chunk = planned(4, 3, 0.01).model_copy(update={"effect_step": 6, "effect_pva": pva})
-    stale = ExecState(episode=0, step=1, ee_pos=np.array([0.3, 0.2, 0.1]), ee_vel=np.zeros(3), ee_acc=np.zeros(3),
-                      gripper=1.0, committed_start_step=1, committed=np.zeros((0, 10), np.float32), active_chunk=-1,
-                      delta_last=-1, t_d=3)
+    stale = ExecState(
+        episode=0,
+        step=1,
+        ee_pos=np.array([0.3, 0.2, 0.1]),
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=1.0,
+        committed_start_step=1,
+        committed=np.zeros((0, 10), np.float32),
+        active_chunk=-1,
+        delta_last=-1,
+        t_d=3,
+    )
     for st in (None, stale):
         tr = svc.process(chunk, st)[0].trajectory.to_trajectory()
         np.testing.assert_allclose(tr.evaluate_pva(6.0)[:2, :3], pva[:2, :3], atol=1e-9)
@@ -98,8 +153,19 @@ def test_refined_plan_reaches_far_enough_for_the_next_shifted_condition():
     cfg = StackConfig()
     svc = RefinerService(cfg, {})
     tm = cfg.timing
-    st = ExecState(episode=0, step=0, ee_pos=np.array([0.5, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
-                   committed_start_step=0, committed=np.zeros((0, 10), np.float32), active_chunk=-1, delta_last=-1, t_d=1)
+    st = ExecState(
+        episode=0,
+        step=0,
+        ee_pos=np.array([0.5, 0, 0.2]),
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=1.0,
+        committed_start_step=0,
+        committed=np.zeros((0, 10), np.float32),
+        active_chunk=-1,
+        delta_last=-1,
+        t_d=1,
+    )
     msg, _ = svc.process(planned(1, 0), st)
     traj = msg.trajectory.to_trajectory()
     t_d, delta_max = 1, 4
@@ -109,8 +175,19 @@ def test_refined_plan_reaches_far_enough_for_the_next_shifted_condition():
 
 def test_too_late_chunk_passes_through_flagged():
     svc = RefinerService(StackConfig(), {})
-    st = ExecState(episode=0, step=30, ee_pos=np.array([0.5, 0, 0.2]), ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
-                   committed_start_step=30, committed=np.zeros((0, 10), np.float32), active_chunk=1, delta_last=0, t_d=1)
+    st = ExecState(
+        episode=0,
+        step=30,
+        ee_pos=np.array([0.5, 0, 0.2]),
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=1.0,
+        committed_start_step=30,
+        committed=np.zeros((0, 10), np.float32),
+        active_chunk=1,
+        delta_last=0,
+        t_d=1,
+    )
     msg, outcome = svc.process(planned(3, 0), st)
     assert outcome == "too_late" and msg.refine_failed and msg.trajectory is None
     np.testing.assert_array_equal(msg.samples, planned(3, 0).actions)
@@ -140,9 +217,22 @@ def test_a_late_chunk_of_the_last_episode_keeps_the_new_episodes_state(serve):
     chunk_pub = sp.probe.publisher(PlannedChunk)
     state_pub = sp.probe.publisher(ExecState)
     hold = np.array([0.45, 0.05, 0.25])
-    st = ExecState(episode=1, step=0, ee_pos=hold + 0.01, ee_vel=np.zeros(3), ee_acc=np.zeros(3), gripper=1.0,
-                   committed_start_step=0, committed=np.zeros((0, 10), np.float32), active_chunk=-1, delta_last=-1,
-                   t_d=3, cmd_pos=hold, cmd_vel=np.zeros(3), cmd_acc=np.zeros(3))
+    st = ExecState(
+        episode=1,
+        step=0,
+        ee_pos=hold + 0.01,
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=1.0,
+        committed_start_step=0,
+        committed=np.zeros((0, 10), np.float32),
+        active_chunk=-1,
+        delta_last=-1,
+        t_d=3,
+        cmd_pos=hold,
+        cmd_vel=np.zeros(3),
+        cmd_acc=np.zeros(3),
+    )
     late = planned(7, 100).model_copy(update={"effect_step": 103})
     # the late chunk goes first; the state is sent until it arrives ahead of that chunk's answer
     assert wait_until(lambda: (state_pub.put(st), chunk_pub.put(late), len(got) >= 1)[2], 15)

@@ -62,9 +62,20 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="lago_wallclock_"))
     rec = tmp / "driver_cmds.npz"
     try:
-        with Stack(tmp, clock="realtime", episodes=0, seed=1000, name="wallclock", extra_params={"robot_sim": {
-                "driver": "servo", "fault_file": str(tmp / "fault.json"),
-                "driver_params": {"time_limit_s": 20.0, "meas_noise_m": 0.001, "record_commands": str(rec)}}}) as s:
+        with Stack(
+            tmp,
+            clock="realtime",
+            episodes=0,
+            seed=1000,
+            name="wallclock",
+            extra_params={
+                "robot_sim": {
+                    "driver": "servo",
+                    "fault_file": str(tmp / "fault.json"),
+                    "driver_params": {"time_limit_s": 20.0, "meas_noise_m": 0.001, "record_commands": str(rec)},
+                }
+            },
+        ) as s:
             t0 = time.monotonic()
             while time.monotonic() - t0 < args.duration:
                 time.sleep(1.0)
@@ -76,8 +87,12 @@ def main(argv=None) -> int:
             b.join(5)
     with np.load(rec) as z:
         t, cmd, resets = z["t"], z["cmd"], z["reset"]
-    out = {"duration_s": float(t[-1] - t[0]), "commands": int(len(t)), "episodes_ended": len(ends),
-           "outcomes": {o: sum(1 for e in ends if e.outcome == o) for o in {e.outcome for e in ends}}}
+    out = {
+        "duration_s": float(t[-1] - t[0]),
+        "commands": int(len(t)),
+        "episodes_ended": len(ends),
+        "outcomes": {o: sum(1 for e in ends if e.outcome == o) for o in {e.outcome for e in ends}},
+    }
     # each episode starts at the start pose (a reset): measure within episodes
     cut = np.flatnonzero(np.diff(resets) != 0) + 1
     drv = {"consecutive": [0.0, 0.0], "20ms": [0.0, 0.0]}
@@ -90,9 +105,13 @@ def main(argv=None) -> int:
         for key, w in (("consecutive", 0.0), ("20ms", 0.02)):
             a, n = _speeds(ts, ps, w)
             drv[key] = [max(drv[key][0], a), max(drv[key][1], n)]
-    out["driver_stamps"] = {"max_axis_speed_consecutive": drv["consecutive"][0], "max_norm_speed_consecutive": drv["consecutive"][1],
-                            "max_axis_speed_20ms": drv["20ms"][0], "max_norm_speed_20ms": drv["20ms"][1],
-                            "min_interval_ms": min_gap * 1e3}
+    out["driver_stamps"] = {
+        "max_axis_speed_consecutive": drv["consecutive"][0],
+        "max_norm_speed_consecutive": drv["consecutive"][1],
+        "max_axis_speed_20ms": drv["20ms"][0],
+        "max_norm_speed_20ms": drv["20ms"][1],
+        "min_interval_ms": min_gap * 1e3,
+    }
     # late_ticks: ticks flagged late (after a stall or > 1 period late); skipped: tick indices never run
     ex = {"max_axis_speed": 0.0, "max_norm_speed": 0.0, "late_ticks": 0, "skipped_ticks": 0, "max_interval_ms": 0.0}
     for f in sorted((tmp / "wallclock" / "episodes").glob("episode_*.npz")):

@@ -78,17 +78,38 @@ def _pid_alive(pid: int) -> bool:
 class Stack:
     """Start with ``with Stack(...) as s:``; everything is stopped (and SIGKILLed if need be) on exit."""
 
-    def __init__(self, tmp: Path, *, clock: str = "realtime", episodes: int = 1, seed: int = 1000, delay: int = 0,
-                 inject_latency_ms: float = 0.0, own_router: bool = False, extra_params: dict | None = None,
-                 probe: bool = True, name: str = "stack", stop_with_robot: bool = True, restart_backoff: float = 0.5,
-                 config: dict | None = None):
+    def __init__(
+        self,
+        tmp: Path,
+        *,
+        clock: str = "realtime",
+        episodes: int = 1,
+        seed: int = 1000,
+        delay: int = 0,
+        inject_latency_ms: float = 0.0,
+        own_router: bool = False,
+        extra_params: dict | None = None,
+        probe: bool = True,
+        name: str = "stack",
+        stop_with_robot: bool = True,
+        restart_backoff: float = 0.5,
+        config: dict | None = None,
+    ):
         self.dir = Path(tmp) / name
         self.dir.mkdir(parents=True, exist_ok=True)
         self.log_dir = self.dir / "episodes"
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        spec = EvalSpec(checkpoint=str(DEFAULT_CHECKPOINT), clock=clock, episodes=episodes, seed=seed, delay=delay,
-                        inject_latency_ms=inject_latency_ms, device="cpu", extra_params=extra_params or {})
+        spec = EvalSpec(
+            checkpoint=str(DEFAULT_CHECKPOINT),
+            clock=clock,
+            episodes=episodes,
+            seed=seed,
+            delay=delay,
+            inject_latency_ms=inject_latency_ms,
+            device="cpu",
+            extra_params=extra_params or {},
+        )
         cfg = stack_config(spec, self.port, self.log_dir)
         for section, values in (config or {}).items():  # stack-level overrides, e.g. {"limits": {...}}
             cfg.setdefault(section, {}).update(values)
@@ -105,8 +126,13 @@ class Stack:
         self._out = open(self.dir / "stack.log", "w")
         specs = stack_commands(self.cfg, str(self.cfg_path), router=False if own_router else None)
         # stop_with_robot=False keeps the other services (and their telemetry) up after the episodes
-        self.launcher = Launcher(specs, router_listen=self.cfg.router.listen, out=self._out,
-                                 exit_with="robot_sim" if stop_with_robot else None, min_backoff=restart_backoff)
+        self.launcher = Launcher(
+            specs,
+            router_listen=self.cfg.router.listen,
+            out=self._out,
+            exit_with="robot_sim" if stop_with_robot else None,
+            min_backoff=restart_backoff,
+        )
         self._thread: threading.Thread | None = None
         self._all_pids: set[int] = set()
 
@@ -134,6 +160,7 @@ class Stack:
             def f(m):
                 with rec.lock:
                     lst.append((now(), m))
+
             return f
 
         for s in SERVICES:
@@ -143,8 +170,13 @@ class Stack:
         p.subscribe(EpisodeEvent, add(rec.episodes))
 
     def start_router(self) -> None:
-        self.router = subprocess.Popen([sys.executable, "-m", "lago.cli", "router", "--config", str(self.cfg_path)], cwd=ROOT,
-                                       stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
+        self.router = subprocess.Popen(
+            [sys.executable, "-m", "lago.cli", "router", "--config", str(self.cfg_path)],
+            cwd=ROOT,
+            stdout=self._out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         self._all_pids.add(self.router.pid)
 
     def kill_router(self) -> None:

@@ -36,13 +36,34 @@ FAULTS = [  # (injected fault, what the published reason must contain, the execu
 
 
 def _clear(cfg_path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lago.cli", "clear-fault", "--config", str(cfg_path), "--operator", "test",
-                           "--timeout", "20"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lago.cli",
+            "clear-fault",
+            "--config",
+            str(cfg_path),
+            "--operator",
+            "test",
+            "--timeout",
+            "20",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 def _params(tmp_path, faults, episodes_fault_file):
-    return {"robot_sim": {"driver": "tests.reliability.faulty_arm:FaultyServoArm", "fault_file": str(episodes_fault_file),
-                          "driver_params": {"faults": faults, "fault_after_s": 1.5, "time_limit_s": 20.0}}}
+    return {
+        "robot_sim": {
+            "driver": "tests.reliability.faulty_arm:FaultyServoArm",
+            "fault_file": str(episodes_fault_file),
+            "driver_params": {"faults": faults, "fault_after_s": 1.5, "time_limit_s": 20.0},
+        }
+    }
 
 
 @pytest.mark.timeout(400)
@@ -51,8 +72,15 @@ def test_each_fault_stops_latches_and_waits_for_the_operator(tmp_path):
     statuses: list[tuple[float, FaultStatus]] = []
     lock = threading.Lock()
     cfg = ExecutorConfig()
-    with Stack(tmp_path, clock="realtime", episodes=len(FAULTS), seed=1000, name="faults",
-               extra_params=_params(tmp_path, [f for f, _, _ in FAULTS], fault_file)) as s:
+    with Stack(
+        tmp_path,
+        clock="realtime",
+        episodes=len(FAULTS),
+        seed=1000,
+        name="faults",
+        extra_params=_params(tmp_path, [f for f, _, _ in FAULTS], fault_file),
+    ) as s:
+
         def on_status(m):
             with lock:
                 statuses.append((time.monotonic(), m))
@@ -64,7 +92,8 @@ def test_each_fault_stops_latches_and_waits_for_the_operator(tmp_path):
 
         for ep, (fault, reason, brakes) in enumerate(FAULTS):
             assert wait_until(lambda: bool(events("end", ep)), 150 if ep == 0 else 60, 0.05), (
-                f"episode {ep} ({fault}) did not end:\n" + s.log_text()[-4000:])
+                f"episode {ep} ({fault}) did not end:\n" + s.log_text()[-4000:]
+            )
             end = events("end", ep)[0]
             assert end.outcome == "aborted" and end.reason is not None and reason in end.reason, (fault, end)
             # latched: published, persisted, and no next episode (so no reset) while nobody clears it
@@ -81,14 +110,16 @@ def test_each_fault_stops_latches_and_waits_for_the_operator(tmp_path):
             stop = (flags & FLAG_FAULT) != 0
             assert stop.any() == brakes, fault
             if brakes:
-                assert np.all(stop[np.argmax(stop):])
+                assert np.all(stop[np.argmax(stop) :])
                 assert np.allclose(cmd[-1], cmd[-2]), "not at rest"
             k = int(np.argmax(stop)) if stop.any() else len(t)
             seg = slice(max(k - 2, 0), k)
             v_fault = float((np.abs(np.diff(cmd[seg, 0:3], axis=0)) / np.diff(t[seg])[:, None]).max(initial=0.0))
             stop_s = float(t[-1] - t[k - 1]) if stop.any() else 0.0
-            print(f"FAULT {fault}: outcome {end.outcome}; reason: {end.reason}; speed at the fault {v_fault:.3f} m/s "
-                  f"per axis; {int(stop.sum())} stop commands over {stop_s:.3f} s; latched, no episode start in 2.5 s")
+            print(
+                f"FAULT {fault}: outcome {end.outcome}; reason: {end.reason}; speed at the fault {v_fault:.3f} m/s "
+                f"per axis; {int(stop.sum())} stop commands over {stop_s:.3f} s; latched, no episode start in 2.5 s"
+            )
             if ep + 1 < len(FAULTS):
                 t_clear = time.monotonic()
                 r = _clear(s.cfg_path)
@@ -105,8 +136,14 @@ def test_each_fault_stops_latches_and_waits_for_the_operator(tmp_path):
     assert json.loads(fault_file.read_text())["state"] == "fault"
 
     # a new process (a restart, or the next `lago up`) finds the latch and does not reset the robot
-    with Stack(tmp_path, clock="realtime", episodes=1, seed=1000, name="restart",
-               extra_params=_params(tmp_path, [], fault_file)) as s2:
+    with Stack(
+        tmp_path,
+        clock="realtime",
+        episodes=1,
+        seed=1000,
+        name="restart",
+        extra_params=_params(tmp_path, [], fault_file),
+    ) as s2:
         seen: list[FaultStatus] = []
         s2.probe.subscribe(FaultStatus, seen.append)
         assert wait_until(lambda: any(m.latched for m in seen), 150, 0.1), s2.log_text()[-3000:]

@@ -57,8 +57,9 @@ RECEIVERS = {
 def _ext(a: np.ndarray, code: int = 1) -> msgpack.ExtType:
     a = np.ascontiguousarray(a)
     dt = a.dtype.str
-    return msgpack.ExtType(code, bytes([len(dt)]) + dt.encode() + bytes([a.ndim]) + struct.pack(f"<{a.ndim}I", *a.shape)
-                           + a.tobytes())
+    return msgpack.ExtType(
+        code, bytes([len(dt)]) + dt.encode() + bytes([a.ndim]) + struct.pack(f"<{a.ndim}I", *a.shape) + a.tobytes()
+    )
 
 
 _EXT_CACHE: dict[int, tuple[np.ndarray, msgpack.ExtType]] = {}  # the templates' arrays, packed once
@@ -91,27 +92,85 @@ def templates() -> dict[str, dict]:
     """A valid message of each type (as a wire dict) that no real request could match."""
     hdr = {"schema": 1, "robot_id": ROBOT, "seq": 1, "stamp_ns": 1}
     act = np.tile(np.r_[0.5, 0, 0.3, 1, 0, 0, 0, 1, 0, 0.5].astype(np.float32), (16, 1))
-    chunk = {"_type": "PolicyChunk", **hdr, "request_id": 10**6, "episode": 10**6, "obs_step": 0, "actions": act,
-             "goal": f4(3, v=0.4), "variant": "la_cfg", "model_id": "m", "inference_ms": 1.0}
-    planned = {**chunk, "_type": "PlannedChunk", "source": "policy", "trigger": "free", "plan_ms": 1.0, "plan_failed": False}
-    exe = {**planned, "_type": "ExecChunk",
-           "trajectory": {"t0": 0.0, "durations": f8(15, v=1.0), "coeffs": f8(15, 10, 6)},
-           "samples": act.copy(), "refine_ms": 1.0, "refine_failed": False}
-    req = {"_type": "PolicyRequest", **hdr, "request_id": 10**6, "episode": 10**6, "obs_step": 0, "obs": f4(2, 22),
-           "images": {}, "future_actions": act[:4].copy(), "deadline_step": 15}
-    state = {"_type": "ExecState", **hdr, "episode": 10**6, "step": 0, "ee_pos": f8(3, v=0.4), "ee_vel": f8(3),
-             "ee_acc": f8(3), "gripper": 0.5, "committed_start_step": 0, "committed": act[:8].copy(),
-             "committed_traj": None, "active_chunk": -1, "delta_last": -1, "t_d": 1, "delta_hist": [0, 1],
-             "counters": {"ticks": 1}}
-    scene = {"_type": "Scene", **hdr, "scene_id": 10**6,
-             "obstacles": [{"kind": "box", "pos": np.array([0.5, 0.0, 0.1]), "quat": np.array([1.0, 0, 0, 0]),
-                            "size": f8(3, v=0.05)}],
-             "workspace_lo": np.array([0.25, -0.45, 0.02]), "workspace_hi": np.array([0.8, 0.45, 0.6])}
-    return {"chunk/policy": chunk, "chunk/planned": planned, "chunk/exec": exe, "policy/request": req,
-            "exec/state": state, "scene": scene}
+    chunk = {
+        "_type": "PolicyChunk",
+        **hdr,
+        "request_id": 10**6,
+        "episode": 10**6,
+        "obs_step": 0,
+        "actions": act,
+        "goal": f4(3, v=0.4),
+        "variant": "la_cfg",
+        "model_id": "m",
+        "inference_ms": 1.0,
+    }
+    planned = {
+        **chunk,
+        "_type": "PlannedChunk",
+        "source": "policy",
+        "trigger": "free",
+        "plan_ms": 1.0,
+        "plan_failed": False,
+    }
+    exe = {
+        **planned,
+        "_type": "ExecChunk",
+        "trajectory": {"t0": 0.0, "durations": f8(15, v=1.0), "coeffs": f8(15, 10, 6)},
+        "samples": act.copy(),
+        "refine_ms": 1.0,
+        "refine_failed": False,
+    }
+    req = {
+        "_type": "PolicyRequest",
+        **hdr,
+        "request_id": 10**6,
+        "episode": 10**6,
+        "obs_step": 0,
+        "obs": f4(2, 22),
+        "images": {},
+        "future_actions": act[:4].copy(),
+        "deadline_step": 15,
+    }
+    state = {
+        "_type": "ExecState",
+        **hdr,
+        "episode": 10**6,
+        "step": 0,
+        "ee_pos": f8(3, v=0.4),
+        "ee_vel": f8(3),
+        "ee_acc": f8(3),
+        "gripper": 0.5,
+        "committed_start_step": 0,
+        "committed": act[:8].copy(),
+        "committed_traj": None,
+        "active_chunk": -1,
+        "delta_last": -1,
+        "t_d": 1,
+        "delta_hist": [0, 1],
+        "counters": {"ticks": 1},
+    }
+    scene = {
+        "_type": "Scene",
+        **hdr,
+        "scene_id": 10**6,
+        "obstacles": [
+            {"kind": "box", "pos": np.array([0.5, 0.0, 0.1]), "quat": np.array([1.0, 0, 0, 0]), "size": f8(3, v=0.05)}
+        ],
+        "workspace_lo": np.array([0.25, -0.45, 0.02]),
+        "workspace_hi": np.array([0.8, 0.45, 0.6]),
+    }
+    return {
+        "chunk/policy": chunk,
+        "chunk/planned": planned,
+        "chunk/exec": exe,
+        "policy/request": req,
+        "exec/state": state,
+        "scene": scene,
+    }
 
 
 # --------------------------------------------------------------------------- mutations
+
 
 def _copy(o):
     """Copy the containers of a wire dict; arrays are shared (mutations replace them, never write)."""
@@ -126,13 +185,27 @@ def _pick(rng: np.random.Generator, items: list, cum: np.ndarray):
     return items[int(np.searchsorted(cum, rng.random() * cum[-1], side="right"))]
 
 
-KINDS = ["truncate", "random", "wrong_type", "array", "schema", "type", "extra", "missing", "robot_id", "bitflip",
-         "not_map", "negative", "long_str", "ext_code"]
-KIND_CUM = np.cumsum([.1, .05, .12, .2, .05, .05, .05, .05, .08, .1, .03, .05, .03, .04])
+KINDS = [
+    "truncate",
+    "random",
+    "wrong_type",
+    "array",
+    "schema",
+    "type",
+    "extra",
+    "missing",
+    "robot_id",
+    "bitflip",
+    "not_map",
+    "negative",
+    "long_str",
+    "ext_code",
+]
+KIND_CUM = np.cumsum([0.1, 0.05, 0.12, 0.2, 0.05, 0.05, 0.05, 0.05, 0.08, 0.1, 0.03, 0.05, 0.03, 0.04])
 
 WRONG = ["x", "", 1.5, -1, 2**64 - 1, None, True, [1, 2], {"a": 1}, b"\x00\x01", [], {}]
 ARRAY_KINDS = ["shape", "dtype", "nonfinite", "bounds", "huge", "as_list", "bad_ext"]
-ARRAY_CUM = np.cumsum([.27, .2, .2, .15, .01, .07, .1])
+ARRAY_CUM = np.cumsum([0.27, 0.2, 0.2, 0.15, 0.01, 0.07, 0.1])
 
 
 def _arrays(d: dict) -> list[tuple[dict, str]]:
@@ -167,7 +240,9 @@ def mutate(rng: np.random.Generator, tpl: dict, topic: str) -> bytes:
                 shape = shape + [1]
             holder[k] = np.zeros(shape, a.dtype)
         elif ak == "dtype":
-            holder[k] = a.astype(rng.choice([np.float16, np.int32, np.uint8, np.float64 if a.dtype == np.float32 else np.float32]))
+            holder[k] = a.astype(
+                rng.choice([np.float16, np.int32, np.uint8, np.float64 if a.dtype == np.float32 else np.float32])
+            )
         elif ak == "nonfinite":
             b = a.astype(a.dtype, copy=True)
             if b.size == 0 or b.dtype.kind != "f":
@@ -189,15 +264,31 @@ def mutate(rng: np.random.Generator, tpl: dict, topic: str) -> bytes:
             if bad == "short":
                 raw = raw[: max(1, len(raw) - int(rng.integers(1, 8)))]
             elif bad == "dtype":
-                raw = bytes([2]) + b"|O" + raw[1 + raw[0]:]
+                raw = bytes([2]) + b"|O" + raw[1 + raw[0] :]
             else:
-                raw = raw[: 1 + raw[0]] + bytes([200]) + raw[2 + raw[0]:]
+                raw = raw[: 1 + raw[0]] + bytes([200]) + raw[2 + raw[0] :]
             holder[k] = msgpack.ExtType(1, raw)
     elif kind == "schema":
         d["schema"] = rng.choice([0, 2, -1, 99]) if rng.random() < 0.7 else "1"
     elif kind == "type":
-        d["_type"] = rng.choice([n for n in ("PolicyRequest", "PolicyChunk", "PlannedChunk", "ExecChunk", "ExecState",
-                                             "Scene", "Telemetry", "EpisodeEvent", "", "Pickle") if n != d["_type"]])
+        d["_type"] = rng.choice(
+            [
+                n
+                for n in (
+                    "PolicyRequest",
+                    "PolicyChunk",
+                    "PlannedChunk",
+                    "ExecChunk",
+                    "ExecState",
+                    "Scene",
+                    "Telemetry",
+                    "EpisodeEvent",
+                    "",
+                    "Pickle",
+                )
+                if n != d["_type"]
+            ]
+        )
     elif kind == "extra":
         d["unexpected_" + str(int(rng.integers(100)))] = 1
     elif kind == "missing":
@@ -266,8 +357,16 @@ def run_episode(tmp_path, name: str, fuzz: dict[str, list[bytes]] | None, seed: 
     extra = {"robot_sim": {"obstacles": True}, "planner": {"mode": "none"}}
     # pressing against the pillar is a following error: its stop would end the episode early,
     # so its bound is put out of reach here (the stop has its own tests)
-    with Stack(tmp_path, clock="stepped", episodes=episodes, seed=1000, name=name, stop_with_robot=False,
-               extra_params=extra, config={"limits": {"following_error_m": 5.0}}) as s:
+    with Stack(
+        tmp_path,
+        clock="stepped",
+        episodes=episodes,
+        seed=1000,
+        name=name,
+        stop_with_robot=False,
+        extra_params=extra,
+        config={"limits": {"following_error_m": 5.0}},
+    ) as s:
         rec = s.rec
         assert wait_until(lambda: rec.last_state() is not None, 90, 0.02), s.log_text()[-3000:]
         pids = {n: s.pid(n) for n in ("robot_sim", "inference", "planner", "refiner")}
@@ -275,8 +374,9 @@ def run_episode(tmp_path, name: str, fuzz: dict[str, list[bytes]] | None, seed: 
         summary_path = s.log_dir / "episode_0000.json"
         if fuzz is not None:
             fuzz_into(s, fuzz, sent, np.random.default_rng(seed))
-            assert s.alive("robot_sim") and not summary_path.exists(), \
+            assert s.alive("robot_sim") and not summary_path.exists(), (
                 "episode 0 ended before the fuzzing did: nothing was tested while it ran"
+            )
             assert wait_until(summary_path.exists, 120, 0.1), "episode 0 did not finish"
             check_counts(s, sent)
             for n, pid in pids.items():  # every service is the same process, alive
@@ -288,15 +388,28 @@ def run_episode(tmp_path, name: str, fuzz: dict[str, list[bytes]] | None, seed: 
         assert all(c.restarts == 0 for c in s.launcher.children), {c.spec.name: c.restarts for c in s.launcher.children}
         assert s.launcher.child("robot_sim").proc.returncode == 0, s.log_text()[-3000:]
         summary = json.loads(summary_path.read_text())
-        return summary, s.episode_log(0), {n: (rec.last_telemetry(n).counters if rec.last_telemetry(n) else {})
-                                           for n in ("robot_sim", "inference", "planner", "refiner")}
+        return (
+            summary,
+            s.episode_log(0),
+            {
+                n: (rec.last_telemetry(n).counters if rec.last_telemetry(n) else {})
+                for n in ("robot_sim", "inference", "planner", "refiner")
+            },
+        )
 
 
 def fuzz_into(s: Stack, fuzz: dict[str, list[bytes]], sent: dict, rng: np.random.Generator) -> None:
     sess = s.probe.session
     # low priority and blocking: the payloads queue behind the real traffic, and none is lost
-    pubs = {t: sess.declare_publisher(f"lago/{ROBOT}/{t}", congestion_control=zenoh.CongestionControl.BLOCK,
-                                      priority=zenoh.Priority.BACKGROUND, express=False) for t in TOPICS}
+    pubs = {
+        t: sess.declare_publisher(
+            f"lago/{ROBOT}/{t}",
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.BACKGROUND,
+            express=False,
+        )
+        for t in TOPICS
+    }
     captured: dict[str, list[bytes]] = {t: [] for t in TOPICS}
     lock = threading.Lock()
     own = set()
@@ -313,6 +426,7 @@ def fuzz_into(s: Stack, fuzz: dict[str, list[bytes]], sent: dict, rng: np.random
             if m.robot_id == ROBOT and m.stamp_ns < 10**15:
                 with lock:
                     captured[topic].append(b)
+
         return f
 
     subs = [sess.declare_subscriber(f"lago/{ROBOT}/{t}", capture(t)) for t in TOPICS]
@@ -323,7 +437,7 @@ def fuzz_into(s: Stack, fuzz: dict[str, list[bytes]], sent: dict, rng: np.random
         replay_every = max(1, batches // (REPLAYS // 3))
         for b in range(batches):
             for topic, payloads in fuzz.items():
-                for p in payloads[b * per:(b + 1) * per]:
+                for p in payloads[b * per : (b + 1) * per]:
                     pubs[topic].put(p)
                     sent[topic]["invalid"] += 1
             for topic in TOPICS:
@@ -380,8 +494,11 @@ def check_counts(s: Stack, sent: dict) -> None:
     assert g == want, {f"{n}:{k}": (g[(n, k)], v) for (n, k), v in want.items() if g[(n, k)] != v}
     # no replayed chunk reached the executor as a fresh answer, and none was lost from a full queue
     rs = counters("robot_sim")
-    print("counted:", {f"{n}:{k}": v for (n, k), v in sorted(got().items())},
-          {k: v for k, v in rs.items() if k.startswith(("chunk_", "dropped"))})
+    print(
+        "counted:",
+        {f"{n}:{k}": v for (n, k), v in sorted(got().items())},
+        {k: v for k, v in rs.items() if k.startswith(("chunk_", "dropped"))},
+    )
     assert rs.get("chunk_unknown", 0) == 0 and rs.get("chunk_invalid", 0) == 0, rs
     assert not any(k.startswith("dropped/") for c in map(counters, ("robot_sim", "planner", "refiner")) for k in c), rs
 
@@ -398,8 +515,10 @@ def test_fuzzed_topics_change_nothing(tmp_path):
     assert box, "payload generation failed or hung"
     fuzz, t_gen = box[0]
     end_fuzz, log_fuzz, tel_fuzz = run_episode(tmp_path, "fuzzed", fuzz)
-    print(f"generated {sum(len(v) for v in fuzz.values())} invalid payloads in {t_gen:.1f} s (during the clean run); "
-          f"outcome clean {end_clean['outcome']} fuzzed {end_fuzz['outcome']}; total {time.monotonic() - t0:.1f} s")
+    print(
+        f"generated {sum(len(v) for v in fuzz.values())} invalid payloads in {t_gen:.1f} s (during the clean run); "
+        f"outcome clean {end_clean['outcome']} fuzzed {end_fuzz['outcome']}; total {time.monotonic() - t0:.1f} s"
+    )
     assert end_fuzz["outcome"] == end_clean["outcome"]
     assert end_fuzz["steps"] == end_clean["steps"] and end_fuzz["chunks"] == end_clean["chunks"]
     for k in ("cmd", "step", "chunk", "flags", "request_id", "obs_step", "effect", "accepted"):
@@ -407,7 +526,9 @@ def test_fuzzed_topics_change_nothing(tmp_path):
         assert a.shape == b.shape, k
         assert np.array_equal(a, b), k
     # a clean run rejects nothing
-    assert not any(k.startswith(("rejected/", "stale/")) and v for c in tel_clean.values() for k, v in c.items()), tel_clean
+    assert not any(k.startswith(("rejected/", "stale/")) and v for c in tel_clean.values() for k, v in c.items()), (
+        tel_clean
+    )
 
 
 def test_refiner_survives_a_refinement_beyond_the_wire_bounds():
@@ -421,8 +542,19 @@ def test_refiner_survives_a_refinement_beyond_the_wire_bounds():
     acts = np.tile(np.r_[0.5, 0, 0.3, 1, 0, 0, 0, 1, 0, 0.5], (16, 1)).astype(np.float32)
     # rot6d keypoints anywhere up to the bound: the quintic between them overshoots to about -11
     acts[:, 3:9] = np.random.default_rng(0).uniform(-9.9, 9.9, (16, 6))
-    chunk = M.PlannedChunk(request_id=1, episode=0, obs_step=0, actions=acts, goal=np.zeros(3, np.float32),
-                           variant="x", model_id="m", inference_ms=0.0, source="policy", trigger="free", plan_ms=0.0)
+    chunk = M.PlannedChunk(
+        request_id=1,
+        episode=0,
+        obs_step=0,
+        actions=acts,
+        goal=np.zeros(3, np.float32),
+        variant="x",
+        model_id="m",
+        inference_ms=0.0,
+        source="policy",
+        trigger="free",
+        plan_ms=0.0,
+    )
     msg, outcome = svc.process(chunk, None)
     assert outcome in ("unsendable", "failed")
     assert msg.refine_failed and msg.trajectory is None
@@ -434,13 +566,33 @@ def test_order_filters_refuse_stale_duplicate_and_out_of_order_messages():
     from common.transport import ChunkOrder, StampOrder
 
     def state(step, stamp, episode=0):
-        return M.ExecState(episode=episode, step=step, ee_pos=np.zeros(3), ee_vel=np.zeros(3), ee_acc=np.zeros(3),
-                           gripper=0.5, committed_start_step=step, committed=np.zeros((0, 10), np.float32),
-                           active_chunk=-1, delta_last=-1, t_d=1, stamp_ns=stamp)
+        return M.ExecState(
+            episode=episode,
+            step=step,
+            ee_pos=np.zeros(3),
+            ee_vel=np.zeros(3),
+            ee_acc=np.zeros(3),
+            gripper=0.5,
+            committed_start_step=step,
+            committed=np.zeros((0, 10), np.float32),
+            active_chunk=-1,
+            delta_last=-1,
+            t_d=1,
+            stamp_ns=stamp,
+        )
 
     def chunk(rid, obs, stamp, episode=0):
-        return M.PolicyChunk(request_id=rid, episode=episode, obs_step=obs, actions=np.zeros((16, 10), np.float32),
-                             goal=np.zeros(3, np.float32), variant="x", model_id="m", inference_ms=0.0, stamp_ns=stamp)
+        return M.PolicyChunk(
+            request_id=rid,
+            episode=episode,
+            obs_step=obs,
+            actions=np.zeros((16, 10), np.float32),
+            goal=np.zeros(3, np.float32),
+            variant="x",
+            model_id="m",
+            inference_ms=0.0,
+            stamp_ns=stamp,
+        )
 
     restarts = []
     states = StampOrder(on_accept=lambda prev, m: restarts.append(m.step) if prev and m.step < prev.step else None)

@@ -30,8 +30,16 @@ def test_requests_faster_than_inference_are_coalesced_to_the_newest(serve, route
         sent: list[tuple[float, int]] = []
         # 50 requests/s for 3 s against ~3 answers/s (inference + 300 ms injected latency)
         for rid in range(150):
-            pub.put(PolicyRequest(request_id=rid, episode=0, obs_step=rid, obs=rng.normal(0, 0.1, (2, 22)).astype(np.float32),
-                                  future_actions=None, deadline_step=rid + 15))
+            pub.put(
+                PolicyRequest(
+                    request_id=rid,
+                    episode=0,
+                    obs_step=rid,
+                    obs=rng.normal(0, 0.1, (2, 22)).astype(np.float32),
+                    future_actions=None,
+                    deadline_step=rid + 15,
+                )
+            )
             sent.append((time.monotonic(), rid))
             time.sleep(0.02)
         t_end = time.monotonic()
@@ -47,7 +55,10 @@ def test_requests_faster_than_inference_are_coalesced_to_the_newest(serve, route
         assert len(late) <= 2, [a[1].request_id for a in late]
         assert wait_until(lambda: inf.counter("rx/policy/request") == 150, 10), inf.telemetry[-1].counters
         # every request that was never served was superseded in the latest-only slot
-        assert wait_until(lambda: inf.counter("superseded/policy/request") == 150 - n, 3), (inf.telemetry[-1].counters, n)
+        assert wait_until(lambda: inf.counter("superseded/policy/request") == 150 - n, 3), (
+            inf.telemetry[-1].counters,
+            n,
+        )
         # telemetry is 1 Hz: wait for the snapshot that has the last answer in it
         assert wait_until(lambda: inf.counter("chunks") == n, 3), (inf.telemetry[-1].counters, n)
         assert max(m.gauges.get("queue_len", 0.0) for m in inf.telemetry) <= 1.0
@@ -68,8 +79,10 @@ def test_t_d_rises_with_injected_inference_latency(tmp_path):
         inf = rec.last_telemetry("inference")
         s.stop()
     lat_ms = inf.latency["inference"].p50_ms + INJECT_MS
-    print(f"T_d {st.t_d} with {INJECT_MS:.0f} ms injected (inference p50 {inf.latency['inference'].p50_ms:.0f} ms); "
-          f"delta hist {st.delta_hist}")
+    print(
+        f"T_d {st.t_d} with {INJECT_MS:.0f} ms injected (inference p50 {inf.latency['inference'].p50_ms:.0f} ms); "
+        f"delta hist {st.delta_hist}"
+    )
     # δ is at least the latency in steps (Δt = 100 ms), and T_d (ceil of the 90th percentile of δ)
     # follows it, far above the ~1-2 steps of the uninjected stack
     assert min(deltas[-5:]) >= math.floor(lat_ms / 100.0)

@@ -31,17 +31,25 @@ def test_services_reconnect_after_a_router_restart(tmp_path):
 
         def resumed() -> bool:
             st = rec.last_state()
-            return (st is not None and st.counters.get("chunks_accepted", 0) > acc_back
-                    and all(rec.telemetry_since(name, t_back) for name in SERVICES))
+            return (
+                st is not None
+                and st.counters.get("chunks_accepted", 0) > acc_back
+                and all(rec.telemetry_since(name, t_back) for name in SERVICES)
+            )
 
         ok = wait_until(resumed, 5.0, 0.02)
         t_ok = time.monotonic()
         firsts = {name: min((t for t, _ in rec.telemetry[name] if t >= t_back), default=None) for name in SERVICES}
         states = rec.states_since(t_back)
         t_chunk = next((t for t, m in states if m.counters.get("chunks_accepted", 0) > acc_back), None)
-        print("router down %.2f s; after it was back: telemetry %s, first new chunk %s s" % (
-            t_back - t_kill, {k: None if v is None else round(v - t_back, 2) for k, v in firsts.items()},
-            None if t_chunk is None else round(t_chunk - t_back, 2)))
+        print(
+            "router down %.2f s; after it was back: telemetry %s, first new chunk %s s"
+            % (
+                t_back - t_kill,
+                {k: None if v is None else round(v - t_back, 2) for k, v in firsts.items()},
+                None if t_chunk is None else round(t_chunk - t_back, 2),
+            )
+        )
         assert ok, (firsts, t_chunk, s.log_text()[-3000:])
         assert t_ok - t_back <= 5.0
         # nobody crashed or was restarted: the same processes reconnected

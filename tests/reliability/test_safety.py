@@ -86,7 +86,12 @@ def test_commands_stay_safe_for_any_chunk_sequence_at_any_arrival(seed, kinds, l
                 continue  # never answered: the request is lost at its deadline
             acts, traj = absurd_chunk(rng, kind, q.obs_step)
             assert ex.submit_chunk(q.request_id, q.obs_step, acts, traj, rng.uniform(-1, 1, 3), {}) in (
-                "queued", "invalid", "old", "duplicate", "unknown")
+                "queued",
+                "invalid",
+                "old",
+                "duplicate",
+                "unknown",
+            )
     cmds = np.array(robot.commands)
     assert len(cmds) > 100
     # check_limits: box, |v| <= 0.6 m/s and |a| <= 3 m/s² per axis between consecutive commands,

@@ -229,8 +229,12 @@ def nested_extremes(cls: type[BaseModel], base) -> list[tuple[str, typing.Any]]:
                 pass
     if cls is M.TrajectoryMsg:
         for n, dur, c in ((256, 1e3, 1e6), (256, 1e-6, -1e6), (256, 1e-6, 0.0), (1, 1e3, 0.0)):
-            out.append((f"{n}_pieces_of_{dur:g}_coeffs_{c:g}",
-                        M.TrajectoryMsg(t0=base.t0, durations=np.full(n, dur), coeffs=np.full((n, 10, 6), c))))
+            out.append(
+                (
+                    f"{n}_pieces_of_{dur:g}_coeffs_{c:g}",
+                    M.TrajectoryMsg(t0=base.t0, durations=np.full(n, dur), coeffs=np.full((n, 10, 6), c)),
+                )
+            )
     return out
 
 
@@ -296,9 +300,13 @@ def mixed_variants(rng: np.random.Generator, singles: list[tuple[str, dict]], n:
 
 #: sent in this order: the last one is accepted on the stamp-ordered topics and holds the real
 #: stream back until the real stamps pass it
-STAMP_VARIANTS = [("stamp_ns=0", lambda now: 0), ("stamp_ns=max", lambda now: I64),
-                  ("stamp_ns=now-10s", lambda now: max(now - 10 * S, 0)), ("stamp_ns=now", lambda now: now),
-                  ("stamp_ns=now+0.9s", lambda now: now + LEAD_NS)]
+STAMP_VARIANTS = [
+    ("stamp_ns=0", lambda now: 0),
+    ("stamp_ns=max", lambda now: I64),
+    ("stamp_ns=now-10s", lambda now: max(now - 10 * S, 0)),
+    ("stamp_ns=now", lambda now: now),
+    ("stamp_ns=now+0.9s", lambda now: now + LEAD_NS),
+]
 SEQ_VARIANTS = [("seq=0", 0), ("seq=max", I64)]
 
 
@@ -310,8 +318,11 @@ def raw_payload(msg: M.Message, edit, **header) -> bytes:
     as a hostile sender would write it (no model would build it)."""
     obj = msgpack.unpackb(encode(msg, **header), raw=False, ext_hook=_ext_hook)
     edit(obj)
-    return msgpack.packb(obj, use_bin_type=True,
-                         default=lambda o: _ext_array(np.ascontiguousarray(o)) if isinstance(o, np.ndarray) else o)
+    return msgpack.packb(
+        obj,
+        use_bin_type=True,
+        default=lambda o: _ext_array(np.ascontiguousarray(o)) if isinstance(o, np.ndarray) else o,
+    )
 
 
 def rss_mb(pid: int | None) -> float:
@@ -334,8 +345,10 @@ class Attacker:
     def __init__(self, s: Stack):
         self.s = s
         sess = s.probe.session
-        self.pubs = {t: sess.declare_publisher(topic_key(ROBOT, t), congestion_control=zenoh.CongestionControl.BLOCK)
-                     for t in TYPES}
+        self.pubs = {
+            t: sess.declare_publisher(topic_key(ROBOT, t), congestion_control=zenoh.CongestionControl.BLOCK)
+            for t in TYPES
+        }
         self.own: set[tuple[int, int]] = set()
         self._seq = 1 << 40
         self._lock = threading.Lock()
@@ -371,6 +384,7 @@ class Attacker:
             with self._req_cond:
                 lst.append((time.monotonic(), m))
                 self._req_cond.notify_all()
+
         return f
 
     def is_real(self, m: M.Message) -> bool:
@@ -445,10 +459,23 @@ class Attacker:
         return {n: self.counters(n, after) for n in SERVICES}
 
 
-def delta(before: dict[str, dict[str, int]], after: dict[str, dict[str, int]],
-          prefixes: tuple[str, ...] = ("stale/", "rejected/", "work_cap", "rejected_", "refine_", "chunk_",
-                                       "process_errors", "handler_errors", "dropped/", "plan_failures",
-                                       "driver_faults")) -> dict[str, int]:
+def delta(
+    before: dict[str, dict[str, int]],
+    after: dict[str, dict[str, int]],
+    prefixes: tuple[str, ...] = (
+        "stale/",
+        "rejected/",
+        "work_cap",
+        "rejected_",
+        "refine_",
+        "chunk_",
+        "process_errors",
+        "handler_errors",
+        "dropped/",
+        "plan_failures",
+        "driver_faults",
+    ),
+) -> dict[str, int]:
     out = {}
     for n in after:
         for k, v in after[n].items():
@@ -487,8 +514,16 @@ def chunk_base(cls: type[M.PolicyChunk], req: M.PolicyRequest, st: M.ExecState) 
     """A hold answer to ``req`` as ``cls`` (payload fields)."""
     a = hold_action(st)
     acts = np.tile(a, (16, 1)).astype(np.float32)
-    f = dict(request_id=req.request_id, episode=req.episode, obs_step=req.obs_step, actions=acts,
-             goal=a[0:3].astype(np.float32), variant="forged", model_id="forged", inference_ms=0.0)
+    f = dict(
+        request_id=req.request_id,
+        episode=req.episode,
+        obs_step=req.obs_step,
+        actions=acts,
+        goal=a[0:3].astype(np.float32),
+        variant="forged",
+        model_id="forged",
+        inference_ms=0.0,
+    )
     if issubclass(cls, M.PlannedChunk):
         f.update(source="policy", trigger="forged", plan_ms=0.0)
     if cls is M.ExecChunk:
@@ -522,6 +557,7 @@ def live_rid(att: Attacker) -> int:
 def recovery_time(att: Attacker, t_sent: float, rid0: int, timeout: float) -> float | None:
     """Seconds from ``t_sent`` until the robot is driven by a chunk that answers a request issued
     after it (request id > ``rid0``): the whole real pipeline worked again."""
+
     def found():
         for t, m in att.real_states_since(t_sent):
             if m.active_chunk > rid0:
@@ -533,8 +569,15 @@ def recovery_time(att: Attacker, t_sent: float, rid0: int, timeout: float) -> fl
     return None if t is None else t - t_sent
 
 
-EXECUTOR_KEYS = ("rejected_horizon", "rejected_invalid", "rejected_unknown", "rejected_old", "rejected_duplicate",
-                 "following_error_stops", "driver_faults")
+EXECUTOR_KEYS = (
+    "rejected_horizon",
+    "rejected_invalid",
+    "rejected_unknown",
+    "rejected_old",
+    "rejected_duplicate",
+    "following_error_stops",
+    "driver_faults",
+)
 
 
 def executor_gain(att: Attacker, st_before: M.ExecState | None, t_sent: float) -> dict[str, int]:
@@ -553,8 +596,9 @@ def executor_gain(att: Attacker, st_before: M.ExecState | None, t_sent: float) -
     return out
 
 
-def measure(att: Attacker, send: typing.Callable[[], None],
-            timeout: float = 15.0) -> tuple[float | None, dict[str, int]]:
+def measure(
+    att: Attacker, send: typing.Callable[[], None], timeout: float = 15.0
+) -> tuple[float | None, dict[str, int]]:
     """Send, then wait until the real stream drives the robot again; (seconds, counter changes)."""
     before = att.snapshot()
     st_before = att.state()
@@ -586,6 +630,7 @@ def _chunk_for_live(cls, topic: str, **ov) -> typing.Callable[[Attacker], None]:
         assert req is not None, "no request"
         f = {**chunk_base(cls, req, a.state()), **{k: (v(req) if callable(v) else v) for k, v in ov.items()}}
         a.put(f"poison {topic} {','.join(ov)}", topic, cls(**f))
+
     return send
 
 
@@ -608,13 +653,18 @@ def poison_cases(att: Attacker) -> list[Case]:
             f = {**base, **{k: (v(base) if callable(v) else v) for k, v in ov.items()}}
             now = time.monotonic_ns()
             a.put(f"poison {topic}", topic, TYPES[topic](**f), stamp=None if stamp_of is None else stamp_of(now))
+
         return send
 
     def raw(topic, edit):
         def send(a: Attacker) -> None:
             base = topic_base(topic, a)
-            a.put_raw(f"decoder {topic}", topic,
-                      raw_payload(TYPES[topic](**base), edit, robot_id=ROBOT, seq=1, stamp_ns=time.monotonic_ns()))
+            a.put_raw(
+                f"decoder {topic}",
+                topic,
+                raw_payload(TYPES[topic](**base), edit, robot_id=ROBOT, seq=1, stamp_ns=time.monotonic_ns()),
+            )
+
         return send
 
     def set_(**kv):
@@ -630,13 +680,19 @@ def poison_cases(att: Attacker) -> list[Case]:
         ("chunk/policy", set_(effect_step=0, effect_pva=big_pva), ["planner:rejected/chunk/policy/effect_pva"]),
         ("chunk/planned", set_(effect_step=0, effect_pva=big_pva), ["refiner:rejected/chunk/planned/effect_pva"]),
         ("policy/request", set_(effect_step=0, effect_pva=big_pva), ["inference:rejected/policy/request/effect_pva"]),
-        ("scene", set_(workspace_lo=np.full(3, -1000.0), workspace_hi=np.full(3, 1000.0)),
-         ["planner:rejected/scene/workspace_lo"]),
+        (
+            "scene",
+            set_(workspace_lo=np.full(3, -1000.0), workspace_hi=np.full(3, 1000.0)),
+            ["planner:rejected/scene/workspace_lo"],
+        ),
         ("chunk/policy", set_(episode=2**64 - 1), ["planner:rejected/chunk/policy/episode"]),
         ("chunk/exec", set_(request_id=2**31), ["robot_sim:rejected/chunk/exec/request_id"]),
         ("exec/state", set_(step=2**31), ["planner:rejected/exec/state/step", "refiner:rejected/exec/state/step"]),
-        ("exec/state", set_(stamp_ns=2**63),
-         ["planner:rejected/exec/state/stamp_ns", "refiner:rejected/exec/state/stamp_ns"]),
+        (
+            "exec/state",
+            set_(stamp_ns=2**63),
+            ["planner:rejected/exec/state/stamp_ns", "refiner:rejected/exec/state/stamp_ns"],
+        ),
         ("control/clear_fault", set_(operator=""), ["robot_sim:rejected/control/clear_fault/operator"]),
     ]
     want: Counter = Counter()
@@ -650,68 +706,141 @@ def poison_cases(att: Attacker) -> list[Case]:
     cases = [
         # the same measurement with nothing sent: what one request cycle takes here
         Case("control: nothing sent", "-", lambda a: None, {}),
-        Case("decoder bounds (t0 1e300, effect_pva 1e3, workspace ±1000 m, ids beyond int32, stamp 2^63)",
-             "all", send_decoder, dict(want), exact=True),
+        Case(
+            "decoder bounds (t0 1e300, effect_pva 1e3, workspace ±1000 m, ids beyond int32, stamp 2^63)",
+            "all",
+            send_decoder,
+            dict(want),
+            exact=True,
+        ),
     ]
     # stamps and episodes at their maximum on every filtered topic
     for topic in ("policy/request", "exec/state", "scene"):
         who = RECEIVERS[topic]
-        cases.append(Case(f"stamp max: {topic}", topic, with_header(topic, stamp_of=lambda now: I64),
-                          {f"{n}:stale/{topic}/stamp_ahead": 1 for n in who}))
+        cases.append(
+            Case(
+                f"stamp max: {topic}",
+                topic,
+                with_header(topic, stamp_of=lambda now: I64),
+                {f"{n}:stale/{topic}/stamp_ahead": 1 for n in who},
+            )
+        )
         if topic != "scene":
-            cases.append(Case(f"episode max: {topic}", topic, with_header(topic, episode=I32),
-                              {f"{n}:stale/{topic}/episode_ahead": 1 for n in who}))
+            cases.append(
+                Case(
+                    f"episode max: {topic}",
+                    topic,
+                    with_header(topic, episode=I32),
+                    {f"{n}:stale/{topic}/episode_ahead": 1 for n in who},
+                )
+            )
     cases.append(Case("step max: exec/state", "exec/state", with_header("exec/state", step=I32), {}))
-    cases.append(Case("last_request_id max: exec/state", "exec/state",
-                      with_header("exec/state", last_request_id=I32), {}))
+    cases.append(
+        Case("last_request_id max: exec/state", "exec/state", with_header("exec/state", last_request_id=I32), {})
+    )
     # forged ids on every chunk topic: refused against the receiver's view of exec/state
     for topic, cls in (("chunk/policy", M.PolicyChunk), ("chunk/planned", M.PlannedChunk), ("chunk/exec", M.ExecChunk)):
         (who,) = RECEIVERS[topic]
         for fld, reason in (("episode", "episode_ahead"), ("request_id", "id_ahead"), ("obs_step", "step_ahead")):
-            cases.append(Case(f"{fld} max: {topic}", topic, _chunk_for_live(cls, topic, **{fld: I32}),
-                              {f"{who}:stale/{topic}/{reason}": 1}))
+            cases.append(
+                Case(
+                    f"{fld} max: {topic}",
+                    topic,
+                    _chunk_for_live(cls, topic, **{fld: I32}),
+                    {f"{who}:stale/{topic}/{reason}": 1},
+                )
+            )
         # within the filter's slack (the next episode): it gets in, and must be forgotten
-        cases.append(Case(f"episode +1: {topic}", topic,
-                          _chunk_for_live(cls, topic, episode=lambda r: r.episode + 1), {}))
+        cases.append(
+            Case(f"episode +1: {topic}", topic, _chunk_for_live(cls, topic, episode=lambda r: r.episode + 1), {})
+        )
     # trajectories that pass the decoder and must be refused by the executor: ``invalid`` to
     # robot_sim, ``rejected_horizon`` in the executor's counters (seen in exec/state unless the
     # episode ended before the next state)
     T_p = att.s.cfg.timing.T_p
     HORIZON = {"robot_sim:chunk_invalid": 1, "robot_sim:executor/rejected_horizon": 1}
     cases += [
-        Case("executor: t0 = 2^31-1", "chunk/exec", lambda a: _traj_case(a, lambda r: float(I32)),
-             HORIZON),
-        Case("executor: t0 = obs_step + 200", "chunk/exec", lambda a: _traj_case(a, lambda r: r.obs_step + 200.0),
-             HORIZON),
-        Case("executor: t0 = obs_step + T_p + 1", "chunk/exec",
-             lambda a: _traj_case(a, lambda r: r.obs_step + T_p + 1.0),
-             HORIZON),
-        Case("executor: 1000 steps long", "chunk/exec",
-             lambda a: _traj_case(a, lambda r: float(r.obs_step), durations=np.full(1, 1e3)),
-             HORIZON),
+        Case("executor: t0 = 2^31-1", "chunk/exec", lambda a: _traj_case(a, lambda r: float(I32)), HORIZON),
+        Case(
+            "executor: t0 = obs_step + 200",
+            "chunk/exec",
+            lambda a: _traj_case(a, lambda r: r.obs_step + 200.0),
+            HORIZON,
+        ),
+        Case(
+            "executor: t0 = obs_step + T_p + 1",
+            "chunk/exec",
+            lambda a: _traj_case(a, lambda r: r.obs_step + T_p + 1.0),
+            HORIZON,
+        ),
+        Case(
+            "executor: 1000 steps long",
+            "chunk/exec",
+            lambda a: _traj_case(a, lambda r: float(r.obs_step), durations=np.full(1, 1e3)),
+            HORIZON,
+        ),
     ]
     # the largest valid start state, workspace and scene
     pva = np.where(np.indices((3, 10)).sum(axis=0) % 2 == 0, -10.0, 10.0)
     cases += [
-        Case("largest valid: effect_pva ±10", "chunk/policy",
-             _chunk_for_live(M.PolicyChunk, "chunk/policy", effect_step=lambda r: r.obs_step + 1, effect_pva=pva), {}),
-        Case("largest valid: effect_pva ±10", "chunk/planned",
-             _chunk_for_live(M.PlannedChunk, "chunk/planned", effect_step=lambda r: r.obs_step + 1,
-                             effect_pva=pva), {}),
-        Case("largest valid: effect_pva ±10", "policy/request",
-             with_header("policy/request", effect_step=lambda b: b["obs_step"] + 1, effect_pva=pva), {}),
-        Case("largest valid: workspace ±10 m", "scene",
-             with_header("scene", scene_id=I32 - 1, workspace_lo=np.full(3, -10.0), workspace_hi=np.full(3, 10.0)), {}),
-        Case("largest valid: 64 obstacles of size 10", "scene",
-             with_header("scene", scene_id=I32 - 2, obstacles=obstacle_lists(64)[0][1],
-                         workspace_lo=np.full(3, -10.0), workspace_hi=np.full(3, 10.0)), {}),
+        Case(
+            "largest valid: effect_pva ±10",
+            "chunk/policy",
+            _chunk_for_live(M.PolicyChunk, "chunk/policy", effect_step=lambda r: r.obs_step + 1, effect_pva=pva),
+            {},
+        ),
+        Case(
+            "largest valid: effect_pva ±10",
+            "chunk/planned",
+            _chunk_for_live(M.PlannedChunk, "chunk/planned", effect_step=lambda r: r.obs_step + 1, effect_pva=pva),
+            {},
+        ),
+        Case(
+            "largest valid: effect_pva ±10",
+            "policy/request",
+            with_header("policy/request", effect_step=lambda b: b["obs_step"] + 1, effect_pva=pva),
+            {},
+        ),
+        Case(
+            "largest valid: workspace ±10 m",
+            "scene",
+            with_header("scene", scene_id=I32 - 1, workspace_lo=np.full(3, -10.0), workspace_hi=np.full(3, 10.0)),
+            {},
+        ),
+        Case(
+            "largest valid: 64 obstacles of size 10",
+            "scene",
+            with_header(
+                "scene",
+                scene_id=I32 - 2,
+                obstacles=obstacle_lists(64)[0][1],
+                workspace_lo=np.full(3, -10.0),
+                workspace_hi=np.full(3, 10.0),
+            ),
+            {},
+        ),
         # inside the jitter allowance: accepted by design, the real stream waits until it passes
-        Case("stamp now+0.9 s: policy/request", "policy/request",
-             with_header("policy/request", stamp_of=lambda now: now + LEAD_NS), {}, RECOVERY_LEAD_S),
-        Case("stamp now+0.9 s, step max: exec/state", "exec/state",
-             with_header("exec/state", stamp_of=lambda now: now + LEAD_NS, step=I32), {}, RECOVERY_LEAD_S),
-        Case("stamp now+0.9 s: scene", "scene", with_header("scene", stamp_of=lambda now: now + LEAD_NS), {},
-             RECOVERY_LEAD_S),
+        Case(
+            "stamp now+0.9 s: policy/request",
+            "policy/request",
+            with_header("policy/request", stamp_of=lambda now: now + LEAD_NS),
+            {},
+            RECOVERY_LEAD_S,
+        ),
+        Case(
+            "stamp now+0.9 s, step max: exec/state",
+            "exec/state",
+            with_header("exec/state", stamp_of=lambda now: now + LEAD_NS, step=I32),
+            {},
+            RECOVERY_LEAD_S,
+        ),
+        Case(
+            "stamp now+0.9 s: scene",
+            "scene",
+            with_header("scene", stamp_of=lambda now: now + LEAD_NS),
+            {},
+            RECOVERY_LEAD_S,
+        ),
     ]
     return cases
 
@@ -736,17 +865,25 @@ def check_alive(s: Stack, att: Attacker, pids: dict[str, int], rss0: dict[str, f
     restarts = {c.spec.name: c.restarts for c in s.launcher.children}
     assert all(v == 0 for v in restarts.values()), restarts
     growth = {n: rss_mb(pids[n]) - rss0[n] for n in SERVICES}
-    print("RSS MB (start -> end, growth; peak): " + ", ".join(
-        f"{n} {rss0[n]:.0f} -> {rss0[n] + growth[n]:.0f} ({growth[n]:+.1f}; {att.rss_peak.get(n, float('nan')):.0f})"
-        for n in SERVICES))
+    print(
+        "RSS MB (start -> end, growth; peak): "
+        + ", ".join(
+            f"{n} {rss0[n]:.0f} -> {rss0[n] + growth[n]:.0f} ({growth[n]:+.1f}; {att.rss_peak.get(n, float('nan')):.0f})"
+            for n in SERVICES
+        )
+    )
     for n, g in growth.items():
         assert g < RSS_GROWTH_MB, (n, g)
     return growth
 
 
 def check_no_errors(att: Attacker) -> None:
-    bad = {f"{n}:{k}": v for n in SERVICES for k, v in att.counters(n).items()
-           if k.startswith(("handler_errors", "process_errors", "dropped/", "counters/overflow")) and v}
+    bad = {
+        f"{n}:{k}": v
+        for n in SERVICES
+        for k, v in att.counters(n).items()
+        if k.startswith(("handler_errors", "process_errors", "dropped/", "counters/overflow")) and v
+    }
     assert not bad, bad
 
 
@@ -808,9 +945,11 @@ def test_hostile_values_and_poison_messages(tmp_path):
                 n_mixed = 4 if topic == "control/clear_fault" else 12
                 rec_s, d = measure(att, lambda: box.update(r=send_extremes(att, topic, rng, n_mixed)))
                 sent, skipped = box["r"]
-                summary.append(f"extremes {topic}: sent {sent} (left out {skipped}: refused by a model validator) in "
-                               f"{time.monotonic() - t0:.1f} s; real stream driving again "
-                               f"{rec_s if rec_s is None else round(rec_s, 2)} s after; {shown(d)}")
+                summary.append(
+                    f"extremes {topic}: sent {sent} (left out {skipped}: refused by a model validator) in "
+                    f"{time.monotonic() - t0:.1f} s; real stream driving again "
+                    f"{rec_s if rec_s is None else round(rec_s, 2)} s after; {shown(d)}"
+                )
                 print(summary[-1])
                 assert rec_s is not None and rec_s <= RECOVERY_LEAD_S, summary[-1]
             # (b) poison messages, one at a time
@@ -820,8 +959,10 @@ def test_hostile_values_and_poison_messages(tmp_path):
                 ep_before = att.state().episode
                 n0 = sum(att.sent.values())
                 rec_s, d = measure(att, lambda: case.send(att))
-                summary.append(f"{case.cls} [{case.topic}]: sent {sum(att.sent.values()) - n0}, real stream driving "
-                               f"again after {rec_s if rec_s is None else round(rec_s, 2)} s; {shown(d)}")
+                summary.append(
+                    f"{case.cls} [{case.topic}]: sent {sum(att.sent.values()) - n0}, real stream driving "
+                    f"again after {rec_s if rec_s is None else round(rec_s, 2)} s; {shown(d)}"
+                )
                 print(summary[-1])
                 assert rec_s is not None and rec_s <= case.bound, summary[-1]
                 for k, n in case.expect.items():
@@ -833,8 +974,9 @@ def test_hostile_values_and_poison_messages(tmp_path):
             print("worst recovery by class:", {k: round(v, 2) for k, v in worst.items()})
             # the stream goes on
             acc = att.state().counters.get("chunks_accepted", 0)
-            assert wait_until(lambda: att.state().counters.get("chunks_accepted", 0) > acc + 1, 10, 0.05), \
+            assert wait_until(lambda: att.state().counters.get("chunks_accepted", 0) > acc + 1, 10, 0.05), (
                 "no chunk accepted after the poison"
+            )
             check_no_errors(att)
             check_alive(s, att, pids, rss0)
             ep_last = att.state().episode
@@ -864,8 +1006,16 @@ def wild_actions(rng: np.random.Generator) -> np.ndarray:
 
 def forge(att: Attacker, rng: np.random.Generator, mode: str, req: M.PolicyRequest) -> None:
     acts = wild_actions(rng)
-    base = dict(request_id=req.request_id, episode=req.episode, obs_step=req.obs_step, actions=acts,
-                goal=np.clip(acts[-1, 0:3], -10, 10), variant="forged", model_id="forged", inference_ms=0.0)
+    base = dict(
+        request_id=req.request_id,
+        episode=req.episode,
+        obs_step=req.obs_step,
+        actions=acts,
+        goal=np.clip(acts[-1, 0:3], -10, 10),
+        variant="forged",
+        model_id="forged",
+        inference_ms=0.0,
+    )
     if mode in ("exec", "exec_traj", "both"):
         traj = None
         if mode == "exec_traj":  # a piecewise-linear trajectory through the wild keypoints
@@ -873,9 +1023,13 @@ def forge(att: Attacker, rng: np.random.Generator, mode: str, req: M.PolicyReque
             c[:, :, 0] = acts[:-1]
             c[:, :, 1] = np.diff(acts.astype(np.float64), axis=0)
             traj = M.TrajectoryMsg(t0=float(req.obs_step), durations=np.ones(15), coeffs=c)
-        att.put("forged answers", "chunk/exec",
-                M.ExecChunk(**base, source="policy", trigger="forged", plan_ms=0.0, trajectory=traj, samples=acts,
-                            refine_ms=0.0))
+        att.put(
+            "forged answers",
+            "chunk/exec",
+            M.ExecChunk(
+                **base, source="policy", trigger="forged", plan_ms=0.0, trajectory=traj, samples=acts, refine_ms=0.0
+            ),
+        )
     if mode in ("policy", "both"):
         att.put("forged answers", "chunk/policy", M.PolicyChunk(**base))
 
@@ -894,8 +1048,13 @@ def episode_figures(log: dict, lo: np.ndarray, hi: np.ndarray) -> dict[str, floa
     # following error: the measurement at tick k against the command of tick k - 1
     err = np.linalg.norm(ee[1:] - cmd[:-1, 0:3], axis=1)
     err = np.where(meas[1:], err, 0.0)
-    return {"outside_m": float(out_d.max()), "ee_speed": speed, "follow_err_max": float(err.max()) if len(err) else 0.0,
-            "ticks": float(len(t)), "fault": float(bool((flags & FLAG_FAULT).any()))}
+    return {
+        "outside_m": float(out_d.max()),
+        "ee_speed": speed,
+        "follow_err_max": float(err.max()) if len(err) else 0.0,
+        "ticks": float(len(t)),
+        "fault": float(bool((flags & FLAG_FAULT).any())),
+    }
 
 
 def longest_over(log: dict, bound: float) -> float:
@@ -956,14 +1115,18 @@ def check_following(s: Stack, figs: list[dict[str, float]]) -> None:
 
 def print_figures(label: str, figs: list[dict[str, float]]) -> None:
     for f in figs:
-        print("  episode {episode}: {ticks:.0f} ticks, stopped by a fault {fault:.0f}, EE outside the box "
-              "{outside_m:.3f} m, EE speed {ee_speed:.2f} m/s, largest following error {follow_err_max:.3f} m "
-              "(longest over the bound {longest_over_s:.3f} s), command speed per axis "
-              "{cmd_axis_speed:.3f} m/s".format(**f))
-    print(f"{label}: largest EE distance outside the workspace {max(f['outside_m'] for f in figs):.3f} m, largest EE "
-          f"speed {max(f['ee_speed'] for f in figs):.2f} m/s, largest command speed per axis "
-          f"{max(f['cmd_axis_speed'] for f in figs):.3f} m/s, longest stretch over the following-error bound "
-          f"{max(f['longest_over_s'] for f in figs):.3f} s ({len(figs)} episodes)")
+        print(
+            "  episode {episode}: {ticks:.0f} ticks, stopped by a fault {fault:.0f}, EE outside the box "
+            "{outside_m:.3f} m, EE speed {ee_speed:.2f} m/s, largest following error {follow_err_max:.3f} m "
+            "(longest over the bound {longest_over_s:.3f} s), command speed per axis "
+            "{cmd_axis_speed:.3f} m/s".format(**f)
+        )
+    print(
+        f"{label}: largest EE distance outside the workspace {max(f['outside_m'] for f in figs):.3f} m, largest EE "
+        f"speed {max(f['ee_speed'] for f in figs):.2f} m/s, largest command speed per axis "
+        f"{max(f['cmd_axis_speed'] for f in figs):.3f} m/s, longest stretch over the following-error bound "
+        f"{max(f['longest_over_s'] for f in figs):.3f} s ({len(figs)} episodes)"
+    )
 
 
 @pytest.mark.timeout(200)
@@ -1003,9 +1166,11 @@ def test_forged_answers_for_the_live_request(tmp_path):
         figs = check_episode_logs(s, range(ep0, ep_last + 1))
         outcomes = Counter(m.outcome for m in ends)
         stops = [m for m in ends if m.reason and "following error" in m.reason]
-    print(f"forged answers: {sum(forged.values())} requests answered ({dict(forged)}), "
-          f"{att.sent['forged answers']} messages, outcomes {dict(outcomes)}, following-error stops {len(stops)}; "
-          f"real stream driving again {rec_s if rec_s is None else round(rec_s, 2)} s after the last; {shown(d)}")
+    print(
+        f"forged answers: {sum(forged.values())} requests answered ({dict(forged)}), "
+        f"{att.sent['forged answers']} messages, outcomes {dict(outcomes)}, following-error stops {len(stops)}; "
+        f"real stream driving again {rec_s if rec_s is None else round(rec_s, 2)} s after the last; {shown(d)}"
+    )
     print_figures("forged answers", figs)
     print(f"total {time.monotonic() - t_start:.1f} s")
     assert sum(forged.values()) >= 10

@@ -89,7 +89,7 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
     rid, eff = log.request_id[acc], log.effect[acc]
     before_gap = rid[eff <= tau[g0]]
     assert chunk[g0 - 1] == before_gap.max() >= 0
-    assert np.all(chunk[np.flatnonzero(after_kill)[0]:g0] >= 0)
+    assert np.all(chunk[np.flatnonzero(after_kill)[0] : g0] >= 0)
     # the chunk was followed to its end: at least T_a steps past its effect step
     assert tau[g0] >= eff[rid == chunk[g0 - 1]][0] + 8 - 1e-9
     # braked to a hold: the command comes to rest within the gap and stays inside the limits

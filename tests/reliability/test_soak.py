@@ -29,9 +29,16 @@ def test_period_error_and_starvation_from_episode_logs(tmp_path):
     t = np.delete(t, [700, 701])
     flags = np.zeros(tau.size, np.int64)
     flags[100:130] = FLAG_STARVING
-    EpisodeLog(cmd=np.zeros((tau.size, 10)), committed=np.zeros((0, 4, 10)), new=np.zeros((0, 4, 10)),
-               delta=np.zeros(0, int), accepted=np.zeros(0, bool), t=t, tau=tau,
-               flags=flags).save(tmp_path / "episode_0000.npz")
+    EpisodeLog(
+        cmd=np.zeros((tau.size, 10)),
+        committed=np.zeros((0, 4, 10)),
+        new=np.zeros((0, 4, 10)),
+        delta=np.zeros(0, int),
+        accepted=np.zeros(0, bool),
+        t=t,
+        tau=tau,
+        flags=flags,
+    ).save(tmp_path / "episode_0000.npz")
     (tmp_path / "episode_0000.json").write_text(json.dumps({"episode": 0, "starvation": 1}))
     err = soak.period_errors(tmp_path, 0.01)
     assert err.size == tau.size - 1

@@ -105,8 +105,9 @@ def test_hand_speed_is_capped_whatever_the_command(sim):
     for k in range(400):
         if k % 7 == 0:
             R = yaw_down(rng.uniform(-3.0, 3.0)) @ np.diag([1.0, -1.0, -1.0]) ** int(rng.integers(2))
-            a = np.concatenate([rng.uniform([0.25, -0.45, 0.02], [0.8, 0.45, 0.6]), matrix_to_rot6d(R),
-                                [float(rng.integers(2))]])
+            a = np.concatenate(
+                [rng.uniform([0.25, -0.45, 0.02], [0.8, 0.45, 0.6]), matrix_to_rot6d(R), [float(rng.integers(2))]]
+            )
         sim.command(a)
         sim.advance()
         p, Rm = sim.arm.ee_pos(), sim.arm.ee_rot()

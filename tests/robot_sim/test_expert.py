@@ -43,7 +43,7 @@ def test_expert_is_deterministic_varied_and_multimodal(sims):
     signs = set()
     for a in eps:
         closed = np.flatnonzero(a[:, 9] < 0.5)
-        seg = a[closed[0]:closed[-1] + 1, :2]
+        seg = a[closed[0] : closed[-1] + 1, :2]
         d = seg[-1] - seg[0]
         n = np.array([-d[1], d[0]]) / np.linalg.norm(d)
         dev = (seg - seg[0]) @ n

@@ -72,8 +72,9 @@ def test_obstacles_across_path(task):
             assert o["kind"] == "box" and len(o["quat"]) == 4 and len(o["size"]) == 3
             a, b = sim.task.carry_path()
             for z in (0.02, 0.12):  # on the table and at carrying height
-                assert segment_box_intersects([a[0], a[1], z], [b[0], b[1], z], np.array(o["pos"]), o["quat"],
-                                              o["size"])
+                assert segment_box_intersects(
+                    [a[0], a[1], z], [b[0], b[1], z], np.array(o["pos"]), o["quat"], o["size"]
+                )
             # The obstacle geom exists in physics at the reported pose.
             g = sim.task.obstacle_geoms[0]
             np.testing.assert_allclose(sim.data.geom_xpos[g], o["pos"], atol=1e-9)

@@ -57,8 +57,18 @@ def reproducing_command(argv: Sequence[str]) -> str:
     return "lago study " + " ".join(shlex.quote(x) for x in argv if x not in ("--report-only", "--rerun"))
 
 
-def train_all(tasks: Sequence[str], variants: Sequence[str], demos: str, steps: int, lr: float, batch: int,
-              device: str, threads: int | None, n_demos: int, checkpoints: Path) -> list[dict]:
+def train_all(
+    tasks: Sequence[str],
+    variants: Sequence[str],
+    demos: str,
+    steps: int,
+    lr: float,
+    batch: int,
+    device: str,
+    threads: int | None,
+    n_demos: int,
+    checkpoints: Path,
+) -> list[dict]:
     """Collect and train what is missing; returns one timing record per dataset and per run."""
     from services.inference.train import TrainConfig, latest_checkpoint, train
     from services.robot_sim.collect import collect
@@ -75,23 +85,46 @@ def train_all(tasks: Sequence[str], variants: Sequence[str], demos: str, steps: 
             print(f"collect {task} ({demos}, {n_demos} episodes) -> {data.relative_to(ROOT)}", file=sys.stderr)
             t0 = time.monotonic()
             res = collect(task, n_demos, data, expert=demos, force=data.exists())
-            records.append({"job": f"collect {task}{suffix}", "wall_s": time.monotonic() - t0, "episodes": res["episodes"],
-                            "steps": res["steps"]})
+            records.append(
+                {
+                    "job": f"collect {task}{suffix}",
+                    "wall_s": time.monotonic() - t0,
+                    "episodes": res["episodes"],
+                    "steps": res["steps"],
+                }
+            )
         for v in variants:
             name = f"{task}{suffix}_{v}"
             out = ROOT / "runs" / "train" / "study" / name
             before = latest_checkpoint(out)
             start = int(json.loads((before / "config.json").read_text()).get("step", 0)) if before else 0
-            cfg = TrainConfig(task=task, variant=v, data=str(data), out=str(out), steps=steps, batch=batch, lr=lr,
-                              device=device, resume=True)
+            cfg = TrainConfig(
+                task=task,
+                variant=v,
+                data=str(data),
+                out=str(out),
+                steps=steps,
+                batch=batch,
+                lr=lr,
+                device=device,
+                resume=True,
+            )
             if start < steps:
                 print(f"train {name}: steps {start}..{steps} on {device}", file=sys.stderr)
             t0 = time.monotonic()
             ck = train(cfg)
             wall = time.monotonic() - t0
             if start < steps:
-                records.append({"job": f"train {name}", "steps": steps - start, "wall_s": wall,
-                                "steps_per_s": (steps - start) / max(wall, 1e-9), "device": device, "batch": batch})
+                records.append(
+                    {
+                        "job": f"train {name}",
+                        "steps": steps - start,
+                        "wall_s": wall,
+                        "steps_per_s": (steps - start) / max(wall, 1e-9),
+                        "device": device,
+                        "batch": batch,
+                    }
+                )
             dest = checkpoints / "studies" / name
             dest.mkdir(parents=True, exist_ok=True)
             for f in ("model.safetensors", "config.json", "normalizer.json"):
@@ -112,11 +145,19 @@ def _log_training(records: list[dict], command: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[2:] if argv is None else argv)
-    p = argparse.ArgumentParser(prog="lago study", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    p = argparse.ArgumentParser(
+        prog="lago study",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     p.add_argument("what", choices=[*STUDIES, "all", "train"], help="a study, all four, or train their checkpoints")
-    p.add_argument("--episodes", type=int, default=StudySettings.episodes, help="rollouts per point (default %(default)s)")
-    p.add_argument("--delay", type=int, default=StudySettings.delay, help="stepped-clock δ of every point (default %(default)s)")
+    p.add_argument(
+        "--episodes", type=int, default=StudySettings.episodes, help="rollouts per point (default %(default)s)"
+    )
+    p.add_argument(
+        "--delay", type=int, default=StudySettings.delay, help="stepped-clock δ of every point (default %(default)s)"
+    )
     p.add_argument("--seed", type=int, default=StudySettings.seed)
     p.add_argument("--tasks", type=_names, default=TASKS, help="comma-separated tasks (default: all four)")
     p.add_argument("--q1-task", default=StudySettings.q1_task, help="task of the shift study (default %(default)s)")
@@ -150,13 +191,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             for tasks, variants, demos in jobs:
                 tasks = [t for t in tasks if t in a.tasks or tasks == (a.q1_task,)]
-                records += train_all(tasks, variants, demos, a.steps, a.lr, a.batch, a.device, a.threads,
-                                     a.demo_episodes, ckroot)
+                records += train_all(
+                    tasks, variants, demos, a.steps, a.lr, a.batch, a.device, a.threads, a.demo_episodes, ckroot
+                )
         finally:
             _log_training(records, command)
         return 0
-    settings = StudySettings(episodes=a.episodes, delay=a.delay, seed=a.seed, device=a.device, checkpoints=ckroot,
-                             q1_task=a.q1_task, tasks=a.tasks)
+    settings = StudySettings(
+        episodes=a.episodes,
+        delay=a.delay,
+        seed=a.seed,
+        device=a.device,
+        checkpoints=ckroot,
+        q1_task=a.q1_task,
+        tasks=a.tasks,
+    )
     for study in STUDIES if a.what == "all" else (a.what,):
         points = POINTS[study](settings)
         if a.report_only:

@@ -27,9 +27,13 @@ TABLE_II: dict[str, dict[str, float]] = {
     "peg_insertion": {"none": 0.60, "local": 0.80, "goal": 1.0},  # "Pen"
 }
 
-Q1_CLAIM = ("Fig. 6 (plot only): as the future-action shift grows from 0 to 4 steps, SAIL and CFG lose "
-            "SR and gain CON monotonically; LA-CFG stays markedly more stable (higher SR, smaller CON change).")
+Q1_CLAIM = (
+    "Fig. 6 (plot only): as the future-action shift grows from 0 to 4 steps, SAIL and CFG lose "
+    "SR and gain CON monotonically; LA-CFG stays markedly more stable (higher SR, smaller CON change)."
+)
 
-LONG_RANGE_CLAIM = ("§IV-E (figure only): a policy trained on keyboard demonstrations reproduces their axis-aligned, "
-                    "piecewise motion; goal-directed planning replaces it with a direct path to the predicted goal and "
-                    "substantially reduces completion time. No number is published.")
+LONG_RANGE_CLAIM = (
+    "§IV-E (figure only): a policy trained on keyboard demonstrations reproduces their axis-aligned, "
+    "piecewise motion; goal-directed planning replaces it with a direct path to the predicted goal and "
+    "substantially reduces completion time. No number is published."
+)

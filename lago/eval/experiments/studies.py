@@ -69,8 +69,15 @@ def checkpoint_path(settings: StudySettings, task: str, variant: str, demos: str
 
 
 def _spec(settings: StudySettings, **kw) -> EvalSpec:
-    base = dict(episodes=settings.episodes, seed=settings.seed, device=settings.device, clock="stepped",
-                delay=settings.delay, refiner="on", planner="none")
+    base = dict(
+        episodes=settings.episodes,
+        seed=settings.seed,
+        device=settings.device,
+        clock="stepped",
+        delay=settings.delay,
+        refiner="on",
+        planner="none",
+    )
     base.update(kw)
     return EvalSpec(**base)
 
@@ -83,8 +90,14 @@ def q1_points(s: StudySettings) -> list[Point]:
     for v in ("sail", "cfg", "la_cfg"):
         for shift in range(5):
             ck = checkpoint_path(s, s.q1_task, v)
-            pts.append(Point("q1", f"{v} s{shift}", {"variant": v, "shift": shift},
-                             _spec(s, task=s.q1_task, checkpoint=str(ck), shift=shift, delay=0)))
+            pts.append(
+                Point(
+                    "q1",
+                    f"{v} s{shift}",
+                    {"variant": v, "shift": shift},
+                    _spec(s, task=s.q1_task, checkpoint=str(ck), shift=shift, delay=0),
+                )
+            )
     return pts
 
 
@@ -92,12 +105,30 @@ def q2_points(s: StudySettings) -> list[Point]:
     """Smoothness: DP against LAGO (planner off), and LAGO without the refiner, on every task."""
     pts = []
     for task in s.tasks:
-        pts.append(Point("q2", f"{task} dp", {"task": task, "method": "dp"},
-                         _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "dp")))))
-        pts.append(Point("q2", f"{task} lago", {"task": task, "method": "lago"},
-                         _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg")))))
-        pts.append(Point("q2", f"{task} lago no-refiner", {"task": task, "method": "lago_no_refiner"},
-                         _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg")), refiner="off")))
+        pts.append(
+            Point(
+                "q2",
+                f"{task} dp",
+                {"task": task, "method": "dp"},
+                _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "dp"))),
+            )
+        )
+        pts.append(
+            Point(
+                "q2",
+                f"{task} lago",
+                {"task": task, "method": "lago"},
+                _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg"))),
+            )
+        )
+        pts.append(
+            Point(
+                "q2",
+                f"{task} lago no-refiner",
+                {"task": task, "method": "lago_no_refiner"},
+                _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg")), refiner="off"),
+            )
+        )
     return pts
 
 
@@ -106,17 +137,30 @@ def q3_points(s: StudySettings) -> list[Point]:
     pts = []
     for task in s.tasks:
         for planner in ("none", "local", "goal"):
-            pts.append(Point("q3", f"{task} {planner}", {"task": task, "planner": planner},
-                             _spec(s, task=task, checkpoint=str(checkpoint_path(s, task, "la_cfg")), planner=planner,
-                                   obstacles=True)))
+            pts.append(
+                Point(
+                    "q3",
+                    f"{task} {planner}",
+                    {"task": task, "planner": planner},
+                    _spec(
+                        s,
+                        task=task,
+                        checkpoint=str(checkpoint_path(s, task, "la_cfg")),
+                        planner=planner,
+                        obstacles=True,
+                    ),
+                )
+            )
     return pts
 
 
 #: the long-range study's rows: (label, planner, hand-back rule, planner parameters)
-LONG_ROWS = (("keyboard none", "none", "–", {}),
-             ("keyboard goal", "goal", "d_th", {}),
-             # the policy takes over from rest above ĝ instead of mid-approach (TriggerParams.finish_plan)
-             ("keyboard goal at-rest", "goal", "at rest", {"finish_plan": True}))
+LONG_ROWS = (
+    ("keyboard none", "none", "–", {}),
+    ("keyboard goal", "goal", "d_th", {}),
+    # the policy takes over from rest above ĝ instead of mid-approach (TriggerParams.finish_plan)
+    ("keyboard goal at-rest", "goal", "at rest", {"finish_plan": True}),
+)
 
 
 def long_points(s: StudySettings) -> list[Point]:
@@ -125,14 +169,23 @@ def long_points(s: StudySettings) -> list[Point]:
     ck = str(checkpoint_path(s, "pick_place", "la_cfg", demos="keyboard"))
     pts = []
     for label, planner, handback, params in LONG_ROWS:
-        spec = _spec(s, task="pick_place", checkpoint=ck, planner=planner,
-                     extra_params={"planner": dict(params)} if params else {})
+        spec = _spec(
+            s,
+            task="pick_place",
+            checkpoint=ck,
+            planner=planner,
+            extra_params={"planner": dict(params)} if params else {},
+        )
         pts.append(Point("long", label, {"planner": planner, "handback": handback}, spec))
     return pts
 
 
-POINTS: dict[str, Callable[[StudySettings], list[Point]]] = {"q1": q1_points, "q2": q2_points, "q3": q3_points,
-                                                            "long": long_points}
+POINTS: dict[str, Callable[[StudySettings], list[Point]]] = {
+    "q1": q1_points,
+    "q2": q2_points,
+    "q3": q3_points,
+    "long": long_points,
+}
 
 
 def eval_command(spec: EvalSpec) -> str:
@@ -142,9 +195,28 @@ def eval_command(spec: EvalSpec) -> str:
         ck = ck.resolve().relative_to(ROOT)
     except ValueError:
         pass
-    args = ["lago", "eval", "--task", spec.task, "--checkpoint", str(ck), "--planner", spec.planner,
-            "--refiner", spec.refiner, "--clock", spec.clock, "--delay", str(spec.delay), "--shift", str(spec.shift),
-            "--episodes", str(spec.episodes), "--seed", str(spec.seed)]
+    args = [
+        "lago",
+        "eval",
+        "--task",
+        spec.task,
+        "--checkpoint",
+        str(ck),
+        "--planner",
+        spec.planner,
+        "--refiner",
+        spec.refiner,
+        "--clock",
+        spec.clock,
+        "--delay",
+        str(spec.delay),
+        "--shift",
+        str(spec.shift),
+        "--episodes",
+        str(spec.episodes),
+        "--seed",
+        str(spec.seed),
+    ]
     if spec.obstacles:
         args.append("--obstacles")
     if spec.guidance != 1.0:
@@ -169,8 +241,13 @@ def checkpoint_id(path: str | Path) -> str:
     return h.hexdigest()[:16]
 
 
-def run_points(points: list[Point], runs_dir: Path = RUNS, rerun: bool = False,
-               progress: Callable[[str], None] = print, cached_only: bool = False) -> list[Point]:
+def run_points(
+    points: list[Point],
+    runs_dir: Path = RUNS,
+    rerun: bool = False,
+    progress: Callable[[str], None] = print,
+    cached_only: bool = False,
+) -> list[Point]:
     """Evaluate every point whose checkpoint exists (cached by command); fill ``result``.
 
     ``cached_only``: load cached points and run nothing (for rewriting reports)."""
@@ -206,8 +283,10 @@ def run_points(points: list[Point], runs_dir: Path = RUNS, rerun: bool = False,
         saved = json.loads(summary.read_text()) if summary.exists() else {"aggregate": agg}
         saved.update(command=cmd, wall_s=pt.wall_s, checkpoint_id=ck_id)
         summary.write_text(json.dumps(saved, indent=1, default=_json_default))
-        progress(f"    sr {agg['sr']:.2f} con {_fmt(agg['con'])} isj {_fmt(agg['isj'])} "
-                 f"collisions {agg['collisions']:.0f} ({pt.wall_s:.0f} s)")
+        progress(
+            f"    sr {agg['sr']:.2f} con {_fmt(agg['con'])} isj {_fmt(agg['isj'])} "
+            f"collisions {agg['collisions']:.0f} ({pt.wall_s:.0f} s)"
+        )
     return points
 
 
@@ -255,11 +334,15 @@ def _header(study: str, title: str, points: list[Point], cli: str) -> list[str]:
     lines = [f"# {title}", "", "Produced by:", "", "```", cli, "```", ""]
     if ran:
         eps = sorted({int(p.result["episodes"]) for p in ran})
-        lines.append(f"Rollouts per point: {', '.join(map(str, eps))}; stepped clock; seeds from {points[0].spec.seed}. "
-                     f"Wall time of the points run: {sum(p.wall_s for p in ran) / 60:.1f} min.")
+        lines.append(
+            f"Rollouts per point: {', '.join(map(str, eps))}; stepped clock; seeds from {points[0].spec.seed}. "
+            f"Wall time of the points run: {sum(p.wall_s for p in ran) / 60:.1f} min."
+        )
         lines.append("")
-    lines.append("Each point is one `lago eval` through the multi-process stack; its command is in the table "
-                 f"below and its plots are under `runs/studies/{study}/<point>/`.")
+    lines.append(
+        "Each point is one `lago eval` through the multi-process stack; its command is in the table "
+        f"below and its plots are under `runs/studies/{study}/<point>/`."
+    )
     lines.append("")
     return lines
 
@@ -274,21 +357,35 @@ def _commands(points: list[Point]) -> list[str]:
 
 def report_q1(points: list[Point], cli: str) -> str:
     lines = _header("q1", "Q1: robustness to shifted future-action conditions", points, cli)
-    lines += ["| variant | " + " | ".join(f"s={s} SR" for s in range(5)) + " | " + " | ".join(f"s={s} CON" for s in range(5)) + " |",
-              "|---|" + "---|" * 10]
+    lines += [
+        "| variant | "
+        + " | ".join(f"s={s} SR" for s in range(5))
+        + " | "
+        + " | ".join(f"s={s} CON" for s in range(5))
+        + " |",
+        "|---|" + "---|" * 10,
+    ]
     for v in ("sail", "cfg", "la_cfg"):
         row = [_r(_find(points, variant=v, shift=s), "sr") for s in range(5)]
         row += [_r(_find(points, variant=v, shift=s), "con") for s in range(5)]
         lines.append(f"| {v} | " + " | ".join(row) + " |")
-    lines += ["", f"Paper: {paper.Q1_CLAIM}", "", "CON is on normalized actions (the paper's convention is not stated).", ""]
+    lines += [
+        "",
+        f"Paper: {paper.Q1_CLAIM}",
+        "",
+        "CON is on normalized actions (the paper's convention is not stated).",
+        "",
+    ]
     return "\n".join(lines + _commands(points))
 
 
 def report_q2(points: list[Point], cli: str) -> str:
     lines = _header("q2", "Q2: smoothness, DP against LAGO (planner off)", points, cli)
-    lines += ["| task | method | SR | ATR s | CON | CON pos m | ISJ (100 Hz) | ISJ (10 Hz) | outcomes | paper SR | paper ATR "
-              "| paper CON | paper ISJ |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "| task | method | SR | ATR s | CON | CON pos m | ISJ (100 Hz) | ISJ (10 Hz) | outcomes | paper SR | paper ATR "
+        "| paper CON | paper ISJ |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for task in sorted({p.keys["task"] for p in points}, key=TASKS.index):
         for method in ("dp", "lago", "lago_no_refiner"):
             pt = _find(points, task=task, method=method)
@@ -299,28 +396,44 @@ def report_q2(points: list[Point], cli: str) -> str:
                 ref_cells = ["—"] * 4
             else:
                 ref_cells = [_fmt(ref[0], 2), _fmt(ref[1], 2), _fmt(ref[2], 4), _fmt(ref[3], 2)]
-            lines.append(f"| {task} | {method} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'con')} | "
-                         f"{_r(pt, 'con_pos_m')} | {_r(pt, 'isj')} | {_r(pt, 'isj_action')} | {_outcomes(pt)} | "
-                         + " | ".join(ref_cells) + " |")
-    lines += ["", "The paper's figures are from real robots (Table I); its units for CON and ISJ are not stated. "
-              "Ours: CON on normalized actions (each task's own action normalizer, so CON is comparable "
-              "between methods of one task, not between tasks), CON pos on the position dims in metres; "
-              "ISJ of the commanded end-effector position in m²/s⁵, at the 100 Hz control rate and, for "
-              "scale, of the executed actions at the 10 Hz action rate.", ""]
+            lines.append(
+                f"| {task} | {method} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'con')} | "
+                f"{_r(pt, 'con_pos_m')} | {_r(pt, 'isj')} | {_r(pt, 'isj_action')} | {_outcomes(pt)} | "
+                + " | ".join(ref_cells)
+                + " |"
+            )
+    lines += [
+        "",
+        "The paper's figures are from real robots (Table I); its units for CON and ISJ are not stated. "
+        "Ours: CON on normalized actions (each task's own action normalizer, so CON is comparable "
+        "between methods of one task, not between tasks), CON pos on the position dims in metres; "
+        "ISJ of the commanded end-effector position in m²/s⁵, at the 100 Hz control rate and, for "
+        "scale, of the executed actions at the 10 Hz action rate.",
+        "",
+    ]
     return "\n".join(lines + _commands(points))
 
 
 def report_q3(points: list[Point], cli: str) -> str:
     lines = _header("q3", "Q3: unseen obstacles", points, cli)
-    lines += ["| task | planner | SR | collisions (contact onsets, total) | outcomes | paper SR |", "|---|---|---|---|---|---|"]
+    lines += [
+        "| task | planner | SR | collisions (contact onsets, total) | outcomes | paper SR |",
+        "|---|---|---|---|---|---|",
+    ]
     for task in sorted({p.keys["task"] for p in points}, key=TASKS.index):
         for planner in ("none", "local", "goal"):
             pt = _find(points, task=task, planner=planner)
             ref = paper.TABLE_II.get(task, {}).get(planner)
-            lines.append(f"| {task} | {planner} | {_r(pt, 'sr')} | {_r(pt, 'collisions')} | {_outcomes(pt)} | "
-                         f"{_fmt(ref, 2) if ref is not None else '—'} |")
-    lines += ["", "Paper: Table II (real robot; no pick-and-place column). `none` = No-Avoid, `local` = Local, "
-              "`goal` = Goal-Directed.", ""]
+            lines.append(
+                f"| {task} | {planner} | {_r(pt, 'sr')} | {_r(pt, 'collisions')} | {_outcomes(pt)} | "
+                f"{_fmt(ref, 2) if ref is not None else '—'} |"
+            )
+    lines += [
+        "",
+        "Paper: Table II (real robot; no pick-and-place column). `none` = No-Avoid, `local` = Local, "
+        "`goal` = Goal-Directed.",
+        "",
+    ]
     return "\n".join(lines + _commands(points))
 
 
@@ -330,9 +443,11 @@ def episode_paths(pt: Point | None, successes_only: bool = True) -> list[np.ndar
 
     if pt is None or pt.run_dir is None or not (pt.run_dir / "episodes").is_dir():
         return []
-    return [np.asarray(log.ee_pos, dtype=np.float64) for log, summ in load_run(pt.run_dir / "episodes")
-            if log.ee_pos is not None and len(log.ee_pos) > 1
-            and (not successes_only or summ.get("outcome") == "success")]
+    return [
+        np.asarray(log.ee_pos, dtype=np.float64)
+        for log, summ in load_run(pt.run_dir / "episodes")
+        if log.ee_pos is not None and len(log.ee_pos) > 1 and (not successes_only or summ.get("outcome") == "success")
+    ]
 
 
 def path_figures(pt: Point | None) -> dict:
@@ -342,26 +457,39 @@ def path_figures(pt: Point | None) -> dict:
     shapes = [path_shape(p) for p in episode_paths(pt)]
     if not shapes:
         return {"n": 0, "length_m": None, "aligned_frac": None}
-    return {"n": len(shapes), "length_m": float(np.mean([s["length_m"] for s in shapes])),
-            "aligned_frac": float(np.nanmean([s["aligned_frac"] for s in shapes]))}
+    return {
+        "n": len(shapes),
+        "length_m": float(np.mean([s["length_m"] for s in shapes])),
+        "aligned_frac": float(np.nanmean([s["aligned_frac"] for s in shapes])),
+    }
 
 
 def report_long(points: list[Point], cli: str) -> str:
     lines = _header("long", "Long-range motion: keyboard demonstrations, with and without goal planning", points, cli)
-    lines += ["| planner | hand-back | SR | outcomes | ATR s | ISJ | path length m | axis-aligned share of the path |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "| planner | hand-back | SR | outcomes | ATR s | ISJ | path length m | axis-aligned share of the path |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for _, planner, handback, _ in LONG_ROWS:
         pt = _find(points, planner=planner, handback=handback)
         f = path_figures(pt)
-        lines.append(f"| {planner} | {handback} | {_r(pt, 'sr')} | {_outcomes(pt)} | {_r(pt, 'atr_s')} | "
-                     f"{_r(pt, 'isj')} | {_fmt(f['length_m'])} | {_fmt(f['aligned_frac'])} |")
-    lines += ["", "Hand-back: `d_th`, the paper's rule (the policy takes over as soon as ĝ is within d_th "
-              "with a free line of sight, mid-approach); `at rest`, the plan keeps the hand until it has "
-              "come to rest above ĝ (`--param planner.finish_plan=true`).",
-              "", "Path figures are means over the successful episodes (`lago.eval.metrics.path_shape`: 0.1 s "
-              "displacements of the executed end effector, pauses under 5 mm left out; a displacement is "
-              "axis-aligned when one axis carries ≥ 95 % of it). `long_paths.png` overlays the paths.",
-              "", f"Paper: {paper.LONG_RANGE_CLAIM}", ""]
+        lines.append(
+            f"| {planner} | {handback} | {_r(pt, 'sr')} | {_outcomes(pt)} | {_r(pt, 'atr_s')} | "
+            f"{_r(pt, 'isj')} | {_fmt(f['length_m'])} | {_fmt(f['aligned_frac'])} |"
+        )
+    lines += [
+        "",
+        "Hand-back: `d_th`, the paper's rule (the policy takes over as soon as ĝ is within d_th "
+        "with a free line of sight, mid-approach); `at rest`, the plan keeps the hand until it has "
+        "come to rest above ĝ (`--param planner.finish_plan=true`).",
+        "",
+        "Path figures are means over the successful episodes (`lago.eval.metrics.path_shape`: 0.1 s "
+        "displacements of the executed end effector, pauses under 5 mm left out; a displacement is "
+        "axis-aligned when one axis carries ≥ 95 % of it). `long_paths.png` overlays the paths.",
+        "",
+        f"Paper: {paper.LONG_RANGE_CLAIM}",
+        "",
+    ]
     return "\n".join(lines + _commands(points))
 
 
@@ -435,8 +563,14 @@ def plot(study: str, points: list[Point], path: Path) -> bool:
             if key == "isj":
                 ax.set_yscale("log")
             ax.grid(alpha=0.3, axis="y")
-    fig.suptitle({"q1": "Q1: shifted future-action conditions", "q2": "Q2: smoothness (planner off)",
-                  "q3": "Q3: unseen obstacles", "long": "Long range (keyboard demonstrations)"}[study])
+    fig.suptitle(
+        {
+            "q1": "Q1: shifted future-action conditions",
+            "q2": "Q2: smoothness (planner off)",
+            "q3": "Q3: unseen obstacles",
+            "long": "Long range (keyboard demonstrations)",
+        }[study]
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -454,7 +588,16 @@ def write_report(study: str, points: list[Point], cli: str, out_dir: Path = REPO
         text += "\n![paths](long_paths.png)\n"
     path = out_dir / f"{study}.md"
     path.write_text(text)
-    data = [{"label": p.label, "keys": p.keys, "command": eval_command(p.spec), "result": p.result, "note": p.note,
-             "wall_s": p.wall_s} for p in points]
+    data = [
+        {
+            "label": p.label,
+            "keys": p.keys,
+            "command": eval_command(p.spec),
+            "result": p.result,
+            "note": p.note,
+            "wall_s": p.wall_s,
+        }
+        for p in points
+    ]
     (out_dir / f"{study}.json").write_text(json.dumps(data, indent=1, default=_json_default))
     return path

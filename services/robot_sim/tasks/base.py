@@ -86,8 +86,12 @@ class Obstacle:
     size: np.ndarray
 
     def as_dict(self) -> dict:
-        return {"kind": self.kind, "pos": [float(v) for v in self.pos],
-                "quat": [float(v) for v in self.quat], "size": [float(v) for v in self.size]}
+        return {
+            "kind": self.kind,
+            "pos": [float(v) for v in self.pos],
+            "quat": [float(v) for v in self.quat],
+            "size": [float(v) for v in self.size],
+        }
 
 
 class Task:
@@ -126,8 +130,10 @@ class Task:
         if self.use_obstacles:
             for i in range(MAX_OBSTACLES):
                 size = PILLAR_SIZE if i == 0 else BLOCK_SIZE
-                obst += (f'<body name="obstacle{i}" pos="0 0 -1"><geom name="obstacle{i}" type="box" '
-                         f'size="{size[0]} {size[1]} {size[2]}" rgba=".85 .2 .2 1" contype="1" conaffinity="1"/></body>')
+                obst += (
+                    f'<body name="obstacle{i}" pos="0 0 -1"><geom name="obstacle{i}" type="box" '
+                    f'size="{size[0]} {size[1]} {size[2]}" rgba=".85 .2 .2 1" contype="1" conaffinity="1"/></body>'
+                )
         cam0 = lookat_xyaxes([1.15, -0.55, 0.65], [0.5, 0.0, 0.05])
         cam1 = lookat_xyaxes([1.15, 0.55, 0.65], [0.5, 0.0, 0.05])
         return f"""
@@ -158,15 +164,16 @@ class Task:
         """Attach to the compiled model (look up ids once)."""
         self.m, self.d = model, data
         self.obstacle_geoms = np.array(
-            [model.geom(f"obstacle{i}").id for i in range(MAX_OBSTACLES)] if self.use_obstacles else [], dtype=int)
+            [model.geom(f"obstacle{i}").id for i in range(MAX_OBSTACLES)] if self.use_obstacles else [], dtype=int
+        )
 
     # ------------------------------------------------------------------ object poses
     def set_free(self, joint: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
         j = self.m.joint(joint).id
         a, v = self.m.jnt_qposadr[j], self.m.jnt_dofadr[j]
-        self.d.qpos[a:a + 3] = pos
-        self.d.qpos[a + 3:a + 7] = quat
-        self.d.qvel[v:v + 6] = 0.0
+        self.d.qpos[a : a + 3] = pos
+        self.d.qpos[a + 3 : a + 7] = quat
+        self.d.qvel[v : v + 6] = 0.0
 
     def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
         b = self.m.body(body).id

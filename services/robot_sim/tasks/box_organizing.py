@@ -27,8 +27,14 @@ REGION_HI = (0.64, 0.26)
 class BoxOrganizing(Task):
     name = "box_organizing"
     time_limit = 40.0
-    task_keys = [("red_pos", 3), ("red_rot6d", 6), ("blue_pos", 3), ("blue_rot6d", 6),
-                 ("slot1_pos", 3), ("slot2_pos", 3)]
+    task_keys = [
+        ("red_pos", 3),
+        ("red_rot6d", 6),
+        ("blue_pos", 3),
+        ("blue_rot6d", 6),
+        ("slot1_pos", 3),
+        ("slot2_pos", 3),
+    ]
 
     def objects_xml(self) -> str:
         h = BOX_HALF
@@ -44,15 +50,19 @@ class BoxOrganizing(Task):
         )
         boxes = ""
         for name, rgba in (("red", ".9 .2 .2 1"), ("blue", ".2 .4 .9 1")):
-            boxes += (f'<body name="{name}" pos="0.5 0 {h}"><freejoint name="{name}"/>'
-                      f'<geom name="{name}" type="box" size="{h} {h} {h}" mass="0.08" rgba="{rgba}" '
-                      'friction="1.5 0.02 0.002" condim="4"/></body>')
+            boxes += (
+                f'<body name="{name}" pos="0.5 0 {h}"><freejoint name="{name}"/>'
+                f'<geom name="{name}" type="box" size="{h} {h} {h}" mass="0.08" rgba="{rgba}" '
+                'friction="1.5 0.02 0.002" condim="4"/></body>'
+            )
         return boxes + f'<body name="tray" pos="0.5 0.2 0">{tray}</body>'
 
     def bind(self, model, data) -> None:
         super().bind(model, data)
         self._box_geoms = {model.geom("red").id, model.geom("blue").id}
-        self._finger_geoms = {model.geom(n).id for n in ("finger_l_pad", "finger_r_pad", "finger_l_bar", "finger_r_bar")}
+        self._finger_geoms = {
+            model.geom(n).id for n in ("finger_l_pad", "finger_r_pad", "finger_l_bar", "finger_r_bar")
+        }
 
     def reset_objects(self, rng: np.random.Generator) -> None:
         for _ in range(500):
@@ -67,7 +77,10 @@ class BoxOrganizing(Task):
             if ok and np.linalg.norm(red - blue) > 0.09 and np.linalg.norm(mid - tray) > 0.24:
                 break
         self.tray_xy, self.tray_yaw = tray, tray_yaw
-        self.yaws = {"red": float(rng.uniform(-np.pi / 4, np.pi / 4)), "blue": float(rng.uniform(-np.pi / 4, np.pi / 4))}
+        self.yaws = {
+            "red": float(rng.uniform(-np.pi / 4, np.pi / 4)),
+            "blue": float(rng.uniform(-np.pi / 4, np.pi / 4)),
+        }
         self.set_free("red", [red[0], red[1], BOX_HALF], yaw_quat(self.yaws["red"]))
         self.set_free("blue", [blue[0], blue[1], BOX_HALF], yaw_quat(self.yaws["blue"]))
         self.set_static("tray", [tray[0], tray[1], 0.0], yaw_quat(tray_yaw))
@@ -96,7 +109,7 @@ class BoxOrganizing(Task):
 
     def failed(self) -> bool:
         # Blue in the tray before red breaks the order for good.
-        return "blue" in self._entered and self._entered.get("red", 10 ** 9) > self._entered["blue"]
+        return "blue" in self._entered and self._entered.get("red", 10**9) > self._entered["blue"]
 
     def carry_path(self):
         a, _ = self.body_pose("red")
@@ -117,7 +130,8 @@ class BoxOrganizing(Task):
     def _touching(self) -> bool:
         for c in self.d.contact[: self.d.ncon]:
             if (c.geom1 in self._box_geoms and c.geom2 in self._finger_geoms) or (
-                    c.geom2 in self._box_geoms and c.geom1 in self._finger_geoms):
+                c.geom2 in self._box_geoms and c.geom1 in self._finger_geoms
+            ):
                 return True
         return False
 
@@ -131,5 +145,7 @@ class BoxOrganizing(Task):
 
         s1, s2 = self.slots()
         z = TRAY_BASE + BOX_HALF + 0.006
-        return [Job(body="red", grasp_dz=0.004, place=np.array([s1[0], s1[1], z])),
-                Job(body="blue", grasp_dz=0.004, place=np.array([s2[0], s2[1], z]))]
+        return [
+            Job(body="red", grasp_dz=0.004, place=np.array([s1[0], s1[1], z])),
+            Job(body="blue", grasp_dz=0.004, place=np.array([s2[0], s2[1], z])),
+        ]

@@ -43,21 +43,28 @@ class CupTransfer(Task):
             walls.append(
                 f'<geom type="box" size="{WALL_HALF_T} {half_w:.5f} {WALL_HALF_H}" '
                 f'pos="{WALL_R * np.cos(th):.5f} {WALL_R * np.sin(th):.5f} {BASE_H + WALL_HALF_H}" '
-                f'quat="{q[0]:.6f} 0 0 {q[3]:.6f}" mass="0.008" rgba=".95 .95 .9 1" friction="1.5 0.02 0.002" condim="4"/>')
+                f'quat="{q[0]:.6f} 0 0 {q[3]:.6f}" mass="0.008" rgba=".95 .95 .9 1" friction="1.5 0.02 0.002" condim="4"/>'
+            )
         tea = []
         self._tea_local = []
         for i in range(N_TEA):
             layer, k = divmod(i, 5)
             th = 2 * np.pi * k / 5 + layer * np.pi / 5
             r = 0.0125
-            tea.append(f'<body name="tea{i}" pos="0 0 0"><freejoint name="tea{i}"/>'
-                       f'<geom type="sphere" size="{TEA_R}" mass="0.003" rgba=".6 .35 .1 1" friction="0.6 0.01 0.001"/></body>')
-            self._tea_local.append([r * np.cos(th), r * np.sin(th), BASE_H + TEA_R + 0.001 + layer * (2 * TEA_R + 0.002)])
+            tea.append(
+                f'<body name="tea{i}" pos="0 0 0"><freejoint name="tea{i}"/>'
+                f'<geom type="sphere" size="{TEA_R}" mass="0.003" rgba=".6 .35 .1 1" friction="0.6 0.01 0.001"/></body>'
+            )
+            self._tea_local.append(
+                [r * np.cos(th), r * np.sin(th), BASE_H + TEA_R + 0.001 + layer * (2 * TEA_R + 0.002)]
+            )
         return (
             '<body name="cup" pos="0.5 0 0"><freejoint name="cup"/>'
             f'<geom name="cup_base" type="cylinder" size="{WALL_R + WALL_HALF_T} {BASE_H / 2}" pos="0 0 {BASE_H / 2}" '
             'mass="0.03" rgba=".95 .95 .9 1"/>'
-            + "".join(walls) + "</body>" + "".join(tea)
+            + "".join(walls)
+            + "</body>"
+            + "".join(tea)
             + f'<body name="coaster" pos="0.5 0.2 0"><geom type="cylinder" size="{COASTER_R} 0.001" pos="0 0 0.001" '
             'rgba=".5 .3 .7 1" contype="0" conaffinity="0"/></body>'
         )
@@ -66,7 +73,9 @@ class CupTransfer(Task):
         super().bind(model, data)
         cup = model.body("cup").id
         self._cup_geoms = {g for g in range(model.ngeom) if model.geom_bodyid[g] == cup}
-        self._finger_geoms = {model.geom(n).id for n in ("finger_l_pad", "finger_r_pad", "finger_l_bar", "finger_r_bar")}
+        self._finger_geoms = {
+            model.geom(n).id for n in ("finger_l_pad", "finger_r_pad", "finger_l_bar", "finger_r_bar")
+        }
 
     def reset_objects(self, rng: np.random.Generator) -> None:
         cup, coaster = sample_pair(rng, REGION_LO, REGION_HI, 0.22, 0.38)
@@ -112,7 +121,8 @@ class CupTransfer(Task):
     def _touching(self) -> bool:
         for c in self.d.contact[: self.d.ncon]:
             if (c.geom1 in self._cup_geoms and c.geom2 in self._finger_geoms) or (
-                    c.geom2 in self._cup_geoms and c.geom1 in self._finger_geoms):
+                c.geom2 in self._cup_geoms and c.geom1 in self._finger_geoms
+            ):
                 return True
         return False
 
@@ -125,6 +135,17 @@ class CupTransfer(Task):
     def expert_jobs(self) -> list:
         from services.robot_sim.expert import Job
 
-        return [Job(body="cup", grasp_dz=0.062, place=np.array([self.coaster_xy[0], self.coaster_xy[1], 0.004]),
-                    sym=np.pi / 6, lift=(0.13, 0.17), pre_place=0.03, carry_speed=0.7, descend_speed=0.4,
-                    max_accel=0.6, arc=(0.02, 0.07))]
+        return [
+            Job(
+                body="cup",
+                grasp_dz=0.062,
+                place=np.array([self.coaster_xy[0], self.coaster_xy[1], 0.004]),
+                sym=np.pi / 6,
+                lift=(0.13, 0.17),
+                pre_place=0.03,
+                carry_speed=0.7,
+                descend_speed=0.4,
+                max_accel=0.6,
+                arc=(0.02, 0.07),
+            )
+        ]

@@ -66,11 +66,22 @@ class PegInsertion(Task):
     def success(self) -> bool:
         p, R = self.body_pose("peg")
         bottom = p - PEG_HALF * R[:, 2]
-        inside = np.all(np.abs(bottom[:2] - self.hole_xy) < HOLE_HALF) and np.all(np.abs(p[:2] - self.hole_xy) < HOLE_HALF)
+        inside = np.all(np.abs(bottom[:2] - self.hole_xy) < HOLE_HALF) and np.all(
+            np.abs(p[:2] - self.hole_xy) < HOLE_HALF
+        )
         return bool(inside and bottom[2] < SOCKET_H - 0.02)
 
     def expert_jobs(self) -> list:
         from services.robot_sim.expert import Job
 
-        return [Job(body="peg", grasp_dz=0.025, place=np.array([self.hole_xy[0], self.hole_xy[1], PEG_HALF + 0.002]),
-                    sym=None, lift=(0.13, 0.17), pre_place=0.05, descend_speed=0.35)]
+        return [
+            Job(
+                body="peg",
+                grasp_dz=0.025,
+                place=np.array([self.hole_xy[0], self.hole_xy[1], PEG_HALF + 0.002]),
+                sym=None,
+                lift=(0.13, 0.17),
+                pre_place=0.05,
+                descend_speed=0.35,
+            )
+        ]

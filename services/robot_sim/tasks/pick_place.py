@@ -67,5 +67,4 @@ class PickPlace(Task):
     def expert_jobs(self) -> list:
         from services.robot_sim.expert import Job
 
-        return [Job(body="cube", grasp_dz=0.004,
-                    place=np.array([self.pad_xy[0], self.pad_xy[1], CUBE_HALF + 0.006]))]
+        return [Job(body="cube", grasp_dz=0.004, place=np.array([self.pad_xy[0], self.pad_xy[1], CUBE_HALF + 0.006]))]
