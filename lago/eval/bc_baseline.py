@@ -154,7 +154,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--hidden", type=int, default=RegressorConfig.hidden)
     p.add_argument("--lr", type=float, default=RegressorConfig.lr)
     p.add_argument("--norm", choices=NORM_MODES, default=RegressorConfig.norm, help="normalization mode")
-    p.add_argument("--obs-features", choices=OBS_FEATURES, default=RegressorConfig.obs_features)
+    p.add_argument(
+        "--obs-features",
+        choices=OBS_FEATURES,
+        default=RegressorConfig.obs_features,
+        help="observation features (lago train --help)",
+    )
     p.add_argument(
         "--train-episodes",
         type=int,

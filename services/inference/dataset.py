@@ -50,7 +50,7 @@ RANGE_EPS = 1e-4
 NORM_MODES = ("limits", "rot_identity")
 # rot6d entries of the 10-D action [pos(3), rot6d(6), gripper(1)]
 ACTION_ROT_DIMS = tuple(range(3, 9))
-OBS_FEATURES = ("absolute", "relative")
+OBS_FEATURES = ("absolute", "relative", "pairwise")
 
 
 def _task_position(name: str, n: int) -> bool:
@@ -64,30 +64,40 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     ``absolute``: unchanged. ``relative``: every task position (``<name>_pos`` after the
     end-effector prefix) minus the end-effector position is appended, so the error the policy has
     to close (object - hand, target - hand) is an input rather than a difference the network must
-    form between two separately normalized coordinates.
+    form between two separately normalized coordinates. ``pairwise``: ``relative``, then each
+    task position minus each earlier one (the target - object error of a place or an
+    insertion: tasks list objects before their targets).
     """
     if mode == "absolute":
         return obs
-    if mode != "relative":
+    if mode not in OBS_FEATURES:
         raise ValueError(f"obs_features: expected one of {OBS_FEATURES}, got {mode!r}")
     width = sum(int(n) for _, n in obs_keys)
     if width != obs.shape[-1]:
         raise ValueError(f"obs: {obs.shape[-1]} components, but obs_keys describe {width}")
     ee = obs[..., 0:3]
-    extra, i = [], 0
+    starts, i = [], 0
     for name, n in obs_keys:
         n = int(n)
         if _task_position(str(name), n):
-            extra.append(obs[..., i : i + 3] - ee)
+            starts.append(i)
         i += n
+    pos = [obs[..., j : j + 3] for j in starts]
+    extra = [p - ee for p in pos]
+    if mode == "pairwise":
+        extra += [pos[b] - pos[a] for a in range(len(pos)) for b in range(a + 1, len(pos))]
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
 
 
 def derived_obs_keys(obs_keys, mode: str = "absolute") -> list[tuple[str, int]]:
-    """The layout of :func:`derive_obs`'s output: ``obs_keys`` then ``<name>_rel`` per appended position."""
+    """The layout of :func:`derive_obs`'s output: ``obs_keys``, then ``<name>_rel`` per task
+    position, then (``pairwise``) ``<later>-<earlier>`` per pair of them."""
     keys = [(str(k), int(n)) for k, n in obs_keys]
-    if mode == "relative":
-        keys += [(f"{k}_rel", 3) for k, n in keys if _task_position(k, n)]
+    task = [k for k, n in keys if _task_position(k, n)]
+    if mode in ("relative", "pairwise"):
+        keys += [(f"{k}_rel", 3) for k in task]
+    if mode == "pairwise":
+        keys += [(f"{task[b]}-{task[a]}", 3) for a in range(len(task)) for b in range(a + 1, len(task))]
     return keys
 
 

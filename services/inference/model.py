@@ -71,7 +71,7 @@ class ModelConfig:
     image_keypoints: int = 32
     image_feature_dim: int = 64
     # Observation features (services.inference.dataset.derive_obs): "relative" appends task
-    # positions relative to the hand; obs_dim is then the derived width and obs_keys the layout
+    # positions relative to the hand, "pairwise" also target - object; obs_dim is then the derived width and obs_keys the layout
     # of the observation the robot sends.
     obs_features: str = "absolute"
     obs_keys: tuple = ()

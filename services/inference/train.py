@@ -408,7 +408,8 @@ def main(argv: list[str] | None = None) -> int:
         "--obs-features",
         choices=OBS_FEATURES,
         default=TrainConfig.obs_features,
-        help="absolute (as the robot sends them) or relative (task positions minus the hand appended)",
+        help="absolute (as the robot sends them), relative (task positions minus the hand appended) or "
+        "pairwise (relative, plus each task position minus each earlier one: target - object)",
     )
     p.add_argument(
         "--train-episodes", type=int, default=None, help="train on the first N demonstrations only (default: all)"

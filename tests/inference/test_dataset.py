@@ -185,3 +185,16 @@ def test_relative_features_append_task_positions_minus_the_hand(ds_path, raw):
         derive_obs(raw["obs"], keys, "polar")
     with pytest.raises(ValueError, match="obs_keys describe"):
         derive_obs(raw["obs"][:, :-1], keys, "relative")
+
+
+def test_pairwise_features_append_target_minus_object():
+    from services.inference.dataset import derive_obs, derived_obs_keys
+
+    keys = [("ee_pos", 3), ("ee_rot6d", 6), ("gripper", 1), ("peg_pos", 3), ("peg_rot6d", 6), ("hole_pos", 3)]
+    obs = np.random.default_rng(0).normal(size=(4, 22)).astype(np.float32)
+    o = derive_obs(obs, keys, "pairwise")
+    names = [k for k, _ in derived_obs_keys(keys, "pairwise")]
+    assert names[-3:] == ["peg_pos_rel", "hole_pos_rel", "hole_pos-peg_pos"]
+    assert o.shape == (4, 22 + 9) == (4, sum(n for _, n in derived_obs_keys(keys, "pairwise")))
+    np.testing.assert_array_equal(o[:, :28], derive_obs(obs, keys, "relative"))
+    np.testing.assert_allclose(o[:, 28:], obs[:, 19:22] - obs[:, 10:13], atol=1e-6)
