@@ -55,6 +55,10 @@ class Job:
     descend_speed: float = 0.45  # scale on speed for the final descents
     max_accel: float = 1.0  # m/s^2 peak acceleration of a carry segment
     arc: tuple[float, float] = (0.02, 0.08)  # lateral bulge of the carry path, m
+    # how far above its release point the carried body first meets the support (a socket's
+    # walls): perturbed collection keeps the noise off from NOISE_CLEARANCE above that, because
+    # a push down onto a socket's top jams the body and it slides up in the fingers
+    contact_above_place: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -353,7 +357,7 @@ class Expert:
                 [pp[0], pp[1], pp[2] + job.pre_place],
                 speed=job.descend_speed,
                 max_accel=job.max_accel,
-                quiet_below=pp[2] + NOISE_CLEARANCE,
+                quiet_below=pp[2] + job.contact_above_place + NOISE_CLEARANCE,
             )
             self._move(pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True)
             self._pause(1, 2, quiet=True)

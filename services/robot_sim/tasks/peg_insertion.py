@@ -83,5 +83,6 @@ class PegInsertion(Task):
                 lift=(0.13, 0.17),
                 pre_place=0.05,
                 descend_speed=0.35,
+                contact_above_place=SOCKET_H - 0.002,  # the peg's bottom at the socket's top
             )
         ]
