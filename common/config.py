@@ -96,8 +96,9 @@ class LimitsConfig(_Strict):
     workspace_hi: tuple[float, float, float] = (0.80, 0.45, 0.60)
     v_max: float = Field(0.6, gt=0)  # m/s per axis
     a_max: float = Field(3.0, gt=0)  # m/s^2 per axis
-    #: the deceleration the braking toward the workspace faces plans with (m/s^2, at most a_max):
-    #: an arm lags its commands, so it must be asked to stop sooner than a_max would allow
+    #: the deceleration the braking toward the workspace faces plans with (m/s^2; a value above
+    #: a_max acts as a_max, so a slow arm's lower a_max needs no change here): an arm lags its
+    #: commands, so it must be asked to stop sooner than a_max would allow
     a_face: float = Field(0.5, gt=0)
     #: the commands keep this far inside the box (m): the arm's path between commands is not
     #: straight, and no deceleration covers that; 6 mm is the smallest tried that held the

@@ -36,7 +36,7 @@ class ExecutorConfig:
     workspace_hi: tuple[float, float, float] = tuple(_LIMITS.workspace_hi)
     v_max: float = _LIMITS.v_max  # m/s per axis
     a_max: float = _LIMITS.a_max  # m/s^2 per axis
-    a_face: float = _LIMITS.a_face  # m/s^2 (<= a_max): the braking toward the workspace faces
+    a_face: float = _LIMITS.a_face  # m/s^2: the braking toward the workspace faces (above a_max: a_max)
     face_margin: float = _LIMITS.face_margin  # m: commands keep this far inside the box
     w_max: float = _LIMITS.w_max  # rad/s: the commanded orientation's turn rate
     usable_len: int | None = None  # a chunk with δ > usable_len is stale; default T_p - 1
@@ -84,8 +84,6 @@ class ExecutorConfig:
             raise ValueError(f"face_margin: must be finite and >= 0, got {self.face_margin!r}")
         if np.any(hi - lo <= 2.0 * self.face_margin):
             raise ValueError("face_margin: must leave a box (2 * margin < workspace_hi - workspace_lo)")
-        if self.a_face > self.a_max:
-            raise ValueError(f"a_face: must be <= a_max ({self.a_max}), got {self.a_face!r}")
         u = self.usable
         if not 0 <= u <= self.T_p - 1:
             raise ValueError(f"usable_len: must be in [0, T_p - 1 = {self.T_p - 1}], got {self.usable_len}")

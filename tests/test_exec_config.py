@@ -57,3 +57,19 @@ def test_from_stack_takes_overrides():
 def test_a_bad_value_is_refused_by_name(kw, field):
     with pytest.raises(ValueError, match=field):
         ExecutorConfig(**kw)
+
+
+def test_a_slow_arm_needs_no_face_deceleration_change():
+    """a_max below the default a_face is valid: the face braking then plans with a_max."""
+    import numpy as np
+
+    from common.exec_command import limit
+
+    cfg = ExecutorConfig.from_stack(TimingConfig(), LimitsConfig(a_max=0.3), mode="stepped")
+    assert cfg.a_max == 0.3 and cfg.a_face == LimitsConfig().a_face
+    lo, hi = np.zeros(3), np.ones(3)
+    p0, v0 = np.array([0.5, 0.5, 0.98]), np.array([0.0, 0.0, 0.105])
+    far = np.array([0.5, 0.5, 2.0])
+    _, v, _ = limit(p0, v0, far, far, 0.01, lo, hi, 0.6, cfg.a_max, cfg.a_face)
+    assert np.all(np.abs(v - v0) <= cfg.a_max * 0.01 + 1e-12)
+    assert v[2] * 0.01 + v[2] ** 2 / (2 * cfg.a_max) <= 0.02 + 1e-9  # can still stop at the face
