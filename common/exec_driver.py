@@ -109,8 +109,6 @@ class DriverGuard:
         self._counters = counters
         self._on_fault = on_fault
         self._budget_s = cfg.driver_budget_ms / 1e3
-        self._ws_lo = np.asarray(cfg.workspace_lo, dtype=np.float64)
-        self._ws_hi = np.asarray(cfg.workspace_hi, dtype=np.float64)
         self._budgeted = {"read_state", "command"} | (set() if simulated else {"advance"})
         self._call_s: dict[str, collections.deque] = {c: collections.deque(maxlen=1000) for c in DRIVER_CALLS}
         self._new_ms: dict[str, list[float]] = {c: [] for c in DRIVER_CALLS}
@@ -236,7 +234,7 @@ class DriverGuard:
         there is a robot that does not follow them; it is stopped like a driver fault."""
         cfg = self.cfg
         p = np.asarray(ee_pos, dtype=np.float64)
-        out = float(max(np.max(self._ws_lo - p), np.max(p - self._ws_hi)))
+        out = float(max(np.max(np.asarray(cfg.workspace_lo) - p), np.max(p - np.asarray(cfg.workspace_hi))))
         if out <= cfg.workspace_tolerance_m:
             self._outside_since = None
             return False
