@@ -112,11 +112,6 @@ class LimitsConfig(_Strict):
     #: under 0.08 m (reports/reliability.md); pressing against an obstacle reaches 0.3 m
     following_error_m: float = Field(0.15, gt=0)
     following_error_s: float = Field(0.1, gt=0)
-    #: workspace stop, a safety controller's zone limit: the measured end effector more than this
-    #: outside [workspace_lo, workspace_hi] for ``following_error_s`` stops and latches the robot.
-    #: The commands keep face_margin inside the box, so only a robot that does not follow them
-    #: gets there, and it is stopped well before the following-error bound (0.15 m) would act
-    workspace_tolerance_m: float = Field(0.01, gt=0)
 
 
 class WatchdogConfig(_Strict):

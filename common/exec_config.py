@@ -55,7 +55,6 @@ class ExecutorConfig:
     watchdog_abort_after: int = _WATCHDOG.abort_after  # consecutive over-budget ticks before "abort"
     following_error_m: float = _LIMITS.following_error_m  # measured vs commanded position bound, m
     following_error_s: float = _LIMITS.following_error_s  # ... held this long (s) before the stop
-    workspace_tolerance_m: float = _LIMITS.workspace_tolerance_m  # measured hand outside the box, m
 
     def __post_init__(self) -> None:
         ticks_per_step(self.dt, self.control_hz)  # raises ValueError naming dt / control_hz
@@ -77,16 +76,7 @@ class ExecutorConfig:
             raise ValueError(f"workspace_hi: must be 3 finite numbers, got {self.workspace_hi!r}")
         if np.any(hi <= lo):
             raise ValueError("workspace_hi: must be > workspace_lo on every axis")
-        for name in (
-            "v_max",
-            "a_max",
-            "a_face",
-            "w_max",
-            "action_abs_max",
-            "following_error_m",
-            "following_error_s",
-            "workspace_tolerance_m",
-        ):
+        for name in ("v_max", "a_max", "a_face", "w_max", "action_abs_max", "following_error_m", "following_error_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
@@ -136,7 +126,7 @@ class ExecutorConfig:
         kw = {name: getattr(timing, name) for name in _TIMING_KEYS}
         for name, value in dict(limits).items():
             if name in names:
-                kw[name] = tuple(float(x) for x in value) if isinstance(value, (list, tuple)) else float(value)
+                kw[name] = tuple(float(x) for x in value) if name.startswith("workspace") else float(value)
         if watchdog is not None:
             kw.update({ours: getattr(watchdog, theirs) for theirs, ours in _WATCHDOG_KEYS.items()})
         kw.update(overrides)

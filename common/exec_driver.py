@@ -124,8 +124,6 @@ class DriverGuard:
     def start_episode(self) -> None:
         self._follow_since: float | None = None  # clock time the following error went over its bound
         self._follow_max = 0.0
-        self._outside_since: float | None = None  # clock time the hand went past the tolerance
-        self._outside_max = 0.0
 
     # ------------------------------------------------------------------ calls and the watchdog
     def call(self, name: str, fn, *args):
@@ -224,33 +222,6 @@ class DriverGuard:
             f"following error: the end effector was {err:.3f} m from the command (up to "
             f"{self._follow_max:.3f} m), over the {cfg.following_error_m:g} m bound for "
             f"{now - self._follow_since:.2f} s",
-        )
-        return True
-
-    def outside_workspace(self, ee_pos) -> bool:
-        """The zone limit: True (and latched) once the measured end effector has been more than
-        ``workspace_tolerance_m`` outside the workspace box for ``following_error_s`` (the same
-        filter for a glitch in the measurement). The commands never leave the box, so a hand out
-        there is a robot that does not follow them; it is stopped like a driver fault."""
-        cfg = self.cfg
-        p = np.asarray(ee_pos, dtype=np.float64)
-        out = float(max(np.max(np.asarray(cfg.workspace_lo) - p), np.max(p - np.asarray(cfg.workspace_hi))))
-        if out <= cfg.workspace_tolerance_m:
-            self._outside_since = None
-            return False
-        now = self._clock.now()
-        if self._outside_since is None:
-            self._outside_since = now
-        self._outside_max = max(self._outside_max, out)
-        if now - self._outside_since < cfg.following_error_s:
-            return False
-        self._counters["workspace_stops"] += 1
-        self._on_fault(
-            "workspace",
-            "workspace",
-            f"workspace: the end effector was {out:.3f} m outside the workspace box (up to "
-            f"{self._outside_max:.3f} m), over the {cfg.workspace_tolerance_m:g} m tolerance for "
-            f"{now - self._outside_since:.2f} s",
         )
         return True
 

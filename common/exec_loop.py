@@ -190,7 +190,7 @@ class ControlLoop:
             # never command from it: the stop runs from the command stream alone
             self.latch("read_state", "nonfinite", f"read_state() returned a non-finite state: {describe(st)}")
             return None
-        if g.following_error(st.ee_pos, stream.cmd[0:3]) or g.outside_workspace(st.ee_pos):
+        if g.following_error(st.ee_pos, stream.cmd[0:3]):
             return None
         self.measured.update(st)
         flags = 0

@@ -79,7 +79,6 @@ COUNTER_NAMES = (
     "driver_over_budget",
     "driver_faults",
     "following_error_stops",
-    "workspace_stops",
 )
 
 
@@ -106,7 +105,7 @@ class DriverFault:
     """A latched driver fault: the call that failed, how, and where in the episode."""
 
     call: str  # one of DRIVER_CALLS, or an episode-API call reported by the shell ("reset", "done")
-    kind: str  # "raised" | "nonfinite" | "over_budget" | "following_error" | "workspace"
+    kind: str  # "raised" | "nonfinite" | "over_budget" | "following_error"
     reason: str  # one line for logs and the episode's end event; names the call
     episode: int
     tick: int  # the tick that was running

@@ -350,9 +350,7 @@ class FaultStatus(Message):
 
     latched: bool
     call: str | None = Field(None, max_length=32)  # the driver call that failed ("read_state", ...)
-    kind: str | None = Field(
-        None, max_length=32
-    )  # "raised", "nonfinite", "over_budget", "following_error", "workspace", "exited"
+    kind: str | None = Field(None, max_length=32)  # "raised", "nonfinite", "over_budget", "following_error", "exited"
     reason: str = Field("", max_length=300)
     episode: int = Field(-1, ge=-1, le=INT_MAX)  # the episode it happened in, -1 unknown
 

@@ -147,20 +147,3 @@ def test_measured_acceleration_is_low_passed():
     assert np.isclose(m.ee_acc[0], 0.2 * 10.0)
     m.update(state(vel=(0.1, 0, 0), grip=1.5))
     assert np.isclose(m.ee_acc[0], 0.8 * 2.0) and m.snapshot()[2] == 1.0
-
-
-def test_workspace_stop_latches_once_held_for_its_time():
-    g, mt, c, found = guard()  # box 0.25..0.80 x, 0.02..0.60 z; 0.01 m for 0.1 s
-    inside, near, out = np.array([0.5, 0.0, 0.3]), np.array([0.805, 0.0, 0.3]), np.array([0.5, 0.0, 0.63])
-    assert not g.outside_workspace(inside)
-    assert not g.outside_workspace(near)  # within the tolerance: never a stop
-    mt.advance(1.0)
-    assert not g.outside_workspace(near)
-    assert not g.outside_workspace(out)
-    mt.advance(0.05)
-    assert not g.outside_workspace(inside)  # back inside: the time starts again
-    assert not g.outside_workspace(out)
-    mt.advance(0.1)
-    assert g.outside_workspace(out)
-    assert c["workspace_stops"] == 1 and found[0][:2] == ("workspace", "workspace")
-    assert "0.030 m outside" in found[0][2]

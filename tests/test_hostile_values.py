@@ -339,38 +339,6 @@ def test_tracking_lag_under_the_bound_and_short_spikes_do_not_stop():
     assert ex.fault is None and ex.counters["chunks_accepted"] > 3
 
 
-class OffsetRobot(TrackerRobot):
-    """Follows its commands with a constant offset (a miscalibrated or sagging arm)."""
-
-    def __init__(self, offset):
-        super().__init__()
-        self.offset = np.asarray(offset, float)
-
-    def read_state(self) -> RobotState:
-        return RobotState(self.p + self.offset, self.r.copy(), self.v.copy(), self.g)
-
-
-def test_a_hand_past_the_workspace_face_is_braked_and_latched():
-    """3 cm ahead of its commands, under the following-error bound: the workspace stop acts once
-    the commands reach the face and the hand is past it by more than the tolerance."""
-    robot = OffsetRobot([0.0, 0.03, 0.0])
-    ex, cmds, times, t0 = _drive(robot, n=600)
-    f = ex.fault
-    assert f is not None and (f.call, f.kind) == ("workspace", "workspace")
-    assert ex.counters["workspace_stops"] == 1 and ex.counters["following_error_stops"] == 0
-    hi_y = ex.cfg.workspace_hi[1]
-    assert cmds[:, 1].max() <= hi_y - ex.cfg.face_margin + 1e-9  # the commands never left the box
-    # it fired only after the hand had been past the tolerance for following_error_s
-    past = (cmds[:-1, 1] + 0.03) > hi_y + ex.cfg.workspace_tolerance_m
-    log = ex.executed_log()
-    k = int(np.argmax((log["flags"] & FLAG_FAULT) != 0))
-    first = int(np.argmax(past)) + 1
-    assert past.any() and 0 < (k - first) * 0.01 <= ex.cfg.following_error_s + 0.02
-    # the executor starts from the measured pose, so the limits hold from there
-    check_limits(cmds, START + robot.offset, ex.cfg, times=times, t_start=t0)
-    assert ex.stopped
-
-
 def test_forged_orientation_flips_are_turned_at_the_rate_limit():
     """Chunks whose orientation flips at every step (what a forged stream can send): the commanded
     orientation turns at most w_max over the real time between commands."""
