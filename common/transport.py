@@ -247,8 +247,8 @@ class ChunkOrder:
             self._stamps = set()
 
     @staticmethod
-    def _confirmed(key: tuple[int, int], ep: int, last_id: int) -> bool:
-        return key[0] < ep or (key[0] == ep and (last_id < 0 or key[1] <= last_id))
+    def _confirmed(key: tuple[int, int], ep: int, last_id: int, lead: int = 0) -> bool:
+        return key[0] < ep or (key[0] == ep and (last_id < 0 or key[1] <= last_id + lead))
 
     def __call__(self, msg: Any) -> bool | Refusal:
         st = self._state() if self._state is not None else None
@@ -267,13 +267,16 @@ class ChunkOrder:
                 return _ID_AHEAD
         with self._lock:
             # the newest is forgotten once a state newer than it still does not confirm it (a
-            # state that merely lagged the chunk is not evidence), and only for a chunk it does
+            # state that merely lagged the chunk is not evidence), and only for a chunk that the
+            # state confirms. A real answer routinely arrives before the first state that shows
+            # its request (states come once a tick), so the chunk gets the ``id_lead`` slack: else
+            # a stream whose answers always beat the state would stay shut out
             if (
                 st is not None
                 and self._newest is not None
                 and getattr(st, "stamp_ns", 0) > self._newest_state
                 and not self._confirmed(self._newest, st.episode, last_id)
-                and self._confirmed(key, st.episode, last_id)
+                and self._confirmed(key, st.episode, last_id, self._id_lead)
             ):
                 self._newest, self._stamps = None, set()
                 self.resyncs += 1

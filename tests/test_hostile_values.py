@@ -208,6 +208,21 @@ def test_chunk_order_refuses_answers_to_nothing_asked_and_recovers():
     assert not f(chunk(rid=7, obs=9, stamp=5, episode=2))  # and older answers
 
 
+def test_chunk_order_forgets_a_forged_next_episode_when_answers_beat_the_state():
+    # states come once a tick and show a request only from the tick after it was issued, so a
+    # fast pipeline's answer arrives while the receiver's state still shows the request before
+    st = {"s": state(step=20, stamp=100, episode=2, last_request_id=6)}
+    f = ChunkOrder(15, state=lambda: st["s"])
+    assert f(chunk(rid=7, obs=20, stamp=1, episode=3))  # forged: the next episode, the live id
+    accepted = []
+    for k in range(1, 6):  # request 7 + k issued at step 20 + 5k, answered before the next state
+        st["s"] = state(step=20 + 5 * k, stamp=100 + k, episode=2, last_request_id=6 + k)
+        if f(chunk(rid=7 + k, obs=20 + 5 * k, stamp=1 + k, episode=2)):
+            accepted.append(k)
+    assert accepted and accepted[0] == 1 and f.resyncs == 1, accepted
+    assert accepted == [1, 2, 3, 4, 5]
+
+
 def test_executor_stream_position_bars_ids_not_issued():
     ex = Executor(TrackerRobot(), ExecutorConfig(mode="stepped"))
     ex.start_episode(4)
