@@ -23,6 +23,7 @@ Where each default lives, once (``tests/test_defaults.py`` fails on a second cop
 
 from __future__ import annotations
 
+import math
 import os
 import tomllib
 from pathlib import Path
@@ -106,6 +107,11 @@ class LimitsConfig(_Strict):
     face_margin: float = Field(0.006, ge=0)
     #: the commanded orientation turns at most this fast (rad/s; the demonstrations peak at 1.25)
     w_max: float = Field(2.0, gt=0)
+    #: the commanded tool axis (the orientation's third column, the approach direction) stays
+    #: within this angle (rad) of straight down, world -z. The demonstrations tilt it at most 7
+    #: degrees; a forged orientation pointing the hand sideways or up swung the simulated wrist
+    #: into the table and the hand out of the box (reports/reliability.md). None: no cone
+    max_tilt: float | None = Field(0.6, gt=0, le=math.pi)
     #: following-error stop: the measured end effector more than ``following_error_m`` from the
     #: last command for ``following_error_s`` (wall-clock on the realtime clock) brakes the robot
     #: to a hold and latches, as a driver fault does. Normal tracking lag in the simulator stays

@@ -2,6 +2,7 @@
 
 Pure functions on arrays: :func:`limit` (the per-axis tracking law under the acceleration,
 velocity and workspace-braking bounds), :func:`limit_rotation` (the orientation's turn rate),
+:func:`limit_tilt` (the tool axis's cone around straight down),
 :func:`orthonormal_rot6d` and :func:`initial_command`.
 :class:`CommandStream` holds what was commanded (position, velocity, acceleration, when) and
 makes the next command from the plan, or the braking one after a fault.
@@ -21,6 +22,7 @@ from common.exec_plan import CommittedPlan
 from common.exec_types import (
     FLAG_CLAMP_ACC,
     FLAG_CLAMP_ROT,
+    FLAG_CLAMP_TILT,
     FLAG_CLAMP_GRIPPER,
     FLAG_CLAMP_VEL,
     FLAG_CLAMP_WORKSPACE,
@@ -82,6 +84,35 @@ def limit_rotation(r_prev: np.ndarray, r_want: np.ndarray, max_angle: float) -> 
     K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     step = np.eye(3) + math.sin(max_angle) * K + (1.0 - math.cos(max_angle)) * (K @ K)
     R = Rp @ step
+    return np.concatenate((R[:, 0], R[:, 1])), True
+
+
+def tilt(r6: np.ndarray) -> float:
+    """Angle (rad) between the tool axis of the orthonormal rot6d ``r6`` (its third column) and
+    world -z."""
+    x, y = r6[0:3], r6[3:6]
+    z_z = x[0] * y[1] - x[1] * y[0]  # the z component of x × y
+    return math.acos(min(max(-z_z, -1.0), 1.0))
+
+
+def limit_tilt(r6: np.ndarray, max_tilt: float) -> tuple[np.ndarray, bool]:
+    """The orthonormal rot6d ``r6`` turned (about the horizontal axis that tips its tool axis
+    straight toward -z) until its tool axis lies within ``max_tilt`` rad of -z; (rot6d, clamped)."""
+    over = tilt(r6) - max_tilt
+    if over <= 0.0:
+        return r6, False
+    R = _rot(r6)
+    axis = np.cross(R[:, 2], (0.0, 0.0, -1.0))
+    n = float(np.linalg.norm(axis))
+    if n < 1e-9:  # pointing straight up: every horizontal axis tips it down; take the tool x
+        axis = np.array([R[0, 0], R[1, 0], 0.0])
+        n = float(np.linalg.norm(axis))
+        if n < 1e-9:
+            axis, n = np.array([1.0, 0.0, 0.0]), 1.0
+    k = axis / n
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    turn = np.eye(3) + math.sin(over) * K + (1.0 - math.cos(over)) * (K @ K)
+    R = turn @ R
     return np.concatenate((R[:, 0], R[:, 1])), True
 
 
@@ -183,6 +214,7 @@ class CommandStream:
         self._a_max = cfg.a_max
         self._a_face = cfg.a_face
         self._w_max = cfg.w_max
+        self._max_tilt = cfg.max_tilt
         self._step_s = (1.0 / cfg.control_hz) * self._R  # s per step: the unit of step-time rates
         self.cmd: np.ndarray | None = None  # last command (10,)
         self.v = np.zeros(3)  # its velocity, m/s
@@ -203,6 +235,21 @@ class CommandStream:
         self.cmd = cmd
         self.t_prev = self.t_sent = t
         self.p_sent = cmd[0:3].copy()
+
+    def _turn(self, r_prev: np.ndarray, r_want: np.ndarray, max_angle: float) -> tuple[np.ndarray, bool]:
+        """:func:`limit_rotation`, on a turn that never leaves the tilt cone (nor tilts more than
+        ``r_prev`` does, for a start pose outside it). The shortest arc between two orientations
+        inside the cone can bulge out of it; then the turn is half a step along the arc and the
+        least tip back: each part at most half a step (the tilt moves no faster than the turn),
+        so the turn rate still holds."""
+        rot, turned = limit_rotation(r_prev, r_want, max_angle)
+        if not turned or self._max_tilt is None:
+            return rot, turned
+        bound = max(self._max_tilt, tilt(r_prev))
+        if tilt(rot) <= bound:
+            return rot, True
+        half, _ = limit_rotation(r_prev, r_want, 0.5 * max_angle)
+        return limit_tilt(half, bound)[0], True
 
     def next(self, plan: CommittedPlan, tau: float, n: int, t_cmd: float, dt: float) -> tuple[np.ndarray, int, int]:
         """(command, flags, chunk) for tick ``n`` (step time ``tau``) at clock time ``t_cmd``,
@@ -258,7 +305,11 @@ class CommandStream:
                 flags |= FLAG_ROT_FALLBACK
                 rot = prev[3:9]
             else:
-                rot, turned = limit_rotation(prev[3:9], rot, self._w_max * dt)
+                if self._max_tilt is not None:
+                    rot, tipped = limit_tilt(rot, self._max_tilt)
+                    if tipped:
+                        flags |= FLAG_CLAMP_TILT
+                rot, turned = self._turn(prev[3:9], rot, self._w_max * dt)
                 if turned:
                     flags |= FLAG_CLAMP_ROT
             grip = float(target[9])

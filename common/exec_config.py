@@ -39,6 +39,7 @@ class ExecutorConfig:
     a_face: float = _LIMITS.a_face  # m/s^2: the braking toward the workspace faces (above a_max: a_max)
     face_margin: float = _LIMITS.face_margin  # m: commands keep this far inside the box
     w_max: float = _LIMITS.w_max  # rad/s: the commanded orientation's turn rate
+    max_tilt: float | None = _LIMITS.max_tilt  # rad: the tool axis's cone around world -z (None: off)
     usable_len: int | None = None  # a chunk with δ > usable_len is stale; default T_p - 1
     td_percentile: float = 90.0  # T_d = ceil(percentile of recent δ)
     td_window: int = 20  # how many recent δ the estimate uses
@@ -80,6 +81,8 @@ class ExecutorConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
+        if self.max_tilt is not None and not (math.isfinite(self.max_tilt) and 0 < self.max_tilt <= math.pi):
+            raise ValueError(f"max_tilt: must be None or in (0, pi], got {self.max_tilt!r}")
         if not (math.isfinite(self.face_margin) and self.face_margin >= 0):
             raise ValueError(f"face_margin: must be finite and >= 0, got {self.face_margin!r}")
         if np.any(hi - lo <= 2.0 * self.face_margin):
@@ -126,7 +129,10 @@ class ExecutorConfig:
         kw = {name: getattr(timing, name) for name in _TIMING_KEYS}
         for name, value in dict(limits).items():
             if name in names:
-                kw[name] = tuple(float(x) for x in value) if name.startswith("workspace") else float(value)
+                if name.startswith("workspace"):
+                    kw[name] = tuple(float(x) for x in value)
+                else:
+                    kw[name] = None if value is None else float(value)
         if watchdog is not None:
             kw.update({ours: getattr(watchdog, theirs) for theirs, ours in _WATCHDOG_KEYS.items()})
         kw.update(overrides)

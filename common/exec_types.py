@@ -28,6 +28,7 @@ FLAG_NONFINITE = 1 << 8  # the plan produced a non-finite value: previous comman
 FLAG_SPLICE = 1 << 9  # a chunk was committed on this tick
 FLAG_FAULT = 1 << 10  # a driver fault is latched: a stop command from the command stream alone
 FLAG_CLAMP_ROT = 1 << 11  # the orientation's rate limit cut the turn
+FLAG_CLAMP_TILT = 1 << 12  # the target's tool axis lay outside the tilt cone
 
 FLAG_NAMES = {
     FLAG_CLAMP_WORKSPACE: "clamp_workspace",
@@ -42,6 +43,7 @@ FLAG_NAMES = {
     FLAG_SPLICE: "splice",
     FLAG_FAULT: "fault",
     FLAG_CLAMP_ROT: "clamp_rot",
+    FLAG_CLAMP_TILT: "clamp_tilt",
 }
 #: the flags that count a tick as clamped
 CLAMP_MASK = (
@@ -52,6 +54,7 @@ CLAMP_MASK = (
     | FLAG_ROT_FALLBACK
     | FLAG_NONFINITE
     | FLAG_CLAMP_ROT
+    | FLAG_CLAMP_TILT
 )
 
 EPS = 1e-9  # step-time tolerance

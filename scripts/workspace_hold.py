@@ -3,13 +3,14 @@
 Drives the MuJoCo arm (``services/robot_sim``) through the executor's own command path
 (``common.exec_command.CommandStream`` on a ``CommittedPlan``, the stepped clock: one command
 and one ``advance()`` per control tick) with plans made to leave the box: jumps between the
-box's corners and beyond them, straight lines through each face at up to twice ``v_max``, and
-random far targets. Reports the largest distance of the measured TCP outside
-[workspace_lo, workspace_hi] per kind of plan.
+box's corners and beyond them, straight lines through each face at up to twice ``v_max``,
+random far targets, and wild orientations held near a face ("twist"). Reports the largest
+distance of the measured TCP outside [workspace_lo, workspace_hi] per kind of plan.
 
     .venv/bin/python scripts/workspace_hold.py                 # the shipped limits
     .venv/bin/python scripts/workspace_hold.py --a-face none   # face braking at a_max
     .venv/bin/python scripts/workspace_hold.py --per-joint-clip --a-face none  # the old arm
+    .venv/bin/python scripts/workspace_hold.py --kinds twist --max-tilt none  # no tilt cone
 
 ``tests/robot_sim/test_workspace_hold.py`` runs a short version of the same plans.
 """
@@ -31,14 +32,22 @@ from common.config import DEFAULT_LIMITS, DEFAULT_TIMING  # noqa: E402
 from common.exec_command import CommandStream  # noqa: E402
 from common.exec_config import ExecutorConfig  # noqa: E402
 from common.exec_plan import CommittedPlan  # noqa: E402
+from common.geometry import matrix_to_rot6d, quat_to_matrix  # noqa: E402
 from services.robot_sim import arm as arm_mod  # noqa: E402
 from services.robot_sim.sim import SimRobot  # noqa: E402
 
-KINDS = ("corners", "faces", "far")
+KINDS = ("corners", "faces", "far", "twist")
+
+
+def random_rot6d(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 6) orientations drawn uniformly (as a forged chunk may carry them)."""
+    q = rng.normal(size=(n, 4))
+    return np.stack([matrix_to_rot6d(quat_to_matrix(x / np.linalg.norm(x))) for x in q])
 
 
 def hostile_plan(kind: str, rng: np.random.Generator, n_steps: int, lo, hi, v_max: float):
-    """(n_steps, 3) positions, one per action step: a plan of ``kind`` that leaves the box."""
+    """(n_steps, 3) positions, one per action step: a plan of ``kind`` that leaves the box
+    ("twist": a point near a face or corner inside it, held while the orientation is wild)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     out = np.empty((n_steps, 3))
     k = 0
@@ -50,6 +59,11 @@ def hostile_plan(kind: str, rng: np.random.Generator, n_steps: int, lo, hi, v_ma
             seg = np.repeat(target[None], hold, axis=0)
         elif kind == "far":  # anywhere up to 0.3 m outside the box
             seg = np.repeat(rng.uniform(lo - 0.3, hi + 0.3)[None], hold, axis=0)
+        elif kind == "twist":  # within 3 cm of a face (of a corner on the axes drawn)
+            near = rng.integers(0, 3, 3)  # 0: the low face, 1: the high face, 2: anywhere
+            d = rng.uniform(0.0, 0.03, 3)
+            target = np.where(near == 0, lo + d, np.where(near == 1, hi - d, rng.uniform(lo, hi)))
+            seg = np.repeat(target[None], hold, axis=0)
         else:  # a straight line from inside through one face, at up to 2 v_max per axis
             axis, upper = int(rng.integers(0, 3)), bool(rng.integers(0, 2))
             a = rng.uniform(lo + 0.05, hi - 0.05)
@@ -99,8 +113,11 @@ def run_episode(sim: SimRobot, cfg: ExecutorConfig, kind: str, seed: int, second
     plan = CommittedPlan()
     rows = np.repeat(first[None], n_steps + 2, axis=0)
     rows[:, 0:3] = pos
+    if kind == "twist":  # a new wild orientation every 0.3 s
+        rot = random_rot6d(rng, n_steps // 3 + 2)
+        rows[:, 3:9] = np.repeat(rot, 3, axis=0)[: n_steps + 2]
     plan.splice(0, list(range(n_steps + 2)), rows, chunk=0)
-    worst_cmd = worst_ee = 0.0
+    worst_cmd = worst_ee = worst_follow = 0.0
     where = None
     for n in range(1, n_steps * R + 1):
         cmd, _, _ = stream.next(plan, n / R, n, n * h, h)
@@ -108,10 +125,11 @@ def run_episode(sim: SimRobot, cfg: ExecutorConfig, kind: str, seed: int, second
         sim.command(cmd)
         sim.advance()
         ee = sim.arm.ee_pos()
+        worst_follow = max(worst_follow, float(np.linalg.norm(ee - cmd[0:3])))
         out = float(np.max(np.maximum(lo - ee, ee - hi)))
         if out > worst_ee:
             worst_ee, where = out, ee
-    return {"cmd": max(worst_cmd, 0.0), "ee": worst_ee, "where": where}
+    return {"cmd": max(worst_cmd, 0.0), "ee": worst_ee, "where": where, "follow": worst_follow}
 
 
 def measure(
@@ -124,11 +142,15 @@ def measure(
     close_decel: float | None = None,
     margin: float | None = None,
     feedforward: bool = True,
+    max_tilt: float | None | str = "shipped",
 ) -> dict:
-    """{kind: (worst measured TCP distance outside, worst command distance outside, seed)}."""
+    """{kind: (worst measured TCP distance outside, worst command distance outside, seed, worst
+    distance of the measured TCP from its command)}."""
     upd = {"a_face": DEFAULT_LIMITS.a_max if a_face is None else a_face}
     if margin is not None:
         upd["face_margin"] = margin
+    if max_tilt != "shipped":
+        upd["max_tilt"] = max_tilt
     lim = DEFAULT_LIMITS.model_copy(update=upd)
     cfg = ExecutorConfig.from_stack(DEFAULT_TIMING, lim, mode="stepped")
     saved = arm_mod.ArmController.track
@@ -142,13 +164,14 @@ def measure(
     try:
         res = {}
         for kind in kinds:
-            best = (0.0, 0.0, None)
+            best = (0.0, 0.0, None, 0.0)
             for s in seeds:
                 r = run_episode(sim, cfg, kind, s, seconds)
+                follow = max(best[3], r["follow"])
                 if r["ee"] >= best[0]:
-                    best = (r["ee"], max(best[1], r["cmd"]), s)
+                    best = (r["ee"], max(best[1], r["cmd"]), s, follow)
                 else:
-                    best = (best[0], max(best[1], r["cmd"]), best[2])
+                    best = (best[0], max(best[1], r["cmd"]), best[2], follow)
             res[kind] = best
         return res
     finally:
@@ -170,6 +193,8 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--margin", type=float, default=None, help="limits.face_margin, m (default: the shipped one)")
     ap.add_argument("--no-feedforward", action="store_true", help="the arm without its inertia feed-forward")
+    ap.add_argument("--max-tilt", default=None, help="limits.max_tilt, rad ('none': no cone; default: the shipped one)")
+    ap.add_argument("--kinds", default=",".join(KINDS), help=f"comma-separated, of {', '.join(KINDS)}")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--seconds", type=float, default=10.0)
     args = ap.parse_args(argv)
@@ -188,15 +213,24 @@ def main(argv=None) -> int:
         close_decel=args.close_decel,
         margin=args.margin,
         feedforward=not args.no_feedforward,
+        kinds=tuple(k for k in args.kinds.split(",") if k),
+        max_tilt="shipped"
+        if args.max_tilt is None
+        else None
+        if args.max_tilt.lower() == "none"
+        else float(args.max_tilt),
     )
     cd = arm_mod.ArmConfig().max_tcp_close_decel if args.close_decel is None else args.close_decel
     print(
         f"arm: {'per-joint clip' if args.per_joint_clip else 'whole step scaled'}, close decel {cd:g}, "
         f"inertia feed-forward {'off' if args.no_feedforward else 'on'}, "
-        f"a_face: {'a_max' if a_face is None else a_face}, margin {args.margin}, {args.seeds} seeds x {args.seconds:g} s per kind"
+        f"a_face: {'a_max' if a_face is None else a_face}, margin {args.margin}, max_tilt {args.max_tilt}, {args.seeds} seeds x {args.seconds:g} s per kind"
     )
-    for kind, (ee, cmd, seed) in res.items():
-        print(f"  {kind:8s} TCP outside {ee * 1000:7.2f} mm (seed {seed}), command outside {cmd * 1000:.3f} mm")
+    for kind, (ee, cmd, seed, follow) in res.items():
+        print(
+            f"  {kind:8s} TCP outside {ee * 1000:7.2f} mm (seed {seed}), command outside {cmd * 1000:.3f} mm, "
+            f"TCP from its command up to {follow * 1000:.0f} mm"
+        )
     print(f"  worst TCP outside {max(r[0] for r in res.values()) * 1000:.2f} mm  ({time.monotonic() - t0:.0f} s)")
     return 0
 

@@ -197,3 +197,69 @@ def test_the_orientation_turns_at_most_its_rate_toward_any_target(seed):
     half = np.array([-1.0, 0, 0, 0, -1.0, 0])  # 180° about z
     out, clamped = limit_rotation(np.array([1.0, 0, 0, 0, 1.0, 0]), half, step)
     assert clamped and _angle(np.array([1.0, 0, 0, 0, 1.0, 0]), out) == pytest.approx(step, abs=1e-9)
+
+
+def _random_rot6d(rng) -> np.ndarray:
+    from common.geometry import matrix_to_rot6d, quat_to_matrix
+
+    q = rng.normal(size=4)
+    return matrix_to_rot6d(quat_to_matrix(q / np.linalg.norm(q)))
+
+
+def test_limit_tilt_projects_onto_the_cone_and_leaves_the_inside_alone():
+    from common.exec_command import limit_tilt, tilt
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        r = _random_rot6d(rng)
+        out, tipped = limit_tilt(r, 0.6)
+        assert tilt(out) <= 0.6 + 1e-9
+        assert tipped == (tilt(r) > 0.6)
+        if not tipped:
+            assert np.array_equal(out, r)
+        else:  # the smallest turn that does it: by the excess, nothing more
+            assert _angle(r, out) == pytest.approx(tilt(r) - 0.6, abs=1e-7)
+    up = np.array([1.0, 0, 0, 0, 1.0, 0])  # pointing straight up: no unique axis, still tipped
+    out, tipped = limit_tilt(up, 0.6)
+    assert tipped and tilt(out) == pytest.approx(0.6, abs=1e-9)
+
+
+@pytest.mark.parametrize("start_up", [False, True])
+def test_wild_orientations_stay_in_the_tilt_cone_at_the_turn_rate(start_up):
+    """Orientations drawn uniformly every few steps (a forged stream's): every command's tool axis
+    lies within max_tilt of straight down (or, from a start pose outside the cone, never tilts
+    more than it did), and no command turns faster than w_max."""
+    from common.exec_command import tilt
+    from common.exec_types import FLAG_CLAMP_TILT
+
+    down = np.array([1.0, 0, 0, 0, -1.0, 0])
+    s, plan, c, cfg = stream_and_plan()
+    s.start(s.initial(np.array([0.5, 0.0, 0.3, *(ROT0 if start_up else down), 0.5])), 0.0)
+    rng = np.random.default_rng(1)
+    acts = np.tile(np.array([0.5, 0.0, 0.3, *down, 0.5]), (16, 1))
+    for j in range(0, 16, 3):
+        acts[j : j + 3, 3:9] = _random_rot6d(rng)
+    commit(plan, cfg, 0, acts)
+    prev, bound, seen = s.cmd[3:9].copy(), max(cfg.max_tilt, tilt(s.cmd[3:9])), 0
+    for n in range(1, 310):
+        if n == 150:  # then one orientation, held: the command gets there
+            commit(plan, cfg, 15, np.tile(np.array([0.5, 0.0, 0.3, *_random_rot6d(rng), 0.5]), (16, 1)))
+        cmd, flags, _ = s.next(plan, n / 10, n, n * H, H)
+        seen |= flags
+        assert tilt(cmd[3:9]) <= bound + 1e-9
+        assert _angle(prev, cmd[3:9]) <= cfg.w_max * H + 1e-9
+        bound = max(cfg.max_tilt, tilt(cmd[3:9]))  # a start outside the cone only comes closer
+        prev = cmd[3:9].copy()
+    assert seen & FLAG_CLAMP_TILT
+    assert tilt(prev) <= cfg.max_tilt + 1e-9  # it got into the cone
+
+
+def test_no_tilt_cone_when_configured_off():
+    from common.exec_command import tilt
+
+    s, plan, c, cfg = stream_and_plan(max_tilt=None)
+    acts = np.tile(np.array([0.5, 0.0, 0.3, *ROT0, 0.5]), (16, 1))  # pointing up
+    commit(plan, cfg, 0, acts)
+    for n in range(1, 20):
+        cmd, flags, _ = s.next(plan, n / 10, n, n * H, H)
+    assert tilt(cmd[3:9]) == pytest.approx(np.pi)

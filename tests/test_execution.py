@@ -560,7 +560,7 @@ def test_plan_through_a_workspace_face_brakes_inside():
 
 
 def test_rot6d_is_orthonormalized_and_degenerate_held():
-    ex, robot = stepped(0)
+    ex, robot = stepped(0, max_tilt=None)  # the tracker starts pointing up: no tilt cone here
     res = ex.tick()
     q = res.request
     a = line_chunk(0, START, [0, 0, 0])

@@ -973,10 +973,16 @@ def test_hostile_values_and_poison_messages(tmp_path):
                 worst[key] = max(worst.get(key, 0.0), rec_s)
             print("worst recovery by class:", {k: round(v, 2) for k, v in worst.items()})
             # the stream goes on
-            acc = att.state().counters.get("chunks_accepted", 0)
-            assert wait_until(lambda: att.state().counters.get("chunks_accepted", 0) > acc + 1, 10, 0.05), (
-                "no chunk accepted after the poison"
-            )
+            # (the executor's counters restart with each episode)
+            st0 = att.state()
+            acc = st0.counters.get("chunks_accepted", 0)
+
+            def accepted_more() -> bool:
+                st = att.state()
+                n = st.counters.get("chunks_accepted", 0)
+                return n > acc + 1 if st.episode == st0.episode else n > 1
+
+            assert wait_until(accepted_more, 10, 0.05), "no chunk accepted after the poison"
             check_no_errors(att)
             check_alive(s, att, pids, rss0)
             ep_last = att.state().episode
@@ -1104,13 +1110,13 @@ def check_episode_logs(s: Stack, episodes: typing.Iterable[int]) -> list[dict[st
 
 def check_following(s: Stack, figs: list[dict[str, float]]) -> None:
     """The measured end effector never stayed away from its command: the stop fired first (the
-    check runs when a tick reads the state; the log stamps the command a little later). So it
-    cannot stay further outside the workspace than the following-error bound either (it is not
-    0: an orientation the arm cannot hold makes it miss a command at a face by up to the bound,
-    reports/reliability.md, "Hostile valid messages")."""
+    check runs when a tick reads the state; the log stamps the command a little later). And it
+    stayed inside the workspace (within 1 mm): the commands keep ``face_margin`` inside the box,
+    and the tilt cone keeps a forged orientation from swinging the wrist into the table, which
+    pushed the hand out by up to 1.1 cm (reports/reliability.md)."""
     lim = s.cfg.limits
     assert max(f["longest_over_s"] for f in figs) < lim.following_error_s + 0.02, figs
-    assert max(f["outside_m"] for f in figs) < lim.following_error_m, figs
+    assert max(f["outside_m"] for f in figs) <= 1e-3, figs
 
 
 def print_figures(label: str, figs: list[dict[str, float]]) -> None:
@@ -1176,5 +1182,6 @@ def test_forged_answers_for_the_live_request(tmp_path):
     assert sum(forged.values()) >= 10
     assert rec_s is not None and rec_s <= RECOVERY_S
     check_following(s, figs)
-    assert len(stops) >= 1, "the forged commands never tripped the following-error stop"
+    # the tilt cone keeps a forged orientation from swinging the wrist into the table, so the arm
+    # may follow every forged command; where it does not, the stop ends the episode
     assert all(m.outcome == "aborted" for m in stops)

@@ -25,6 +25,6 @@ TOL = 1e-3  # m
 @pytest.mark.parametrize("kind", workspace_hold.KINDS)
 def test_hand_stays_inside_the_workspace(kind):
     res = workspace_hold.measure(workspace_hold.DEFAULT_LIMITS.a_face, False, seeds=(0, 1), seconds=3.0, kinds=(kind,))
-    ee, cmd, seed = res[kind]
+    ee, cmd, seed, _ = res[kind]
     assert cmd == 0.0, f"{kind}: a command {cmd * 1000:.2f} mm outside the box"
     assert ee <= TOL, f"{kind}, seed {seed}: the hand {ee * 1000:.2f} mm outside the box"
