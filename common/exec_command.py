@@ -222,6 +222,7 @@ class CommandStream:
         self.chunk = -1  # the request id of the chunk that produced it (-1: hold)
         self.starving = False
         self.n_prev = -1  # tick of the previous command (-1: the start hold)
+        self.tau_prev: float | None = None  # the plan time it was made for (None: the start hold)
         self.t_prev = 0.0  # clock time of the previous command, s since the episode start
         self.t_sent = 0.0  # realtime: when the previous command was handed to the driver
         self.p_sent: np.ndarray | None = None  # and its position
@@ -251,9 +252,13 @@ class CommandStream:
         half, _ = limit_rotation(r_prev, r_want, 0.5 * max_angle)
         return limit_tilt(half, bound)[0], True
 
-    def next(self, plan: CommittedPlan, tau: float, n: int, t_cmd: float, dt: float) -> tuple[np.ndarray, int, int]:
-        """(command, flags, chunk) for tick ``n`` (step time ``tau``) at clock time ``t_cmd``,
-        ``dt`` s after the previous command."""
+    def next(
+        self, plan: CommittedPlan, tau: float, n: int, t_cmd: float, dt: float, real_time: bool = False
+    ) -> tuple[np.ndarray, int, int]:
+        """(command, flags, chunk) for tick ``n`` at clock time ``t_cmd``, ``dt`` s after the
+        previous command, from the plan at step time ``tau``. ``real_time``: ``tau`` is the step
+        time of ``t_cmd`` itself (the realtime clock), not of the tick, and the plan's own motion
+        since the previous command is taken over the plan time between the two commands."""
         flags = 0
         prev = self.cmd
         p0 = prev[0:3]
@@ -261,6 +266,9 @@ class CommandStream:
         lo, hi = self._lo, self._hi
         k_back = n - self.n_prev if self.n_prev >= 0 else 1  # ticks since the last command
         back = None if k_back == 1 else k_back / self._R
+        if real_time and self.tau_prev is not None:
+            back = max(tau - self.tau_prev, 1e-9)
+            k_back = back * self._R
         step_h = self._step_h
         target, chunk, prv = plan.value_and_previous(tau, step_h if back is None else back)
         anchor = None
@@ -331,6 +339,7 @@ class CommandStream:
         self.cmd = cmd
         self.chunk = chunk
         self.n_prev = n
+        self.tau_prev = tau
         self.t_prev = t_cmd
         return cmd, flags, chunk
 
@@ -345,6 +354,7 @@ class CommandStream:
         self.v = v
         self.cmd = cmd
         self.n_prev = n
+        self.tau_prev = None
         self.t_prev = t_cmd
         self.chunk = -1
         return cmd

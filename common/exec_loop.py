@@ -209,7 +209,14 @@ class ControlLoop:
         if self.plan.spliced:
             flags |= FLAG_SPLICE
             self.plan.spliced = False
-        cmd, f2, chunk = stream.next(self.plan, tau, n, t_cmd, dt)
+        if self.cfg.mode == "realtime":
+            # the plan where it is when this command leaves, not where it was when the tick was
+            # due: a plan sampled at nominal times but sent at jittered ones has the jitter as
+            # jerk, and its speed over the real intervals tripped the acceleration bound
+            tau_cmd = tau + (t_cmd - self.clock.tick_time(n)) / (self._h * self._R)
+            cmd, f2, chunk = stream.next(self.plan, tau_cmd, n, t_cmd, dt, real_time=True)
+        else:
+            cmd, f2, chunk = stream.next(self.plan, tau, n, t_cmd, dt)
         flags |= f2
         if flags & CLAMP_MASK:
             self._counters["clamps"] += 1

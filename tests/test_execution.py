@@ -768,6 +768,42 @@ def test_realtime_loop_skips_when_far_behind():
     assert c["late_ticks"] == 1  # one stall
 
 
+def test_realtime_commands_follow_the_plan_in_real_time_whatever_the_jitter():
+    """Each tick wakes up to 1 ms late at random (a loaded host): the commands are the plan where
+    it is when they leave, so a steady plan gives a steady commanded speed over the real
+    intervals, and no acceleration clamp. Sampled at the ticks' nominal times instead, the speed
+    over the jittered intervals varies by ~10 % and trips the acceleration bound."""
+    from common.exec_types import FLAG_CLAMP_ACC
+
+    rng = np.random.default_rng(4)
+
+    class Jittery(ManualTime):
+        def sleep(self, s: float) -> None:
+            super().sleep(s + (float(rng.uniform(0.0, 1e-3)) if s > 0 else 0.0))
+
+    mt = Jittery()
+    cfg = ExecutorConfig(mode="realtime")
+    ex = Executor(
+        TrackerRobot(), cfg, clock=RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
+    )
+    ex.start_episode(0)
+    v = 0.025  # m per step along y: 0.25 m/s
+
+    def along(q):  # one straight line in absolute step time: every chunk lies on it
+        a = line_chunk(q.obs_step, START, [0.0, v, 0.0])
+        a[:, 1] = START[1] + v * (q.obs_step + np.arange(len(a)))
+        return a
+
+    drive_manual(ex, 130, lambda q: 0.05, along)
+    log = ex.executed_log()
+    t, y, flags = log["t"], log["cmd"][:, 1], log["flags"]
+    steady = (t > 0.5) & (y < 0.25)  # on the line, before the face brake
+    assert steady.sum() > 40
+    speed = np.diff(y[steady]) / np.diff(t[steady])
+    assert np.all(np.abs(speed - v / cfg.dt) < 1e-6 * v / cfg.dt + 1e-9), (speed.min(), speed.max())
+    assert not np.any(flags[steady] & FLAG_CLAMP_ACC)
+
+
 # =========================================================================== config and state
 
 
