@@ -46,6 +46,11 @@ class ExecutorConfig:
     td_initial: int = 1  # T_d before any δ was measured
     mode: str = "realtime"  # "realtime" | "stepped"
     stepped_delay: int = 0  # stepped mode: the chunk for step t takes effect at t + d
+    #: realtime: requests announce t + max(T_d, 1) as their effect step, with the plan's state
+    #: there, so the planner and refiner start the chunk where it will join the plan (docs/
+    #: ARCHITECTURE.md, "The realtime splice"). False: nothing announced; they predict it from
+    #: the newest exec/state
+    predict_effect: bool = True
     forced_shift: int = 0  # A^c taken from steps t+s .. t+s+T_f-1 (experiments)
     action_abs_max: float = 10.0  # a chunk value beyond this is rejected (the wire bound)
     spin_s: float = 1e-3  # realtime clock: spin this long before each deadline instead of sleeping

@@ -139,6 +139,7 @@ class ControlLoop:
                 # interval as the driver sees it
                 with self._lock:
                     t_send = self.clock.now()
+                    result.command[0:3] = self.stream.lead_to(t_send)[0:3]
                     self.stream.sent(t_send, result.command)
                     self.log.retime_last(t_send)
             if g.call("command", self.robot.command, result.command) is not FAILED:
@@ -260,8 +261,14 @@ class ControlLoop:
                 # one tick, the newer first): never go back to an older plan
                 c["rejected_old"] += 1
                 continue
+            arrived = effect
+            if self.cfg.mode == "realtime" and p is not None and not p.abandoned and p.request.effect_step is not None:
+                # an answer that beat the effect step its request announced waits for it: the
+                # planner and refiner started it there, from the plan's state there
+                effect = max(effect, p.request.effect_step)
             rec = self.plan.commit(arr, effect, p, self.cfg)
-            rq.delivered(arr.request_id, p, rec.delta)  # every δ feeds T_d, stale ones too
+            # every answer's latency feeds T_d, stale ones too: arrival, not the effect it waited for
+            rq.delivered(arr.request_id, p, arrived - arr.obs_step)
             self.log.boundaries.append(rec)
             if rec.accepted:
                 c["chunks_accepted"] += 1

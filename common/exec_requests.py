@@ -134,7 +134,7 @@ class RequestSchedule:
             images=images,
             future_actions=None if cond is None else cond.astype(np.float32),
             deadline_step=step + cfg.usable,
-            effect_step=step + cfg.stepped_delay if cfg.mode == "stepped" else None,
+            effect_step=self._effect_step(step),
         )
         if req.effect_step is not None:
             req = dataclasses.replace(req, effect_pva=pva_at(req.effect_step))
@@ -151,6 +151,16 @@ class RequestSchedule:
         self._counters["requests"] += 1
         self.outbox.append(req)
         return req
+
+    def _effect_step(self, step: int) -> int | None:
+        """The effect step a request made at ``step`` announces (see ``Request.effect_step``)."""
+        cfg = self.cfg
+        if cfg.mode == "stepped":
+            return step + cfg.stepped_delay
+        if cfg.predict_effect:
+            # an answer cannot drive the step it was asked in, nor wait into staleness
+            return step + min(max(self.delay.t_d, 1), cfg.usable)
+        return None
 
     def pop(self) -> list[Request]:
         """The requests made since the last call (oldest first)."""
@@ -197,7 +207,9 @@ class RequestSchedule:
             self.in_flight = -1
 
     def delivered(self, rid: int, pending: Pending | None, delta: int) -> None:
-        """An answer was taken in with its δ measured: it is no longer in flight."""
+        """An answer was taken in: it is no longer in flight. ``delta``: the steps from its
+        observation to the first it could drive on arrival (not to an announced effect step it
+        waited for: T_d would then never fall below itself)."""
         if pending is not None and self.in_flight == rid:
             self.in_flight = -1
         self.delay.add(delta)

@@ -96,8 +96,9 @@ class Request:
     images: dict[str, np.ndarray]  # camera -> (T_o, H, W, 3) uint8
     future_actions: np.ndarray | None  # A^c, (T_f, 10) float32, or None
     deadline_step: int  # a chunk taking effect after this step is stale
-    #: the step the answer will take effect at when the executor knows it in advance (stepped
-    #: clock: t + d); None in realtime, where it depends on when the answer arrives
+    #: the step the answer takes effect at: exactly on the stepped clock (t + d); on the realtime
+    #: clock the expected one (t + T_d, ``predict_effect``): an answer that arrives sooner waits
+    #: for it, a later one takes effect on arrival. None: not announced
     effect_step: int | None = None
     #: with ``effect_step``: (3, 10) value, velocity, acceleration of the plan there (step time)
     effect_pva: np.ndarray | None = None

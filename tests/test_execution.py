@@ -129,8 +129,13 @@ def test_stepped_requests_announce_the_plan_state_at_their_effect_step():
         np.testing.assert_allclose(q.effect_pva[0], plan[e - prev.obs_step])
         np.testing.assert_allclose(q.effect_pva[1, 0], 0.001, atol=1e-12)  # x advances 1 mm per step
         np.testing.assert_allclose(q.effect_pva[2], 0.0, atol=1e-12)
-    # realtime requests cannot know their effect step, so announce nothing
+    # realtime requests announce the effect step they expect (t + T_d, at least t + 1) and the
+    # plan's state there; without predict_effect, nothing
     ex_rt, _, _ = manual_realtime()
+    res = ex_rt.tick()
+    q = res.request
+    assert q is not None and q.effect_step == q.obs_step + max(ex_rt.t_d, 1) and q.effect_pva.shape == (3, 10)
+    ex_rt, _, _ = manual_realtime(predict_effect=False)
     res = ex_rt.tick()
     assert res.request is not None and res.request.effect_step is None and res.request.effect_pva is None
 
@@ -349,7 +354,8 @@ def test_trigger_with_varying_delays_uses_percentile_estimate():
         lat[q.request_id] = float(rng.choice([0.05, 0.15, 0.25, 0.45]))
         return lat[q.request_id]
 
-    ex, robot, mt = manual_realtime(td_window=5, td_percentile=90.0)
+    # the trigger alone: answers take effect on arrival (no announced effect step to wait for)
+    ex, robot, mt = manual_realtime(td_window=5, td_percentile=90.0, predict_effect=False)
     log: list = []
     drive_manual(ex, 10 * 120, latency, lambda q: tagged_chunk(q.obs_step, q.request_id), log)
     bs = {b.request_id: b for b in ex.boundaries}
@@ -362,6 +368,34 @@ def test_trigger_with_varying_delays_uses_percentile_estimate():
         # eq. 4, but never two requests in flight: at the latest of the trigger and the arrival
         assert q.obs_step == max(q_prev.obs_step + 8 - t_d, arrival), (q_prev.obs_step, q.obs_step, t_d)
     assert len(log) > 10
+
+
+def test_realtime_answers_wait_for_the_announced_effect_step_and_t_d_follows_arrival():
+    """predict_effect: an answer that beats its request's announced step (t + T_d) takes effect
+    there, one that is later takes effect on arrival; T_d comes from the arrival latency, so
+    after a slow spell it falls again (from the effect steps it would stay where it was)."""
+    ex, robot, mt = manual_realtime(td_window=5)
+    log: list = []
+    slow = set(range(0, 8))  # the first eight answers take 0.35 s (δ 4), the rest 0.05 s (δ 1)
+    drive_manual(
+        ex,
+        10 * 120,
+        lambda q: 0.35 if q.request_id in slow else 0.05,
+        lambda q: tagged_chunk(q.obs_step, q.request_id),
+        log,
+    )
+    bs = {b.request_id: b for b in ex.boundaries}
+    tds = [t_d for _, t_d in log]
+    assert max(tds) >= 4 and tds[-1] == 1, tds  # up with the slow spell, and down again after it
+    for q, _ in log:
+        b = bs.get(q.request_id)
+        if b is None:
+            continue
+        if q.request_id in slow and q.effect_step < q.obs_step + 4:
+            assert b.effect_step > q.effect_step  # late: on arrival
+        else:
+            assert b.effect_step == max(q.effect_step, q.obs_step + 1)  # early or on time: announced
+    assert ex.counters["chunks_stale"] == 0
 
 
 def test_t_d_clamped_to_t_a_minus_one():
