@@ -360,16 +360,16 @@ class CommandStream:
         return cmd
 
     def lead_to(self, t_send: float) -> np.ndarray:
-        """Realtime: the last command, carried along its velocity from when it was computed to
-        ``t_send``, when it leaves (kept in the box; the same array, so the episode log has it).
-        A command computed for one instant and sent at a jittered later one has the jitter as
-        jerk: at 100 Hz a tenth of a millisecond is already most of the jerk of a smooth plan.
-        Its velocity over the real interval is the one the limits allowed."""
+        """Realtime: the last command's position (3,), carried along its velocity from when it
+        was computed to ``t_send``, when it leaves (kept in the box); the stream's command takes
+        it. A command computed for one instant and sent at a jittered later one has the jitter as
+        jerk. Its velocity over the real interval is the one the limits allowed."""
         lead = t_send - self.t_prev
-        if lead > 0.0 and self.cmd is not None:
-            p = self.cmd[0:3] + self.v * lead
-            self.cmd[0:3] = np.minimum(np.maximum(p, self._lo), self._hi)
-        return self.cmd
+        if lead > 0.0:
+            cmd = self.cmd.copy()
+            cmd[0:3] = np.minimum(np.maximum(cmd[0:3] + self.v * lead, self._lo), self._hi)
+            self.cmd = cmd
+        return self.cmd[0:3]
 
     def sent(self, t_send: float, cmd: np.ndarray) -> None:
         """Realtime: ``cmd`` left at ``t_send``. Over a longer interval than the limits used (a

@@ -81,16 +81,24 @@ def check_chunk(
     return (None if ok else "rejected_invalid"), acts, g
 
 
-def effect_step(arr: Arrival, held: bool, cfg: ExecutorConfig, step: int, tau: float) -> int | None:
-    """The step an answer takes effect at when it is taken in at step time ``tau`` (in ``step``);
-    None: not yet (stepped clock, its step t + d is still ahead).
-
-    ``held``: the answer's request is still known and was not abandoned (stepped clock: it takes
-    effect at t + d, or now if that has passed, e.g. after a lost request). Otherwise, and on the
-    realtime clock, it takes effect at the next step start not yet commanded."""
-    if cfg.mode == "stepped" and held:
-        effect = arr.obs_step + cfg.stepped_delay
-        if effect > step:
-            return None
-        return max(effect, int(math.ceil(tau - EPS)))
+def arrival_step(tau: float) -> int:
+    """The first step an answer taken in at step time ``tau`` could drive: the next step start
+    not yet commanded. Its latency (this minus its observation step) is what T_d estimates."""
     return int(math.ceil(tau - EPS))
+
+
+def effect_step(announced: int | None, cfg: ExecutorConfig, step: int, tau: float) -> int | None:
+    """The step an answer takes effect at when it is taken in at step time ``tau`` (in ``step``);
+    None: not yet (stepped clock, its announced step is still ahead).
+
+    ``announced``: the effect step its request announced (``Request.effect_step``), None when
+    there is none or the request is no longer known or was abandoned: then it takes effect on
+    arrival. With one, never before it (the planner and refiner started the answer there, from
+    the plan's state there), and on arrival if that has passed. The stepped clock waits for it
+    (the answer stays in the inbox); the realtime one commits the answer at once."""
+    now = arrival_step(tau)
+    if announced is None:
+        return now
+    if cfg.mode == "stepped" and announced > step:
+        return None
+    return max(announced, now)

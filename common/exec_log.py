@@ -37,9 +37,14 @@ class TickLog:
         self.chunk.append(chunk)
         self.flags.append(flags)
 
-    def retime_last(self, t: float) -> None:
-        """The last command left at ``t`` (realtime: when it was handed to the driver)."""
+    def retime_last(self, t: float, pos: np.ndarray | None = None) -> None:
+        """The last command left at ``t`` (realtime: when it was handed to the driver), at the
+        position ``pos`` when given (carried there from where it was computed)."""
         self.t[-1] = t
+        if pos is not None:
+            cmd = self.cmd[-1].copy()
+            cmd[0:3] = pos
+            self.cmd[-1] = cmd
 
     def __len__(self) -> int:
         return len(self.t)

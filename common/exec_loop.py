@@ -19,7 +19,7 @@ from common.clock import StepClock
 from common.exec_command import CommandStream
 from common.exec_config import ExecutorConfig
 from common.exec_driver import FAILED, DriverGuard, Measured, describe, finite_state
-from common.exec_intake import Arrival, effect_step
+from common.exec_intake import Arrival, arrival_step, effect_step
 from common.exec_log import TickLog
 from common.exec_plan import CommittedPlan
 from common.exec_requests import RequestSchedule
@@ -139,9 +139,9 @@ class ControlLoop:
                 # interval as the driver sees it
                 with self._lock:
                     t_send = self.clock.now()
-                    result.command[0:3] = self.stream.lead_to(t_send)[0:3]
+                    result.command[0:3] = self.stream.lead_to(t_send)
                     self.stream.sent(t_send, result.command)
-                    self.log.retime_last(t_send)
+                    self.log.retime_last(t_send, result.command[0:3])
             if g.call("command", self.robot.command, result.command) is not FAILED:
                 g.call("advance", self.robot.advance)
         with self._lock:
@@ -252,7 +252,8 @@ class ControlLoop:
         rq, c = self.requests, self._counters
         for arr in self.inbox:
             p = rq.pending.get(arr.request_id)
-            effect = effect_step(arr, p is not None and not p.abandoned, self.cfg, step, tau)
+            announced = p.request.effect_step if p is not None and not p.abandoned else None
+            effect = effect_step(announced, self.cfg, step, tau)
             if effect is None:
                 keep.append(arr)  # held until its step comes
                 continue
@@ -261,14 +262,9 @@ class ControlLoop:
                 # one tick, the newer first): never go back to an older plan
                 c["rejected_old"] += 1
                 continue
-            arrived = effect
-            if self.cfg.mode == "realtime" and p is not None and not p.abandoned and p.request.effect_step is not None:
-                # an answer that beat the effect step its request announced waits for it: the
-                # planner and refiner started it there, from the plan's state there
-                effect = max(effect, p.request.effect_step)
             rec = self.plan.commit(arr, effect, p, self.cfg)
             # every answer's latency feeds T_d, stale ones too: arrival, not the effect it waited for
-            rq.delivered(arr.request_id, p, arrived - arr.obs_step)
+            rq.delivered(arr.request_id, p, arrival_step(tau) - arr.obs_step)
             self.log.boundaries.append(rec)
             if rec.accepted:
                 c["chunks_accepted"] += 1

@@ -179,6 +179,13 @@ def measure(
         sim.close()
 
 
+def _tilt_arg(text: str | None) -> float | None | str:
+    """``--max-tilt``: absent -> the shipped cone, 'none' -> no cone, else rad."""
+    if text is None:
+        return "shipped"
+    return None if text.lower() == "none" else float(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -214,11 +221,7 @@ def main(argv=None) -> int:
         margin=args.margin,
         feedforward=not args.no_feedforward,
         kinds=tuple(k for k in args.kinds.split(",") if k),
-        max_tilt="shipped"
-        if args.max_tilt is None
-        else None
-        if args.max_tilt.lower() == "none"
-        else float(args.max_tilt),
+        max_tilt=_tilt_arg(args.max_tilt),
     )
     cd = arm_mod.ArmConfig().max_tcp_close_decel if args.close_decel is None else args.close_decel
     print(

@@ -52,6 +52,9 @@ def test_from_stack_takes_overrides():
         ({"forced_shift": 13}, "forced_shift"),
         ({"watchdog_policy": "ignore"}, "watchdog_policy"),
         ({"control_hz": 95.0}, "control_hz"),
+        ({"max_tilt": 0.0}, "max_tilt"),
+        ({"max_tilt": 4.0}, "max_tilt"),
+        ({"max_tilt": float("nan")}, "max_tilt"),
     ],
 )
 def test_a_bad_value_is_refused_by_name(kw, field):

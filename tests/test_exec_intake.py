@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from common.exec_config import ExecutorConfig
-from common.exec_intake import Arrival, check_chunk, effect_step, within_horizon
+from common.exec_intake import arrival_step, check_chunk, effect_step, within_horizon
 from common.trajectory import Trajectory
 
 CFG = ExecutorConfig()
@@ -75,19 +75,19 @@ def test_within_horizon_bounds_the_start_and_the_length():
     assert not within_horizon(Trajectory.from_keypoints(10.0, np.zeros((66, 10))), 10, 16)
 
 
-def arrival(t: int) -> Arrival:
-    return Arrival(0, t, actions(), None, np.zeros(3), {}, 0.0)
+def test_effect_step_without_an_announced_step_is_the_next_step_start():
+    assert effect_step(None, CFG, 5, 5.0) == 5 == arrival_step(5.0)
+    assert effect_step(None, CFG, 5, 5.3) == 6 == arrival_step(5.3)
 
 
-def test_effect_step_realtime_is_the_next_step_start():
-    assert effect_step(arrival(3), True, CFG, 5, 5.0) == 5
-    assert effect_step(arrival(3), True, CFG, 5, 5.3) == 6
-    assert effect_step(arrival(3), False, CFG, 5, 5.3) == 6
+def test_effect_step_realtime_waits_for_the_announced_step_or_takes_effect_on_arrival():
+    assert effect_step(8, CFG, 5, 5.3) == 8  # early: committed now, takes effect at 8
+    assert effect_step(5, CFG, 6, 6.4) == 7  # late: on arrival
 
 
 def test_effect_step_stepped_is_t_plus_d_or_now_when_past():
     cfg = ExecutorConfig(mode="stepped", stepped_delay=3)
-    assert effect_step(arrival(10), True, cfg, 12, 12.0) is None  # held until step 13
-    assert effect_step(arrival(10), True, cfg, 13, 13.0) == 13
-    assert effect_step(arrival(10), True, cfg, 15, 15.2) == 16  # late: the next step start
-    assert effect_step(arrival(10), False, cfg, 11, 11.0) == 11  # abandoned request: now
+    assert effect_step(13, cfg, 12, 12.0) is None  # held until step 13
+    assert effect_step(13, cfg, 13, 13.0) == 13
+    assert effect_step(13, cfg, 15, 15.2) == 16  # late: the next step start
+    assert effect_step(None, cfg, 11, 11.0) == 11  # abandoned request: now
