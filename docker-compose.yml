@@ -4,6 +4,12 @@
 #   docker compose up -d                     # router, robot_sim, inference, planner, refiner
 #   docker compose ps                        # health: `lago status --service NAME` (router too)
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up -d   # inference on a GPU
+#   docker compose -f docker-compose.yml -f docker-compose.mtls.yml up -d  # every link mutual TLS
+#
+# The router is published on the host's loopback only: plain TCP with no authentication must not
+# be reachable from the network, since whoever reaches it can command the robot. To serve a
+# remote inference host, use the mTLS layout (docker-compose.mtls.yml) and DOCKER_LAGO_BIND=0.0.0.0;
+# DOCKER_LAGO_BIND=0.0.0.0 without it is an explicit opt-out (docs/DEPLOYMENT.md).
 #
 # Each `command` is `lago` + the argv that lago.launcher.stack_commands() yields for
 # config/compose.yaml; tests/deploy/test_compose.py fails if the two drift apart.
@@ -12,8 +18,10 @@
 #   LAGO_SERVICES__ROBOT_SIM__PARAMS__DRIVER=ideal docker compose up -d
 # Compose-only settings use other names (a LAGO_* variable must be a stack-config key, or
 # every `lago` command run in that shell refuses its config): DOCKER_LAGO_IMAGE,
-# DOCKER_LAGO_GPU_IMAGE, DOCKER_LAGO_PORT, TORCH_SPEC, TORCH_INDEX, TORCH_GPU_INDEX.
-# Mounted: ./checkpoints (read-only; the policy), ./runs (episode logs, written by uid 1000).
+# DOCKER_LAGO_GPU_IMAGE, DOCKER_LAGO_BIND, DOCKER_LAGO_PORT, DOCKER_LAGO_RUNS,
+# DOCKER_LAGO_CERTS, BASE_IMAGE, TORCH_SPEC, TORCH_INDEX, TORCH_FIND_LINKS, TORCH_GPU_INDEX.
+# Mounted: ./checkpoints (read-only; the policy), ./runs (episode logs, written by uid 1000:
+# the containers run as that unprivileged user, so runs/ must be writable by it).
 
 x-lago: &lago
   image: ${DOCKER_LAGO_IMAGE:-lago:cpu}
@@ -21,8 +29,10 @@ x-lago: &lago
     context: .
     dockerfile: docker/Dockerfile
     args:
+      BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
       TORCH_SPEC: ${TORCH_SPEC:-torch==2.13.0}
-      TORCH_INDEX: ${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}
+      TORCH_INDEX: ${TORCH_INDEX-https://download.pytorch.org/whl/cpu}
+      TORCH_FIND_LINKS: ${TORCH_FIND_LINKS:-}
   restart: unless-stopped
   init: true  # a real PID 1: signals reach lago, zombies are reaped
   stop_grace_period: 10s
@@ -33,7 +43,7 @@ x-lago: &lago
     LAGO_ROBOT_ID:
   volumes:
     - ./checkpoints:/app/checkpoints:ro
-    - ./runs:/app/runs
+    - ${DOCKER_LAGO_RUNS:-./runs}:/app/runs
 
 x-health: &health
   interval: 15s
@@ -46,7 +56,8 @@ services:
     <<: *lago
     command: ["lago", "router", "--config", "config/compose.yaml"]
     ports:
-      - "${DOCKER_LAGO_PORT:-7447}:7447"
+      # loopback only by default (see the top of this file)
+      - "${DOCKER_LAGO_BIND:-127.0.0.1}:${DOCKER_LAGO_PORT:-7447}:7447"
     healthcheck:
       # the router has no liveliness token of its own: `lago status` lists it as alive when its
       # client session reaches the router (tests/deploy/test_status.py runs these commands)

@@ -7,6 +7,7 @@ included) and the checks run on that, without Compose's schema validation.
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -30,9 +31,11 @@ def _compose(*files: str) -> dict:
     if exe is None:
         model: dict = {}
         for f in files:
-            # ${VAR:-default} with nothing set in the environment -> default
-            text = re.sub(r"\$\{[A-Za-z0-9_]+:-([^}]*)\}", r"\1", (ROOT / f).read_text())
-            _merge(model, yaml.safe_load(text))
+            # ${VAR:-default} and ${VAR-default} with nothing set in the environment -> default
+            text = re.sub(r"\$\{[A-Za-z0-9_]+:?-([^}]*)\}", r"\1", (ROOT / f).read_text())
+            # through JSON: YAML anchors share one object between services (a deep copy keeps the
+            # sharing), and the merge must not edit one service's mapping through another's
+            _merge(model, json.loads(json.dumps(yaml.safe_load(text))))
         return model
     args = [exe, "--project-directory", str(ROOT)]
     for f in files:
@@ -84,7 +87,12 @@ def test_healthchecks_restart_and_router_dependency(compose):
             continue
         assert svc["depends_on"]["router"]["condition"] == "service_healthy", name
         assert svc["environment"]["LAGO_CONFIG"] == COMPOSE_CONFIG
-    assert compose["services"]["router"]["ports"], "the router must publish 7447 for a remote inference host"
+    (port,) = compose["services"]["router"]["ports"]
+    # published on the host's loopback only: plain TCP without authentication commands the robot
+    if isinstance(port, dict):  # Compose v2's long form
+        assert port["host_ip"] == "127.0.0.1" and port["target"] == 7447, port
+    else:
+        assert re.fullmatch(r"127\.0\.0\.1:7447:7447(/tcp)?", str(port)), port
 
 
 def test_compose_stack_file_wires_services_to_the_router_container():
@@ -108,7 +116,7 @@ def test_environment_keys_are_stack_config_keys(compose):
             assert path[0] in StackConfig.model_fields, key
             if path[0] == "services" and len(path) == 4 and path[2] == "params" and path[1] in models:
                 assert path[3] in models[path[1]].model_fields, key
-    for f in ("docker-compose.yml", "docker-compose.gpu.yml"):
+    for f in ("docker-compose.yml", "docker-compose.gpu.yml", "docker-compose.mtls.yml"):
         for var in re.findall(r"\$\{([A-Za-z0-9_]+)", (ROOT / f).read_text()):
             if var.startswith("LAGO_"):
                 assert var[len("LAGO_") :].split("__")[0].lower() in StackConfig.model_fields, (f, var)
@@ -127,7 +135,10 @@ def test_gpu_reservation_only_in_the_override(compose):
 
 def test_dockerfile_and_dockerignore():
     text = (ROOT / "docker" / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
+    # the public base by default, a local one through the build argument
+    assert re.search(r"^ARG BASE_IMAGE=python:3\.11-slim$", text, re.M)
+    assert re.search(r"^FROM \$\{BASE_IMAGE\}$", text, re.M)
+    assert re.search(r"^USER lago$", text, re.M)
     assert 'ARG TORCH_SPEC="torch==2.13.0"' in text
     assert re.search(r'^ARG TORCH_INDEX="https://download\.pytorch\.org/whl/cpu"', text, re.M)
     # torch from the chosen index first, then every other dependency from the lock, then the
@@ -142,3 +153,43 @@ def test_dockerfile_and_dockerignore():
     ignored = (ROOT / ".dockerignore").read_text().split()
     for entry in (".venv", "certs", "*.pem", "data", "runs", ".git"):
         assert entry in ignored, entry
+
+
+MTLS_CONFIG = "config/compose_mtls.yaml"
+
+
+def test_mtls_layout_every_link_tls_and_inference_apart():
+    merged = _compose("docker-compose.yml", "docker-compose.mtls.yml")
+    services = merged["services"]
+    cfg = load_config(ROOT / MTLS_CONFIG, env={})
+    specs = {s.name: s for s in stack_commands(cfg, MTLS_CONFIG)}
+    assert cfg.router.listen == ["tls/0.0.0.0:7447"], "the router must not listen for plain TCP"
+    assert cfg.router.config_file == "config/zenoh/router_mtls.json5"
+    assert cfg.zenoh.connect == ["tls/router:7447"] and cfg.zenoh.tls.enable_mtls
+    for name in SERVICES:
+        svc = services[name]
+        assert svc["command"] == ["lago", *specs[name].argv], name
+        assert svc["healthcheck"]["test"] == ["CMD", "lago", "status", "--service", name, "--config", MTLS_CONFIG]
+        assert svc["environment"]["LAGO_CONFIG"] == MTLS_CONFIG, name
+        assert any(str(v).endswith(":/app/certs:ro") for v in _volumes(svc)), name
+        if name != "router":  # each service presents its own certificate
+            env = svc["environment"]
+            assert env["LAGO_ZENOH__TLS__CONNECT_CERTIFICATE"] == f"certs/client-{name}.pem", name
+            assert env["LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY"] == f"certs/client-{name}-key.pem", name
+    assert set(_networks(services["inference"])) == {"gpu"}
+    assert set(_networks(services["router"])) == {"default", "gpu"}
+    for name in ("robot_sim", "planner", "refiner"):
+        assert set(_networks(services[name])) <= {"default"}, name
+
+
+def _networks(svc: dict) -> list[str]:
+    nets = svc.get("networks") or ["default"]
+    return list(nets)
+
+
+def _volumes(svc: dict) -> list[str]:
+    # Compose's normalized form is a string (v1) or a mapping (v2); the YAML fallback keeps strings
+    out = []
+    for v in svc.get("volumes", []):
+        out.append(v if isinstance(v, str) else f"{v['source']}:{v['target']}{':ro' if v.get('read_only') else ''}")
+    return out
