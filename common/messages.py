@@ -307,8 +307,31 @@ class Obstacle(BaseModel):
         return {"kind": self.kind, "pos": self.pos, "quat": self.quat, "size": self.size}
 
 
+#: an arm part's end points lie within this of the TCP (m): a longer arm is not one the
+#: workspace limits were made for
+ARM_REACH_MAX = 1.5
+
+
+class ArmPart(BaseModel):
+    """A part of the arm that can touch an obstacle, as a capsule: the segment ``a``-``b`` swept
+    by a sphere of ``radius``. ``a`` and ``b`` are offsets from the TCP in world axes (m), for the
+    arm's configuration when the scene was sent (docs/PROTOCOL.md, "Arm parts")."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+
+    name: str = Field(min_length=1, max_length=32)
+    a: Array("float64", (3,), lo=-ARM_REACH_MAX, hi=ARM_REACH_MAX)
+    b: Array("float64", (3,), lo=-ARM_REACH_MAX, hi=ARM_REACH_MAX)
+    radius: float = Field(ge=0.005, le=0.3, allow_inf_nan=False)
+
+
 class Scene(Message):
-    """robot_sim (or perception) -> planner: obstacles and workspace; on change and at 1 Hz."""
+    """robot_sim (or perception) -> planner: obstacles and workspace; on change and at 1 Hz.
+
+    ``arm``: the parts of the arm beyond the hand that must keep clear of the obstacles (empty:
+    the planner keeps its hand sphere clear only). The sender gives the scene a new ``scene_id``
+    when its obstacles or the arm's shape change; the planner rebuilds on a new id only.
+    """
 
     TOPIC: ClassVar[str] = "scene"
     LATEST_ONLY: ClassVar[bool] = True
@@ -317,6 +340,7 @@ class Scene(Message):
     obstacles: list[Obstacle] = Field(default_factory=list, max_length=64)
     workspace_lo: Position
     workspace_hi: Position
+    arm: list[ArmPart] = Field(default_factory=list, max_length=16)
 
     @field_validator("workspace_hi")
     @classmethod

@@ -85,5 +85,13 @@ class Robot(ABC):
         """True when :meth:`advance` integrates time itself (no wall-clock sleeping needed)."""
         return False
 
+    def arm_parts(self) -> list[dict]:
+        """The parts of the arm beyond the hand that must keep clear of obstacles, for the
+        current configuration: capsules ``{"name", "a", "b", "radius"}`` with ``a``, ``b``
+        offsets from the TCP in world axes (m). Sent with the scene (about 1 Hz); the planner
+        keeps every part clear. The default, none, keeps the planner's hand sphere clear only.
+        """
+        return []
+
     def close(self) -> None:  # pragma: no cover - default no-op
         """Release resources (viewer, connections)."""

@@ -407,6 +407,11 @@ def episode_metrics(
         "con_space": "normalized" if scale is not None else "raw",
         **jerk,
         "collisions": float(summary.get("collisions", 0.0)),
+        "collisions_by_body": {
+            k[len("collisions_") :]: float(v)
+            for k, v in sorted(summary.items())
+            if k.startswith("collisions_") and k != "collisions_by_body"
+        },
         "starvation": float(summary.get("starvation", 0.0)),
         "stale": float(summary.get("stale", int(np.sum(~accepted)))),
         "chunks": float(summary.get("chunks", int(np.sum(accepted)))),
@@ -462,7 +467,8 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
     stale. con / con_pos_m / isj are means over all rollouts with a defined value; collisions,
     starvation and stale are totals over the run. Extra keys: con_success, con_pos_m_success,
     isj_success (means over successful rollouts), isj_ee, outcomes (counts), con_space,
-    boundaries, sources (accepted chunks per source), delta_hist (see :func:`delta_histogram`,
+    boundaries, sources (accepted chunks per source), collisions_by_body (contact onsets per arm
+    body, where the robot counts them), delta_hist (see :func:`delta_histogram`,
     last bin = ``>= max_delta``), delta_max_bin, delta_mean.
     """
     eps = list(episodes)
@@ -472,8 +478,10 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
     good = [e for e in eps if e["success"]]
     deltas = [d for e in eps for d in e.get("deltas", [])]
     sources: Counter = Counter()
+    by_body: Counter = Counter()
     for e in eps:
         sources.update(e.get("sources", {}))
+        by_body.update(e.get("collisions_by_body", {}))
     spaces = sorted({e.get("con_space", "raw") for e in eps})
     out = {
         "episodes": len(eps),
@@ -495,6 +503,7 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
         "con_space": spaces[0] if len(spaces) == 1 else "mixed",
         "boundaries": int(sum(e.get("n_boundaries", 0) for e in eps)),
         "sources": dict(sorted(sources.items())),
+        "collisions_by_body": dict(sorted(by_body.items())),
         "delta_hist": delta_histogram(deltas, max_delta).tolist(),
         "delta_max_bin": int(max_delta),
         "delta_mean": float(np.mean(deltas)) if deltas else float("nan"),

@@ -49,6 +49,10 @@ def _fmt(v, spec: str = "{:.4g}") -> str:
         return str(v)
 
 
+def _by_body(counts: dict) -> str:
+    return ", ".join(f"{k}={v:g}" for k, v in counts.items())
+
+
 def format_table(aggregate: dict, title: str | None = None) -> str:
     """The aggregate as a fixed-width two-column table (the string :func:`print_table` prints)."""
     missing = [k for k in AGGREGATE_KEYS if k not in aggregate]
@@ -59,6 +63,8 @@ def format_table(aggregate: dict, title: str | None = None) -> str:
         rows[3] = ("CON (raw actions)", rows[3][1])
     if aggregate.get("sources"):
         rows.append(("chunk sources", ", ".join(f"{k}={v}" for k, v in aggregate["sources"].items())))
+    if aggregate.get("collisions_by_body"):
+        rows.append(("collisions by body", _by_body(aggregate["collisions_by_body"])))
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
     line = "+" + "-" * (w0 + 2) + "+" + "-" * (w1 + 2) + "+"
@@ -107,6 +113,8 @@ def _markdown(episodes: Sequence[dict], agg: dict, title: str, command: str, plo
             L.append(f"| {label} | {_fmt(agg[k])} |")
     if "outcomes" in agg:
         L.append("| outcomes | " + ", ".join(f"{k}={v}" for k, v in agg["outcomes"].items()) + " |")
+    if agg.get("collisions_by_body"):
+        L.append(f"| collisions by body | {_by_body(agg['collisions_by_body'])} |")
     if agg.get("sources"):
         L.append("| chunk sources | " + ", ".join(f"{k}={v}" for k, v in agg["sources"].items()) + " |")
     L += [

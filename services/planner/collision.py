@@ -12,8 +12,16 @@ Two distance back-ends are used on purpose:
   the optimizer and the fine clearance checks, where a per-point FCL call would dominate the time.
   Tests check that both agree.
 
+The arm beyond the hand (``arm``: capsules given as offsets from the TCP, from the ``scene``
+message) is folded into the same queries: each capsule is covered by spheres, and each sphere
+(offset o, radius r) turns every obstacle into a copy shifted by -o and grown by r - r_ee. A
+TCP position clear of every copy by the clearance r_ee + s_m keeps that sphere clear by s_m, so
+every query that treats the hand as a sphere (distances, grid, swept-sphere test) keeps the
+whole arm clear without a change of its own. The offsets hold for the arm's shape when the
+scene was sent: translation only, refreshed by the sender as the arm moves.
+
 Work per message is bounded by :class:`SceneParams`' caps (``max_obstacles``, ``max_grid_cells``,
-``max_grid_evals``, ``max_check_samples``): a scene or a query beyond one raises
+``max_grid_evals``, ``max_check_samples``, ``max_arm_spheres``): a scene or a query beyond one raises
 :class:`WorkCapExceeded` before anything of that size is allocated.
 """
 
@@ -35,6 +43,8 @@ __all__ = [
     "Scene",
     "SceneParams",
     "WorkCapExceeded",
+    "arm_spheres",
+    "parse_arm",
     "parse_obstacles",
 ]
 
@@ -122,6 +132,58 @@ def parse_obstacles(obstacles: Iterable[Mapping[str, Any] | Obstacle] | None) ->
     return out
 
 
+def parse_arm(parts: Iterable[Any] | None) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Arm parts as ``(a, b, radius)``: mappings ``{"a", "b", "radius"}`` (the ``scene`` message's
+    ``ArmPart``) or triples; a and b are offsets from the TCP (m), radius > 0."""
+    out = []
+    for k, part in enumerate(parts or []):
+        if isinstance(part, Mapping):
+            a, b, r = part.get("a"), part.get("b"), part.get("radius")
+        elif hasattr(part, "radius"):
+            a, b, r = part.a, part.b, part.radius
+        else:
+            a, b, r = part
+        a = _as_vec(a, 3, f"arm[{k}].a")
+        b = _as_vec(b, 3, f"arm[{k}].b")
+        r = float(r)
+        if not (np.isfinite(r) and r > 0):
+            raise ValueError(f"arm[{k}].radius must be positive, got {r}")
+        out.append((a, b, r))
+    return out
+
+
+def arm_spheres(parts, r_ee: float) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres (offsets (K, 3), radii (K,)) whose union covers the capsules ``parts``.
+
+    Centres every h <= r along each segment, ends included, with radius sqrt(r^2 + (h/2)^2):
+    a point within r of the segment is within r of its nearest axis point, which is within h/2
+    of a centre along the axis. Spheres inside the hand sphere (centre 0, ``r_ee``) or inside
+    another sphere (where parts meet) are dropped.
+    """
+    offs, rads = [], []
+    for a, b, r in parse_arm(parts):
+        length = float(np.linalg.norm(b - a))
+        n = max(1, int(np.ceil(length / r - 1e-9)))
+        h = length / n
+        t = np.linspace(0.0, 1.0, n + 1)[:, None]
+        offs.append(a + t * (b - a))
+        rads.append(np.full(n + 1, np.hypot(r, 0.5 * h)))
+    if not offs:
+        return np.zeros((0, 3)), np.zeros(0)
+    o, rr = np.concatenate(offs), np.concatenate(rads)
+    keep = np.linalg.norm(o, axis=1) + rr > float(r_ee) + 1e-12
+    o, rr = o[keep], rr[keep]
+    # parts meet at joints: drop a sphere that a kept one contains
+    kept: list[int] = []
+    for i in range(len(rr)):
+        inside = [np.linalg.norm(o[i] - o[j]) + rr[i] <= rr[j] + 1e-9 for j in kept]
+        if any(inside):
+            continue
+        kept = [j for j in kept if np.linalg.norm(o[j] - o[i]) + rr[j] > rr[i] + 1e-9] + [i]
+    kept.sort()
+    return o[kept], rr[kept]
+
+
 def _fcl_geometry(ob: Obstacle):
     s = ob.size
     if ob.kind == "box":
@@ -176,6 +238,8 @@ class SceneParams:
     #: points sampled by one polyline clearance check (each is one distance per obstacle); the
     #: planner's checks inside the workspace take a few thousand
     max_check_samples: int = 65_536
+    #: spheres covering the arm parts: every distance query costs one pass per obstacle and sphere
+    max_arm_spheres: int = 48
 
     def __post_init__(self) -> None:
         for name in ("r_ee", "resolution"):
@@ -189,7 +253,7 @@ class SceneParams:
             raise ValueError(f"lo/hi must be 3-vectors with hi > lo, got lo={self.lo} hi={self.hi}")
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise ValueError(f"lo/hi must be finite, got lo={self.lo} hi={self.hi}")
-        for name in ("max_grid_cells", "max_obstacles", "max_grid_evals", "max_check_samples"):
+        for name in ("max_grid_cells", "max_obstacles", "max_grid_evals", "max_check_samples", "max_arm_spheres"):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -275,6 +339,7 @@ class Scene:
         params: SceneParams | None = None,
         *,
         build_grid: bool = True,
+        arm: Iterable[Any] | None = (),
     ) -> None:
         self.params = params or SceneParams()
         self.obstacles: list[Obstacle] = parse_obstacles(obstacles)
@@ -284,14 +349,23 @@ class Scene:
             raise WorkCapExceeded("grid_cells", self.params.grid_cells, self.params.max_grid_cells)
         self.lo = np.asarray(self.params.lo, dtype=np.float64)
         self.hi = np.asarray(self.params.hi, dtype=np.float64)
-        # Local frames for the analytic SDF: q_local = (p - pos) @ R.
-        self._frames = [(ob.kind, ob.size, ob.pos, ob.rotation) for ob in self.obstacles]
+        # the hand sphere (offset 0, pad 0), then the spheres covering the arm parts
+        offs, rads = arm_spheres(arm, self.params.r_ee)
+        if len(rads) > self.params.max_arm_spheres:
+            raise WorkCapExceeded("arm_spheres", len(rads), self.params.max_arm_spheres)
+        self.arm_offsets = np.vstack([np.zeros((1, 3)), offs])
+        self.arm_pads = np.concatenate([[0.0], rads - self.params.r_ee])
+        # One copy of each obstacle per sphere, shifted by -offset, with the sphere's pad (the
+        # distance it must keep beyond the hand sphere's): q_local = (p - pos) @ R, sdf - pad.
+        copies = [(ob, ob.pos - o, pad) for o, pad in zip(self.arm_offsets, self.arm_pads) for ob in self.obstacles]
+        self._frames = [(ob.kind, ob.size, pos, ob.rotation, pad) for ob, pos, pad in copies]
+        self._pads = np.array([pad for _, _, pad in copies])
         self._fcl_objs = [
-            fcl.CollisionObject(_fcl_geometry(ob), fcl.Transform(ob.rotation, ob.pos)) for ob in self.obstacles
+            fcl.CollisionObject(_fcl_geometry(ob), fcl.Transform(ob.rotation, pos)) for ob, pos, _ in copies
         ]
         # Bounding spheres let the swept-sphere test skip FCL for obstacles far from the segment.
-        self._centres = np.array([ob.pos for ob in self.obstacles]).reshape(-1, 3)
-        self._bound_r = np.array([_bounding_radius(ob) for ob in self.obstacles])
+        self._centres = np.array([pos for _, pos, _ in copies]).reshape(-1, 3)
+        self._bound_r = np.array([_bounding_radius(ob) for ob, _, _ in copies])
         self._creq = fcl.CollisionRequest()
         self._dreq = fcl.DistanceRequest()
         self.grid: OccupancyGrid | None = None
@@ -314,16 +388,17 @@ class Scene:
         if p.shape[-1] != 3:
             raise ValueError(f"points must have shape (M, 3), got {p.shape}")
         d = np.full(p.shape[0], np.inf)
-        for kind, size, pos, R in self._frames:
-            np.minimum(d, _sdf_local(kind, size, (p - pos) @ R), out=d)
+        for kind, size, pos, R, pad in self._frames:
+            np.minimum(d, _sdf_local(kind, size, (p - pos) @ R) - pad, out=d)
         return d[0] if single else d
 
     def signed_distance_each(self, points: np.ndarray) -> np.ndarray:
-        """Signed distance (M, n_obstacles) from each point to each obstacle."""
+        """Signed distance (M, n_obstacles) from each point to each obstacle (and its arm copies)."""
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
         if not self._frames:
             return np.zeros((p.shape[0], 0))
-        return np.stack([_sdf_local(k, s, (p - pos) @ R) for k, s, pos, R in self._frames], axis=1)
+        each = np.stack([_sdf_local(k, s, (p - pos) @ R) - pad for k, s, pos, R, pad in self._frames], axis=1)
+        return each.reshape(p.shape[0], -1, len(self.obstacles)).min(axis=1)
 
     def distance_gradient(self, points: np.ndarray, eps: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
         """Signed distance (M,) and its unit gradient (M, 3) by central differences (vectorized)."""
@@ -350,21 +425,23 @@ class Scene:
         return d0, g
 
     def fcl_distance(self, point: np.ndarray, radius: float = 0.0) -> float:
-        """FCL distance from a sphere (point, radius) to the nearest obstacle (used as a cross-check)."""
+        """FCL distance from a sphere (point, radius) to the nearest obstacle, less the arm pads
+        (used as a cross-check of :meth:`signed_distance`)."""
         p = _as_vec(point, 3, "point")
         if not self._fcl_objs:
             return float("inf")
         s = fcl.CollisionObject(fcl.Sphere(max(float(radius), 1e-6)), fcl.Transform(p))
         best = float("inf")
-        for o in self._fcl_objs:
-            best = min(best, fcl.distance(o, s, self._dreq, fcl.DistanceResult()))
+        for o, pad in zip(self._fcl_objs, self._pads):
+            best = min(best, fcl.distance(o, s, self._dreq, fcl.DistanceResult()) - pad)
         return best
 
     # ------------------------------------------------------------------ swept-sphere test
     def segment_collides(self, p0: np.ndarray, p1: np.ndarray, radius: float | None = None) -> bool:
         """Whether a sphere of ``radius`` (default r_ee) swept from p0 to p1 touches any obstacle.
 
-        Uses one FCL capsule along the segment (a sphere when the segment is degenerate).
+        Uses one FCL capsule along the segment (a sphere when the segment is degenerate) per
+        obstacle copy, its radius grown by the copy's arm pad: the arm's spheres sweep too.
         """
         a = _as_vec(p0, 3, "p0")
         b = _as_vec(p1, 3, "p1")
@@ -377,16 +454,21 @@ class Scene:
         dd = float(d @ d)
         rel = self._centres - a
         s = np.clip(rel @ d / dd, 0.0, 1.0) if dd > 0 else np.zeros(len(self._fcl_objs))
-        near = np.linalg.norm(rel - s[:, None] * d, axis=1) <= self._bound_r + r + 1e-9
+        reach = np.maximum(r + self._pads, 0.0)  # a pad below -r: that sphere is inside the swept one
+        near = (np.linalg.norm(rel - s[:, None] * d, axis=1) <= self._bound_r + reach + 1e-9) & (reach > 0)
         if not near.any():
             return False
         length = float(np.sqrt(dd))
-        if length < 1e-9:
-            obj = fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(a))
-        else:
-            obj = fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(_z_to(d / length), 0.5 * (a + b)))
+        objs: dict[float, Any] = {}  # one swept shape per distinct radius
         for k in np.nonzero(near)[0]:
-            if fcl.collide(self._fcl_objs[k], obj, self._creq, fcl.CollisionResult()) > 0:
+            rk = float(reach[k])
+            if rk not in objs:
+                if length < 1e-9:
+                    objs[rk] = fcl.CollisionObject(fcl.Sphere(rk), fcl.Transform(a))
+                else:
+                    tf = fcl.Transform(_z_to(d / length), 0.5 * (a + b))
+                    objs[rk] = fcl.CollisionObject(fcl.Capsule(rk, length), tf)
+            if fcl.collide(self._fcl_objs[k], objs[rk], self._creq, fcl.CollisionResult()) > 0:
                 return True
         return False
 
@@ -438,8 +520,8 @@ class Scene:
         top = self.params.grid_extent() - 1.0
         infl = self.params.clearance
         out = []
-        for pos, r in zip(self._centres, self._bound_r):
-            reach = r + infl + res
+        for pos, r, pad in zip(self._centres, self._bound_r, self._pads):
+            reach = r + infl + pad + res
             with np.errstate(over="ignore", invalid="ignore"):
                 a = np.ceil((pos - reach - self.lo) / res)
                 b = np.floor((pos + reach - self.lo) / res)
@@ -455,7 +537,7 @@ class Scene:
         n = self.params.grid_extent().astype(np.int64)
         infl = self.params.clearance
         occ = np.zeros(tuple(n), dtype=bool)
-        for (kind, size, pos, R), (a, b) in zip(self._frames, blocks):
+        for (kind, size, pos, R, pad), (a, b) in zip(self._frames, blocks):
             if b is None:
                 continue
             axes = [self.lo[i] + res * np.arange(a[i], b[i] + 1) for i in range(3)]
@@ -464,7 +546,7 @@ class Scene:
             for k in range(0, axes[0].size, rows):
                 X, Y, Z = np.meshgrid(axes[0][k : k + rows], axes[1], axes[2], indexing="ij")
                 pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
-                hit = (_sdf_local(kind, size, (pts - pos) @ R) < infl).reshape(X.shape)
+                hit = (_sdf_local(kind, size, (pts - pos) @ R) - pad < infl).reshape(X.shape)
                 i = a[0] + k
                 occ[i : i + X.shape[0], a[1] : b[1] + 1, a[2] : b[2] + 1] |= hit
         return OccupancyGrid(origin=self.lo.copy(), resolution=res, occupied=occ, inflation=infl)

@@ -139,7 +139,7 @@ class PlannerService(Service):
         params = self.scene_params
         if msg is not None:
             params = dataclasses.replace(params, lo=tuple(msg.workspace_lo), hi=tuple(msg.workspace_hi))
-        return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
+        return _scene(msg, params)
 
     def _build_filter_scene(self, msg: SceneMsg | None):
         if self.p.mode != "goal" or self.p.policy_filter_clearance is None:
@@ -150,7 +150,7 @@ class PlannerService(Service):
         params = dataclasses.replace(
             self.scene_params, r_ee=self.p.policy_filter_clearance, s_m=0.0, lo=tuple(lo), hi=tuple(hi)
         )
-        return Scene([o.as_dict() for o in msg.obstacles] if msg else [], params)
+        return _scene(msg, params)
 
     def set_scene(self, msg: SceneMsg) -> None:
         """Build the scene (and the policy filter's); raises ValueError (WorkCapExceeded for a
@@ -267,8 +267,8 @@ class PlannerService(Service):
             newest = states.get_nowait()
             state = newest if newest is not None else state
             scene = scenes.get_nowait()
-            if scene is not None:
-                self.receive_scene(scene)
+            if scene is not None:  # a new id rebuilds the grid (tens of ms): off the event loop
+                await asyncio.to_thread(self.receive_scene, scene)
             if chunk is None:
                 continue
             try:
@@ -282,6 +282,14 @@ class PlannerService(Service):
                 ctx.counters.inc("plan_failures")
             ctx.latency.add("plan", msg.plan_ms)
             pub.put(msg)
+
+
+def _scene(msg: SceneMsg | None, params) -> Scene:
+    """The collision model of a scene message: its obstacles, and the arm parts it names kept
+    clear along with the hand sphere."""
+    if msg is None:
+        return Scene([], params)
+    return Scene([o.as_dict() for o in msg.obstacles], params, arm=msg.arm)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -22,7 +22,7 @@ import numpy as np
 
 from common.episode_log import EpisodeLog, episode_paths
 from common.execution import DriverFaultError, Executor, ExecutorConfig
-from common.messages import EpisodeEvent, FaultStatus, Obstacle, Scene
+from common.messages import ArmPart, EpisodeEvent, FaultStatus, Obstacle, Scene
 from services.robot_sim.latch import FaultLatch
 
 log = logging.getLogger("lago.robot_sim")
@@ -46,6 +46,11 @@ class EpisodeRunner:
         self.results: list[dict] = []
         self.clear_request = threading.Event()
         self.clear_by = ""
+        # the scene's id is new for each episode and whenever the arm's shape changed: the
+        # planner rebuilds its collision model on a new id only
+        self.scene_id = 0
+        self._arm_sent: list[ArmPart] | None = None
+        self._arm_warned = False
 
     @property
     def latched(self) -> dict | None:
@@ -89,14 +94,34 @@ class EpisodeRunner:
         pub["fault"](self.fault_status())
         return True
 
-    def scene(self, scene_id: int) -> Scene:
+    def scene(self, new: bool = False) -> Scene:
+        """The scene to publish: a new id when ``new`` (a new episode) or when an arm part moved
+        more than ``arm_tolerance_m`` relative to the TCP since the id was given."""
         lim = self.config.limits
+        arm = self.arm_parts()
+        if new or self._arm_sent is None or _arm_moved(self._arm_sent, arm, self.p.arm_tolerance_m):
+            self.scene_id += 1
+            self._arm_sent = arm
         return Scene(
-            scene_id=scene_id,
+            scene_id=self.scene_id,
             obstacles=[Obstacle(**o) for o in self.robot.obstacles()],
             workspace_lo=np.asarray(lim.workspace_lo, float),
             workspace_hi=np.asarray(lim.workspace_hi, float),
+            arm=self._arm_sent,
         )
+
+    def arm_parts(self) -> list[ArmPart]:
+        """The driver's arm parts; none (the planner keeps its hand sphere clear only) when it
+        has no such call or its answer is refused, said once in the log."""
+        if not self.p.arm_model:
+            return []
+        try:
+            return [ArmPart(**p) for p in getattr(self.robot, "arm_parts", list)()]
+        except Exception as exc:
+            if not self._arm_warned:
+                log.error("arm_parts() refused, the planner keeps the hand clear only: %s", exc)
+                self._arm_warned = True
+            return []
 
     def episode(self, ctx, ex: Executor, ep: int, pub: Publish) -> dict:
         seed = self.p.seed + ep
@@ -116,8 +141,7 @@ class EpisodeRunner:
         pub["episode"](EpisodeEvent(event="start", episode=ep, task=self.p.task, seed=seed))
         if reason is not None:
             return self._end_aborted(ctx, ex, ep, seed, pub, reason, time.monotonic())
-        scene = self.scene(scene_id=ep + 1)
-        pub["scene"](scene)
+        pub["scene"](self.scene(new=True))
         # the episode's state before its first request: the planner and the refiner start the
         # first chunk at this hold, and must not be left with the last episode's state, or none
         pub["state"](ex.state())
@@ -148,7 +172,7 @@ class EpisodeRunner:
             st = ex.state()
             pub["state"](st)
             if st.step % 10 == 0:
-                pub["scene"](scene)
+                pub["scene"](self.scene())
             if frames is not None:
                 # keep the joint state only; frames are rendered after the episode so the
                 # (slow, CPU) renderer never delays the control loop
@@ -219,6 +243,11 @@ class EpisodeRunner:
             "wall_s": time.monotonic() - t_start,
             "driver_over_budget": float(c.get("driver_over_budget", 0)),
         }
+        try:  # contact onsets per arm body, where the driver counts them (the simulator does)
+            by_body = dict(getattr(self.robot, "collisions_by_body", {}))
+            metrics.update({f"collisions_{b}": float(n) for b, n in by_body.items()})
+        except Exception:  # a broken driver must not hide the episode's end
+            pass
         metrics = {k: v for k, v in metrics.items() if np.isfinite(v)}
         pub["episode"](
             EpisodeEvent(
@@ -281,3 +310,12 @@ class EpisodeRunner:
             log.info("video written to %s", path)
         except Exception as exc:  # video is a convenience; never lose the episode over it
             log.warning("could not write video: %s", exc)
+
+
+def _arm_moved(old: list[ArmPart], new: list[ArmPart], tol: float) -> bool:
+    if len(old) != len(new):
+        return True
+    return any(
+        float(np.max(np.abs(o.a - n.a))) > tol or float(np.max(np.abs(o.b - n.b))) > tol or o.radius != n.radius
+        for o, n in zip(old, new)
+    )

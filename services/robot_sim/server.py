@@ -66,6 +66,10 @@ class RobotSimParams(BaseModel):
     task: str = "pick_place"
     obstacles: bool = False
     n_obstacles: int = Field(1, ge=1, le=2)
+    #: send the driver's arm parts with the scene, so the planner keeps the whole arm clear
+    #: (off: its hand sphere only); a new scene id when a part moved this far relative to the TCP
+    arm_model: bool = True
+    arm_tolerance_m: float = Field(0.02, gt=0, le=0.5)
     images: bool = False
     episodes: int = Field(1, ge=0)  # 0: run episodes until stopped
     seed: int = 0

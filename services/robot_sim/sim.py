@@ -110,6 +110,8 @@ class SimRobot(TaskEpisode, Robot):
         self.collisions = 0  # arm-obstacle contact onsets
         self.collision_ticks = 0  # control ticks with an arm-obstacle contact
         self._in_contact = False
+        self.collisions_by_body: dict[str, int] = {}  # contact onsets of each arm body
+        self._bodies_in_contact: set[str] = set()
         self._target = self.read_state().as_action()
         return self.observe()
 
@@ -130,28 +132,36 @@ class SimRobot(TaskEpisode, Robot):
     def advance(self) -> None:
         a = self._target
         self.arm.track(a[:3], rot6d_to_matrix(a[3:9]), float(a[9]))
-        touching = False
+        bodies: set[str] = set()
         for _ in range(self.physics_per_control):
             mujoco.mj_step(self.model, self.data)
-            touching |= self._robot_obstacle_contact()
+            bodies |= self._robot_obstacle_contact()
+        touching = bool(bodies)
         if touching:
             self.collision_ticks += 1
             if not self._in_contact:
                 self.collisions += 1
-        self._in_contact = touching
+        for b in bodies - self._bodies_in_contact:
+            self.collisions_by_body[b] = self.collisions_by_body.get(b, 0) + 1
+        self._in_contact, self._bodies_in_contact = touching, bodies
         self.ticks += 1
         self.task.update()
         if self._viewer is not None and self._viewer.is_running():
             self._viewer.sync()
 
-    def _robot_obstacle_contact(self) -> bool:
+    def _robot_obstacle_contact(self) -> set[str]:
+        """The arm's bodies touching an obstacle now."""
         n = self.data.ncon
         if n == 0 or not self._obst_mask.any():
-            return False
+            return set()
         g1 = self.data.contact.geom1[:n]
         g2 = self.data.contact.geom2[:n]
-        hit = (self._robot_geom_mask[g1] & self._obst_mask[g2]) | (self._robot_geom_mask[g2] & self._obst_mask[g1])
-        return bool(hit.any())
+        a = self._robot_geom_mask[g1] & self._obst_mask[g2]
+        b = self._robot_geom_mask[g2] & self._obst_mask[g1]
+        if not (a.any() or b.any()):
+            return set()
+        geoms = np.concatenate([g1[a], g2[b]])
+        return {self.model.body(self.model.geom_bodyid[g]).name for g in geoms}
 
     def observe(self) -> Observation:
         st = self.read_state()

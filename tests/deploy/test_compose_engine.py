@@ -41,6 +41,17 @@ SERVICES = ("router", "robot_sim", "inference", "planner", "refiner")
 UID = 1000  # the image's unprivileged user (docker/Dockerfile)
 
 
+def _reporter(request):
+    """Each check's line, shown as it passes even under ``pytest -q`` (the output names every check)."""
+    tr = request.config.pluginmanager.get_plugin("terminalreporter")
+    return (lambda msg: tr.write_line(msg)) if tr is not None else print
+
+
+@pytest.fixture
+def say(request):
+    return _reporter(request)
+
+
 def _compose_cli() -> list[str] | None:
     if shutil.which("docker") and docker("compose", "version", timeout=20).returncode == 0:
         return ["docker", "compose"]
@@ -50,7 +61,7 @@ def _compose_cli() -> list[str] | None:
 
 
 @pytest.fixture(scope="module")
-def image(tmp_path_factory):
+def image(tmp_path_factory, request):
     cli = _compose_cli()
     if cli is None:
         pytest.skip("neither `docker compose` nor `docker-compose` is installed")
@@ -65,7 +76,7 @@ def image(tmp_path_factory):
             tag = project_image(work)
         except Unavailable as exc:
             pytest.skip(str(exc))
-        print(f"\n[compose] image {tag} ready in {time.monotonic() - t0:.0f} s")
+        _reporter(request)(f"\n[compose] image {tag} ready in {time.monotonic() - t0:.0f} s")
         yield cli, tag
     finally:
         engine.close()
@@ -74,9 +85,9 @@ def image(tmp_path_factory):
 class Stack:
     """One compose project: its name, files, environment, and what ``docker`` says of it."""
 
-    def __init__(self, cli: list[str], files: list[str], env: dict[str, str], runs: Path):
+    def __init__(self, cli: list[str], files: list[str], env: dict[str, str], runs: Path, say):
         self.name = f"lagotest{os.getpid()}{len(files)}"
-        self.cli, self.files, self.env, self.runs = cli, files, env, runs
+        self.cli, self.files, self.env, self.runs, self.say = cli, files, env, runs, say
 
     def compose(self, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
         cmd = [*self.cli, "--project-directory", str(ROOT), "-p", self.name]
@@ -126,7 +137,7 @@ class Stack:
         return self.compose("logs", "--no-color", "--tail", "40", timeout=60).stdout[-6000:]
 
 
-def _up(cli, tag, files, tmp_path, extra_env=None) -> Stack:
+def _up(cli, tag, files, tmp_path, say, extra_env=None) -> Stack:
     runs = tmp_path / "runs"
     runs.mkdir()
     os.chown(runs, UID, UID) if os.geteuid() == 0 else runs.chmod(0o777)
@@ -138,7 +149,7 @@ def _up(cli, tag, files, tmp_path, extra_env=None) -> Stack:
         "DOCKER_LAGO_RUNS": str(runs),
         **(extra_env or {}),
     }
-    stack = Stack(cli, files, env, runs)
+    stack = Stack(cli, files, env, runs, say)
     r = stack.compose("up", "-d", "--no-build", timeout=600)
     assert r.returncode == 0, f"compose up failed:\n{r.stdout}\n{r.stderr}"
     return stack
@@ -150,7 +161,7 @@ def _down(stack: Stack) -> None:
     left = stack.containers()
     nets = docker("network", "ls", "--filter", f"label=com.docker.compose.project={stack.name}", "-q").stdout.split()
     assert not left and not nets, f"left behind: containers {left}, networks {nets}"
-    print(f"[compose] {stack.name}: down, no container or network left")
+    stack.say(f"[compose] {stack.name}: down, no container or network left")
 
 
 def _wait_healthy(stack: Stack, timeout: float = 300.0) -> None:
@@ -161,7 +172,7 @@ def _wait_healthy(stack: Stack, timeout: float = 300.0) -> None:
     )
     assert ok, f"not all healthy after {timeout:.0f} s: {stack.health()}\n{stack.logs()}"
     ps = stack.compose("ps", timeout=60).stdout
-    print(f"[compose] {stack.name}: five services healthy\n{ps}")
+    stack.say(f"[compose] {stack.name}: five services healthy\n{ps}")
 
 
 def _wait_episode(stack: Stack, after: int = -1, timeout: float = 240.0) -> dict:
@@ -193,15 +204,15 @@ def _reachable(host: str, port: int) -> bool:
         return False
 
 
-def test_default_layout(image, tmp_path):
+def test_default_layout(image, tmp_path, say):
     cli, tag = image
-    stack = _up(cli, tag, ["docker-compose.yml"], tmp_path)
+    stack = _up(cli, tag, ["docker-compose.yml"], tmp_path, say)
     try:
         _wait_healthy(stack)
 
         ep = _wait_episode(stack)
         metrics = {k: ep[k] for k in ("outcome", "chunks", "starvation") if k in ep}
-        print(f"[compose] episode {ep['episode']} ended in runs/ (written by uid {UID}): {metrics}")
+        say(f"[compose] episode {ep['episode']} ended in runs/ (written by uid {UID}): {metrics}")
 
         # a crash, not an operator's stop: `docker compose kill` is a manual stop, which Docker's
         # restart policy leaves alone by design
@@ -210,7 +221,7 @@ def test_default_layout(image, tmp_path):
         os.kill(pid, 9)
         assert wait_until(lambda: stack.restarts("inference") >= 1 and stack.state("inference")["Running"], 60, 1.0)
         ep = _wait_episode(stack, after=before + 1)
-        print(
+        say(
             f"[compose] inference killed (SIGKILL), restarted by the policy "
             f"({stack.restarts('inference')} restart); episode {ep['episode']} ran {ep['chunks']} chunks after it"
         )
@@ -221,7 +232,7 @@ def test_default_layout(image, tmp_path):
         assert others, "no non-loopback address on this host to check against"
         open_on = [a for a in others if _reachable(a, port)]
         assert not open_on, f"router reachable on {open_on}:{port}; the default must bind loopback only"
-        print(f"[compose] router port {port}: open on 127.0.0.1, closed on {', '.join(others)}")
+        say(f"[compose] router port {port}: open on 127.0.0.1, closed on {', '.join(others)}")
     finally:
         _down(stack)
 
@@ -249,13 +260,13 @@ def _probe(stack: Stack, tag: str, certs: Path, env: dict[str, str]) -> subproce
     return docker(*args, timeout=120)
 
 
-def test_mtls_layout(image, tmp_path):
+def test_mtls_layout(image, tmp_path, say):
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed (scripts/make_certs.sh needs it)")
     cli, tag = image
     certs = _certs(tmp_path)
     stack = _up(
-        cli, tag, ["docker-compose.yml", "docker-compose.mtls.yml"], tmp_path, {"DOCKER_LAGO_CERTS": str(certs)}
+        cli, tag, ["docker-compose.yml", "docker-compose.mtls.yml"], tmp_path, say, {"DOCKER_LAGO_CERTS": str(certs)}
     )
     try:
         _wait_healthy(stack)
@@ -263,7 +274,7 @@ def test_mtls_layout(image, tmp_path):
         nets = json.loads(docker("inspect", "--format", "{{json .NetworkSettings.Networks}}", cid, check=True).stdout)
         assert set(nets) == {f"{stack.name}_gpu"}, nets
         ep = _wait_episode(stack)
-        print(f"[compose] mTLS: inference on {sorted(nets)} only; episode {ep['episode']} ran {ep['chunks']} chunks")
+        say(f"[compose] mTLS: inference on {sorted(nets)} only; episode {ep['episode']} ran {ep['chunks']} chunks")
 
         good = {
             "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/client-inference.pem",
@@ -285,6 +296,6 @@ def test_mtls_layout(image, tmp_path):
             r = _probe(stack, tag, certs, env)
             got = "accepted" if r.returncode == 0 else "refused"
             assert (r.returncode == 0) == (want == 0), f"{what}: {got} ({r.returncode})\n{r.stdout}\n{r.stderr}"
-            print(f"[compose] mTLS from the gpu network, {what}: {got}")
+            say(f"[compose] mTLS from the gpu network, {what}: {got}")
     finally:
         _down(stack)

@@ -301,6 +301,27 @@ def sample_pair(rng: np.random.Generator, lo, hi, dmin: float, dmax: float, trie
     raise RuntimeError("could not sample a point pair; widen the region")
 
 
+#: the arm's bodies whose geoms the planner keeps clear of obstacles (beyond its hand sphere):
+#: the forearm onwards; the upper arm stays behind the workspace's near edge
+ARM_PART_BODIES = ("link4", "link5", "link6", "link7", "hand", "finger_l_body", "finger_r_body")
+
+
+def geom_capsule(model, data, g: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """A capsule (a, b, radius) in world coordinates that contains geom ``g`` (capsule or box):
+    a capsule is itself; a box becomes the capsule along its longest axis, as long as the box,
+    with the radius of its cross-section's corner (so it contains the box)."""
+    x = data.geom_xpos[g]
+    R = data.geom_xmat[g].reshape(3, 3)
+    size = model.geom_size[g]
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        return x - R[:, 2] * size[1], x + R[:, 2] * size[1], float(size[0])
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+        k = int(np.argmax(size))
+        rest = [i for i in range(3) if i != k]
+        return x - R[:, k] * size[k], x + R[:, k] * size[k], float(np.hypot(*size[rest]))
+    raise ValueError(f"geom {g}: only capsules and boxes describe the arm, got type {model.geom_type[g]}")
+
+
 class TaskEpisode:
     """The episode API the robot_sim shell uses, delegated to ``self.task`` (see docs/HARDWARE.md).
 
@@ -351,6 +372,24 @@ class TaskEpisode:
     def obstacles(self) -> list[dict]:
         """Obstacles of this episode in the shared scene format (empty without the flag)."""
         return self.task.obstacles()
+
+    def arm_parts(self) -> list[dict]:
+        """The arm's geoms from the forearm on (:data:`ARM_PART_BODIES`) as capsules
+        ``{"name", "a", "b", "radius"}``, ``a``/``b`` offsets from the TCP in world axes, for
+        the current joint positions (the ``scene`` message's ``arm``)."""
+        if not hasattr(self, "_arm_geoms"):
+            bodies = {self.model.body(n).id: n for n in ARM_PART_BODIES}
+            self._arm_geoms = [
+                (g, bodies[self.model.geom_bodyid[g]])
+                for g in range(self.model.ngeom)
+                if self.model.geom_bodyid[g] in bodies and self.model.geom_contype[g] != 0
+            ]
+        tcp = self.arm.ee_pos()
+        out = []
+        for g, name in self._arm_geoms:
+            a, b, r = geom_capsule(self.model, self.data, g)
+            out.append({"name": name, "a": a - tcp, "b": b - tcp, "radius": r})
+        return out
 
     @property
     def obs_keys(self) -> list[tuple[str, int]]:
