@@ -152,18 +152,23 @@ def parse_arm(parts: Iterable[Any] | None) -> list[tuple[np.ndarray, np.ndarray,
     return out
 
 
-def arm_spheres(parts, r_ee: float) -> tuple[np.ndarray, np.ndarray]:
+def arm_spheres(parts, r_ee: float, max_spheres: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Spheres (offsets (K, 3), radii (K,)) whose union covers the capsules ``parts``.
 
     Centres every h <= r along each segment, ends included, with radius sqrt(r^2 + (h/2)^2):
     a point within r of the segment is within r of its nearest axis point, which is within h/2
     of a centre along the axis. Spheres inside the hand sphere (centre 0, ``r_ee``) or inside
-    another sphere (where parts meet) are dropped.
+    another sphere (where parts meet) are dropped. More than ``max_spheres`` before the drops
+    raises :class:`WorkCapExceeded`.
     """
+    caps = parse_arm(parts)
+    counts = [max(1, int(np.ceil(float(np.linalg.norm(b - a)) / r - 1e-9))) for a, b, r in caps]
+    need = sum(n + 1 for n in counts)
+    if max_spheres is not None and need > max_spheres:  # before anything of that size is built
+        raise WorkCapExceeded("arm_spheres", need, max_spheres)
     offs, rads = [], []
-    for a, b, r in parse_arm(parts):
+    for (a, b, r), n in zip(caps, counts):
         length = float(np.linalg.norm(b - a))
-        n = max(1, int(np.ceil(length / r - 1e-9)))
         h = length / n
         t = np.linspace(0.0, 1.0, n + 1)[:, None]
         offs.append(a + t * (b - a))
@@ -350,9 +355,7 @@ class Scene:
         self.lo = np.asarray(self.params.lo, dtype=np.float64)
         self.hi = np.asarray(self.params.hi, dtype=np.float64)
         # the hand sphere (offset 0, pad 0), then the spheres covering the arm parts
-        offs, rads = arm_spheres(arm, self.params.r_ee)
-        if len(rads) > self.params.max_arm_spheres:
-            raise WorkCapExceeded("arm_spheres", len(rads), self.params.max_arm_spheres)
+        offs, rads = arm_spheres(arm, self.params.r_ee, self.params.max_arm_spheres)
         self.arm_offsets = np.vstack([np.zeros((1, 3)), offs])
         self.arm_pads = np.concatenate([[0.0], rads - self.params.r_ee])
         # One copy of each obstacle per sphere, shifted by -offset, with the sphere's pad (the
