@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from common.config import StackConfig
-from common.messages import Obstacle, PlannedChunk, PolicyChunk, Scene
+from common.messages import ArmPart, Obstacle, PlannedChunk, PolicyChunk, Scene
 from services.planner.server import PlannerService
 from tests.conftest import wait_until
 
@@ -67,6 +67,34 @@ def test_policy_chunks_in_goal_mode_pass_the_filter():
     d = svc.scene.signed_distance(msg.actions[:, :3].astype(np.float64))
     assert d.min() >= svc.p.policy_filter_clearance - 1e-3
     np.testing.assert_array_equal(msg.actions[:, 3:], through_wall().actions[:, 3:])
+
+
+def _forearm_clearance(scene, actions, a, b) -> float:
+    """Least distance from the forearm's axis (a-b from each commanded TCP) to the obstacles."""
+    axis = np.linspace(a, b, 20)
+    return min(float(scene.signed_distance(p + axis).min()) for p in actions[:, :3].astype(np.float64))
+
+
+def test_a_scene_with_arm_parts_keeps_the_forearm_clear_and_rebuilds_on_a_new_id():
+    # a chunk passing 0.2 m beyond the wall and 0.12 m above the table: a forearm trailing
+    # 0.4 m back towards the base sweeps through the wall unless the planner knows of it
+    a = through_wall().actions.copy()
+    a[:, 0], a[:, 1], a[:, 2] = 0.72, np.linspace(-0.3, 0.3, 16), 0.12
+    chunk = through_wall().model_copy(update={"actions": a, "goal": np.array([0.72, 0.3, 0.12], np.float32)})
+    fa, fb, r = np.array([-0.40, 0.0, 0.15]), np.array([-0.08, 0.0, 0.21]), 0.055
+    forearm = [ArmPart(name="link4", a=fa, b=fb, radius=r)]
+    svc = PlannerService(StackConfig(), {"mode": "goal"})
+    svc.set_scene(WALL)
+    bare = svc.scene
+    msg, _ = svc.process(chunk, None)
+    assert _forearm_clearance(bare, msg.actions, fa, fb) < r  # the hand sphere alone lets it hit
+    svc.set_scene(WALL.model_copy(update={"arm": forearm}))  # same id: the scene is kept
+    assert svc.scene is bare
+    svc.set_scene(WALL.model_copy(update={"scene_id": 2, "arm": forearm}))
+    assert len(svc.scene.arm_offsets) > 1
+    msg, failed = svc.process(chunk, None)
+    assert msg.source == "planner" and not failed
+    assert _forearm_clearance(bare, msg.actions, fa, fb) >= r  # the forearm stays out of the wall
 
 
 def test_service_plans_over_zenoh(serve):
