@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from services.robot_sim.expert import DT, STYLES, Expert, PositionNoise, rollout
+from services.robot_sim.expert import DT, STYLES, Expert, ExpertConfig, PositionNoise, rollout
 from services.robot_sim.sim import CAMERAS, SimRobot
 from services.robot_sim.tasks import TASK_NAMES
 
@@ -76,11 +76,14 @@ def collect(
     progress: bool = True,
     perturb: float = PERTURB_DEFAULT,
     clean_frac: float = 0.0,
+    insert_miss: float = 0.0,
 ) -> dict:
     """Collect ``episodes`` successful demonstrations of ``task`` into the zarr group at ``out``.
 
     ``perturb``: position noise (m per axis) for demonstrations with recoveries (see the module
-    doc); ``clean_frac``: share of the attempts collected without it.
+    doc); ``clean_frac``: share of the attempts collected without it; ``insert_miss``: share of
+    the insertions whose first try misses the hole on purpose and recovers
+    (:attr:`~services.robot_sim.expert.ExpertConfig.insert_miss_prob`).
 
     Returns ``{"episodes", "success_rate", "steps", "attempts", "out", "perturbed", "dropped",
     "clean_failed", "noisy_step_frac", "deviation_rms"}`` (``perturbed``: kept episodes collected
@@ -100,6 +103,9 @@ def collect(
         raise ValueError(f"perturb must be >= 0 (m), got {perturb}")
     if not 0.0 <= clean_frac <= 1.0:
         raise ValueError(f"clean_frac must be in [0, 1], got {clean_frac}")
+    if not 0.0 <= insert_miss <= 1.0:
+        raise ValueError(f"insert_miss must be in [0, 1], got {insert_miss}")
+    expert_cfg = ExpertConfig(insert_miss_prob=float(insert_miss))
     out = Path(out)
     if out.exists():
         if not force:
@@ -143,7 +149,7 @@ def collect(
                 nrng = np.random.default_rng(s + NOISE_SEED_OFFSET)
                 if nrng.random() >= clean_frac:
                     noise = PositionNoise(perturb, nrng, PERTURB_HOLD)
-            ep = rollout(sim, Expert(sim, s + 7919, expert), images=images, noise=noise)
+            ep = rollout(sim, Expert(sim, s + 7919, expert, expert_cfg), images=images, noise=noise)
             if not ep["success"]:
                 if noise is not None:
                     dropped += 1
@@ -187,6 +193,7 @@ def collect(
             "cameras": list(cameras) if images else [],
             "perturb": float(perturb),
             "clean_frac": float(clean_frac),
+            "insert_miss": float(insert_miss),
             "perturbed_episodes": int(perturbed),
             "dropped": int(dropped),
         }
@@ -255,6 +262,15 @@ def main(argv: list[str] | None = None) -> int:
         help="with --perturb: share of the attempts collected without noise (default 0)",
     )
     p.add_argument(
+        "--insert-miss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="insertion tasks (peg_insertion): the share of episodes whose first try is set down "
+        "4-12 mm off the hole, pressed onto the socket's top, lifted and re-centred, so the data "
+        "shows the recovery from a jam (default 0: every insertion goes straight in)",
+    )
+    p.add_argument(
         "--json",
         action="store_true",
         help='print {"episodes", "success_rate", "steps"} on stdout (with --perturb also "perturbed", '
@@ -277,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=True,
             perturb=args.perturb,
             clean_frac=args.clean_frac,
+            insert_miss=args.insert_miss,
         )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

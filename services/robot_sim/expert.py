@@ -79,6 +79,14 @@ class ExpertConfig:
     a_max: float = 2.5  # per-axis acceleration bound at 10 Hz (executor limit: 3 m/s^2)
     recover_keep: float = 0.5  # share of a position offset from the plan kept after one corrective step
     return_speed: float = 0.3  # m/s: largest speed of the return onto the plan (on top of the plan's)
+    #: insertions (a job with ``contact_above_place``): the share of episodes whose first try
+    #: misses the hole on purpose, set down this far off its centre (m, uniform, any direction),
+    #: pressed onto the socket's top, lifted and re-centred: the data then shows what to do after
+    #: a jam. 0: every insertion goes straight in (the clean expert)
+    insert_miss_prob: float = 0.0
+    insert_miss: tuple[float, float] = (0.004, 0.012)
+    insert_press: float = 0.003  # m below first contact the missed try presses to
+    insert_backoff: float = 0.012  # m the hand lifts after the missed try, before re-centring
 
 
 def minjerk(s: np.ndarray) -> np.ndarray:
@@ -351,21 +359,42 @@ class Expert:
             )
             self._maybe_pause()
 
-        def place():
-            pp = place_point()  # once, from the current grasp: later self.pos is the plan, not the state
+        miss = None
+        # (no draw at all when off: the clean expert's random stream stays as it was)
+        if job.contact_above_place > 0 and cfg.insert_miss_prob > 0 and rng.random() < cfg.insert_miss_prob:
+            ang = float(rng.uniform(0.0, 2.0 * np.pi))
+            miss = float(rng.uniform(*cfg.insert_miss)) * np.array([np.cos(ang), np.sin(ang), 0.0])
+
+        def pre_place(pp):
             self._move(
                 [pp[0], pp[1], pp[2] + job.pre_place],
                 speed=job.descend_speed,
                 max_accel=job.max_accel,
                 quiet_below=pp[2] + job.contact_above_place + NOISE_CLEARANCE,
             )
+
+        def missed_try():
+            # descend off the hole's centre onto the socket's top, press, lift a little
+            pp = place_point() + miss
+            pre_place(pp)
+            touch = pp + [0.0, 0.0, job.contact_above_place - cfg.insert_press]
+            self._move(touch, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True)
+            self._pause(1, 3, quiet=True)
+            self._move(self.pos + [0, 0, cfg.insert_press + cfg.insert_backoff], speed=0.5, quiet=True)
+
+        def place():
+            pp = place_point()  # once, from the current grasp: later self.pos is the plan, not the state
+            if miss is None:
+                pre_place(pp)
+            else:  # after the missed try: re-centre at the height it lifted to, from the true grasp
+                self._move([pp[0], pp[1], self.pos[2]], speed=0.5, max_accel=job.max_accel, quiet=True)
             self._move(pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True)
             self._pause(1, 2, quiet=True)
             self._grip(1.0)
             self._pause(*cfg.settle_steps, quiet=True)
             self._move(self.pos + [0, 0, rng.uniform(*cfg.retreat)], speed=0.7, quiet=True)
 
-        return [approach, grasp, carry, place]
+        return [approach, grasp, carry] + ([missed_try] if miss is not None else []) + [place]
 
 
 def execute_step(sim, prev: np.ndarray, a: np.ndarray, ticks: int) -> None:

@@ -76,3 +76,31 @@ def test_rollout_interpolates_actions(sims):
     # The EE follows the commanded targets closely (obs at step k+1 ~ action k).
     err = np.linalg.norm(e["obs"][1:, :3] - e["action"][:-1, :3], axis=1)
     assert err.max() < 0.01
+
+
+def test_a_missed_insertion_is_pressed_lifted_recentred_and_completed(sims):
+    from services.robot_sim.expert import ExpertConfig
+    from services.robot_sim.tasks.peg_insertion import HOLE_HALF, PEG_R, SOCKET_H
+
+    sim = sims["peg_insertion"]
+    seed = 101
+    sim.reset(seed)
+    plain = rollout(sim, Expert(sim, seed + 7919))
+    sim.reset(seed)
+    off = rollout(sim, Expert(sim, seed + 7919, "scripted", ExpertConfig(insert_miss_prob=0.0)))
+    np.testing.assert_array_equal(off["action"], plain["action"])  # off: the expert as before
+    sim.reset(seed)
+    hole = sim.task.hole_xy.copy()
+    ep = rollout(sim, Expert(sim, seed + 7919, "scripted", ExpertConfig(insert_miss_prob=1.0)))
+    assert ep["success"] and len(ep["action"]) > len(plain["action"])
+    a = ep["action"].astype(np.float64)
+    release = int(np.nonzero(np.diff(a[:, 9]) > 0.05)[0][-1])  # the gripper opens over the hole
+    z_in = a[release, 2]  # the TCP with the peg inserted
+    assert float(np.linalg.norm(a[release, :2] - hole)) < 0.004
+    # before that, the hand was down at the socket's top (the peg's bottom on it: SOCKET_H above
+    # the inserted height, less the press) while off the hole by more than the clearance
+    at_top = np.nonzero(a[:release, 2] < z_in + SOCKET_H + 0.001)[0]
+    miss = [i for i in at_top if np.linalg.norm(a[i, :2] - hole) > HOLE_HALF - PEG_R + 0.002]
+    assert miss, "no off-centre touch-down before the insertion"
+    # and it lifted from there before re-centring
+    assert a[miss[-1] : release, 2].max() > a[miss[-1], 2] + 0.01
