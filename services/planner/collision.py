@@ -158,14 +158,16 @@ def arm_spheres(parts, r_ee: float, max_spheres: int | None = None) -> tuple[np.
     Centres every h <= r along each segment, ends included, with radius sqrt(r^2 + (h/2)^2):
     a point within r of the segment is within r of its nearest axis point, which is within h/2
     of a centre along the axis. Spheres inside the hand sphere (centre 0, ``r_ee``) or inside
-    another sphere (where parts meet) are dropped. More than ``max_spheres`` before the drops
-    raises :class:`WorkCapExceeded`.
+    another sphere (where parts meet) are dropped. More than ``max_spheres`` after the drops, or
+    4 x that before them (checked first), raises :class:`WorkCapExceeded`.
     """
     caps = parse_arm(parts)
     counts = [max(1, int(np.ceil(float(np.linalg.norm(b - a)) / r - 1e-9))) for a, b, r in caps]
     need = sum(n + 1 for n in counts)
-    if max_spheres is not None and need > max_spheres:  # before anything of that size is built
-        raise WorkCapExceeded("arm_spheres", need, max_spheres)
+    # before anything of that size is built: the merge below removes about half (parts meet at
+    # joints, and the hand sphere holds the fingers), so the raw count may be up to 4 x the cap
+    if max_spheres is not None and need > 4 * max_spheres:
+        raise WorkCapExceeded("arm_spheres", need, 4 * max_spheres)
     offs, rads = [], []
     for (a, b, r), n in zip(caps, counts):
         length = float(np.linalg.norm(b - a))
@@ -186,6 +188,8 @@ def arm_spheres(parts, r_ee: float, max_spheres: int | None = None) -> tuple[np.
             continue
         kept = [j for j in kept if np.linalg.norm(o[j] - o[i]) + rr[j] > rr[i] + 1e-9] + [i]
     kept.sort()
+    if max_spheres is not None and len(kept) > max_spheres:
+        raise WorkCapExceeded("arm_spheres", len(kept), max_spheres)
     return o[kept], rr[kept]
 
 

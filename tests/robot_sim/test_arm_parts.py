@@ -124,3 +124,16 @@ def test_contact_onsets_are_counted_per_body(sim):
     sim.advance()  # still touching: no new onset
     assert sim.collisions == 1 and sim.collisions_by_body["link6"] == 1
     sim.reset(3)
+
+
+def test_the_planner_takes_the_simulators_arm_within_its_caps(sim):
+    # what the planner service builds from the scene: its own model and the policy filter's
+    import dataclasses
+
+    from services.planner.collision import Scene as CollisionScene
+    from services.planner.collision import SceneParams
+
+    sp = SceneParams()
+    for params in (sp, dataclasses.replace(sp, r_ee=0.08, s_m=0.0)):
+        sc = CollisionScene(sim.obstacles(), params, arm=sim.arm_parts())
+        assert 1 < len(sc.arm_offsets) <= params.max_arm_spheres + 1
