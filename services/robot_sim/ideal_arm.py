@@ -218,6 +218,11 @@ class IdealArm(TaskEpisode, Robot):
         return self._held
 
     # ------------------------------------------------------------------ Robot interface
+    def arm_parts(self) -> list[dict]:
+        """None: the ideal arm is a TCP frame with no arm body (its contacts are the TCP
+        sphere's), and its joints are posed only to render."""
+        return []
+
     @property
     def is_simulated(self) -> bool:
         return True  # advance() integrates the kinematic model itself
