@@ -395,8 +395,20 @@ class Scene:
         if p.shape[-1] != 3:
             raise ValueError(f"points must have shape (M, 3), got {p.shape}")
         d = np.full(p.shape[0], np.inf)
-        for kind, size, pos, R, pad in self._frames:
-            np.minimum(d, _sdf_local(kind, size, (p - pos) @ R) - pad, out=d)
+        if len(self._frames) <= len(self.obstacles):  # the hand sphere alone: every frame counts
+            for kind, size, pos, R, pad in self._frames:
+                np.minimum(d, _sdf_local(kind, size, (p - pos) @ R) - pad, out=d)
+            return d[0] if single else d
+        # With the arm's copies, a copy's bounding sphere bounds its distance from below
+        # (|p - c| - bound - pad): nearest copies first, and each only where it can still win.
+        lb = np.linalg.norm(p[:, None, :] - self._centres[None], axis=2) - (self._bound_r + self._pads)[None]
+        for k in np.argsort(lb.min(axis=0)):
+            kind, size, pos, R, pad = self._frames[k]
+            m = lb[:, k] < d
+            if m.all():
+                np.minimum(d, _sdf_local(kind, size, (p - pos) @ R) - pad, out=d)
+            elif m.any():
+                d[m] = np.minimum(d[m], _sdf_local(kind, size, (p[m] - pos) @ R) - pad)
         return d[0] if single else d
 
     def signed_distance_each(self, points: np.ndarray) -> np.ndarray:
