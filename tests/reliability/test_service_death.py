@@ -62,8 +62,12 @@ def test_killed_service_brakes_then_resumes(tmp_path, victim):
         resume_s = t_resume - t_back
         st_resume = rec.last_state()
         assert st_resume.episode == episode, "the episode ended before the pipeline resumed"
-        # a few more chunks, then a clean stop (robot_sim writes the episode log)
+        # a few more chunks, and one answering a request issued after the kill has taken effect
+        # (an accepted chunk waits for its effect step: on a loaded machine, stopping at the
+        # acceptance left nothing after the gap to check); then a clean stop (robot_sim writes
+        # the episode log)
         wait_until(lambda: rec.accepted() > acc_back + 2, 5, 0.05)
+        wait_until(lambda: rec.last_state().active_chunk > st_kill.last_request_id, 10, 0.05)
         assert s.alive("robot_sim")
         s.stop()
         assert not s.alive("robot_sim")
