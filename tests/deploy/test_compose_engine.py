@@ -42,9 +42,18 @@ UID = 1000  # the image's unprivileged user (docker/Dockerfile)
 
 
 def _reporter(request):
-    """Each check's line, shown as it passes even under ``pytest -q`` (the output names every check)."""
+    """Each check's line, shown as it passes even under ``pytest -q`` (the output names every
+    check): written past pytest's output capture, which would otherwise keep it."""
     tr = request.config.pluginmanager.get_plugin("terminalreporter")
-    return (lambda msg: tr.write_line(msg)) if tr is not None else print
+    capman = request.config.pluginmanager.get_plugin("capturemanager")
+    if tr is None or capman is None:
+        return print
+
+    def say(msg: str) -> None:
+        with capman.global_and_fixture_disabled():
+            tr.write_line(msg)
+
+    return say
 
 
 @pytest.fixture
