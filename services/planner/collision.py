@@ -57,6 +57,8 @@ _DIRS /= np.linalg.norm(_DIRS, axis=1, keepdims=True)
 _SIZE_LEN = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
 #: points per block when the grid is built (bounds the build's temporaries whatever the grid size)
 _BUILD_BLOCK = 1 << 16
+#: points x obstacle copies of the bounding-sphere table a distance query may build (32 MB)
+_PRUNE_MAX = 1 << 22
 
 
 class WorkCapExceeded(ValueError):
@@ -249,6 +251,9 @@ class SceneParams:
     max_check_samples: int = 65_536
     #: spheres covering the arm parts: every distance query costs one pass per obstacle and sphere
     max_arm_spheres: int = 48
+    #: obstacles x (1 + arm spheres): the passes of one distance query (the simulator's arm and
+    #: two obstacles: 60); the two caps above allow 3,136
+    max_obstacle_copies: int = 512
 
     def __post_init__(self) -> None:
         for name in ("r_ee", "resolution"):
@@ -262,7 +267,14 @@ class SceneParams:
             raise ValueError(f"lo/hi must be 3-vectors with hi > lo, got lo={self.lo} hi={self.hi}")
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise ValueError(f"lo/hi must be finite, got lo={self.lo} hi={self.hi}")
-        for name in ("max_grid_cells", "max_obstacles", "max_grid_evals", "max_check_samples", "max_arm_spheres"):
+        for name in (
+            "max_grid_cells",
+            "max_obstacles",
+            "max_grid_evals",
+            "max_check_samples",
+            "max_arm_spheres",
+            "max_obstacle_copies",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -360,6 +372,9 @@ class Scene:
         self.hi = np.asarray(self.params.hi, dtype=np.float64)
         # the hand sphere (offset 0, pad 0), then the spheres covering the arm parts
         offs, rads = arm_spheres(arm, self.params.r_ee, self.params.max_arm_spheres)
+        copies_need = len(self.obstacles) * (1 + len(rads))
+        if copies_need > self.params.max_obstacle_copies:
+            raise WorkCapExceeded("obstacle_copies", copies_need, self.params.max_obstacle_copies)
         self.arm_offsets = np.vstack([np.zeros((1, 3)), offs])
         self.arm_pads = np.concatenate([[0.0], rads - self.params.r_ee])
         # One copy of each obstacle per sphere, shifted by -offset, with the sphere's pad (the
@@ -395,7 +410,9 @@ class Scene:
         if p.shape[-1] != 3:
             raise ValueError(f"points must have shape (M, 3), got {p.shape}")
         d = np.full(p.shape[0], np.inf)
-        if len(self._frames) <= len(self.obstacles):  # the hand sphere alone: every frame counts
+        # the hand sphere alone, or a query too large for the bound's (points x copies) table:
+        # every frame in turn
+        if len(self._frames) <= len(self.obstacles) or p.shape[0] * len(self._frames) > _PRUNE_MAX:
             for kind, size, pos, R, pad in self._frames:
                 np.minimum(d, _sdf_local(kind, size, (p - pos) @ R) - pad, out=d)
             return d[0] if single else d

@@ -107,3 +107,15 @@ def test_too_many_arm_spheres_is_refused_before_the_work():
     assert exc.value.cap == "arm_spheres"
     with pytest.raises(ValueError):
         Scene(PILLAR, SceneParams(), arm=[{"a": [0, 0, np.nan], "b": [0, 0, 0.2], "radius": 0.05}])
+
+
+def test_obstacles_times_arm_spheres_is_capped():
+    many = [
+        {"kind": "sphere", "pos": [0.3 + 0.008 * i, 0.0, 0.3], "quat": [1, 0, 0, 0], "size": [0.01]} for i in range(60)
+    ]
+    offs, _ = arm_spheres(FOREARM, SceneParams().r_ee)
+    assert 60 * (1 + len(offs)) > SceneParams().max_obstacle_copies
+    with pytest.raises(WorkCapExceeded) as exc:
+        Scene(many, SceneParams(), arm=FOREARM)
+    assert exc.value.cap == "obstacle_copies"
+    Scene(many[:4], SceneParams(), arm=FOREARM)  # within it
