@@ -408,9 +408,7 @@ def episode_metrics(
         **jerk,
         "collisions": float(summary.get("collisions", 0.0)),
         "collisions_by_body": {
-            k[len("collisions_") :]: float(v)
-            for k, v in sorted(summary.items())
-            if k.startswith("collisions_") and k != "collisions_by_body"
+            k[len("collisions_") :]: float(v) for k, v in sorted(summary.items()) if k.startswith("collisions_")
         },
         "starvation": float(summary.get("starvation", 0.0)),
         "stale": float(summary.get("stale", int(np.sum(~accepted)))),

@@ -104,11 +104,11 @@ class Stack:
             cmd += ["-f", str(ROOT / f)]
         return subprocess.run([*cmd, *args], cwd=ROOT, env=self.env, capture_output=True, text=True, timeout=timeout)
 
-    def containers(self, all_: bool = True) -> dict[str, str]:
-        """service -> container id"""
+    def containers(self) -> dict[str, str]:
+        """service -> container id, stopped ones included"""
         out = docker(
             "ps",
-            *(["-a"] if all_ else []),
+            "-a",
             "--filter",
             f"label=com.docker.compose.project={self.name}",
             "--format",
@@ -146,10 +146,18 @@ class Stack:
         return self.compose("logs", "--no-color", "--tail", "40", timeout=60).stdout[-6000:]
 
 
+def _give_to_containers(p: Path) -> None:
+    """Make ``p`` usable by the containers' user, as docs/DEPLOYMENT.md tells a user to."""
+    if os.geteuid() == 0:
+        os.chown(p, UID, UID)
+    else:
+        p.chmod(0o777 if p.is_dir() else 0o644)
+
+
 def _up(cli, tag, files, tmp_path, say, extra_env=None) -> Stack:
     runs = tmp_path / "runs"
     runs.mkdir()
-    os.chown(runs, UID, UID) if os.geteuid() == 0 else runs.chmod(0o777)
+    _give_to_containers(runs)
     env = {
         "PATH": os.environ.get("PATH", "/usr/bin:/bin"),
         "HOME": os.environ.get("HOME", "/tmp"),
@@ -256,7 +264,7 @@ def _certs(tmp_path: Path) -> Path:
     )
     assert r.returncode == 0, r.stderr
     for p in [certs, *certs.iterdir()]:  # the containers' user reads the keys (docker-compose.mtls.yml)
-        os.chown(p, UID, UID) if os.geteuid() == 0 else p.chmod(0o755 if p.is_dir() else 0o644)
+        _give_to_containers(p)
     return certs
 
 
@@ -289,22 +297,20 @@ def test_mtls_layout(image, tmp_path, say):
             "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/client-inference.pem",
             "LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY": "certs/client-inference-key.pem",
         }
-        cases = {
-            "inference certificate": (good, 0),
-            "certificate of another CA": (
-                {
-                    "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/rogue-client.pem",
-                    "LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY": "certs/rogue-client-key.pem",
-                },
-                1,
-            ),
-            "no client certificate": ({**good, "LAGO_ZENOH__TLS__ENABLE_MTLS": "false"}, 1),
-            "plain TCP": ({**good, "LAGO_ZENOH__CONNECT": "tcp/router:7447"}, 1),
+        rogue = {
+            "LAGO_ZENOH__TLS__CONNECT_CERTIFICATE": "certs/rogue-client.pem",
+            "LAGO_ZENOH__TLS__CONNECT_PRIVATE_KEY": "certs/rogue-client-key.pem",
         }
-        for what, (env, want) in cases.items():
+        cases = {  # what -> (environment, accepted)
+            "inference certificate": (good, True),
+            "certificate of another CA": (rogue, False),
+            "no client certificate": ({**good, "LAGO_ZENOH__TLS__ENABLE_MTLS": "false"}, False),
+            "plain TCP": ({**good, "LAGO_ZENOH__CONNECT": "tcp/router:7447"}, False),
+        }
+        for what, (env, accept) in cases.items():
             r = _probe(stack, tag, certs, env)
             got = "accepted" if r.returncode == 0 else "refused"
-            assert (r.returncode == 0) == (want == 0), f"{what}: {got} ({r.returncode})\n{r.stdout}\n{r.stderr}"
+            assert (r.returncode == 0) == accept, f"{what}: {got} ({r.returncode})\n{r.stdout}\n{r.stderr}"
             say(f"[compose] mTLS from the gpu network, {what}: {got}")
     finally:
         _down(stack)

@@ -423,3 +423,17 @@ def test_path_shape_tells_a_staircase_from_a_diagonal():
     assert np.isnan(path_shape(np.zeros((30, 3)))["aligned_frac"])
     with pytest.raises(ValueError, match="positions"):
         path_shape(np.zeros((5, 2)))
+
+
+def test_contact_onsets_per_body_are_summed_and_shown():
+    from lago.eval.report import format_table
+
+    eps = []
+    for i, by_body in enumerate([{"collisions_hand": 2.0, "collisions_link6": 1.0}, {"collisions_hand": 1.0}, {}]):
+        a, s, _ = synthetic_episode(ep=i)
+        eps.append(M.episode_metrics(a, {**s, **by_body}))
+    assert eps[0]["collisions_by_body"] == {"hand": 2.0, "link6": 1.0} and eps[2]["collisions_by_body"] == {}
+    agg = M.aggregate(eps)
+    assert agg["collisions_by_body"] == {"hand": 3.0, "link6": 1.0}
+    assert "collisions by body" in format_table(agg) and "hand=3" in format_table(agg)
+    assert "collisions by body" not in format_table(M.aggregate(eps[2:]))  # no counts, no row
