@@ -56,6 +56,7 @@ __all__ = [
     "RANGE_EPS",
     "AGGREGATE_KEYS",
     "success_rate",
+    "wilson_interval",
     "average_time",
     "con",
     "con_pos",
@@ -98,6 +99,19 @@ def success_rate(outcomes: Sequence) -> float:
         else:
             raise ValueError(f"outcomes: expected str or bool entries, got {type(o).__name__}")
     return float(np.mean(ok))
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a success rate ``successes / n`` (what reports beside SR).
+
+    Chosen over the normal approximation because it stays inside [0, 1] and is honest at 0/n and
+    n/n, where the rates of these studies often sit. Raises ValueError for n < 1."""
+    if n < 1 or not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: need 0 <= successes <= n and n >= 1, got {successes}/{n}")
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
 
 
 def average_time(times_s: Sequence[float], successes: Sequence[bool]) -> float:
@@ -464,7 +478,7 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
     Keys (exactly, for tables): episodes, sr, atr_s, con, con_pos_m, isj, collisions, starvation,
     stale. con / con_pos_m / isj are means over all rollouts with a defined value; collisions,
     starvation and stale are totals over the run. Extra keys: con_success, con_pos_m_success,
-    isj_success (means over successful rollouts), isj_ee, outcomes (counts), con_space,
+    isj_success (means over successful rollouts), sr_ci95 (Wilson 95 % interval of sr), isj_ee, outcomes (counts), con_space,
     boundaries, sources (accepted chunks per source), collisions_by_body (contact onsets per arm
     body, where the robot counts them), delta_hist (see :func:`delta_histogram`,
     last bin = ``>= max_delta``), delta_max_bin, delta_mean.
@@ -484,6 +498,7 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
     out = {
         "episodes": len(eps),
         "sr": success_rate(succ),
+        "sr_ci95": list(wilson_interval(sum(succ), len(succ))),
         "atr_s": average_time([e["time_s"] for e in eps], succ),
         "con": _mean_finite(e["con"] for e in eps),
         "con_pos_m": _mean_finite(e["con_pos_m"] for e in eps),

@@ -61,6 +61,9 @@ def format_table(aggregate: dict, title: str | None = None) -> str:
     rows = [(label, _fmt(aggregate[k], spec)) for k, label, spec in _AGG_ROWS]
     if aggregate.get("con_space") == "raw":
         rows[3] = ("CON (raw actions)", rows[3][1])
+    if aggregate.get("sr_ci95"):
+        lo, hi = aggregate["sr_ci95"]
+        rows.insert(2, ("SR 95% CI (Wilson)", f"{lo:.3f}-{hi:.3f}"))
     if aggregate.get("sources"):
         rows.append(("chunk sources", ", ".join(f"{k}={v}" for k, v in aggregate["sources"].items())))
     if aggregate.get("collisions_by_body"):
@@ -103,6 +106,8 @@ def _markdown(episodes: Sequence[dict], agg: dict, title: str, command: str, plo
     L = [f"# {title}", "", "Produced by:", "", "```", command, "```", "", "## Aggregate", ""]
     L += ["| metric | value |", "|---|---|"]
     L += [f"| {label} | {_fmt(agg.get(k), spec)} |" for k, label, spec in _AGG_ROWS]
+    if agg.get("sr_ci95"):
+        L.append(f"| SR 95 % CI (Wilson) | {agg['sr_ci95'][0]:.3f}–{agg['sr_ci95'][1]:.3f} |")
     for k, label in (
         ("con_success", "CON (successful)"),
         ("con_pos_m_success", "CON pos [m] (successful)"),

@@ -386,8 +386,23 @@ def test_aggregate_keys_and_values():
     assert agg["collisions"] == 3.0 and agg["starvation"] == 6.0 and agg["stale"] == 3.0
     assert agg["delta_hist"][2] == 12 and sum(agg["delta_hist"]) == 12
     assert agg["outcomes"] == {"success": 2, "failure": 1, "timeout": 0, "aborted": 0}
+    assert agg["sr_ci95"] == pytest.approx(list(M.wilson_interval(2, 3)))
     with pytest.raises(ValueError, match="episodes"):
         M.aggregate([])
+
+
+def test_wilson_interval_properties():
+    # the value every report in this project quotes for 43 of 50
+    assert M.wilson_interval(43, 50) == pytest.approx((0.738, 0.930), abs=5e-4)
+    for k, n in ((0, 50), (50, 50), (1, 1), (7, 20)):
+        lo, hi = M.wilson_interval(k, n)
+        assert 0.0 <= lo <= k / n <= hi <= 1.0 and hi - lo > 0
+    assert M.wilson_interval(0, 50)[0] == 0.0 and M.wilson_interval(50, 50)[1] == 1.0
+    # more rollouts, a narrower interval at the same rate
+    assert np.ptp(M.wilson_interval(40, 50)) < np.ptp(M.wilson_interval(8, 10))
+    for k, n in ((1, 0), (-1, 5), (6, 5)):
+        with pytest.raises(ValueError, match="wilson_interval"):
+            M.wilson_interval(k, n)
 
 
 def test_load_run_roundtrip(tmp_path):

@@ -49,6 +49,17 @@ def test_checkpoint_resolution(settings):
     (own / "config.json").write_text("{}")
     assert S.checkpoint_path(settings, "pick_place", "la_cfg") == own
     assert S.checkpoint_path(settings, "pick_place", "la_cfg", "keyboard").name == "pick_place_keyboard_la_cfg"
+    # a named override wins over both, and only for its name
+    settings.overrides = {"pick_place_la_cfg": str(settings.checkpoints / "pick_place_la_cfg_dart")}
+    assert S.checkpoint_path(settings, "pick_place", "la_cfg").name == "pick_place_la_cfg_dart"
+    assert S.checkpoint_path(settings, "pick_place", "dp") == settings.checkpoints / "studies" / "pick_place_dp"
+
+
+def test_cli_checkpoint_override_is_checked(tmp_path, capsys):
+    for bad in ("pick_place_la_cfg", f"pick_place_la_cfg={tmp_path / 'nothing'}"):
+        with pytest.raises(SystemExit):
+            cli.main(["q3", "--report-only", "--checkpoint", bad])
+    assert "NAME=PATH" in capsys.readouterr().err
 
 
 def test_eval_command_reproduces_the_point(settings):
@@ -125,6 +136,19 @@ def test_reports_put_the_papers_numbers_beside_ours(settings, tmp_path):
     assert (tmp_path / "q2.png").stat().st_size > 1000
     assert "| box_organizing | lago_no_refiner |" in text and "0.041" in text
     assert json.loads((tmp_path / "q2.json").read_text())[0]["command"].startswith("lago eval")
+
+
+def test_q3_report_gives_intervals_and_the_bodies_that_touched(settings, tmp_path):
+    pts = S.q3_points(settings)
+    base = {"episodes": 50, "atr_s": 10.0, "con": 0.3, "con_pos_m": 0.01, "isj": 2e4, "starvation": 0.0}
+    pts[0].result = dict(base, sr=0.86, collisions=5.0, collisions_by_body={"hand": 3.0, "finger_r_body": 2.0})
+    # a result cached before the interval was stored: computed from sr and episodes
+    pts[1].result = dict(base, sr=0.0, collisions=0.0, collisions_by_body={})
+    text = S.write_report("q3", pts, "lago study q3", out_dir=tmp_path).read_text()
+    row0 = next(line for line in text.splitlines() if line.startswith("| pick_place | none |"))
+    row1 = next(line for line in text.splitlines() if line.startswith("| pick_place | local |"))
+    assert "0.860 (0.738–0.930)" in row0 and "hand 3, finger_r 2" in row0
+    assert "0.000 (0.000–0.071)" in row1 and "| – |" in row1
 
 
 def test_cli_rejects_unknown_task():

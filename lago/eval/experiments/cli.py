@@ -162,6 +162,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--tasks", type=_names, default=TASKS, help="comma-separated tasks (default: all four)")
     p.add_argument("--q1-task", default=StudySettings.q1_task, help="task of the shift study (default %(default)s)")
     p.add_argument("--checkpoints", default=str(ROOT / "checkpoints"), help="checkpoint root (default checkpoints/)")
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="use PATH for checkpoint NAME (e.g. pick_place_la_cfg=checkpoints/pick_place_la_cfg_dart); repeatable",
+    )
     p.add_argument("--device", default="auto", help="inference (and, for train, training) device")
     p.add_argument("--rerun", action="store_true", help="ignore cached points")
     p.add_argument("--report-only", action="store_true", help="write the reports from cached points only")
@@ -180,6 +187,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "lago study " + " ".join(shlex.quote(x) for x in argv)
     report_command = reproducing_command(argv)
     ckroot = Path(a.checkpoints).resolve()
+    overrides = {}
+    for item in a.checkpoint:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            p.error(f"--checkpoint expects NAME=PATH, got {item!r}")
+        if not (Path(path) / "config.json").exists():
+            p.error(f"--checkpoint {name}: no checkpoint at {path} (config.json missing)")
+        overrides[name] = str(Path(path).resolve())
     if a.what == "train":
         jobs = []
         if a.variants or a.demos:
@@ -205,6 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         checkpoints=ckroot,
         q1_task=a.q1_task,
         tasks=a.tasks,
+        overrides=overrides,
     )
     for study in STUDIES if a.what == "all" else (a.what,):
         points = POINTS[study](settings)

@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 
 from lago.eval.experiments import paper
+from lago.eval.metrics import wilson_interval
 from lago.eval.run import ROOT, EvalSpec
 
 TASKS = ("pick_place", "cup_transfer", "peg_insertion", "box_organizing")
@@ -55,14 +56,20 @@ class StudySettings:
     q1_task: str = "pick_place"
     tasks: tuple[str, ...] = TASKS
     extra: dict = field(default_factory=dict)
+    #: checkpoint name (``<task>[_<demos>]_<variant>``) -> path, chosen over the two defaults
+    overrides: dict = field(default_factory=dict)
 
 
 def checkpoint_path(settings: StudySettings, task: str, variant: str, demos: str = "scripted") -> Path:
     """A study's checkpoint: ``studies/<name>`` (trained by ``lago study train``, so every variant
-    has the same budget) when it exists, else the shipped ``<name>``, else the expected path."""
+    has the same budget) when it exists, else the shipped ``<name>``, else the expected path; a
+    name in ``settings.overrides`` takes its path instead."""
     suffix = "" if demos == "scripted" else f"_{demos}"
-    study = settings.checkpoints / "studies" / f"{task}{suffix}_{variant}"
-    shipped = settings.checkpoints / f"{task}{suffix}_{variant}"
+    name = f"{task}{suffix}_{variant}"
+    if name in settings.overrides:
+        return Path(settings.overrides[name])
+    study = settings.checkpoints / "studies" / name
+    shipped = settings.checkpoints / name
     if (study / "config.json").exists() or not (shipped / "config.json").exists():
         return study
     return shipped
@@ -312,6 +319,25 @@ def _r(pt: Point | None, key: str) -> str:
     return _fmt(pt.result.get(key))
 
 
+def _sr(pt: Point | None) -> str:
+    """SR with its Wilson 95 % interval, e.g. "0.860 (0.738–0.930)"."""
+    if pt is None or pt.result is None:
+        return "—"
+    ci = pt.result.get("sr_ci95")
+    if ci is None:  # a result cached before the interval was part of the aggregate
+        n = int(pt.result["episodes"])
+        ci = wilson_interval(int(round(pt.result["sr"] * n)), n)
+    return f"{_fmt(pt.result['sr'])} ({ci[0]:.3f}–{ci[1]:.3f})"
+
+
+def _by_body(pt: Point | None) -> str:
+    """Contact onsets per arm body, e.g. "hand 3, link6 1" ("–" for none)."""
+    if pt is None or pt.result is None:
+        return "—"
+    counts = pt.result.get("collisions_by_body") or {}
+    return ", ".join(f"{k.removesuffix('_body')} {v:g}" for k, v in counts.items() if v) or "–"
+
+
 def _outcomes(pt: Point | None) -> str:
     """How the episodes ended, e.g. "ok 1, fail 5, time 14" (fail: the task's own failure, such as a
     spill; time: the time limit)."""
@@ -382,7 +408,7 @@ def report_q1(points: list[Point], cli: str) -> str:
 def report_q2(points: list[Point], cli: str) -> str:
     lines = _header("q2", "Q2: smoothness, DP against LAGO (planner off)", points, cli)
     lines += [
-        "| task | method | SR | ATR s | CON | CON pos m | ISJ (100 Hz) | ISJ (10 Hz) | outcomes | paper SR | paper ATR "
+        "| task | method | SR (95 % CI) | ATR s | CON | CON pos m | ISJ (100 Hz) | ISJ (10 Hz) | outcomes | paper SR | paper ATR "
         "| paper CON | paper ISJ |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -397,7 +423,7 @@ def report_q2(points: list[Point], cli: str) -> str:
             else:
                 ref_cells = [_fmt(ref[0], 2), _fmt(ref[1], 2), _fmt(ref[2], 4), _fmt(ref[3], 2)]
             lines.append(
-                f"| {task} | {method} | {_r(pt, 'sr')} | {_r(pt, 'atr_s')} | {_r(pt, 'con')} | "
+                f"| {task} | {method} | {_sr(pt)} | {_r(pt, 'atr_s')} | {_r(pt, 'con')} | "
                 f"{_r(pt, 'con_pos_m')} | {_r(pt, 'isj')} | {_r(pt, 'isj_action')} | {_outcomes(pt)} | "
                 + " | ".join(ref_cells)
                 + " |"
@@ -417,21 +443,23 @@ def report_q2(points: list[Point], cli: str) -> str:
 def report_q3(points: list[Point], cli: str) -> str:
     lines = _header("q3", "Q3: unseen obstacles", points, cli)
     lines += [
-        "| task | planner | SR | collisions (contact onsets, total) | outcomes | paper SR |",
-        "|---|---|---|---|---|---|",
+        "| task | planner | SR (95 % CI) | collisions (contact onsets, total) | onsets by body | outcomes | paper SR |",
+        "|---|---|---|---|---|---|---|",
     ]
     for task in sorted({p.keys["task"] for p in points}, key=TASKS.index):
         for planner in ("none", "local", "goal"):
             pt = _find(points, task=task, planner=planner)
             ref = paper.TABLE_II.get(task, {}).get(planner)
             lines.append(
-                f"| {task} | {planner} | {_r(pt, 'sr')} | {_r(pt, 'collisions')} | {_outcomes(pt)} | "
+                f"| {task} | {planner} | {_sr(pt)} | {_r(pt, 'collisions')} | {_by_body(pt)} | {_outcomes(pt)} | "
                 f"{_fmt(ref, 2) if ref is not None else '—'} |"
             )
     lines += [
         "",
         "Paper: Table II (real robot; no pick-and-place column). `none` = No-Avoid, `local` = Local, "
-        "`goal` = Goal-Directed.",
+        "`goal` = Goal-Directed. Onsets by body: where the robot names the body that touched the "
+        "obstacle (the simulator does, per link); the planner keeps the arm's parts clear when the "
+        "robot describes them (`robot_sim.arm_model`).",
         "",
     ]
     return "\n".join(lines + _commands(points))
