@@ -10,7 +10,8 @@ announced ``effect_step`` on the stepped clock, else the step after the newest `
 made them (the executor drops them). Planning failures pass the policy chunk through, flagged.
 
 Bounded work: a scene beyond a work cap of :class:`~services.planner.collision.SceneParams` is
-refused (the previous scene stays), a chunk whose planning or filtering would exceed one passes
+refused (the previous scene stays; one that is only beyond it with its arm parts is taken without
+them), a chunk whose planning or filtering would exceed one passes
 through flagged; both are counted as ``work_cap_<cap>`` (docs/ARCHITECTURE.md, "Work caps").
 """
 
@@ -154,11 +155,27 @@ class PlannerService(Service):
 
     def set_scene(self, msg: SceneMsg) -> None:
         """Build the scene (and the policy filter's); raises ValueError (WorkCapExceeded for a
-        scene beyond a work cap) and keeps the current scenes if either cannot be built."""
-        if msg.scene_id != self.scene_id:
+        scene beyond a work cap) and keeps the current scenes if either cannot be built.
+
+        A scene whose arm parts take it past a work cap is taken without them (counted as
+        ``scene_arm_dropped`` and ``work_cap_<cap>``): the arm multiplies the obstacles, and
+        keeping the hand clear of the new obstacles beats keeping the whole arm clear of old
+        ones, or of none at the first scene."""
+        if msg.scene_id == self.scene_id:
+            return
+        try:
             scene = self._build_scene(msg)
             filter_scene = self._build_filter_scene(msg)
-            self.scene, self.filter_scene, self.scene_id = scene, filter_scene, msg.scene_id
+        except WorkCapExceeded as exc:
+            if not msg.arm:
+                raise
+            self.counters.inc("scene_arm_dropped")
+            self.counters.inc(f"work_cap_{exc.cap}")
+            log.warning("scene %d: arm parts dropped, beyond a work cap: %s", msg.scene_id, exc)
+            bare = msg.model_copy(update={"arm": []})
+            scene = self._build_scene(bare)
+            filter_scene = self._build_filter_scene(bare)
+        self.scene, self.filter_scene, self.scene_id = scene, filter_scene, msg.scene_id
 
     def receive_scene(self, msg: SceneMsg) -> bool:
         """:meth:`set_scene`, counting a refusal (``rejected_scenes``, and ``work_cap_<cap>``

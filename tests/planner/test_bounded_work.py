@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from common.config import StackConfig
+from common.messages import ArmPart as ArmPartMsg
 from common.messages import Obstacle as ObstacleMsg
 from common.messages import PolicyChunk
 from common.messages import Scene as SceneMsg
@@ -119,6 +120,32 @@ def test_the_service_keeps_its_scene_and_counts_a_refused_one():
     # the kept scene still plans
     msg, failed = bounded(svc.process, chunk_msg(), None, seconds=WORK_S)
     assert msg.source == "planner" and not failed
+
+
+def test_a_scene_beyond_a_cap_only_with_its_arm_keeps_its_obstacles():
+    # 64 obstacles x the arm's covering spheres exceed the copy cap; the obstacles alone do not
+    svc = service()
+    rng = np.random.default_rng(3)
+    obs = [
+        {"kind": "sphere", "pos": rng.uniform(LO, HI), "quat": [1, 0, 0, 0], "size": [0.02, 0.0, 0.0]}
+        for _ in range(64)
+    ]
+    msg = scene_msg(obs, scene_id=5)
+    arm = [
+        ArmPartMsg.model_construct(
+            name=f"link{i}", a=np.array([0.0, 0.0, 0.05 * i]), b=np.array([-0.1, 0.0, 0.05 * i + 0.2]), radius=0.05
+        )
+        for i in range(6)
+    ]
+    msg = SceneMsg.model_construct(**{**dict(msg), "arm": arm})
+    with pytest.raises(WorkCapExceeded):
+        Scene([o for o in obs], svc.scene_params, arm=arm)
+    assert bounded(svc.receive_scene, msg, seconds=WORK_S) is True
+    assert svc.scene_id == 5 and len(svc.scene) == 64 and svc.scene.arm_offsets.shape == (1, 3)  # the hand only
+    assert svc.counters.get("scene_arm_dropped") == 1 and svc.counters.get("work_cap_obstacle_copies") == 1
+    assert svc.counters.get("rejected_scenes") == 0
+    # a scene beyond a cap without any arm is still refused whole
+    assert bounded(svc.receive_scene, scene_msg(BIG, scene_id=6)) is False and svc.scene_id == 5
 
 
 def test_obstacles_at_the_size_bound_x64_are_refused():
