@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("lago.demo:main", "the main job: run the demo stack end to end"),
     "collect": ("services.robot_sim.collect:main", "record scripted demonstrations into a zarr dataset"),
     "train": ("services.inference.train:main", "train a policy variant on a dataset"),
+    "export": ("services.inference.export:main", "copy a trained checkpoint to where it ships (--fp16: half the size)"),
     "eval": ("lago.eval.run:main", "evaluate a checkpoint through the multi-process stack"),
     "study": ("lago.eval.experiments.cli:main", "train for and run the paper's studies (Q1-Q3, long range)"),
     "soak": ("lago.soak:main", "run the stack in realtime for a while: RSS, starvation, loop period"),

@@ -18,7 +18,6 @@ import json
 import os
 import platform
 import shlex
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -70,6 +69,7 @@ def train_all(
     checkpoints: Path,
 ) -> list[dict]:
     """Collect and train what is missing; returns one timing record per dataset and per run."""
+    from services.inference.export import export_checkpoint
     from services.inference.train import TrainConfig, latest_checkpoint, train
     from services.robot_sim.collect import collect
 
@@ -126,9 +126,7 @@ def train_all(
                     }
                 )
             dest = checkpoints / "studies" / name
-            dest.mkdir(parents=True, exist_ok=True)
-            for f in ("model.safetensors", "config.json", "normalizer.json"):
-                shutil.copy2(ck / f, dest / f)
+            export_checkpoint(ck, dest)
             print(f"  exported {ck.relative_to(ROOT)} -> {dest.relative_to(ROOT)}", file=sys.stderr)
     return records
 
