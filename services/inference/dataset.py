@@ -50,7 +50,9 @@ RANGE_EPS = 1e-4
 NORM_MODES = ("limits", "rot_identity")
 # rot6d entries of the 10-D action [pos(3), rot6d(6), gripper(1)]
 ACTION_ROT_DIMS = tuple(range(3, 9))
-OBS_FEATURES = ("absolute", "relative", "pairwise")
+OBS_FEATURES = ("absolute", "relative", "pairwise", "proprio")
+#: the robot's own state at the head of every observation (``proprio`` keeps only these)
+PROPRIO_KEYS = ("ee_pos", "ee_rot6d", "gripper")
 
 
 def _task_position(name: str, n: int) -> bool:
@@ -66,13 +68,20 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     to close (object - hand, target - hand) is an input rather than a difference the network must
     form between two separately normalized coordinates. ``pairwise``: ``relative``, then each
     task position minus each earlier one (the target - object error of a place or an
-    insertion: tasks list objects before their targets).
+    insertion: tasks list objects before their targets). ``proprio``: the robot's own state only
+    (:data:`PROPRIO_KEYS`), no object or target pose: what a robot with cameras and no object
+    tracker has besides its images.
     """
     if mode == "absolute":
         return obs
     if mode not in OBS_FEATURES:
         raise ValueError(f"obs_features: expected one of {OBS_FEATURES}, got {mode!r}")
     width = sum(int(n) for _, n in obs_keys)
+    if mode == "proprio":  # the full observation, or the robot-state prefix alone (a real robot's)
+        w = _proprio_width(obs_keys)
+        if obs.shape[-1] not in (w, width):
+            raise ValueError(f"obs: {obs.shape[-1]} components, expected {w} (robot state) or {width}")
+        return obs[..., :w]
     if width != obs.shape[-1]:
         raise ValueError(f"obs: {obs.shape[-1]} components, but obs_keys describe {width}")
     ee = obs[..., 0:3]
@@ -89,10 +98,21 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
 
 
+def _proprio_width(obs_keys) -> int:
+    """Width of the leading robot-state keys; the observation must begin with all of them."""
+    names = [str(k) for k, _ in obs_keys[: len(PROPRIO_KEYS)]]
+    if tuple(names) != PROPRIO_KEYS:
+        raise ValueError(f"obs_features 'proprio': the observation must begin with {PROPRIO_KEYS}, got {names}")
+    return sum(int(n) for _, n in obs_keys[: len(PROPRIO_KEYS)])
+
+
 def derived_obs_keys(obs_keys, mode: str = "absolute") -> list[tuple[str, int]]:
     """The layout of :func:`derive_obs`'s output: ``obs_keys``, then ``<name>_rel`` per task
     position, then (``pairwise``) ``<later>-<earlier>`` per pair of them."""
     keys = [(str(k), int(n)) for k, n in obs_keys]
+    if mode == "proprio":
+        _proprio_width(keys)
+        return keys[: len(PROPRIO_KEYS)]
     task = [k for k, n in keys if _task_position(k, n)]
     if mode in ("relative", "pairwise"):
         keys += [(f"{k}_rel", 3) for k in task]
@@ -286,7 +306,8 @@ class ReplayDataset:
         if mode == "rot_identity":
             if "obs_keys" not in self.attrs:
                 raise ValueError("norm: rot_identity needs the dataset's obs_keys attribute")
-            identity = {"obs": rotation_dims(self.attrs["obs_keys"]), "action": list(ACTION_ROT_DIMS)}
+            keys = derived_obs_keys(self.attrs["obs_keys"], self.obs_features)
+            identity = {"obs": rotation_dims(keys), "action": list(ACTION_ROT_DIMS)}
         return Normalizer.fit({"obs": self.obs[rows], "action": self.action[rows], "goal": self.goal[rows]}, identity)
 
     def get_batch(self, idx: np.ndarray, normalizer: Normalizer | None = None) -> dict[str, np.ndarray]:

@@ -71,7 +71,8 @@ class ModelConfig:
     image_keypoints: int = 32
     image_feature_dim: int = 64
     # Observation features (services.inference.dataset.derive_obs): "relative" appends task
-    # positions relative to the hand, "pairwise" also target - object; obs_dim is then the derived width and obs_keys the layout
+    # positions relative to the hand, "pairwise" also target - object, "proprio" keeps the robot's
+    # own state only (image policies); obs_dim is then the derived width and obs_keys the layout
     # of the observation the robot sends.
     obs_features: str = "absolute"
     obs_keys: tuple = ()
@@ -103,7 +104,10 @@ class ModelConfig:
 
     @property
     def input_obs_dim(self) -> int:
-        """Width of the observation the robot sends (before derive_obs)."""
+        """Width of the observation the robot sends (before derive_obs); for ``proprio``, the
+        robot-state prefix, which is all such a policy reads (a wider observation is cut to it)."""
+        if self.obs_features == "proprio":
+            return self.obs_dim
         return sum(n for _, n in self.obs_keys) if self.obs_features != "absolute" else self.obs_dim
 
     def to_json(self) -> dict:

@@ -163,6 +163,10 @@ class Policy:
         {camera: (T_o, H, W, 3) uint8} for image checkpoints. Returns (actions (T_p, D_a),
         goal (3,)) unnormalized float32. ``mode`` "naive" runs CFG as two forwards (reference)."""
         c = self.cfg
+        if c.obs_features == "proprio":  # reads the robot-state prefix of whatever the robot sends
+            a = np.asarray(obs_hist)
+            if a.ndim == 2 and a.shape[1] > c.input_obs_dim:
+                obs_hist = a[:, : c.input_obs_dim]
         obs = self._check_array("obs_hist", obs_hist, (c.n_obs_steps, c.input_obs_dim))
         obs = derive_obs(obs, c.obs_keys, c.obs_features)
         try:

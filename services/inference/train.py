@@ -108,6 +108,11 @@ class TrainConfig:
             raise ValueError(f"norm: expected one of {NORM_MODES}, got {self.norm!r}")
         if self.obs_features not in OBS_FEATURES:
             raise ValueError(f"obs_features: expected one of {OBS_FEATURES}, got {self.obs_features!r}")
+        if self.obs_features == "proprio" and not self.cameras:
+            raise ValueError(
+                "obs_features 'proprio' needs cameras (--cameras ext0,wrist): without object poses "
+                "or images the policy cannot see where the objects are"
+            )
         if self.train_episodes is not None and self.train_episodes < 1:
             raise ValueError(f"train_episodes must be >= 1, got {self.train_episodes}")
 
@@ -408,8 +413,9 @@ def main(argv: list[str] | None = None) -> int:
         "--obs-features",
         choices=OBS_FEATURES,
         default=TrainConfig.obs_features,
-        help="absolute (as the robot sends them), relative (task positions minus the hand appended) or "
-        "pairwise (relative, plus each task position minus each earlier one: target - object)",
+        help="absolute (as the robot sends them), relative (task positions minus the hand appended), "
+        "pairwise (relative, plus each task position minus each earlier one: target - object) or "
+        "proprio (the robot's own pose and gripper only, no object poses: for image policies, with --cameras)",
     )
     p.add_argument(
         "--train-episodes", type=int, default=None, help="train on the first N demonstrations only (default: all)"

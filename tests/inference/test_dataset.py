@@ -198,3 +198,22 @@ def test_pairwise_features_append_target_minus_object():
     assert o.shape == (4, 22 + 9) == (4, sum(n for _, n in derived_obs_keys(keys, "pairwise")))
     np.testing.assert_array_equal(o[:, :28], derive_obs(obs, keys, "relative"))
     np.testing.assert_allclose(o[:, 28:], obs[:, 19:22] - obs[:, 10:13], atol=1e-6)
+
+
+def test_proprio_features_keep_the_robot_state_only(ds_path, raw):
+    from services.inference.dataset import derive_obs, derived_obs_keys
+
+    keys = ReplayDataset(ds_path).attrs["obs_keys"]
+    o = derive_obs(raw["obs"], keys, "proprio")
+    np.testing.assert_array_equal(o, raw["obs"][:, :10])
+    np.testing.assert_array_equal(derive_obs(raw["obs"][:, :10], keys, "proprio"), o)  # a real robot's
+    assert [k for k, _ in derived_obs_keys(keys, "proprio")] == ["ee_pos", "ee_rot6d", "gripper"]
+    ds = ReplayDataset(ds_path, obs_features="proprio")
+    assert ds.obs_dim == 10
+    norm = ds.fit_normalizer("rot_identity")  # the rotation dims of the derived layout
+    assert norm.params["obs"].scale.shape == (10,)
+    assert norm.params["obs"].scale[3:9] == pytest.approx([1.0] * 6) and not norm.params["obs"].offset[3:9].any()
+    with pytest.raises(ValueError, match="expected 10"):
+        derive_obs(raw["obs"][:, :11], keys, "proprio")
+    with pytest.raises(ValueError, match="must begin with"):
+        derive_obs(raw["obs"], [("object_pos", 3), *keys[:3]], "proprio")

@@ -9,7 +9,7 @@ from lago.bench.inference import run as bench_run
 from services.inference.policy import Policy
 from services.inference.train import TrainConfig, main as train_main, train
 
-from .synth import write_synthetic_dataset
+from .synth import OBS_KEYS, write_synthetic_dataset
 
 torch.set_num_threads(1)
 
@@ -131,6 +131,41 @@ def test_image_policy_train_and_predict(tmp_path):
         p.predict(np.zeros((2, p.obs_dim), np.float32), None, images=None)
     with pytest.raises(ValueError, match="images"):
         p.predict(np.zeros((2, p.obs_dim), np.float32), None, images={"ext0": np.zeros((2, 32, 32, 3), np.float32)})
+
+
+def test_proprio_image_policy_reads_no_object_pose(tmp_path):
+    # the observation a robot without an object tracker has: its own state, and images
+    data = write_synthetic_dataset(
+        tmp_path / "img.zarr", n_episodes=1, length=20, cameras=("ext0",), image_size=32, seed=4
+    )
+    with pytest.raises(ValueError, match="needs cameras"):
+        _cfg(data, tmp_path / "blind", obs_features="proprio")
+    cfg = _cfg(
+        data,
+        tmp_path / "r",
+        steps=2,
+        batch=2,
+        ckpt_every=2,
+        cameras=("ext0",),
+        image_widths=(8, 8),  # a 4x4 map at 32 px: spatial softmax sees where things are
+        obs_features="proprio",
+    )
+    ck = train(cfg)
+    p = Policy.load(ck, device="cpu")
+    assert p.obs_dim == 10 and p.cfg.obs_dim == 10
+    full = np.random.default_rng(0).normal(size=(2, sum(n for _, n in OBS_KEYS))).astype(np.float32)
+    imgs = {"ext0": np.random.default_rng(1).integers(0, 255, size=(2, 32, 32, 3), dtype=np.uint8)}
+    a_full, g_full = p.predict(full, None, images=imgs, seed=0)
+    a_pre, g_pre = p.predict(full[:, :10], None, images=imgs, seed=0)  # a real robot's observation
+    moved = full.copy()
+    moved[:, 10:] += 0.3  # the objects elsewhere: the policy cannot know it from this input
+    a_mov, _ = p.predict(moved, None, images=imgs, seed=0)
+    np.testing.assert_array_equal(a_full, a_pre)
+    np.testing.assert_array_equal(a_full, a_mov)
+    np.testing.assert_array_equal(g_full, g_pre)
+    other = {"ext0": 255 - imgs["ext0"]}
+    # it does see: the features, and the goal head on them, follow the images
+    assert not np.array_equal(p.predict(full, None, images=other, seed=0)[1], g_full)
 
 
 def test_cli_main(data, tmp_path, capsys):
