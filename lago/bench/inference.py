@@ -12,6 +12,13 @@ noisy, shared machine penalizes every case alike; the figure reported is the med
 ``la_cfg_w1_ms``, ``la_cfg_batched_ms``, ``naive_cfg_ms``, ``ratio_w1``, ``ratio_batched``
 (against ``dp_ms``), ``params_m`` (la_cfg network, millions), ``down_dims``, ``deployed_case`` and
 ``config`` (the parameters used).
+
+``--cameras ext0,wrist`` adds the same la_cfg policy with an image encoder per camera (DP's
+ResNet-18 trunk with GroupNorm and spatial softmax, ``--image-widths``, T_o frames of
+``--image-size`` pixels, center-cropped as in evaluation), interleaved with the cases above:
+``image_encode_ms`` (the encoders and the low-dim features: once per request, not per DDIM
+step), ``image_la_cfg_w1_ms`` (a whole chunk), ``image_ratio_w1`` (against ``la_cfg_w1_ms``) and
+``image_params_m``.
 """
 
 from __future__ import annotations
@@ -90,15 +97,19 @@ def run(
     progress: bool = False,
     model: ModelConfig | None = None,
     num_steps: int = 8,
+    cameras: tuple[str, ...] = (),
+    image_size: int = 96,
+    image_widths: tuple[int, ...] = ModelConfig.image_widths,
 ) -> dict:
     """Median per-chunk latency (ms) of each case; see the module docstring for the keys.
 
-    ``model``: the architecture (obs/action dims, cameras...) to build, with ``down_dims``; None: a
-    low-dim network of ``obs_dim``/``action_dim``. ``num_steps``: DDIM steps per chunk."""
+    ``model``: the architecture (obs/action dims...) to build, with ``down_dims``; None: a
+    low-dim network of ``obs_dim``/``action_dim``. ``num_steps``: DDIM steps per chunk.
+    ``cameras``: add the image cases (module docstring)."""
     if model is not None:
         obs_dim, action_dim = model.obs_dim, model.action_dim
         if model.cameras:
-            raise ValueError("image checkpoints are not benchmarked here (low-dim policies only)")
+            model = dataclasses.replace(model, cameras=())  # the low-dim cases; images via ``cameras``
     if iters < 1 or warmup < 0:
         raise ValueError("iters must be >= 1 and warmup >= 0")
     if threads:
@@ -114,6 +125,30 @@ def run(
         "la_cfg_batched_ms": lambda s: la.predict(obs, fut, w=w, seed=s, mode="batched"),
         "naive_cfg_ms": lambda s: la.predict(obs, fut, w=w, seed=s, mode="naive"),
     }
+    img = None
+    if cameras:
+        side = int(image_size)
+        crop = max(8, round(side * 84 / 96))  # DP's 84 of 96
+        base = model or ModelConfig(variant="la_cfg", obs_dim=obs_dim, action_dim=action_dim)
+        img_model = dataclasses.replace(
+            base,
+            cameras=tuple(cameras),
+            image_size=(side, side),
+            crop_size=(crop, crop),
+            image_widths=tuple(image_widths),
+        )
+        img = _policy("la_cfg", down_dims, obs_dim, action_dim, seed, device, img_model, num_steps)
+        img.net.eval()
+        frames = {c: rng.integers(0, 256, (img.n_obs_steps, side, side, 3), dtype=np.uint8) for c in cameras}
+        frames_t = {c: torch.from_numpy(v)[None].to(img.device) for c, v in frames.items()}
+        obs_t = torch.from_numpy(obs)[None].to(img.device)
+
+        def encode_only(_s):
+            with torch.inference_mode():
+                img.net.obs_features(obs_t, frames_t)
+
+        cases["image_encode_ms"] = encode_only
+        cases["image_la_cfg_w1_ms"] = lambda s: img.predict(obs, fut, w=1.0, seed=s, images=frames)
     names = list(cases)
     times: dict[str, list[float]] = {n: [] for n in names}
     sync = torch.cuda.synchronize if la.device.type == "cuda" else (lambda: None)
@@ -140,6 +175,12 @@ def run(
     out["ratio_w1"] = round(out["la_cfg_w1_ms"] / out["dp_ms"], 3)
     out["ratio_batched"] = round(out["la_cfg_batched_ms"] / out["dp_ms"], 3)
     out["params_m"] = round(count_params(la.net) / 1e6, 3)
+    if img is not None:
+        out["image_ratio_w1"] = round(out["image_la_cfg_w1_ms"] / out["la_cfg_w1_ms"], 3)
+        out["image_params_m"] = round(count_params(img.net) / 1e6, 3)
+        out["cameras"] = list(cameras)
+        out["image_size"] = int(image_size)
+        out["image_widths"] = list(image_widths)
     out["down_dims"] = list(down_dims)
     out["iters"] = iters
     out["threads"] = torch.get_num_threads()
@@ -172,6 +213,13 @@ def main(argv: list[str] | None = None) -> int:
         help="guidance scale of the CFG cases (default: the stack's guidance, or 1.5 where that is 1)",
     )
     p.add_argument("--device", default=None, help="default: the stack's inference device (auto: CUDA when present)")
+    p.add_argument("--cameras", default="", help="also time an image policy with these cameras, e.g. ext0,wrist")
+    p.add_argument("--image-size", type=int, default=96, help="image side in pixels with --cameras (default 96)")
+    p.add_argument(
+        "--image-widths",
+        default=",".join(map(str, ModelConfig.image_widths)),
+        help="image encoder stage widths with --cameras (default DP's ResNet-18: %(default)s)",
+    )
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     add_config_args(p, "inference")
     a = p.parse_args(argv)
@@ -181,8 +229,21 @@ def main(argv: list[str] | None = None) -> int:
         w = a.w if a.w is not None else (ip.guidance if ip.guidance != 1.0 else 1.5)
         threads = a.threads if a.threads is not None else ip.threads
         device = a.device or ip.device
+        cams = tuple(c for c in a.cameras.split(",") if c)
+        widths = tuple(int(x) for x in a.image_widths.split(",") if x.strip())
         res = run(
-            dims, a.iters, a.warmup, threads, w=w, device=device, progress=not a.json, model=model, num_steps=steps
+            dims,
+            a.iters,
+            a.warmup,
+            threads,
+            w=w,
+            device=device,
+            progress=not a.json,
+            model=model,
+            num_steps=steps,
+            cameras=cams,
+            image_size=a.image_size,
+            image_widths=widths,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"lago bench inference: error: {e}", file=sys.stderr)

@@ -12,6 +12,10 @@ The sessions are the deployed ones: the stack file's ``zenoh`` settings and robo
 endpoints are the benchmark's own loopback router), and the chunk publisher's congestion control
 is the inference service's (BLOCK; the raw path uses the same). ``--config`` selects another
 stack file; the JSON output lists what was used under ``config``.
+
+``--images ext0,wrist`` sends an image ``policy/request`` instead (T_o = 2 frames per camera,
+``--image-size`` pixels square, the low-dim observation and future actions of a real request):
+what a visuomotor policy's request costs on the wire. The raw path again carries as many bytes.
 """
 
 from __future__ import annotations
@@ -54,6 +58,27 @@ def _chunk():
     )
 
 
+def image_request(cameras: Sequence[str], size: int = 96, n_obs: int = 2, obs_dim: int = 22):
+    """A ``policy/request`` with ``n_obs`` random RGB frames per camera (incompressible, as camera
+    noise makes real frames), an observation and future actions."""
+    from common.messages import PolicyRequest
+
+    rng = np.random.default_rng(0)
+    return PolicyRequest(
+        request_id=1,
+        episode=0,
+        obs_step=0,
+        obs=rng.uniform(-1, 1, (n_obs, obs_dim)).astype(np.float32),
+        images={c: rng.integers(0, 256, (n_obs, size, size, 3), dtype=np.uint8) for c in cameras},
+        future_actions=rng.uniform(-1, 1, (4, 10)).astype(np.float32),
+        deadline_step=10,
+    )
+
+
+def _message(cameras: Sequence[str], size: int):
+    return image_request(cameras, size) if cameras else _chunk()
+
+
 def _timed(fn, times: list):  # noqa: ANN001, ANN202
     def wrapper(*a, **k):  # noqa: ANN002, ANN003, ANN202
         t0 = time.perf_counter_ns()
@@ -84,11 +109,14 @@ def _receiver(
     mode: str = "full",
     zenoh_cfg: dict | None = None,
     robot_id: str = "bench",
+    images: bool = False,
 ) -> None:
     import common.transport as ct
     from common.config import ZenohConfig
-    from common.messages import PolicyChunk
+    from common.messages import PolicyChunk, PolicyRequest
     from common.transport import Transport
+
+    msg_type = PolicyRequest if images else PolicyChunk
 
     decode_ns: list[int] = []
     if mode == "floor":
@@ -103,7 +131,7 @@ def _receiver(
     zc = ZenohConfig(**(zenoh_cfg or {})).model_copy(update={"mode": "client", "connect": [endpoint], "listen": []})
     t = Transport(zc, robot_id=robot_id, service="bench_rx")
 
-    def on_typed(msg: PolicyChunk) -> None:
+    def on_typed(msg) -> None:  # noqa: ANN001 - PolicyChunk or PolicyRequest
         now = time.monotonic_ns()
         if msg.request_id == 1:
             typed_lat.append((now - msg.stamp_ns) / 1e3)
@@ -121,7 +149,7 @@ def _receiver(
         raw_lat.append((now - struct.unpack_from("<q", b)[0]) / 1e3)
 
     try:
-        t.subscribe(PolicyChunk, on_typed)
+        t.subscribe(msg_type, on_typed)
         t.session.declare_subscriber(t.key(RAW_TOPIC), on_raw)
         ready.set()
         # the burst ends when all arrived, or nothing more came for 1 s (DROP may shed some)
@@ -142,14 +170,22 @@ def _receiver(
         t.close()
 
 
-def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = "full", stack=None) -> dict:
+def run(
+    n: int = 2000,
+    burst: int = 20000,
+    rate_hz: float = 1000.0,
+    mode: str = "full",
+    stack=None,
+    cameras: Sequence[str] = (),
+    image_size: int = 96,
+) -> dict:
     """Run the benchmark; returns the JSON dict described in the module docstring.
 
     ``mode``: "full" (the benchmark), "breakdown" (also time encode and decode where they run:
     adds ``encode_p50_us`` and ``decode_p50_us``) or "floor" (the receiver skips validation: the
     lower bound any validating codec is measured against; not a figure of the real path).
     ``stack``: the StackConfig whose zenoh settings and robot id are used (default: the one the
-    services load).
+    services load). ``cameras``: send an image request with these cameras instead of a chunk.
     """
     from common.config import load_config
 
@@ -158,9 +194,11 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
     block = True  # services.inference.server publishes chunk/policy with BLOCK congestion control
     import common.transport as ct
     from common.codec import encode
-    from common.messages import PolicyChunk
+    from common.messages import PolicyChunk, PolicyRequest
     from common.transport import Transport
 
+    msg = _message(cameras, image_size)
+    msg_type = PolicyRequest if cameras else PolicyChunk
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen(
@@ -171,7 +209,9 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
     ctx = mp.get_context("spawn")
     ready, out = ctx.Event(), ctx.Queue()
     rx = ctx.Process(
-        target=_receiver, args=(endpoint, n, burst, ready, out, mode, zc_dump, stack.robot_id), daemon=True
+        target=_receiver,
+        args=(endpoint, n, burst, ready, out, mode, zc_dump, stack.robot_id, bool(cameras)),
+        daemon=True,
     )
     encode_ns: list[int] = []
     plain_encode = ct.encode
@@ -190,10 +230,9 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
                 raise RuntimeError("receiver did not start")
             import zenoh
 
-            pub = tx.publisher(PolicyChunk, block=block)
+            pub = tx.publisher(msg_type, block=block)
             cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             raw_pub = tx.session.declare_publisher(tx.key(RAW_TOPIC), express=True, congestion_control=cc)
-            msg = _chunk()
             size = len(encode(msg))
             filler = bytes(size - 8)
             time.sleep(0.5)  # routes to the new subscriber settle
@@ -239,6 +278,9 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
         "ratio_p50": float(np.percentile(typed, 50) / np.percentile(raw, 50)),
         "msgs_per_s": float(res["burst_n"] / res["burst_s"]),
         "payload_bytes": size,
+        "message": msg_type.TOPIC,
+        "cameras": list(cameras),
+        "image_size": int(image_size) if cameras else None,
         "n": int(min(len(typed), len(raw))),
         "lost_typed": int(n - len(typed)),
         "lost_raw": int(n - len(raw)),
@@ -262,9 +304,19 @@ def run(n: int = 2000, burst: int = 20000, rate_hz: float = 1000.0, mode: str = 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="lago bench transport", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("-n", type=int, default=2000, help="latency samples per path (default 2000)")
-    p.add_argument("--burst", type=int, default=20000, help="messages in the throughput burst")
-    p.add_argument("--rate", type=float, default=1000.0, help="send rate of the latency phase, Hz")
+    p.add_argument("-n", type=int, default=None, help="latency samples per path (default 2000; 300 with --images)")
+    p.add_argument(
+        "--burst", type=int, default=None, help="messages in the throughput burst (default 20000; 300 with --images)"
+    )
+    p.add_argument(
+        "--rate", type=float, default=None, help="send rate of the latency phase, Hz (default 1000; 50 with --images)"
+    )
+    p.add_argument(
+        "--images",
+        default="",
+        help="send an image policy/request with these cameras (e.g. ext0,wrist) instead of a chunk",
+    )
+    p.add_argument("--image-size", type=int, default=96, help="image side in pixels with --images (default 96)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--breakdown", action="store_true", help="also time encode (sender) and decode (receiver) in place")
     g.add_argument(
@@ -285,14 +337,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"lago bench transport: {exc}", file=sys.stderr)
         return 2
-    r = run(
-        args.n, args.burst, args.rate, "breakdown" if args.breakdown else "floor" if args.floor else "full", stack=stack
-    )
+    cameras = tuple(c for c in args.images.split(",") if c)
+    if cameras and not 8 <= args.image_size <= 256:
+        p.error("--image-size must be within 8..256 (the request's image bound)")
+    rate = args.rate if args.rate is not None else (50.0 if cameras else 1000.0)
+    # image requests are ~10^5 bytes each: fewer of them keep the run to seconds
+    n = args.n if args.n is not None else (300 if cameras else 2000)
+    burst = args.burst if args.burst is not None else (300 if cameras else 20000)
+    mode = "breakdown" if args.breakdown else "floor" if args.floor else "full"
+    r = run(n, burst, rate, mode, stack=stack, cameras=cameras, image_size=args.image_size)
     r["config"]["stack"] = args.config or os.environ.get("LAGO_CONFIG") or "config/stack.yaml"
     if args.json:
         print(json.dumps(r))
     else:
-        print(f"payload {r['payload_bytes']} B, {r['n']} samples per path, machine: {os.cpu_count()} cores")
+        print(
+            f"{r['message']} payload {r['payload_bytes']} B, {r['n']} samples per path, machine: {os.cpu_count()} cores"
+        )
         print(f"{'path':<8}{'p50 us':>10}{'p99 us':>10}")
         print(f"{'typed':<8}{r['typed_p50_us']:>10.1f}{r['typed_p99_us']:>10.1f}")
         print(f"{'raw':<8}{r['raw_p50_us']:>10.1f}{r['raw_p99_us']:>10.1f}")
