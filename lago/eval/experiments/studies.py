@@ -319,6 +319,13 @@ def _r(pt: Point | None, key: str) -> str:
     return _fmt(pt.result.get(key))
 
 
+def _count(pt: Point | None, key: str) -> str:
+    """A count (stored as a float in the aggregate) as an integer."""
+    if pt is None or pt.result is None or pt.result.get(key) is None:
+        return "—"
+    return f"{pt.result[key]:.0f}"
+
+
 def _sr(pt: Point | None) -> str:
     """SR with its Wilson 95 % interval, e.g. "0.860 (0.738–0.930)"."""
     if pt is None or pt.result is None:
@@ -451,7 +458,7 @@ def report_q3(points: list[Point], cli: str) -> str:
             pt = _find(points, task=task, planner=planner)
             ref = paper.TABLE_II.get(task, {}).get(planner)
             lines.append(
-                f"| {task} | {planner} | {_sr(pt)} | {_r(pt, 'collisions')} | {_by_body(pt)} | {_outcomes(pt)} | "
+                f"| {task} | {planner} | {_sr(pt)} | {_count(pt, 'collisions')} | {_by_body(pt)} | {_outcomes(pt)} | "
                 f"{_fmt(ref, 2) if ref is not None else '—'} |"
             )
     lines += [
