@@ -25,6 +25,15 @@ log = logging.getLogger("lago.inference")
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def noise_seed(episode: int, obs_step: int) -> int:
+    """The diffusion noise seed of a request: the same for the same observation step of the same
+    episode in every run and every variant. *Why:* seeded by the request id, a counter over the
+    whole run, one episode that took one request more shifted the noise of every later episode,
+    so two runs (or two variants) on the same seeds diverged from their first differing episode
+    on and could not be compared episode by episode."""
+    return (int(episode) * 1_000_003 + int(obs_step)) % (1 << 63)
+
+
 class InferenceParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -34,7 +43,7 @@ class InferenceParams(BaseModel):
     guidance: float = Field(1.0, ge=0.0, le=10.0)
     #: extra latency added before answering, for experiments
     inject_latency_ms: float = Field(0.0, ge=0.0)
-    #: seed each request's noise with its request id (reproducible rollouts)
+    #: seed each request's noise from its episode and observation step (:func:`noise_seed`)
     seeded: bool = True
     num_steps: int | None = Field(None, ge=1, le=100)
     threads: int = Field(2, ge=1)
@@ -92,7 +101,7 @@ class InferenceService(Service):
             req.obs,
             req.future_actions,
             w=self.p.guidance,
-            seed=req.request_id if self.p.seeded else None,
+            seed=noise_seed(req.episode, req.obs_step) if self.p.seeded else None,
             images=dict(req.images) if req.images else None,
             num_steps=self.p.num_steps,
         )
