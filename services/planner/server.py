@@ -55,6 +55,7 @@ class PlannerParams(BaseModel):
     replan_goal_tol: float = Field(_TRIGGER.replan_goal_tol, ge=0)
     approach_height: float = Field(_TRIGGER.approach_height, ge=0)
     finish_plan: bool = _TRIGGER.finish_plan
+    hold_goal_s: float = Field(_TRIGGER.hold_goal_s, ge=0)
     #: goal mode: chunks the policy drives (near the goal, or where planning failed) still pass
     #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
     #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
@@ -87,6 +88,7 @@ def algorithm_params(config, p: PlannerParams) -> PlannerAlgoParams:
         dt=config.timing.dt,
         approach_height=p.approach_height,
         finish_plan=p.finish_plan,
+        hold_goal_s=p.hold_goal_s,
     )
     return PlannerAlgoParams(scene, limits, trigger, EgoParams())
 
@@ -238,6 +240,8 @@ class PlannerService(Service):
                         cap = res.plan.info.get("work_cap", "unknown")
                         caps.add(cap)
                         trigger = f"{trigger} {cap}"
+                if res.goal_held:
+                    trigger = f"{trigger} (held goal)"
                 if res.source == "policy" and self.filter_scene is not None and len(self.filter_scene):
                     filt = local_filter(out[i0:], p_s, self.filter_scene)
                     if filt.changed:

@@ -16,7 +16,10 @@ is t = k * Δt), the end-effector position, the predicted goal
   ĝ_t moved by more than ``replan_goal_tol``, the remaining part of the kept plan now collides
   (the scene changed), or the plan has run out while the goal is still not handed back;
 * when planning fails, passes the policy chunk through unchanged with ``flagged=True`` and reason
-  ``"plan_failed"`` (the planner's own reason is in ``plan_reason``).
+  ``"plan_failed"`` (the planner's own reason is in ``plan_reason``);
+* with ``hold_goal_s`` > 0, when ĝ_t is blocked (the planner found no free point near it) while
+  the last goal a plan reached for is not yet reached, plans toward that goal instead, for at
+  most ``hold_goal_s`` and only while ĝ_t stays inside an obstacle's clearance (``goal_held``).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 
 from common.config import DEFAULT_TIMING
 from services.planner.collision import Scene
-from services.planner.ego import EgoParams, Limits, PlanResult, plan, push_out
+from services.planner.ego import GOAL_PUSH_MARGIN, EgoParams, Limits, PlanResult, plan, push_out
 
 __all__ = ["TriggerParams", "TriggerOutput", "GoalTrigger", "build_planned_chunk", "needs_planning"]
 
@@ -54,6 +57,13 @@ class TriggerParams:
     #: hand back only once the plan has come to rest at its end (still subject to the goal and
     #: collision checks of a kept plan); False: the paper's rule, hand back as soon as d < d_th
     finish_plan: bool = False
+    #: a blocked ĝ (inside an obstacle's clearance, no free point within the goal push) is
+    #: replaced by the last goal a plan was found for, until the hand is within d_th of it, ĝ
+    #: leaves the clearance, or this many seconds have passed (0: the paper's rule, no hold).
+    #: Behind an obstacle, off its demonstrations, the goal head predicted points inside the
+    #: obstacle between its two sides, and the policy's own chunks then stalled against it
+    #: (docs/ARCHITECTURE.md, "A blocked goal")
+    hold_goal_s: float = 8.0
 
     def __post_init__(self) -> None:
         if not (self.d_th > 0):
@@ -66,6 +76,8 @@ class TriggerParams:
             raise ValueError(f"lead_steps must be >= 0, got {self.lead_steps}")
         if not (0.0 <= self.approach_height < self.d_th):
             raise ValueError(f"approach_height must be in [0, d_th), got {self.approach_height}")
+        if not (self.hold_goal_s >= 0):
+            raise ValueError(f"hold_goal_s must be >= 0, got {self.hold_goal_s}")
 
 
 @dataclass
@@ -80,6 +92,8 @@ class TriggerOutput:
     d_goal: float = float("nan")
     los_free: bool = True
     plan: PlanResult | None = field(default=None, repr=False)
+    #: the goal driven toward was the held one, not ĝ_t (``TriggerParams.hold_goal_s``)
+    goal_held: bool = False
 
 
 def _vec3(x, name: str) -> np.ndarray:
@@ -160,12 +174,45 @@ class GoalTrigger:
         self.plan_t0: float = 0.0
         self.plan_goal: np.ndarray | None = None
         self.plan_grip: float | None = None  # the gripper command held while plans drive
+        #: the last goal a plan was found for, and since when it stands in for a blocked ĝ
+        self.reach_goal: np.ndarray | None = None
+        self.hold_since: float | None = None
 
-    def reset(self) -> None:
+    def _drop_plan(self) -> None:
         self.plan = None
         self.plan_goal = None
         self.plan_t0 = 0.0
         self.plan_grip = None
+
+    def reset(self) -> None:
+        """Forget everything (a new episode)."""
+        self._drop_plan()
+        self.reach_goal = None
+        self.hold_since = None
+
+    def _goal_blocked(self, g: np.ndarray, scene: Scene) -> bool:
+        """Whether the planner would refuse ĝ as ``goal_blocked`` (no free point within the goal
+        push of its approach point); the lattice search runs only for a goal inside the clearance."""
+        g_plan = np.clip(g + np.array([0.0, 0.0, self.params.approach_height]), scene.lo, scene.hi)
+        thr = scene.params.clearance
+        if not len(scene) or float(scene.signed_distance(g_plan)) >= thr:
+            return False
+        return push_out(scene, g_plan, thr + GOAL_PUSH_MARGIN, self.ego_params.goal_push_max) is None
+
+    def _held_goal(self, t: float, p: np.ndarray, g: np.ndarray, scene: Scene) -> np.ndarray | None:
+        """The goal that stands in for ĝ this cycle, or None. The hold ends when ĝ is no longer
+        blocked, and for good (the goal is forgotten) once the hand is within d_th of the held
+        goal or ``hold_goal_s`` has passed."""
+        if self.hold_since is None or self.reach_goal is None:
+            return None
+        if t - self.hold_since > self.params.hold_goal_s or float(np.linalg.norm(self.reach_goal - p)) < self.params.d_th:
+            self.hold_since = None
+            self.reach_goal = None
+            return None
+        if not self._goal_blocked(g, scene):
+            self.hold_since = None
+            return None
+        return self.reach_goal
 
     def _chunk_from_plan(self, plan: PlanResult, t_rel: float, pc: np.ndarray) -> np.ndarray:
         chunk = build_planned_chunk(plan, t_rel, pc, self.params.dt, self.params.lead_steps)
@@ -214,6 +261,24 @@ class GoalTrigger:
         g = _vec3(goal, "goal")
         if not np.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
+        held = self._held_goal(t, p, g, scene)
+        if held is not None:
+            g = held
+        out = self._step(t, p, g, scene, pc, v_ee, a_ee)
+        if held is None and out.flagged and out.plan_reason == "goal_blocked" and prm.hold_goal_s > 0:
+            if self.reach_goal is not None and float(np.linalg.norm(self.reach_goal - p)) >= prm.d_th:
+                self.hold_since = float(t)
+                held = self.reach_goal
+                out = self._step(t, p, held, scene, pc, v_ee, a_ee)
+        if held is not None:
+            out.goal_held = True
+        elif out.source == "planner" and out.replanned:
+            self.reach_goal = g.copy()
+        return out
+
+    def _step(self, t, p, g, scene, pc, v_ee, a_ee) -> TriggerOutput:
+        """:meth:`step` toward the goal ``g`` (ĝ_t or the held goal)."""
+        prm = self.params
         do_plan, reason, d, los = needs_planning(scene, p, g, prm.d_th, self.ego_params.goal_push_max)
         if not do_plan and prm.finish_plan and self.plan is not None:
             tp = t - self.plan_t0
@@ -227,7 +292,7 @@ class GoalTrigger:
                     plan=self.plan,
                 )
         if not do_plan:
-            self.reset()
+            self._drop_plan()
             return TriggerOutput("policy", reason, pc.copy(), d_goal=d, los_free=los)
 
         cause = "new"
@@ -245,7 +310,7 @@ class GoalTrigger:
         g_plan = np.clip(g + np.array([0.0, 0.0, prm.approach_height]), scene.lo, scene.hi)
         res = self._planner(p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self.ego_params)
         if not res.success:
-            self.reset()
+            self._drop_plan()
             return TriggerOutput(
                 "policy",
                 "plan_failed",

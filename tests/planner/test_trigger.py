@@ -176,3 +176,63 @@ def test_finish_plan_keeps_driving_until_the_plan_rests():
         # at the plan's end: hand back
         o3 = tr.step(dur, tr.plan.position_at(dur), GOAL, Scene([]), pc)
         assert (o3.source, o3.reason) == ("policy", "near_goal") and tr.plan is None
+
+
+# A pillar across a carry, as the obstacle eval places it: ĝ inside it is blocked.
+PILLAR = [{"kind": "box", "pos": [0.5, 0.0, 0.09], "quat": [1, 0, 0, 0], "size": [0.03, 0.08, 0.09]}]
+HAND = np.array([0.3, 0.05, 0.13])
+TARGET = np.array([0.68, 0.0, 0.03])  # the place point beyond the pillar
+INSIDE = np.array([0.5, 0.0, 0.03])  # a goal head's guess between the pillar's two sides
+
+
+def test_a_blocked_goal_is_replaced_by_the_last_reachable_one():
+    sc = Scene(PILLAR)
+    pc = _policy_chunk()
+    tr = GoalTrigger()
+    o = tr.step(0.0, HAND, TARGET, sc, pc)
+    assert (o.source, o.goal_held) == ("planner", False)
+    # the paper's rule (no hold): the policy's chunk passes through flagged
+    bare = GoalTrigger(TriggerParams(hold_goal_s=0.0))
+    bare.step(0.0, HAND, TARGET, sc, pc)
+    o0 = bare.step(0.5, HAND, INSIDE, sc, pc)
+    assert (o0.source, o0.plan_reason, o0.goal_held) == ("policy", "goal_blocked", False)
+    # with the hold: planned toward the target, and kept while ĝ stays blocked
+    o1 = tr.step(0.5, HAND, INSIDE, sc, pc)
+    assert (o1.source, o1.goal_held, o1.flagged) == ("planner", True, False)
+    assert np.linalg.norm(o1.plan.goal - (TARGET + [0, 0, tr.params.approach_height])) < 0.02
+    assert sc.signed_distance(o1.chunk[:, :3]).min() >= sc.params.clearance - 1e-9
+    o2 = tr.step(0.6, HAND, INSIDE + [0.0, 0.03, 0.0], sc, pc)
+    assert (o2.source, o2.goal_held) == ("planner", True)
+    # a free ĝ ends the hold at once
+    free = np.array([0.3, 0.25, 0.03])
+    o3 = tr.step(0.7, HAND, free, sc, pc)
+    assert not o3.goal_held and o3.source == "planner" and np.allclose(tr.plan_goal, free)
+
+
+def test_the_hold_ends_at_the_held_goal_and_after_its_time():
+    sc = Scene(PILLAR)
+    pc = _policy_chunk()
+    tr = GoalTrigger(TriggerParams(hold_goal_s=2.0))
+    tr.step(0.0, HAND, TARGET, sc, pc)
+    assert tr.step(0.5, HAND, INSIDE, sc, pc).goal_held
+    # the hand arrived near the held goal: forgotten, the blocked ĝ fails as before
+    near = TARGET + [0.0, 0.0, 0.1]
+    o = tr.step(1.0, near, INSIDE, sc, pc)
+    assert (o.goal_held, o.source, o.plan_reason) == (False, "policy", "goal_blocked")
+    assert not tr.step(1.5, HAND, INSIDE, sc, pc).goal_held  # and not held again
+    # past hold_goal_s, the same
+    tr.reset()
+    tr.step(10.0, HAND, TARGET, sc, pc)
+    assert tr.step(10.5, HAND, INSIDE, sc, pc).goal_held
+    assert tr.step(12.0, HAND, INSIDE, sc, pc).goal_held
+    o = tr.step(12.6, HAND, INSIDE, sc, pc)
+    assert (o.goal_held, o.plan_reason) == (False, "goal_blocked")
+    assert not tr.step(13.0, HAND, INSIDE, sc, pc).goal_held
+    # a new episode forgets the goal: nothing to hold
+    tr.reset()
+    assert not tr.step(20.0, HAND, INSIDE, sc, pc).goal_held
+
+
+def test_hold_goal_s_must_not_be_negative():
+    with pytest.raises(ValueError, match="hold_goal_s"):
+        TriggerParams(hold_goal_s=-1.0)
