@@ -205,7 +205,10 @@ class GoalTrigger:
         goal or ``hold_goal_s`` has passed."""
         if self.hold_since is None or self.reach_goal is None:
             return None
-        if t - self.hold_since > self.params.hold_goal_s or float(np.linalg.norm(self.reach_goal - p)) < self.params.d_th:
+        if (
+            t - self.hold_since > self.params.hold_goal_s
+            or float(np.linalg.norm(self.reach_goal - p)) < self.params.d_th
+        ):
             self.hold_since = None
             self.reach_goal = None
             return None
@@ -272,6 +275,9 @@ class GoalTrigger:
                 out = self._step(t, p, held, scene, pc, v_ee, a_ee)
         if held is not None:
             out.goal_held = True
+            if out.flagged:  # no plan to the held goal either: forget it
+                self.hold_since = None
+                self.reach_goal = None
         elif out.source == "planner" and out.replanned:
             self.reach_goal = g.copy()
         return out

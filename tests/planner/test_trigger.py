@@ -236,3 +236,15 @@ def test_the_hold_ends_at_the_held_goal_and_after_its_time():
 def test_hold_goal_s_must_not_be_negative():
     with pytest.raises(ValueError, match="hold_goal_s"):
         TriggerParams(hold_goal_s=-1.0)
+
+
+def test_a_held_goal_that_cannot_be_planned_to_is_dropped():
+    pc = _policy_chunk()
+    tr = GoalTrigger()
+    tr.step(0.0, HAND, TARGET, Scene(PILLAR), pc)
+    # the scene changes: a box now covers the held goal too
+    cover = {"kind": "box", "pos": list(TARGET + [0, 0, 0.06]), "quat": [1, 0, 0, 0], "size": [0.08, 0.08, 0.08]}
+    sc = Scene([*PILLAR, cover])
+    o = tr.step(0.5, HAND, INSIDE, sc, pc)
+    assert (o.goal_held, o.flagged, o.source) == (True, True, "policy") and tr.reach_goal is None
+    assert not tr.step(0.6, HAND, INSIDE, sc, pc).goal_held
