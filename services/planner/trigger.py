@@ -62,8 +62,8 @@ class TriggerParams:
     #: leaves the clearance, or this many seconds have passed (0: the paper's rule, no hold).
     #: Behind an obstacle, off its demonstrations, the goal head predicted points inside the
     #: obstacle between its two sides, and the policy's own chunks then stalled against it
-    #: (docs/ARCHITECTURE.md, "A blocked goal")
-    hold_goal_s: float = 8.0
+    #: (docs/ARCHITECTURE.md, "A blocked goal"). Off until it is shown to raise success
+    hold_goal_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.d_th > 0):

@@ -183,16 +183,17 @@ PILLAR = [{"kind": "box", "pos": [0.5, 0.0, 0.09], "quat": [1, 0, 0, 0], "size":
 HAND = np.array([0.3, 0.05, 0.13])
 TARGET = np.array([0.68, 0.0, 0.03])  # the place point beyond the pillar
 INSIDE = np.array([0.5, 0.0, 0.03])  # a goal head's guess between the pillar's two sides
+HOLD = TriggerParams(hold_goal_s=8.0)
 
 
 def test_a_blocked_goal_is_replaced_by_the_last_reachable_one():
     sc = Scene(PILLAR)
     pc = _policy_chunk()
-    tr = GoalTrigger()
+    tr = GoalTrigger(HOLD)
     o = tr.step(0.0, HAND, TARGET, sc, pc)
     assert (o.source, o.goal_held) == ("planner", False)
-    # the paper's rule (no hold): the policy's chunk passes through flagged
-    bare = GoalTrigger(TriggerParams(hold_goal_s=0.0))
+    # the paper's rule (no hold, the default): the policy's chunk passes through flagged
+    bare = GoalTrigger()
     bare.step(0.0, HAND, TARGET, sc, pc)
     o0 = bare.step(0.5, HAND, INSIDE, sc, pc)
     assert (o0.source, o0.plan_reason, o0.goal_held) == ("policy", "goal_blocked", False)
@@ -240,7 +241,7 @@ def test_hold_goal_s_must_not_be_negative():
 
 def test_a_held_goal_that_cannot_be_planned_to_is_dropped():
     pc = _policy_chunk()
-    tr = GoalTrigger()
+    tr = GoalTrigger(HOLD)
     tr.step(0.0, HAND, TARGET, Scene(PILLAR), pc)
     # the scene changes: a box now covers the held goal too
     cover = {"kind": "box", "pos": list(TARGET + [0, 0, 0.06]), "quat": [1, 0, 0, 0], "size": [0.08, 0.08, 0.08]}
