@@ -36,6 +36,11 @@ def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
     ends = np.asarray(g["meta/episode_ends"])
     starts = np.concatenate([[0], ends[:-1]])
     T_o = policy.n_obs_steps
+    cams = tuple(policy.cfg.cameras)
+    missing = [c for c in cams if f"img_{c}" not in g["data"]]
+    if missing:
+        raise ValueError(f"data: {data} has no images of {missing} (collect with --images)")
+    imgs = {c: g[f"data/img_{c}"] for c in cams}  # read window by window: images are large
     rng = np.random.default_rng(0)
     errs, jit = [], []
     for _ in range(n):
@@ -43,7 +48,8 @@ def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
         if ends[e] - starts[e] <= T_o + horizon:
             continue
         t = int(rng.integers(starts[e] + T_o - 1, ends[e] - horizon))
-        a, _ = policy.predict(obs[t - T_o + 1 : t + 1], None, seed=t)
+        frames = {c: np.asarray(v[t - T_o + 1 : t + 1]) for c, v in imgs.items()} or None
+        a, _ = policy.predict(obs[t - T_o + 1 : t + 1], None, seed=t, images=frames)
         errs.append(np.linalg.norm(a[:horizon, :3] - act[t : t + horizon, :3], axis=1).mean())
         jit.append(np.linalg.norm(np.diff(a[:horizon, :3], 2, axis=0), axis=1).mean())
     demo_jit = float(np.linalg.norm(np.diff(act[:, :3], 2, axis=0), axis=1).mean())
@@ -64,8 +70,17 @@ def closed_loop(
     from services.robot_sim.expert import execute_step
     from services.robot_sim.sim import SimRobot
 
-    sim = SimRobot(task, seed=seed)
+    cams = tuple(policy.cfg.cameras)
+    cam_kw = dict(images=True, cameras=cams, image_size=int(policy.cfg.image_size[0])) if cams else {}
+    sim = SimRobot(task, seed=seed, **cam_kw)
     ticks = int(round(sim.control_hz * 0.1))
+
+    def frames(obs_list) -> dict | None:  # the last T_o frames of each camera, for the policy
+        if not cams:
+            return None
+        last = obs_list[-policy.n_obs_steps :]
+        return {c: np.stack([o.images[c] for o in last]) for c in cams}
+
     from services.inference.dataset import derived_obs_keys
 
     keys = derived_obs_keys(sim.obs_keys, policy.obs_features)
@@ -79,16 +94,18 @@ def closed_loop(
         for ep in range(episodes):
             sim.reset(seed + ep)
             prev = sim.read_state().as_action()
-            hist = [sim.observe().lowdim] * policy.n_obs_steps
+            obs_list = [sim.observe()] * policy.n_obs_steps
             step = 0
             while not sim.done():
-                acts, _ = policy.predict(np.stack(hist[-policy.n_obs_steps :]), None, seed=seed + step)
+                low = np.stack([o.lowdim for o in obs_list[-policy.n_obs_steps :]])
+                acts, _ = policy.predict(low, None, seed=seed + step, images=frames(obs_list))
                 for a in acts[:T_a]:
                     execute_step(sim, prev, a, ticks)
                     prev, step = a, step + 1
-                    hist.append(sim.observe().lowdim)
+                    obs_list.append(sim.observe())
                     if sim.done():
                         break
+            hist = [o.lowdim for o in obs_list]
             outcomes.append(bool(sim.success()))
             seen.append(np.abs(policy.normalizer.normalize("obs", policy.derive(np.asarray(hist, np.float32)))))
             if bar is not None:

@@ -83,6 +83,7 @@ def stack_config(spec: EvalSpec, port: int, log_dir: Path) -> dict:
     }
     if spec.record:
         sim["record"] = spec.record
+    sim.update(camera_params(spec.checkpoint))
     cfg = {
         "robot_id": "eval",
         "zenoh": {"mode": "client", "connect": [endpoint]},
@@ -104,6 +105,21 @@ def stack_config(spec: EvalSpec, port: int, log_dir: Path) -> dict:
     for svc, params in spec.extra_params.items():
         cfg["services"].setdefault(svc, {"params": {}})["params"].update(params)
     return cfg
+
+
+def camera_params(checkpoint: str) -> dict:
+    """robot_sim params an image checkpoint needs (render its cameras at its image size); {} for
+    a low-dim one, or where the checkpoint cannot be read (the inference service reports that)."""
+    from services.inference.policy import resolve_checkpoint
+
+    try:
+        model = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())["model"]
+    except (ValueError, OSError, KeyError):
+        return {}
+    cams = list(model.get("cameras") or [])
+    if not cams:
+        return {}
+    return {"images": True, "cameras": cams, "image_size": int(model.get("image_size", [96, 96])[0])}
 
 
 class StatusLine:

@@ -94,6 +94,14 @@ class InferenceService(Service):
             self.policy.device,
         )
 
+    def _images(self, req: PolicyRequest) -> dict | None:
+        """The request's frames of the policy's own cameras (a robot may send more); None for a
+        low-dim policy. A camera the policy needs and the request lacks fails in ``predict``."""
+        cams = self.policy.cfg.cameras
+        if not cams:
+            return None
+        return {c: req.images[c] for c in cams if c in req.images}
+
     def answer(self, req: PolicyRequest) -> PolicyChunk:
         """Run the policy for one request (raises ValueError on shapes the checkpoint cannot take)."""
         t0 = time.perf_counter()
@@ -102,7 +110,7 @@ class InferenceService(Service):
             req.future_actions,
             w=self.p.guidance,
             seed=noise_seed(req.episode, req.obs_step) if self.p.seeded else None,
-            images=dict(req.images) if req.images else None,
+            images=self._images(req),
             num_steps=self.p.num_steps,
         )
         ms = (time.perf_counter() - t0) * 1e3

@@ -46,6 +46,7 @@ from common.geometry import matrix_to_quat, matrix_to_rot6d, rot6d_to_matrix
 from common.robot import Observation, Robot, RobotState, check_action
 from services.robot_sim.arm import FINGER_MAX, ArmConfig, ArmController
 from services.robot_sim.tasks import make_task
+from services.robot_sim.render import Renderers
 from services.robot_sim.tasks.base import TaskEpisode, segment_box_intersects
 
 CAMERAS = ("ext0", "ext1", "wrist")
@@ -164,8 +165,7 @@ class IdealArm(TaskEpisode, Robot):
             for j in range(self.model.njnt)
             if self.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
         ]
-        self._renderer: mujoco.Renderer | None = None
-        self._render_size: tuple[int, int] | None = None
+        self._renderers = Renderers(self.model)
         self.reset(seed)
 
     # ------------------------------------------------------------------ episode
@@ -332,18 +332,10 @@ class IdealArm(TaskEpisode, Robot):
         self.data.qpos[self.arm.qadr] = q
         self.data.qpos[self.arm.fqadr] = self._grip * FINGER_MAX
         mujoco.mj_kinematics(self.model, self.data)
-        if self._renderer is None or self._render_size != (width, height):
-            if self._renderer is not None:
-                self._renderer.close()
-            self._renderer = mujoco.Renderer(self.model, height=height, width=width)
-            self._render_size = (width, height)
-        self._renderer.update_scene(self.data, camera=camera)
-        return self._renderer.render().copy()
+        return self._renderers.render(self.data, camera, width, height)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._renderers.close()
 
 
 class ServoArm(IdealArm):

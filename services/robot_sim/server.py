@@ -71,6 +71,10 @@ class RobotSimParams(BaseModel):
     arm_model: bool = True
     arm_tolerance_m: float = Field(0.02, gt=0, le=0.5)
     images: bool = False
+    #: with ``images``: the cameras to render and their square side in pixels (None: the
+    #: driver's own defaults); ``lago eval`` sets them from an image checkpoint's config
+    cameras: list[str] | None = Field(None, max_length=4)
+    image_size: int | None = Field(None, ge=8, le=256)
     episodes: int = Field(1, ge=0)  # 0: run episodes until stopped
     seed: int = 0
     clock: Literal["realtime", "stepped"] = "realtime"
@@ -130,6 +134,10 @@ def request_message(r: Request) -> PolicyRequest:
 def make_robot(p: RobotSimParams):
     """The episode-capable Robot selected by ``p.driver`` (see docs/HARDWARE.md for the contract)."""
     kw = dict(seed=p.seed, obstacles=p.obstacles, images=p.images, n_obstacles=p.n_obstacles, **p.driver_params)
+    if p.cameras is not None:  # passed only when set: a hardware driver may not take them
+        kw["cameras"] = tuple(p.cameras)
+    if p.image_size is not None:
+        kw["image_size"] = p.image_size
     if p.driver == "sim":
         from services.robot_sim.sim import SimRobot
 

@@ -19,15 +19,11 @@ import numpy as np
 from common.geometry import rot6d_to_matrix
 from common.robot import Observation, Robot, RobotState, check_action
 from services.robot_sim.arm import ArmConfig, ArmController
+from services.robot_sim.render import Renderers, ensure_gl_backend
 from services.robot_sim.tasks import make_task
 from services.robot_sim.tasks.base import TaskEpisode
 
 CAMERAS = ("ext0", "ext1", "wrist")
-
-
-def _ensure_gl_backend() -> None:
-    # Offscreen rendering needs a headless GL; EGL is the default here, OSMesa the fallback.
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 class SimRobot(TaskEpisode, Robot):
@@ -76,9 +72,8 @@ class SimRobot(TaskEpisode, Robot):
         self.images = bool(images)
         self.cameras = tuple(cameras)
         self.image_size = int(image_size)
-        self._renderer: mujoco.Renderer | None = None
-        self._render_size: tuple[int, int] | None = None
         self._viewer = None
+        self._renderers = Renderers(self.model)
         robot_bodies = {
             self.model.body(n).id
             for n in [f"link{i}" for i in range(1, 8)] + ["hand", "finger_l_body", "finger_r_body"]
@@ -185,17 +180,7 @@ class SimRobot(TaskEpisode, Robot):
         height = height or self.image_size
         if camera not in CAMERAS:
             raise ValueError(f"camera: unknown camera {camera!r} (known: {CAMERAS})")
-        if self._renderer is None or self._render_size != (width, height):
-            _ensure_gl_backend()
-            if self._renderer is not None:
-                self._renderer.close()
-            self._renderer = mujoco.Renderer(self.model, height=height, width=width)
-            self._render_size = (width, height)
-        self._renderer.update_scene(self.data, camera=camera)
-        if shadows is None:
-            shadows = min(width, height) > 128
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
-        return self._renderer.render().copy()
+        return self._renderers.render(self.data, camera, width, height, shadows)
 
     def open_viewer(self) -> bool:
         """Open a passive viewer when a display is available; returns whether one is open."""
@@ -207,9 +192,7 @@ class SimRobot(TaskEpisode, Robot):
         return True
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._renderers.close()
         if self._viewer is not None:
             self._viewer.close()
             self._viewer = None
@@ -217,7 +200,7 @@ class SimRobot(TaskEpisode, Robot):
 
 def rendering_available() -> bool:
     """Whether offscreen rendering works in this process (tests skip image checks otherwise)."""
-    _ensure_gl_backend()
+    ensure_gl_backend()
     try:
         m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom type='sphere' size='.1'/></worldbody></mujoco>")
         r = mujoco.Renderer(m, 8, 8)
