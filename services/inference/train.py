@@ -395,6 +395,13 @@ def main(argv: list[str] | None = None) -> int:
         default=TrainConfig.cameras,
         help="cameras to use, e.g. ext0,wrist (default: low-dim only)",
     )
+    p.add_argument(
+        "--image-widths",
+        type=_ints,
+        default=TrainConfig.image_widths,
+        help="image encoder stage widths with --cameras (default DP's ResNet-18: 64,128,256,512; "
+        "32,64,128,256 runs about 5x faster on a CPU, BENCHMARKS.md)",
+    )
     p.add_argument("--seed", type=int, default=TrainConfig.seed)
     p.add_argument("--resume", action="store_true", help="continue from <out>/latest.json (optimizer state too)")
     p.add_argument("--lr", type=float, default=TrainConfig.lr, help="peak learning rate (default %(default)s)")
@@ -436,6 +443,7 @@ def main(argv: list[str] | None = None) -> int:
             lr=a.lr,
             down_dims=a.down_dims,
             cameras=a.cameras,
+            image_widths=a.image_widths,
             p_drop=a.p_drop,
             lambda_goal=a.lambda_goal,
             delta_max=a.delta_max,
