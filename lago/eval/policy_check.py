@@ -28,6 +28,12 @@ from common.config import DEFAULT_TIMING
 HELD_OUT_SEED = 1000
 
 
+def _cameras(policy) -> tuple[str, ...]:
+    """The cameras an image policy reads; () for a low-dim one (or a policy without a model
+    config, such as the baseline regressor)."""
+    return tuple(getattr(getattr(policy, "cfg", None), "cameras", ()) or ())
+
+
 def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
     import zarr
 
@@ -36,7 +42,7 @@ def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
     ends = np.asarray(g["meta/episode_ends"])
     starts = np.concatenate([[0], ends[:-1]])
     T_o = policy.n_obs_steps
-    cams = tuple(policy.cfg.cameras)
+    cams = _cameras(policy)
     missing = [c for c in cams if f"img_{c}" not in g["data"]]
     if missing:
         raise ValueError(f"data: {data} has no images of {missing} (collect with --images)")
@@ -70,7 +76,7 @@ def closed_loop(
     from services.robot_sim.expert import execute_step
     from services.robot_sim.sim import SimRobot
 
-    cams = tuple(policy.cfg.cameras)
+    cams = _cameras(policy)
     cam_kw = dict(images=True, cameras=cams, image_size=int(policy.cfg.image_size[0])) if cams else {}
     sim = SimRobot(task, seed=seed, **cam_kw)
     ticks = int(round(sim.control_hz * 0.1))
