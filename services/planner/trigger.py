@@ -19,7 +19,7 @@ is t = k * Δt), the end-effector position, the predicted goal
   ``"plan_failed"`` (the planner's own reason is in ``plan_reason``);
 * with ``hold_goal_s`` > 0, when ĝ_t is blocked (the planner found no free point near it) while
   the last goal a plan reached for is not yet reached, plans toward that goal instead, for at
-  most ``hold_goal_s`` and only while ĝ_t stays inside an obstacle's clearance (``goal_held``).
+  most ``hold_goal_s`` and only while ĝ_t stays blocked (``goal_held``).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class TriggerParams:
     finish_plan: bool = False
     #: a blocked ĝ (inside an obstacle's clearance, no free point within the goal push) is
     #: replaced by the last goal a plan was found for, until the hand is within d_th of it, ĝ
-    #: leaves the clearance, or this many seconds have passed (0: the paper's rule, no hold).
+    #: is no longer blocked, or this many seconds have passed (0: the paper's rule, no hold).
     #: Behind an obstacle, off its demonstrations, the goal head predicted points inside the
     #: obstacle between its two sides, and the policy's own chunks then stalled against it
     #: (docs/ARCHITECTURE.md, "A blocked goal"). Off until it is shown to raise success
