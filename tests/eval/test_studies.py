@@ -59,7 +59,8 @@ def test_cli_checkpoint_override_is_checked(tmp_path, capsys):
     for bad in ("pick_place_la_cfg", f"pick_place_la_cfg={tmp_path / 'nothing'}"):
         with pytest.raises(SystemExit):
             cli.main(["q3", "--report-only", "--checkpoint", bad])
-    assert "NAME=PATH" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "NAME=PATH" in err and "no checkpoint" in err
 
 
 def test_eval_command_reproduces_the_point(settings):

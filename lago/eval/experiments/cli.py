@@ -190,9 +190,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             p.error(f"--checkpoint expects NAME=PATH, got {item!r}")
-        if not (Path(path) / "config.json").exists():
-            p.error(f"--checkpoint {name}: no checkpoint at {path} (config.json missing)")
-        overrides[name] = str(Path(path).resolve())
+        from services.inference.policy import resolve_checkpoint
+
+        try:  # a checkpoint directory, or a run directory whose latest.json names one
+            overrides[name] = str(resolve_checkpoint(path).resolve())
+        except ValueError as exc:
+            p.error(f"--checkpoint {name}: {exc}")
     if a.what == "train":
         jobs = []
         if a.variants or a.demos:
