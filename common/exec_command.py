@@ -380,6 +380,11 @@ class CommandStream:
             v_prev = self.v - self.a * (self.t_prev - self.t_sent)
             self.v = (cmd[0:3] - self.p_sent) / dt_true
             self.a = (self.v - v_prev) / dt_true
+        if self.tau_prev is not None and t_send > self.t_prev:
+            # the command was carried along the plan to t_send (lead_to), so it is the plan at
+            # t_send's plan time: the next tick's anchor. Left at the computing time, the lead
+            # reads as a tracking error each tick, and closing it tripped the acceleration bound
+            self.tau_prev += (t_send - self.t_prev) / self._step_s
         self.t_prev = self.t_sent = t_send
         self.p_sent = cmd[0:3].copy()
 

@@ -838,6 +838,44 @@ def test_realtime_commands_follow_the_plan_in_real_time_whatever_the_jitter():
     assert not np.any(flags[steady] & FLAG_CLAMP_ACC)
 
 
+def test_realtime_commands_sent_later_than_computed_stay_on_the_plan():
+    """Every read of the clock finds up to 2 ms gone (computing, preemption), so each command
+    leaves later than it was computed and is carried along the plan to its send time. The next
+    tick must take the plan from there: anchored at the computing time instead, the carried part
+    read as a tracking error every tick, and closing it made the speed vary by ±5 % over the real
+    intervals and tripped the acceleration bound on a steady plan."""
+    from common.exec_types import FLAG_CLAMP_ACC
+
+    rng = np.random.default_rng(5)
+
+    class Busy(ManualTime):
+        def time(self) -> float:
+            self.t += float(rng.uniform(0.0, 2e-3))
+            return self.t
+
+    mt = Busy()
+    cfg = ExecutorConfig(mode="realtime")
+    ex = Executor(
+        TrackerRobot(), cfg, clock=RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
+    )
+    ex.start_episode(0)
+    v = 0.03  # m per step along y: 0.3 m/s
+
+    def along(q):
+        a = line_chunk(q.obs_step, START, [0.0, v, 0.0])
+        a[:, 1] = START[1] + v * (q.obs_step + np.arange(len(a)))
+        return a
+
+    drive_manual(ex, 130, lambda q: 0.05, along)
+    log = ex.executed_log()
+    t, y, flags = log["t"], log["cmd"][:, 1], log["flags"]
+    steady = (t > t[0] + 0.5) & (y < 0.3)  # caught up with the line, before the face brake
+    assert steady.sum() > 30
+    speed = np.diff(y[steady]) / np.diff(t[steady])
+    assert np.all(np.abs(speed - v / cfg.dt) < 1e-6), (speed.min(), speed.max())
+    assert not np.any(flags[steady] & FLAG_CLAMP_ACC)
+
+
 # =========================================================================== config and state
 
 
