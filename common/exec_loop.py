@@ -274,8 +274,8 @@ class ControlLoop:
         self.inbox = keep
 
     def _pva_at(self, step: int) -> np.ndarray:
-        """(3, 10) the plan's state at ``step`` (the active chunk's), else the command stream's."""
-        pva = self.plan.pva(step, self.stream.chunk)
+        """(3, 10) the plan's state at ``step`` (the chunk in force there), else the command stream's."""
+        pva = self.plan.pva(step)
         return pva if pva is not None else self.stream.pva()
 
     # ------------------------------------------------------------------ the loop

@@ -112,9 +112,13 @@ class CommittedPlan:
         k = int(math.floor(tau + EPS)) + 1
         return k in self.values or any(sp.start > tau for sp in self.spans)
 
-    def pva(self, step: int, chunk: int) -> np.ndarray | None:
-        """(3, 10) value, velocity, acceleration at ``step`` of ``chunk``'s trajectory or the
-        committed actions (``plan_pva``, the rule ``ExecState`` applies); None: nothing there."""
+    def pva(self, step: int) -> np.ndarray | None:
+        """(3, 10) value, velocity, acceleration at ``step`` of the chunk in force there (its
+        trajectory or the committed actions: ``plan_pva``, the rule ``ExecState`` applies); None:
+        nothing there. The chunk in force, not the one the last command came from: a realtime
+        request is often made at the step where the previous answer takes effect, and its
+        announced start read from the older chunk made the plan jump at every such splice."""
+        _, chunk = self.value(float(step))
         return plan_pva(step, self.trajectory_of(chunk), self.values.get)
 
     # ------------------------------------------------------------------ changing

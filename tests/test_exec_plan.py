@@ -82,18 +82,20 @@ def test_a_refined_chunk_is_followed_as_its_trajectory_from_its_own_start():
     assert np.allclose(prev, traj.evaluate(7.4)) and np.allclose(v, traj.evaluate(7.5))
     assert plan.value_and_previous(6.05, 0.1)[2] is None  # before the span: no previous value from it
     assert plan.trajectory_of(1) is traj and plan.trajectory_of(0) is None
-    assert np.allclose(plan.pva(8, 1), traj.evaluate_pva(8.0))
+    assert np.allclose(plan.pva(8), traj.evaluate_pva(8.0))
     # a newer plain chunk cuts the span at its effect step
     plan.commit(arrival(2, 7, chunk(7, 3.0)), 9, None, CFG)
     assert plan.value(8.5)[1] == 1 and plan.value(9.0)[1] == 2 and plan.spans[0].end == 9.0
+    # the state at a step is the chunk's in force there, though the older trajectory covers it
+    assert np.allclose(plan.pva(10)[0], plan.values[10]) and not np.allclose(plan.pva(10), traj.evaluate_pva(10.0))
 
 
 def test_pva_from_committed_actions_is_backward_differences():
     plan = CommittedPlan()
     plan.commit(arrival(0, 0, chunk(0, 1.0)), 0, None, CFG)
-    pva = plan.pva(5, 0)
+    pva = plan.pva(5)
     assert np.isclose(pva[0, 0], 0.05) and np.isclose(pva[1, 0], 0.01) and np.isclose(pva[2, 0], 0.0)
-    assert plan.pva(30, 0) is None
+    assert plan.pva(30) is None
 
 
 def test_prune_keeps_two_past_steps_and_clear_drops_all():

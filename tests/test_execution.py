@@ -926,3 +926,49 @@ def test_bench_cli_smoke(capsys):
     assert 80.0 < out["rate_hz"] < 120.0 and out["realtime_factor"] > 0.5
     # robot_sim's executor: the stack's timing and limits, robot_sim's rt_priority
     assert out["config"]["executor"]["control_hz"] == 100.0 and out["config"]["executor"]["rt_priority"] == 10
+
+
+def test_realtime_announced_start_is_the_plan_in_force_at_the_effect_step():
+    """A realtime request made at the step where the previous answer takes effect announces the
+    plan's state there from that answer, not from the chunk the last command came from: the
+    refiner starts the new trajectory at the announced state, and an announcement read from the
+    older chunk made the plan jump by centimetres at every splice (each chunk curves its own way)."""
+    ex, robot, mt = manual_realtime()
+    trajs: dict[int, Trajectory] = {}
+    announced: dict[int, tuple[int, np.ndarray]] = {}
+    due: list[tuple[float, object]] = []
+    alpha = 0.002  # m per step², a different curve for each chunk
+
+    def answer(q) -> Trajectory:
+        t0 = q.effect_step
+        pva = np.asarray(q.effect_pva)
+        i = np.arange(16)[:, None]
+        sign = 1.0 if q.request_id % 2 else -1.0
+        kp = np.tile(pva[0], (16, 1))
+        kp[:, 0:3] = pva[0, 0:3] + pva[1, 0:3] * i + sign * 0.5 * alpha * i**2 * np.array([0.0, 1.0, 0.0])
+        return Trajectory.from_keypoints(t0, kp, kind="cubic")
+
+    for _ in range(10 * 60):
+        ex.clock.wait_tick(ex.next_tick)
+        now = ex.clock.now()
+        for item in [d for d in due if d[0] <= now]:
+            due.remove(item)
+            q = item[1]
+            trajs[q.request_id] = answer(q)
+            ex.submit_chunk(q.request_id, q.obs_step, None, trajs[q.request_id], np.zeros(3), {})
+        res = ex.tick()
+        if res.request is not None:
+            q = res.request
+            assert q.effect_step is not None and q.effect_pva is not None
+            announced[q.request_id] = (q.effect_step, np.asarray(q.effect_pva)[0, 0:3].copy())
+            due.append((now + 0.35, q))
+    bs = [b for b in ex.boundaries if b.accepted]
+    assert len(bs) >= 8
+    checked = 0
+    for prev, b in zip(bs, bs[1:]):
+        step, pos = announced[b.request_id]
+        if b.effect_step != step or not prev.effect_step <= step:
+            continue  # late: it took effect on arrival instead
+        checked += 1
+        np.testing.assert_allclose(pos, trajs[prev.request_id].evaluate(float(step))[0:3], atol=1e-9)
+    assert checked >= 5
