@@ -50,6 +50,10 @@ class RefinerParams(BaseModel):
     time_mode: Literal["free", "fixed_total", "fixed"] = _REFINE.time_mode
     lambda_time: float = Field(_REFINE.lambda_time, ge=0)
     waypoint_weight: float | None = Field(_REFINE.waypoint_weight, gt=0)
+    #: the share of ``limits.a_max`` the refined trajectory leaves unused, so that the executor,
+    #: which holds a_max, can still close a tracking error while the plan accelerates (a late
+    #: splice, a preempted tick); 0 plans up to a_max (within the optimizer's own margin)
+    acc_headroom: float = Field(0.0, ge=0, lt=0.5)
 
 
 def refine_params(config, p: RefinerParams):
@@ -61,7 +65,7 @@ def refine_params(config, p: RefinerParams):
         pos_lo=tuple(lim.workspace_lo),
         pos_hi=tuple(lim.workspace_hi),
         vel_max=lim.v_max,
-        acc_max=lim.a_max,
+        acc_max=lim.a_max * (1.0 - p.acc_headroom),
         time_mode=p.time_mode,
         lambda_time=p.lambda_time,
         waypoint_weight=p.waypoint_weight,
