@@ -51,6 +51,11 @@ class ExecutorConfig:
     #: ARCHITECTURE.md, "The realtime splice"). False: nothing announced; they predict it from
     #: the newest exec/state
     predict_effect: bool = True
+    #: realtime: a refined answer that arrives after its announced step started from the plan's
+    #: state at that step, not where the plan is on arrival. It is joined C² to the plan in force
+    #: there, the difference faded out by a quintic over this many steps (0: spliced as it is,
+    #: and the command chases the jump at the acceleration bound)
+    late_join_steps: float = 4.0
     forced_shift: int = 0  # A^c taken from steps t+s .. t+s+T_f-1 (experiments)
     action_abs_max: float = 10.0  # a chunk value beyond this is rejected (the wire bound)
     spin_s: float = 1e-3  # realtime clock: spin this long before each deadline instead of sleeping
@@ -107,6 +112,8 @@ class ExecutorConfig:
             raise ValueError(f"forced_shift: must be in [0, T_p - T_f], got {self.forced_shift}")
         if not (math.isfinite(self.spin_s) and self.spin_s >= 0):
             raise ValueError(f"spin_s: must be finite and >= 0, got {self.spin_s}")
+        if not (math.isfinite(self.late_join_steps) and self.late_join_steps >= 0):
+            raise ValueError(f"late_join_steps: must be finite and >= 0, got {self.late_join_steps!r}")
         if not 0 <= self.rt_priority <= 99:
             raise ValueError(f"rt_priority: must be in [0, 99], got {self.rt_priority}")
         if not (math.isfinite(self.driver_budget_ms) and self.driver_budget_ms > 0):

@@ -164,6 +164,21 @@ class CommittedPlan:
         if stale:
             return rec
         self.newest = max(self.newest, arr.request_id)
+        announced = None if p is None else p.request.effect_step
+        if (
+            traj is not None
+            and cfg.late_join_steps > 0
+            and announced is not None
+            and abs(traj.t0 - announced) < EPS
+            and announced < effect < traj.t_end
+        ):
+            # late: the answer started at its announced step, from the plan's state there; join
+            # it to where the plan is now instead of jumping there. (A trajectory that starts
+            # elsewhere, such as the refiner's bypass from the observation step, is spliced as
+            # it is.)
+            here = self.pva(effect)
+            if here is not None and here.shape == (3, traj.dim):
+                traj = traj.joined(float(effect), here, cfg.late_join_steps)
         if traj is not None:
             vals = traj.evaluate(covered.astype(np.float64))
             span = Span(float(effect), min(traj.t_end, float(t + cfg.T_p - 1)), True, traj, arr.request_id)

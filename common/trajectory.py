@@ -28,6 +28,15 @@ for _r in range(4):
         _FALL[_r, _k] = math.factorial(_k) / math.factorial(_k - _r)
 
 
+def _shift(coeffs: np.ndarray, s: float) -> np.ndarray:
+    """Coefficients (..., N_COEFFS) of τ ↦ p(τ + s), for p given by ``coeffs`` (lowest power first)."""
+    out = np.zeros_like(coeffs)
+    for j in range(N_COEFFS):
+        for k in range(j, N_COEFFS):
+            out[..., j] += coeffs[..., k] * math.comb(k, j) * s ** (k - j)
+    return out
+
+
 def _as_float_array(value, name: str, ndim: int) -> np.ndarray:
     try:
         arr = np.array(value, dtype=np.float64, copy=True)
@@ -192,6 +201,41 @@ class Trajectory:
         return cls(t0=t0, durations=durations, coeffs=coeffs)
 
     # ------------------------------------------------------------ serialization
+    def joined(self, t: float, pva, blend: float) -> "Trajectory":
+        """This trajectory from step time ``t`` on, joined C² to a plan whose state at ``t`` is
+        ``pva`` (3, D: value, velocity, acceleration in step time): the difference is added
+        and faded out with a quintic over ``blend`` steps (less where the trajectory ends
+        sooner), after which this trajectory is unchanged. ``t`` must lie in [t0, t_end)."""
+        t = float(t)
+        if not (self.t0 - 1e-9 <= t < self.t_end):
+            raise ValueError(f"t: must lie in [t0, t_end) = [{self.t0}, {self.t_end}), got {t}")
+        pva = _as_float_array(pva, "pva", 2)
+        if pva.shape != (3, self.dim):
+            raise ValueError(f"pva: expected shape (3, {self.dim}), got {pva.shape}")
+        rel = max(t - self.t0, 0.0)
+        span = min(float(blend), self._knots[-1] - rel)
+        if not (math.isfinite(span) and span > 0):
+            raise ValueError(f"blend: must be finite and > 0, got {blend}")
+        # cut points (relative to t0): the join, the end of the blend, and the original knots
+        cuts = np.unique(np.r_[rel, rel + span, self._knots[(self._knots > rel) & (self._knots < self._knots[-1])]])
+        cuts = np.r_[cuts[cuts >= rel], self._knots[-1]]
+        cuts = np.unique(cuts)
+        starts, ends = cuts[:-1], cuts[1:]
+        idx = np.clip(np.searchsorted(self._knots, starts, side="right") - 1, 0, self.n_pieces - 1)
+        coeffs = np.stack([_shift(self.coeffs[i], a - self._knots[i]) for i, a in zip(idx, starts)])
+        # the quintic that takes the state difference at the join to zero at rel + span
+        d = pva - self.evaluate_pva(t)
+        b = np.zeros((self.dim, N_COEFFS))
+        b[:, 0], b[:, 1], b[:, 2] = d[0], d[1], d[2] / 2.0
+        T = span
+        m = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
+        rhs = -np.stack([b[:, 0] + b[:, 1] * T + b[:, 2] * T**2, b[:, 1] + 2 * b[:, 2] * T, 2 * b[:, 2]])
+        b[:, 3:] = np.linalg.solve(m, rhs).T
+        for j, a in enumerate(starts):
+            if a < rel + span - 1e-12:
+                coeffs[j] += _shift(b, a - rel)
+        return Trajectory(t0=self.t0 + rel, durations=ends - starts, coeffs=coeffs)
+
     def to_dict(self) -> dict:
         """Plain-numpy dict for the message codec: ``t0`` (float), ``durations``, ``coeffs``."""
         return {

@@ -105,3 +105,34 @@ def test_prune_keeps_two_past_steps_and_clear_drops_all():
     assert min(plan.values) == 4 and min(plan.chunk_of) == 4
     plan.clear()
     assert not plan.values and not plan.chunk_of and not plan.spans and plan.value(8.0) == (None, -1)
+
+
+def test_a_late_refined_answer_is_joined_to_the_plan_in_force():
+    """An answer whose trajectory starts at step 6 (its announced step) but arrives for step 8 is
+    joined C² to the plan in force at 8 and becomes its own trajectory after the blend; with the
+    join off it jumps there."""
+    first = Trajectory.from_keypoints(0.0, chunk(0, 1.0), kind="cubic")  # y = 1 throughout
+    kp = chunk(4, 1.0)[2:14]
+    kp[:, 1] = 1.0 + 0.02 * np.arange(12)  # a new chunk that heads off in y from step 6
+    late = Trajectory.from_keypoints(6.0, kp, kind="cubic")
+    for steps, joined in ((4.0, True), (0.0, False)):
+        cfg = ExecutorConfig(late_join_steps=steps)
+        plan = CommittedPlan()
+        plan.commit(arrival(0, 0, None, first), 0, None, cfg)
+        req = Request(1, 0, 4, np.zeros((2, 1), np.float32), {}, None, 19, effect_step=6)
+        rec = plan.commit(arrival(1, 4, None, late), 8, Pending(req, None, None), cfg)
+        assert rec.accepted and rec.effect_step == 8
+        here = first.evaluate_pva(8.0)
+        got = plan.spans[-1].traj.evaluate_pva(8.0)
+        if joined:
+            np.testing.assert_allclose(got, here, atol=1e-12)
+            t = np.linspace(12.0, late.t_end, 20)  # after the blend: the answer itself
+            np.testing.assert_allclose(plan.spans[-1].traj.evaluate(t), late.evaluate(t), atol=1e-12)
+            assert np.allclose(plan.values[9], plan.spans[-1].traj.evaluate(9.0))
+        else:
+            assert abs(got[0, 1] - here[0, 1]) > 0.03
+    for pending in (None, Pending(Request(1, 0, 4, np.zeros((2, 1), np.float32), {}, None, 19, effect_step=7), None, None)):
+        plan = CommittedPlan()
+        plan.commit(arrival(0, 0, None, first), 0, None, ExecutorConfig())
+        plan.commit(arrival(1, 4, None, late), 8, pending, ExecutorConfig())
+        assert plan.spans[-1].traj is late

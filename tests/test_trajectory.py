@@ -171,3 +171,24 @@ def test_plan_pva_from_the_trajectory_else_the_committed_values():
     c = command_pva(base, [1.0, 2.0, 3.0], [0.5, 0.0, 0.0], [2.0, 0.0, 0.0], 0.1)
     np.testing.assert_allclose(c[0], np.r_[1.0, 2.0, 3.0, base[3:]])
     np.testing.assert_allclose(c[1:, 0], [0.05, 0.02])
+
+
+def test_joined_starts_at_the_given_state_and_is_unchanged_after_the_blend():
+    rng = np.random.default_rng(3)
+    tr = Trajectory.from_keypoints(5.0, rng.normal(size=(12, 4)).cumsum(0) * 0.01, kind="cubic")
+    pva = tr.evaluate_pva(7.3) + rng.normal(size=(3, 4)) * [[0.05], [0.01], [0.002]]
+    j = tr.joined(7.3, pva, 3.0)
+    assert j.t0 == 7.3 and j.t_end == tr.t_end
+    np.testing.assert_allclose(j.evaluate_pva(7.3), pva, atol=1e-12)
+    after = np.linspace(10.3, tr.t_end, 40)
+    np.testing.assert_allclose(j.evaluate(after), tr.evaluate(after), atol=1e-12)
+    # C² everywhere: no jump in value, velocity or acceleration on a fine grid
+    t = np.linspace(7.3, tr.t_end, 4001)
+    for order, bound in ((0, 1e-3), (1, 1e-3), (2, 2e-3)):
+        assert np.abs(np.diff(j.evaluate(t, order), axis=0)).max() < bound
+    # a blend longer than what is left ends with the trajectory
+    assert tr.joined(14.5, tr.evaluate_pva(14.5), 3.0).t_end == tr.t_end
+    with pytest.raises(ValueError, match="t:"):
+        tr.joined(tr.t_end, pva, 1.0)
+    with pytest.raises(ValueError, match="pva"):
+        tr.joined(7.3, pva[:, :2], 1.0)
