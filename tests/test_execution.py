@@ -802,6 +802,26 @@ def test_realtime_loop_skips_when_far_behind():
     assert c["late_ticks"] == 1  # one stall
 
 
+def _realtime_line(mt: ManualTime, v: float):
+    """A realtime executor on the fake time ``mt`` following one straight line along y at ``v``
+    m per step (every chunk lies on it, answered 50 ms after its request) for 130 ticks: (cfg,
+    send times, commanded y, flags)."""
+    cfg = ExecutorConfig(mode="realtime")
+    ex = Executor(
+        TrackerRobot(), cfg, clock=RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
+    )
+    ex.start_episode(0)
+
+    def along(q):
+        a = line_chunk(q.obs_step, START, [0.0, v, 0.0])
+        a[:, 1] = START[1] + v * (q.obs_step + np.arange(len(a)))
+        return a
+
+    drive_manual(ex, 130, lambda q: 0.05, along)
+    log = ex.executed_log()
+    return cfg, log["t"], log["cmd"][:, 1], log["flags"]
+
+
 def test_realtime_commands_follow_the_plan_in_real_time_whatever_the_jitter():
     """Each tick wakes up to 1 ms late at random (a loaded host): the commands are the plan where
     it is when they leave, so a steady plan gives a steady commanded speed over the real
@@ -815,22 +835,8 @@ def test_realtime_commands_follow_the_plan_in_real_time_whatever_the_jitter():
         def sleep(self, s: float) -> None:
             super().sleep(s + (float(rng.uniform(0.0, 1e-3)) if s > 0 else 0.0))
 
-    mt = Jittery()
-    cfg = ExecutorConfig(mode="realtime")
-    ex = Executor(
-        TrackerRobot(), cfg, clock=RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
-    )
-    ex.start_episode(0)
     v = 0.025  # m per step along y: 0.25 m/s
-
-    def along(q):  # one straight line in absolute step time: every chunk lies on it
-        a = line_chunk(q.obs_step, START, [0.0, v, 0.0])
-        a[:, 1] = START[1] + v * (q.obs_step + np.arange(len(a)))
-        return a
-
-    drive_manual(ex, 130, lambda q: 0.05, along)
-    log = ex.executed_log()
-    t, y, flags = log["t"], log["cmd"][:, 1], log["flags"]
+    cfg, t, y, flags = _realtime_line(Jittery(), v)
     steady = (t > 0.5) & (y < 0.25)  # on the line, before the face brake
     assert steady.sum() > 40
     speed = np.diff(y[steady]) / np.diff(t[steady])
@@ -853,22 +859,8 @@ def test_realtime_commands_sent_later_than_computed_stay_on_the_plan():
             self.t += float(rng.uniform(0.0, 2e-3))
             return self.t
 
-    mt = Busy()
-    cfg = ExecutorConfig(mode="realtime")
-    ex = Executor(
-        TrackerRobot(), cfg, clock=RealtimeClock(cfg.dt, cfg.control_hz, spin_s=0.0, time_fn=mt.time, sleep_fn=mt.sleep)
-    )
-    ex.start_episode(0)
     v = 0.03  # m per step along y: 0.3 m/s
-
-    def along(q):
-        a = line_chunk(q.obs_step, START, [0.0, v, 0.0])
-        a[:, 1] = START[1] + v * (q.obs_step + np.arange(len(a)))
-        return a
-
-    drive_manual(ex, 130, lambda q: 0.05, along)
-    log = ex.executed_log()
-    t, y, flags = log["t"], log["cmd"][:, 1], log["flags"]
+    cfg, t, y, flags = _realtime_line(Busy(), v)
     steady = (t > t[0] + 0.5) & (y < 0.3)  # caught up with the line, before the face brake
     assert steady.sum() > 30
     speed = np.diff(y[steady]) / np.diff(t[steady])
