@@ -131,7 +131,10 @@ def test_a_late_refined_answer_is_joined_to_the_plan_in_force():
             assert np.allclose(plan.values[9], plan.spans[-1].traj.evaluate(9.0))
         else:
             assert abs(got[0, 1] - here[0, 1]) > 0.03
-    for pending in (None, Pending(Request(1, 0, 4, np.zeros((2, 1), np.float32), {}, None, 19, effect_step=7), None, None)):
+    for pending in (
+        None,
+        Pending(Request(1, 0, 4, np.zeros((2, 1), np.float32), {}, None, 19, effect_step=7), None, None),
+    ):
         plan = CommittedPlan()
         plan.commit(arrival(0, 0, None, first), 0, None, ExecutorConfig())
         plan.commit(arrival(1, 4, None, late), 8, pending, ExecutorConfig())
