@@ -200,7 +200,6 @@ class Trajectory:
             raise ValueError(f"kind: must be 'linear' or 'cubic', got {kind!r}")
         return cls(t0=t0, durations=durations, coeffs=coeffs)
 
-    # ------------------------------------------------------------ serialization
     def joined(self, t: float, pva, blend: float) -> "Trajectory":
         """This trajectory from step time ``t`` on, joined C² to a plan whose state at ``t`` is
         ``pva`` (3, D: value, velocity, acceleration in step time): the difference is added
@@ -236,6 +235,7 @@ class Trajectory:
                 coeffs[j] += _shift(b, a - rel)
         return Trajectory(t0=self.t0 + rel, durations=ends - starts, coeffs=coeffs)
 
+    # ------------------------------------------------------------ serialization
     def to_dict(self) -> dict:
         """Plain-numpy dict for the message codec: ``t0`` (float), ``durations``, ``coeffs``."""
         return {
