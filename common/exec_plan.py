@@ -178,7 +178,15 @@ class CommittedPlan:
             # it is.)
             here = self.pva(effect)
             if here is not None and here.shape == (3, traj.dim):
-                traj = traj.joined(float(effect), here, cfg.late_join_steps)
+                try:
+                    joined = traj.joined(float(effect), here, cfg.late_join_steps)
+                except ValueError:
+                    joined = None
+                # the blend of a wild answer can overshoot: keep the intake's bound on the values
+                # (ExecState carries them), else splice the answer as it is
+                jv = None if joined is None else joined.evaluate(covered.astype(np.float64))
+                if jv is not None and np.all(np.isfinite(jv)) and float(np.max(np.abs(jv))) <= cfg.action_abs_max:
+                    traj = joined
         if traj is not None:
             vals = traj.evaluate(covered.astype(np.float64))
             span = Span(float(effect), min(traj.t_end, float(t + cfg.T_p - 1)), True, traj, arr.request_id)

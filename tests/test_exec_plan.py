@@ -139,3 +139,17 @@ def test_a_late_refined_answer_is_joined_to_the_plan_in_force():
         plan.commit(arrival(0, 0, None, first), 0, None, ExecutorConfig())
         plan.commit(arrival(1, 4, None, late), 8, pending, ExecutorConfig())
         assert plan.spans[-1].traj is late
+
+
+def test_a_late_join_that_would_leave_the_value_bound_is_not_made():
+    """Joining a wild late answer (values within the bound, derivatives huge) overshoots the
+    intake's value bound that ExecState relies on: it is then spliced as it is."""
+    first = Trajectory.from_keypoints(0.0, chunk(0, 1.0), kind="cubic")
+    kp = chunk(4, 1.0)[2:14]
+    kp[:, 2] = np.where(np.arange(12) % 2, 9.5, -9.5)  # zig-zag at the bound
+    late = Trajectory.from_keypoints(6.0, kp, kind="cubic")
+    req = Request(1, 0, 4, np.zeros((2, 1), np.float32), {}, None, 19, effect_step=6)
+    plan = CommittedPlan()
+    plan.commit(arrival(0, 0, None, first), 0, None, CFG)
+    plan.commit(arrival(1, 4, None, late), 7, Pending(req, None, None), CFG)
+    assert all(np.abs(v).max() <= CFG.action_abs_max for v in plan.values.values())
