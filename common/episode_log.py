@@ -12,7 +12,9 @@ through :class:`EpisodeLog`. Two kinds of rows:
 - per chunk boundary (B rows, one per answer that reached the executor): ``request_id``,
   ``obs_step``, ``effect`` (the step it took effect at), ``delta`` (δ), ``accepted``,
   ``committed`` (B, T_f, 10) the plan it replaced (NaN where none), ``new`` (B, T_f, 10) its first
-  T_f actions, ``source``/``trigger`` (the planner's), ``goal`` (B, 3), ``refined``;
+  T_f actions, ``source``/``trigger`` (the planner's), ``goal`` (B, 3), ``refined``, ``arrival``
+  (the step time, in steps, it reached the executor) and ``latency_ms`` (B, 3): the inference, planning and
+  refining times the chunk carries (NaN where it carries none), which tell a late answer's cause;
 
 and the episode's ``obstacles`` (the ``scene`` format). On disk the command fields carry the
 prefix ``log_``, the boundary fields ``b_``, and ``schema`` the version. Version 1 (files without
@@ -56,7 +58,11 @@ _BOUNDARY = {
     "trigger": str,
     "goal": np.float64,
     "refined": bool,
+    "arrival": np.float64,
+    "latency_ms": np.float64,
 }
+#: the stage times a chunk carries, in the order of ``latency_ms``'s columns
+_LATENCIES = ("inference_ms", "plan_ms", "refine_ms")
 _REQUIRED = ("cmd", "committed", "new", "delta", "accepted")
 
 
@@ -87,6 +93,8 @@ class EpisodeLog:
     trigger: np.ndarray | None = None
     goal: np.ndarray | None = None
     refined: np.ndarray | None = None
+    arrival: np.ndarray | None = None
+    latency_ms: np.ndarray | None = None
     obstacles: list = field(default_factory=list)
     schema: int = SCHEMA_VERSION
 
@@ -113,6 +121,8 @@ class EpisodeLog:
             trigger=np.array([str(r.meta.get("trigger", "")) for r in b], dtype=str),
             goal=np.array([r.goal for r in b], np.float64).reshape(-1, 3),
             refined=np.array([r.refined for r in b], bool),
+            arrival=np.array([r.arrival_step_time for r in b], np.float64),
+            latency_ms=np.array([[_ms(r.meta, k) for k in _LATENCIES] for r in b], np.float64).reshape(-1, 3),
             obstacles=[_plain(o) for o in obstacles],
         )
 
@@ -179,6 +189,13 @@ def episode_paths(run_dir, episode: int) -> tuple[Path, Path]:
     """(npz, json) of ``episode`` in ``run_dir``."""
     d = Path(run_dir)
     return d / f"episode_{int(episode):04d}.npz", d / f"episode_{int(episode):04d}.json"
+
+
+def _ms(meta: Mapping[str, Any], key: str) -> float:
+    try:
+        return float(meta[key])
+    except (KeyError, TypeError, ValueError):
+        return float("nan")
 
 
 def _plain(o: Any) -> Any:

@@ -173,7 +173,7 @@ class ControlLoop:
             rq.observe(step, obs)
             rq.check_lost(step)
             self._apply_arrivals(step, tau)
-            request = rq.maybe_request(step, self.plan.slice, self._pva_at)
+            request = rq.maybe_request(step, self.plan.slice, self._pva_at, self._steps_ahead)
             self.plan.prune(step)
         else:
             self._apply_arrivals(step, tau)
@@ -272,6 +272,10 @@ class ControlLoop:
                 c["chunks_stale"] += 1
                 rq.retry = True
         self.inbox = keep
+
+    def _steps_ahead(self, step: int) -> int:
+        """How many steps from ``step`` on the plan covers (up to the stale bound)."""
+        return len(self.plan.rows(step, self.cfg.usable + 1))
 
     def _pva_at(self, step: int) -> np.ndarray:
         """(3, 10) the plan's state at ``step`` (the chunk in force there), else the command stream's."""

@@ -109,12 +109,18 @@ class RequestSchedule:
 
     # ------------------------------------------------------------------ making requests
     def maybe_request(
-        self, step: int, committed_slice: Callable[[int, int], np.ndarray | None], pva_at: Callable[[int], np.ndarray]
+        self,
+        step: int,
+        committed_slice: Callable[[int, int], np.ndarray | None],
+        pva_at: Callable[[int], np.ndarray],
+        steps_ahead: Callable[[int], int] | None = None,
     ) -> Request | None:
         """The request of this step start, if one is due (eq. 4, or a retry, with none in flight).
 
         ``committed_slice(start, n)``: the committed plan for n steps from start, or None;
-        ``pva_at(step)``: the plan's (3, 10) state there (stepped clock: the effect step)."""
+        ``pva_at(step)``: the plan's (3, 10) state there (stepped clock: the effect step);
+        ``steps_ahead(step)``: how many steps from ``step`` on are committed (the request's
+        ``budget_ms`` on the realtime clock)."""
         if self.in_flight >= 0:
             return None
         cfg = self.cfg
@@ -135,6 +141,7 @@ class RequestSchedule:
             future_actions=None if cond is None else cond.astype(np.float32),
             deadline_step=step + cfg.usable,
             effect_step=self._effect_step(step),
+            budget_ms=self._budget_ms(step, steps_ahead),
         )
         if req.effect_step is not None:
             req = dataclasses.replace(req, effect_pva=pva_at(req.effect_step))
@@ -161,6 +168,14 @@ class RequestSchedule:
             # an answer cannot drive the step it was asked in, nor wait into staleness
             return step + min(max(self.delay.t_d, 1), cfg.usable)
         return None
+
+    def _budget_ms(self, step: int, steps_ahead: Callable[[int], int] | None) -> float | None:
+        """Realtime clock: the time (ms) until the committed plan runs out, the answer's whole
+        budget; None on the stepped clock, or with nothing committed (the robot holds)."""
+        if self.cfg.mode == "stepped" or steps_ahead is None:
+            return None
+        n = int(steps_ahead(step))
+        return None if n <= 0 else n * self.cfg.dt * 1e3
 
     def pop(self) -> list[Request]:
         """The requests made since the last call (oldest first)."""

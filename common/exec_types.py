@@ -102,6 +102,10 @@ class Request:
     effect_step: int | None = None
     #: with ``effect_step``: (3, 10) value, velocity, acceleration of the plan there (step time)
     effect_pva: np.ndarray | None = None
+    #: realtime clock: the wall time (ms) from the request within which its answer must arrive
+    #: before the plan in force runs out (starvation); None on the stepped clock (the world
+    #: waits for the answer) or where nothing is committed yet
+    budget_ms: float | None = None
 
 
 @dataclass(frozen=True)

@@ -128,6 +128,10 @@ class PolicyRequest(Message):
     #: hold where nothing is committed. Only this request is in flight, so nothing else can
     #: change the plan there before the answer: the start of the answer is known exactly
     effect_pva: StartPVA | None = None
+    #: realtime clock: the wall time (ms) from the request within which the answer must reach
+    #: the executor before the plan in force runs out; None on the stepped clock (the world waits).
+    #: The planner fits its work into what inference left of it
+    budget_ms: float | None = Field(None, ge=0, le=1e6, allow_inf_nan=False)
 
     @field_validator("obs")
     @classmethod
@@ -152,6 +156,7 @@ class PolicyChunk(Message):
     inference_ms: float = Field(ge=0, le=1e6, allow_inf_nan=False)
     effect_step: Index | None = None  # copied from the request
     effect_pva: StartPVA | None = None  # copied from the request
+    budget_ms: float | None = Field(None, ge=0, le=1e6, allow_inf_nan=False)  # copied from the request
 
     def splice_step(self, state: "ExecState | None", lead: int) -> int:
         """The step this chunk will take effect at, as the planner and refiner predict it: the

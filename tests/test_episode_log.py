@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -51,6 +53,8 @@ def test_an_executed_episode_round_trips(tmp_path):
         "new",
         "goal",
         "refined",
+        "arrival",
+        "latency_ms",
     ):
         a, b = getattr(log, name), getattr(back, name)
         assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), name
@@ -59,6 +63,18 @@ def test_an_executed_episode_round_trips(tmp_path):
     assert back.obstacles == [
         {"kind": "box", "pos": [0.5, 0.0, 0.1], "quat": [1.0, 0, 0, 0], "size": [0.05, 0.05, 0.1]}
     ]
+
+
+def test_boundaries_keep_the_stage_times_their_chunks_carry():
+    ex, cfg = _episode(100)
+    b = list(ex.boundaries)
+    b[0] = dataclasses.replace(b[0], meta={"inference_ms": 80.0, "plan_ms": 12.5, "refine_ms": 30.0})
+    b[1] = dataclasses.replace(b[1], meta={"inference_ms": "bad"})
+    log = EpisodeLog.from_executor(ex.executed_log(), b, cfg.T_f)
+    assert log.latency_ms.shape == (len(b), 3)
+    assert log.latency_ms[0].tolist() == [80.0, 12.5, 30.0]
+    assert np.isnan(log.latency_ms[1:]).all()  # none carried, or not a number
+    assert np.all(np.diff(log.arrival) > 0) and np.all(log.arrival <= log.effect)  # in steps
 
 
 def test_old_logs_load_and_newer_ones_are_refused_by_name(tmp_path):

@@ -920,6 +920,37 @@ def test_bench_cli_smoke(capsys):
     assert out["config"]["executor"]["control_hz"] == 100.0 and out["config"]["executor"]["rt_priority"] == 10
 
 
+def test_realtime_requests_carry_the_time_until_the_plan_runs_out():
+    """A realtime request's ``budget_ms`` is the time the committed plan still covers from its
+    step (the planner fits its work into it); none before the first commit, none stepped."""
+    ex, robot, mt = manual_realtime()
+    due: list[tuple[float, object]] = []
+    made = []
+    for _ in range(10 * 40):
+        ex.clock.wait_tick(ex.next_tick)
+        now = ex.clock.now()
+        for item in [d for d in due if d[0] <= now]:
+            due.remove(item)
+            q = item[1]
+            chunk = tagged_chunk(q.obs_step, q.request_id)
+            ex.submit_chunk(q.request_id, q.obs_step, chunk, None, np.zeros(3), {})
+        res = ex.tick()
+        if res.request is not None:
+            # the newest answer that arrived by now committed steps up to its obs_step + T_p - 1
+            got = [b for b in ex.boundaries if b.accepted]
+            end = max((b.obs_step for b in got), default=None)
+            made.append((res.request, None if end is None else end + ex.cfg.T_p - 1))
+            due.append((now + 0.25 + 0.05 * (len(made) % 3), res.request))
+    assert len(made) >= 6 and made[0][0].budget_ms is None
+    for q, end in made[1:]:
+        assert q.budget_ms == pytest.approx((end - q.obs_step + 1) * ex.cfg.dt * 1e3)
+        assert 0 < q.budget_ms <= ex.cfg.T_p * ex.cfg.dt * 1e3
+    ex_st, _ = stepped(d=3)
+    log: list = []
+    drive_stepped(ex_st, 100, lambda q: tagged_chunk(q.obs_step, q.request_id), log)
+    assert log and all(q.budget_ms is None for q, _ in log)
+
+
 def test_realtime_announced_start_is_the_plan_in_force_at_the_effect_step():
     """A realtime request made at the step where the previous answer takes effect announces the
     plan's state there from that answer, not from the chunk the last command came from: the

@@ -125,6 +125,7 @@ class InferenceService(Service):
             inference_ms=ms,
             effect_step=req.effect_step,
             effect_pva=req.effect_pva,
+            budget_ms=req.budget_ms,
         )
 
     async def run(self, ctx: ServiceContext) -> None:

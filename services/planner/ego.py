@@ -114,6 +114,11 @@ class EgoParams:
     #: BLAS on 2 busy cores), and a plan much later than the chunk's horizon (T_p steps,
     #: 1.6 s) is of no use
     max_plan_cpu_s: float | None = 3.0
+    #: wall-clock budget of one plan (s), checked where the CPU budget is; None: none. The
+    #: planner service sets it per chunk on the realtime clock from the request's time budget
+    #: (``PlannerParams.budget_reserve_ms``): under load a failing plan took 0.3-0.7 s of wall
+    #: time, and answers that late left the executor without a plan (reports/reliability.md)
+    max_plan_wall_s: float | None = None
 
     def __post_init__(self) -> None:
         for n in ("lambda_s", "lambda_c", "lambda_f", "lambda_b", "ctrl_dt", "check_step", "out_dt"):
@@ -126,8 +131,10 @@ class EgoParams:
             raise ValueError("limit_margin and time_margin must be in (0, 1]")
         if self.max_rounds < 1:
             raise ValueError("max_rounds must be >= 1")
-        if self.max_plan_cpu_s is not None and not (np.isfinite(self.max_plan_cpu_s) and self.max_plan_cpu_s > 0):
-            raise ValueError(f"max_plan_cpu_s must be positive or None, got {self.max_plan_cpu_s}")
+        for n in ("max_plan_cpu_s", "max_plan_wall_s"):
+            v = getattr(self, n)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{n} must be positive or None, got {v}")
 
 
 @dataclass
@@ -490,18 +497,30 @@ _EARLY_MIN_SPEED = 0.02
 
 
 class _Deadline:
-    """The plan's CPU-time budget (``EgoParams.max_plan_cpu_s``), on this thread's clock."""
+    """The plan's budgets: CPU time on this thread's clock (``EgoParams.max_plan_cpu_s``) and
+    wall time (``max_plan_wall_s``); either may be None."""
 
-    def __init__(self, seconds: float | None) -> None:
-        self.seconds = seconds
-        self.end = None if seconds is None else time.thread_time() + seconds
+    def __init__(self, cpu_s: float | None, wall_s: float | None = None) -> None:
+        self._budgets = [
+            (cap, clock, s, clock() + s)
+            for cap, clock, s in (("plan_cpu", time.thread_time, cpu_s), ("plan_wall", time.monotonic, wall_s))
+            if s is not None
+        ]
+
+    def _over(self):
+        for cap, clock, s, end in self._budgets:
+            now = clock()
+            if now > end:
+                return cap, now - end + s, s
+        return None
 
     def passed(self) -> bool:
-        return self.end is not None and time.thread_time() > self.end
+        return self._over() is not None
 
     def check(self) -> None:
-        if self.passed():
-            raise WorkCapExceeded("plan_cpu", time.thread_time() - self.end + self.seconds, self.seconds)
+        over = self._over()
+        if over is not None:
+            raise WorkCapExceeded(*over)
 
 
 _MAX_CHECK_SAMPLES = 20000
@@ -739,7 +758,7 @@ def plan(
         raise ValueError("scene must be built with build_grid=True for planning")
     stats: dict = {}
     try:
-        deadline = _Deadline(prm.max_plan_cpu_s)
+        deadline = _Deadline(prm.max_plan_cpu_s, prm.max_plan_wall_s)
         res = _plan(p0, v0, a0, g_in, scene, lim, prm, stats, deadline)
         if res.success or res.reason not in _RETRY_REASONS or not np.any(v0 != 0):
             return res

@@ -60,6 +60,14 @@ class PlannerParams(BaseModel):
     #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
     #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
     policy_filter_clearance: float | None = Field(0.08, gt=0)
+    #: realtime clock: of a chunk's time budget (the request's ``budget_ms``, the time until the
+    #: executor's plan runs out), what planning may use is what inference left less this reserve
+    #: for refining, transport and the executor's pick-up (their p99 under load: 90, 110 and up
+    #: to one step, 100 ms), and at least ``min_plan_ms``. A plan over it fails as
+    #: ``work_cap plan_wall``; the policy chunk then passes the local filter. The stepped clock
+    #: sends no budget: the world waits, and a run does not depend on the machine's load
+    budget_reserve_ms: float = Field(250.0, ge=0)
+    min_plan_ms: float = Field(30.0, gt=0)
 
 
 class PlannerAlgoParams(NamedTuple):
@@ -195,6 +203,15 @@ class PlannerService(Service):
             return False
         return True
 
+    def plan_budget_s(self, chunk: PolicyChunk, spent_s: float = 0.0) -> float | None:
+        """The wall-clock budget (s) of this chunk's plans: None without a time budget (the
+        stepped clock), else what the request's budget leaves after inference, the time
+        already spent here and ``budget_reserve_ms``, at least ``min_plan_ms``."""
+        if chunk.budget_ms is None:
+            return None
+        left = chunk.budget_ms - chunk.inference_ms - spent_s * 1e3 - self.p.budget_reserve_ms
+        return max(left, self.p.min_plan_ms) / 1e3
+
     def process(self, chunk: PolicyChunk, state: ExecState | None) -> tuple[PlannedChunk, bool]:
         """Plan one chunk; returns the message and whether planning failed.
 
@@ -230,7 +247,14 @@ class PlannerService(Service):
                 # the trigger indexes chunks from the splice step: pad the tail to keep T_p rows
                 ahead = np.concatenate([acts[i0:], np.repeat(acts[-1:], i0, axis=0)])
                 res = self.trigger.step(
-                    splice * self.dt, p_s, np.asarray(chunk.goal, np.float64), self.scene, ahead, v_ee=v_s, a_ee=a_s
+                    splice * self.dt,
+                    p_s,
+                    np.asarray(chunk.goal, np.float64),
+                    self.scene,
+                    ahead,
+                    v_ee=v_s,
+                    a_ee=a_s,
+                    plan_wall_s=self.plan_budget_s(chunk, time.perf_counter() - t0),
                 )
                 out = np.concatenate([acts[:i0], res.chunk[: len(acts) - i0]])
                 source, trigger, failed = res.source, res.reason, res.flagged

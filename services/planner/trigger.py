@@ -24,6 +24,7 @@ is t = k * Δt), the end-effector position, the predicted goal
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -170,6 +171,7 @@ class GoalTrigger:
         self.limits = limits or Limits()
         self.ego_params = ego_params or EgoParams()
         self._planner = planner or plan
+        self._ego = self.ego_params  # this cycle's (with its wall-clock budget, if any)
         self.plan: PlanResult | None = None
         self.plan_t0: float = 0.0
         self.plan_goal: np.ndarray | None = None
@@ -256,9 +258,15 @@ class GoalTrigger:
         policy_chunk: np.ndarray,
         v_ee: np.ndarray | None = None,
         a_ee: np.ndarray | None = None,
+        plan_wall_s: float | None = None,
     ) -> TriggerOutput:
-        """One inference cycle; see the module docstring for the transitions."""
+        """One inference cycle; see the module docstring for the transitions. ``plan_wall_s``:
+        a wall-clock budget for this cycle's plans (``EgoParams.max_plan_wall_s``); a plan over
+        it fails as ``work_cap`` and the policy chunk passes through flagged."""
         prm = self.params
+        self._ego = self.ego_params
+        if plan_wall_s is not None:
+            self._ego = dataclasses.replace(self.ego_params, max_plan_wall_s=max(float(plan_wall_s), 1e-6))
         pc = _chunk(policy_chunk)
         p = _vec3(p_ee, "p_ee")
         g = _vec3(goal, "goal")
@@ -314,7 +322,7 @@ class GoalTrigger:
                 v_ee = self.plan.velocity_at(tp_c)
                 a_ee = self.plan.acceleration_at(tp_c)
         g_plan = np.clip(g + np.array([0.0, 0.0, prm.approach_height]), scene.lo, scene.hi)
-        res = self._planner(p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self.ego_params)
+        res = self._planner(p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self._ego)
         if not res.success:
             self._drop_plan()
             return TriggerOutput(

@@ -128,6 +128,7 @@ def request_message(r: Request) -> PolicyRequest:
         deadline_step=r.deadline_step,
         effect_step=r.effect_step,
         effect_pva=r.effect_pva,
+        budget_ms=r.budget_ms,
     )
 
 

@@ -250,3 +250,35 @@ def test_a_chunk_beyond_the_plan_budget_is_passed_through_flagged_and_counted():
     msg, failed = bounded(svc.process, chunk_msg(), None)
     assert failed and msg.plan_failed and "work_cap plan_cpu" in msg.trigger
     assert svc.counters.get("work_cap_plan_cpu") == 1
+
+
+def test_the_plan_wall_budget_ends_a_plan_as_a_flagged_result():
+    r = bounded(plan, [0.35, 0.0, 0.15], [0.7, 0.0, 0.15], Scene(WALL), params=EgoParams(max_plan_wall_s=1e-5))
+    assert not r.success and r.reason == "work_cap" and r.info["work_cap"] == "plan_wall"
+    with pytest.raises(ValueError):
+        EgoParams(max_plan_wall_s=float("inf"))
+
+
+def test_a_realtime_chunk_plans_within_what_its_time_budget_leaves():
+    svc = PlannerService(StackConfig(), {"mode": "goal", "budget_reserve_ms": 250.0, "min_plan_ms": 30.0})
+    c = chunk_msg()
+    assert svc.plan_budget_s(c) is None  # the stepped clock sends no budget: no wall-clock cap
+    c = c.model_copy(update={"inference_ms": 150.0, "budget_ms": 700.0})
+    assert svc.plan_budget_s(c) == pytest.approx(0.3)
+    assert svc.plan_budget_s(c, spent_s=0.1) == pytest.approx(0.2)
+    c = c.model_copy(update={"budget_ms": 100.0})  # inference used it all: still the floor
+    assert svc.plan_budget_s(c) == pytest.approx(0.03)
+
+
+def test_a_plan_over_the_chunks_time_budget_passes_the_policy_through_flagged_and_counted():
+    # the same chunk: planned around the wall without a budget; with one it cannot meet, the
+    # policy's chunk goes on (through the local filter) and the overrun is counted
+    free = service("goal")
+    msg, failed = bounded(free.process, chunk_msg(), None, seconds=WORK_S)
+    assert not failed and msg.source == "planner"
+    svc = PlannerService(StackConfig(), {"mode": "goal", "budget_reserve_ms": 0.0, "min_plan_ms": 1e-3})
+    assert svc.receive_scene(scene_msg(WALL, scene_id=1))
+    c = chunk_msg().model_copy(update={"budget_ms": 1.0})  # what inference (1 ms) left: nothing
+    msg, failed = bounded(svc.process, c, None)
+    assert failed and msg.plan_failed and "work_cap plan_wall" in msg.trigger and msg.source != "planner"
+    assert svc.counters.get("work_cap_plan_wall") == 1
