@@ -171,11 +171,12 @@ class RequestSchedule:
 
     def _budget_ms(self, step: int, steps_ahead: Callable[[int], int] | None) -> float | None:
         """Realtime clock: the time (ms) until the committed plan runs out, the answer's whole
-        budget; None on the stepped clock, or with nothing committed (the robot holds)."""
+        budget; with nothing committed (the robot holds) until the answer would be stale. None
+        on the stepped clock."""
         if self.cfg.mode == "stepped" or steps_ahead is None:
             return None
         n = int(steps_ahead(step))
-        return None if n <= 0 else n * self.cfg.dt * 1e3
+        return (n if n > 0 else self.cfg.usable) * self.cfg.dt * 1e3
 
     def pop(self) -> list[Request]:
         """The requests made since the last call (oldest first)."""

@@ -922,7 +922,8 @@ def test_bench_cli_smoke(capsys):
 
 def test_realtime_requests_carry_the_time_until_the_plan_runs_out():
     """A realtime request's ``budget_ms`` is the time the committed plan still covers from its
-    step (the planner fits its work into it); none before the first commit, none stepped."""
+    step (the planner fits its work into it); before the first commit, the time until its
+    answer would be stale; none on the stepped clock."""
     ex, robot, mt = manual_realtime()
     due: list[tuple[float, object]] = []
     made = []
@@ -941,7 +942,8 @@ def test_realtime_requests_carry_the_time_until_the_plan_runs_out():
             end = max((b.obs_step for b in got), default=None)
             made.append((res.request, None if end is None else end + ex.cfg.T_p - 1))
             due.append((now + 0.25 + 0.05 * (len(made) % 3), res.request))
-    assert len(made) >= 6 and made[0][0].budget_ms is None
+    assert len(made) >= 6 and made[0][1] is None
+    assert made[0][0].budget_ms == pytest.approx(ex.cfg.usable * ex.cfg.dt * 1e3)
     for q, end in made[1:]:
         assert q.budget_ms == pytest.approx((end - q.obs_step + 1) * ex.cfg.dt * 1e3)
         assert 0 < q.budget_ms <= ex.cfg.T_p * ex.cfg.dt * 1e3

@@ -50,22 +50,28 @@ class RefinerParams(BaseModel):
     time_mode: Literal["free", "fixed_total", "fixed"] = _REFINE.time_mode
     lambda_time: float = Field(_REFINE.lambda_time, ge=0)
     waypoint_weight: float | None = Field(_REFINE.waypoint_weight, gt=0)
-    #: the share of ``limits.a_max`` the refined trajectory leaves unused, so that the executor,
-    #: which holds a_max, can still close a tracking error while the plan accelerates (a late
-    #: splice, a preempted tick); 0 plans up to a_max (within the optimizer's own margin)
-    acc_headroom: float = Field(0.0, ge=0, lt=0.5)
+    #: the share of ``limits.a_max`` the refined trajectory leaves unused on the realtime clock
+    #: (chunks that carry a time budget), so that the executor, which holds a_max, can still
+    #: close a tracking error while the plan accelerates (a late splice, a preempted tick): it
+    #: halved the realtime ticks on the acceleration bound (reports/reliability.md)
+    acc_headroom: float = Field(0.2, ge=0, lt=0.5)
+    #: the same on the stepped clock, where nothing disturbs the tracking: there 0.2 only slowed
+    #: the plans (ISJ 2.62e4 against 2.17e4), and the studies were measured at 0
+    acc_headroom_stepped: float = Field(0.0, ge=0, lt=0.5)
 
 
-def refine_params(config, p: RefinerParams):
+def refine_params(config, p: RefinerParams, realtime: bool = False):
     """The MINCO parameters (``services.refiner.optimize.RefineParams``) from the stack config and
-    the service's params (the service and ``lago bench refiner`` both call this)."""
+    the service's params, for chunks on the realtime clock or the stepped one (their
+    acceleration headroom differs; the service and ``lago bench refiner`` both call this)."""
     lim = config.limits
+    headroom = p.acc_headroom if realtime else p.acc_headroom_stepped
     return RefineParams(
         dt=config.timing.dt,
         pos_lo=tuple(lim.workspace_lo),
         pos_hi=tuple(lim.workspace_hi),
         vel_max=lim.v_max,
-        acc_max=lim.a_max * (1.0 - p.acc_headroom),
+        acc_max=lim.a_max * (1.0 - headroom),
         time_mode=p.time_mode,
         lambda_time=p.lambda_time,
         waypoint_weight=p.waypoint_weight,
@@ -83,7 +89,8 @@ class RefinerService(Service):
         if args is not None and getattr(args, "mode", None):
             self.params["mode"] = args.mode
         self.p = RefinerParams(**self.params)
-        self.refine_params = refine_params(config, self.p)
+        self.refine_params = refine_params(config, self.p)  # the stepped clock's
+        self.refine_params_realtime = refine_params(config, self.p, realtime=True)
         self.splice_lead = config.timing.splice_lead
         # stale, duplicate and out-of-order messages never reach the loop (see the planner)
         self.state_order = StampOrder(on_accept=self._on_state)
@@ -117,7 +124,8 @@ class RefinerService(Service):
             return self._msg(base, None, chunk.actions, t0, True), "too_late"
         try:
             start = chunk.start_pva(state, splice, kp[0], self.config.timing.dt)
-            traj, res = refine(kp, start, self.refine_params, t0=float(splice))
+            prm = self.refine_params if chunk.budget_ms is None else self.refine_params_realtime
+            traj, res = refine(kp, start, prm, t0=float(splice))
             if res.work_cap:
                 self.counters.inc(f"work_cap_{res.work_cap}")
             if not res.success:

@@ -243,22 +243,25 @@ def test_a_late_chunk_of_the_last_episode_keeps_the_new_episodes_state(serve):
 
 
 def test_acceleration_headroom_leaves_part_of_a_max_to_the_executor():
-    """``acc_headroom`` plans below a_max: a chunk that starts at rest and has to reach 0.3 m/s
-    within a few steps rides the reduced bound, not a_max."""
+    """``acc_headroom`` plans realtime chunks (those with a time budget) below a_max: a chunk that
+    starts at rest and has to reach 0.3 m/s within a few steps rides the reduced bound, not
+    a_max; a stepped chunk (no budget) plans up to a_max by default."""
     from services.refiner.server import RefinerParams, refine_params
 
     cfg = StackConfig()
     a_max = cfg.limits.a_max
     assert refine_params(cfg, RefinerParams()).acc_max == a_max
-    assert refine_params(cfg, RefinerParams(acc_headroom=0.2)).acc_max == 0.8 * a_max
+    assert refine_params(cfg, RefinerParams(), realtime=True).acc_max == 0.8 * a_max
+    assert refine_params(cfg, RefinerParams(acc_headroom_stepped=0.1)).acc_max == 0.9 * a_max
     peaks = {}
-    for headroom in (0.0, 0.2):
-        svc = RefinerService(cfg, {"acc_headroom": headroom})
-        msg, outcome = svc.process(planned(1, 0, 0.03), None)
+    for budget in (None, 800.0):
+        svc = RefinerService(cfg, {})
+        chunk = planned(1, 0, 0.03).model_copy(update={"budget_ms": budget})
+        msg, outcome = svc.process(chunk, None)
         assert outcome == "ok" and not msg.refine_failed
         traj = msg.trajectory.to_trajectory()
         t = np.linspace(traj.t0, traj.t_end, 2000)
         acc = traj.evaluate(t, 2)[:, 0:3] / cfg.timing.dt**2  # m/s² (step time → seconds)
-        peaks[headroom] = float(np.abs(acc).max())
-    assert peaks[0.2] <= 0.8 * a_max * (1 + 1e-6)
-    assert peaks[0.0] > 0.8 * a_max  # the chunk does need more than the reduced bound
+        peaks[budget] = float(np.abs(acc).max())
+    assert peaks[800.0] <= 0.8 * a_max * (1 + 1e-6)
+    assert peaks[None] > 0.8 * a_max  # the chunk does need more than the reduced bound
