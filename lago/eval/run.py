@@ -22,7 +22,7 @@ from typing import Sequence
 import yaml
 
 from common.config import load_config
-from common.messages import EpisodeEvent, ExecChunk, ExecState
+from common.messages import EpisodeEvent, ExecChunk, ExecState, Telemetry
 from common.transport import Transport
 from lago.eval.policy_check import HELD_OUT_SEED
 from lago.launcher import Launcher, open_probe, stack_commands
@@ -125,15 +125,21 @@ def camera_params(checkpoint: str) -> dict:
 class StatusLine:
     """A one-line live view of the run (episode, step, δ, inference ms, chunk source) on stderr."""
 
-    def __init__(self, transport: Transport, episodes: int, live: bool):
+    def __init__(self, transport: Transport, episodes: int, live: bool, services=()):
         self.episodes = episodes
         self.live = live and sys.stderr.isatty()
         self.state: ExecState | None = None
         self.chunk: ExecChunk | None = None
         self.ended: list[EpisodeEvent] = []
+        #: each service's newest telemetry (a dict assignment is atomic: safe from Zenoh's thread)
+        self.telemetry: dict[str, Telemetry] = {}
         transport.subscribe(ExecState, lambda m: setattr(self, "state", m))
         transport.subscribe(ExecChunk, lambda m: setattr(self, "chunk", m))
         transport.subscribe(EpisodeEvent, lambda m: self.ended.append(m) if m.event == "end" else None)
+        for name in services:
+            transport.subscribe(
+                Telemetry, lambda m: self.telemetry.__setitem__(m.service, m), topic=f"telemetry/{name}"
+            )
         self._last = ""
 
     def render(self) -> str:
@@ -185,12 +191,12 @@ def run_eval(
         launcher = Launcher(
             stack_commands(cfg, str(cfg_path)), router_listen=cfg.router.listen, out=out, exit_with="robot_sim"
         )
-        probe = None
+        probe = status = None
         with launcher.background() as th:
             try:
                 time.sleep(0.3)
                 probe = open_probe(cfg, "eval_probe", launcher)
-                status = StatusLine(probe, spec.episodes, live) if probe is not None else None
+                status = StatusLine(probe, spec.episodes, live, cfg.services) if probe is not None else None
                 while th.is_alive():
                     if status is not None:
                         status.show()
@@ -204,6 +210,14 @@ def run_eval(
                     probe.close()
     if launcher.interrupted.is_set():
         raise KeyboardInterrupt
+    if status is not None:
+        # what each service counted (messages received, refused, dropped; work caps; latencies):
+        # where a request or an answer went missing shows here, not in the episode logs
+        tele = {
+            n: t.model_dump(mode="json", exclude={"schema_version", "robot_id", "seq", "stamp_ns"})
+            for n, t in status.telemetry.items()
+        }
+        (run_dir / "telemetry.json").write_text(json.dumps(tele, indent=1, sort_keys=True))
     episodes = load_run(ep_dir)
     if not episodes:
         raise RuntimeError(f"no episode finished; see {run_dir / 'stack.log'}")

@@ -239,6 +239,7 @@ class EpisodeRunner:
             "collisions": collisions,
             "starvation": float(c.get("starvation_events", 0)),
             "stale": float(c.get("chunks_stale", 0)),
+            "requests_lost": float(c.get("requests_lost", 0)),
             "chunks": float(c.get("chunks_accepted", 0)),
             "wall_s": time.monotonic() - t_start,
             "driver_over_budget": float(c.get("driver_over_budget", 0)),

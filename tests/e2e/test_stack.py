@@ -8,6 +8,8 @@ commands stay finite, and the report is written.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from lago.eval.metrics import load_run
@@ -39,4 +41,11 @@ def test_stepped_rollout_through_all_five_processes(tmp_path):
         # the wire bounds) is passed through unrefined and flagged, which must stay rare
         assert log.refined[acc].mean() >= 0.9, log.refined[acc]
         assert np.isfinite(log.cmd).all()
+        # each chunk's stage times reached the log (what a late answer spent where)
+        assert np.isfinite(log.latency_ms[acc]).all() and (log.arrival >= log.obs_step).all()
+        assert summary["requests_lost"] >= 0
+    # the services' own counts, for what the episode logs cannot show (a message lost on the way)
+    tele = json.loads((run_dir / "telemetry.json").read_text())
+    assert {"inference", "planner", "refiner", "robot_sim"} <= set(tele)
+    assert tele["planner"]["counters"].get("rx/chunk/policy", 0) > 0
     assert (run_dir / "summary.md").exists() and (run_dir / "delta_hist.png").exists()
