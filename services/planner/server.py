@@ -315,8 +315,12 @@ class PlannerService(Service):
             newest = states.get_nowait()
             state = newest if newest is not None else state
             scene = scenes.get_nowait()
-            if scene is not None:  # a new id rebuilds the grid (tens of ms): off the event loop
+            if scene is not None and scene.scene_id != self.scene_id:
+                # a new id rebuilds the grid (tens of ms, more with the arm): off the event loop;
+                # a chunk that came with it waits for it, which its latency shows
+                t_scene = time.perf_counter()
                 await asyncio.to_thread(self.receive_scene, scene)
+                ctx.latency.add("scene_build", (time.perf_counter() - t_scene) * 1e3)
             if chunk is None:
                 continue
             try:
