@@ -150,6 +150,21 @@ def manual_realtime(**kw) -> tuple[Executor, TrackerRobot, ManualTime]:
     return ex, robot, mt
 
 
+def drive_realtime(ex: Executor, n_ticks: int, asked, answer) -> None:
+    """Tick a manual-clock realtime executor: ``asked(request)`` returns the seconds until its
+    answer falls due, when ``answer(request)`` submits it."""
+    due: list[tuple[float, object]] = []
+    for _ in range(n_ticks):
+        ex.clock.wait_tick(ex.next_tick)
+        now = ex.clock.now()
+        for item in [d for d in due if d[0] <= now]:
+            due.remove(item)
+            answer(item[1])
+        res = ex.tick()
+        if res.request is not None:
+            due.append((now + asked(res.request), res.request))
+
+
 def drive_stepped(ex: Executor, n_ticks: int, make_chunk, log: list | None = None) -> None:
     """Answer every request at once (stepped mode holds it until t + d)."""
     done = 0
@@ -925,23 +940,18 @@ def test_realtime_requests_carry_the_time_until_the_plan_runs_out():
     step (the planner fits its work into it); before the first commit, the time until its
     answer would be stale; none on the stepped clock."""
     ex, robot, mt = manual_realtime()
-    due: list[tuple[float, object]] = []
     made = []
-    for _ in range(10 * 40):
-        ex.clock.wait_tick(ex.next_tick)
-        now = ex.clock.now()
-        for item in [d for d in due if d[0] <= now]:
-            due.remove(item)
-            q = item[1]
-            chunk = tagged_chunk(q.obs_step, q.request_id)
-            ex.submit_chunk(q.request_id, q.obs_step, chunk, None, np.zeros(3), {})
-        res = ex.tick()
-        if res.request is not None:
-            # the newest answer that arrived by now committed steps up to its obs_step + T_p - 1
-            got = [b for b in ex.boundaries if b.accepted]
-            end = max((b.obs_step for b in got), default=None)
-            made.append((res.request, None if end is None else end + ex.cfg.T_p - 1))
-            due.append((now + 0.25 + 0.05 * (len(made) % 3), res.request))
+
+    def asked(q) -> float:
+        # the newest answer that arrived by now committed steps up to its obs_step + T_p - 1
+        end = max((b.obs_step for b in ex.boundaries if b.accepted), default=None)
+        made.append((q, None if end is None else end + ex.cfg.T_p - 1))
+        return 0.25 + 0.05 * (len(made) % 3)
+
+    def answer(q) -> None:
+        ex.submit_chunk(q.request_id, q.obs_step, tagged_chunk(q.obs_step, q.request_id), None, np.zeros(3), {})
+
+    drive_realtime(ex, 10 * 40, asked, answer)
     assert len(made) >= 6 and made[0][1] is None
     assert made[0][0].budget_ms == pytest.approx(ex.cfg.usable * ex.cfg.dt * 1e3)
     for q, end in made[1:]:
@@ -961,7 +971,6 @@ def test_realtime_announced_start_is_the_plan_in_force_at_the_effect_step():
     ex, robot, mt = manual_realtime()
     trajs: dict[int, Trajectory] = {}
     announced: dict[int, tuple[int, np.ndarray]] = {}
-    due: list[tuple[float, object]] = []
     alpha = 0.002  # m per step², a different curve for each chunk
 
     def answer(q) -> Trajectory:
@@ -973,20 +982,16 @@ def test_realtime_announced_start_is_the_plan_in_force_at_the_effect_step():
         kp[:, 0:3] = pva[0, 0:3] + pva[1, 0:3] * i + sign * 0.5 * alpha * i**2 * np.array([0.0, 1.0, 0.0])
         return Trajectory.from_keypoints(t0, kp, kind="cubic")
 
-    for _ in range(10 * 60):
-        ex.clock.wait_tick(ex.next_tick)
-        now = ex.clock.now()
-        for item in [d for d in due if d[0] <= now]:
-            due.remove(item)
-            q = item[1]
-            trajs[q.request_id] = answer(q)
-            ex.submit_chunk(q.request_id, q.obs_step, None, trajs[q.request_id], np.zeros(3), {})
-        res = ex.tick()
-        if res.request is not None:
-            q = res.request
-            assert q.effect_step is not None and q.effect_pva is not None
-            announced[q.request_id] = (q.effect_step, np.asarray(q.effect_pva)[0, 0:3].copy())
-            due.append((now + 0.35, q))
+    def asked(q) -> float:
+        assert q.effect_step is not None and q.effect_pva is not None
+        announced[q.request_id] = (q.effect_step, np.asarray(q.effect_pva)[0, 0:3].copy())
+        return 0.35
+
+    def submit(q) -> None:
+        trajs[q.request_id] = answer(q)
+        ex.submit_chunk(q.request_id, q.obs_step, None, trajs[q.request_id], np.zeros(3), {})
+
+    drive_realtime(ex, 10 * 60, asked, submit)
     bs = [b for b in ex.boundaries if b.accepted]
     assert len(bs) >= 8
     checked = 0
