@@ -150,21 +150,6 @@ def manual_realtime(**kw) -> tuple[Executor, TrackerRobot, ManualTime]:
     return ex, robot, mt
 
 
-def drive_realtime(ex: Executor, n_ticks: int, asked, answer) -> None:
-    """Tick a manual-clock realtime executor: ``asked(request)`` returns the seconds until its
-    answer falls due, when ``answer(request)`` submits it."""
-    due: list[tuple[float, object]] = []
-    for _ in range(n_ticks):
-        ex.clock.wait_tick(ex.next_tick)
-        now = ex.clock.now()
-        for item in [d for d in due if d[0] <= now]:
-            due.remove(item)
-            answer(item[1])
-        res = ex.tick()
-        if res.request is not None:
-            due.append((now + asked(res.request), res.request))
-
-
 def drive_stepped(ex: Executor, n_ticks: int, make_chunk, log: list | None = None) -> None:
     """Answer every request at once (stepped mode holds it until t + d)."""
     done = 0
@@ -181,8 +166,9 @@ def drive_stepped(ex: Executor, n_ticks: int, make_chunk, log: list | None = Non
             raise AssertionError("stepped executor waited although the answer was submitted")
 
 
-def drive_manual(ex: Executor, n_ticks: int, latency_s, make_chunk, log: list | None = None) -> None:
-    """Realtime loop on a fake clock; each request is answered latency_s(req) seconds later."""
+def drive_manual(ex: Executor, n_ticks: int, latency_s, make_chunk, log: list | None = None, submit=None) -> None:
+    """Realtime loop on a fake clock; each request is answered latency_s(req) seconds later (None:
+    never) with make_chunk(req) as its actions, or by ``submit(req)`` when given."""
     due: list[tuple[float, object]] = []
     for _ in range(n_ticks):
         ex.clock.wait_tick(ex.next_tick)
@@ -190,7 +176,10 @@ def drive_manual(ex: Executor, n_ticks: int, latency_s, make_chunk, log: list | 
         for item in [d for d in due if d[0] <= now]:
             due.remove(item)
             q = item[1]
-            ex.submit_chunk(q.request_id, q.obs_step, make_chunk(q), None, np.zeros(3), {})
+            if submit is not None:
+                submit(q)
+            else:
+                ex.submit_chunk(q.request_id, q.obs_step, make_chunk(q), None, np.zeros(3), {})
         t_d_before = ex.t_d
         res = ex.tick()
         assert res.advanced
@@ -951,7 +940,7 @@ def test_realtime_requests_carry_the_time_until_the_plan_runs_out():
     def answer(q) -> None:
         ex.submit_chunk(q.request_id, q.obs_step, tagged_chunk(q.obs_step, q.request_id), None, np.zeros(3), {})
 
-    drive_realtime(ex, 10 * 40, asked, answer)
+    drive_manual(ex, 10 * 40, asked, None, submit=answer)
     assert len(made) >= 6 and made[0][1] is None
     assert made[0][0].budget_ms == pytest.approx(ex.cfg.usable * ex.cfg.dt * 1e3)
     for q, end in made[1:]:
@@ -991,7 +980,7 @@ def test_realtime_announced_start_is_the_plan_in_force_at_the_effect_step():
         trajs[q.request_id] = answer(q)
         ex.submit_chunk(q.request_id, q.obs_step, None, trajs[q.request_id], np.zeros(3), {})
 
-    drive_realtime(ex, 10 * 60, asked, submit)
+    drive_manual(ex, 10 * 60, asked, None, submit=submit)
     bs = [b for b in ex.boundaries if b.accepted]
     assert len(bs) >= 8
     checked = 0
