@@ -275,7 +275,7 @@ class ControlLoop:
 
     def _steps_ahead(self, step: int) -> int:
         """How many steps from ``step`` on the plan covers (up to the stale bound)."""
-        return len(self.plan.rows(step, self.cfg.usable + 1))
+        return self.plan.steps_ahead(step, self.cfg.usable + 1)
 
     def _pva_at(self, step: int) -> np.ndarray:
         """(3, 10) the plan's state at ``step`` (the chunk in force there), else the command stream's."""

@@ -70,6 +70,13 @@ class CommittedPlan:
             rows.append(v)
         return np.stack(rows) if rows else np.zeros((0, ACTION_DIM))
 
+    def steps_ahead(self, start: int, limit: int) -> int:
+        """How many consecutive steps from ``start`` on are committed (at most ``limit``)."""
+        n = 0
+        while n < limit and start + n in self.values:
+            n += 1
+        return n
+
     def trajectory_of(self, chunk: int) -> Trajectory | None:
         """The refined trajectory a chunk committed (the newest span of it), or None."""
         for sp in reversed(self.spans):

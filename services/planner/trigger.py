@@ -171,7 +171,6 @@ class GoalTrigger:
         self.limits = limits or Limits()
         self.ego_params = ego_params or EgoParams()
         self._planner = planner or plan
-        self._ego = self.ego_params  # this cycle's (with its wall-clock budget, if any)
         self.plan: PlanResult | None = None
         self.plan_t0: float = 0.0
         self.plan_goal: np.ndarray | None = None
@@ -264,9 +263,9 @@ class GoalTrigger:
         a wall-clock budget for this cycle's plans (``EgoParams.max_plan_wall_s``); a plan over
         it fails as ``work_cap`` and the policy chunk passes through flagged."""
         prm = self.params
-        self._ego = self.ego_params
+        ego = self.ego_params
         if plan_wall_s is not None:
-            self._ego = dataclasses.replace(self.ego_params, max_plan_wall_s=max(float(plan_wall_s), 1e-6))
+            ego = dataclasses.replace(ego, max_plan_wall_s=max(float(plan_wall_s), 1e-6))
         pc = _chunk(policy_chunk)
         p = _vec3(p_ee, "p_ee")
         g = _vec3(goal, "goal")
@@ -275,12 +274,12 @@ class GoalTrigger:
         held = self._held_goal(t, p, g, scene)
         if held is not None:
             g = held
-        out = self._step(t, p, g, scene, pc, v_ee, a_ee)
+        out = self._step(t, p, g, scene, pc, v_ee, a_ee, ego)
         if held is None and out.flagged and out.plan_reason == "goal_blocked" and prm.hold_goal_s > 0:
             if self.reach_goal is not None and float(np.linalg.norm(self.reach_goal - p)) >= prm.d_th:
                 self.hold_since = float(t)
                 held = self.reach_goal
-                out = self._step(t, p, held, scene, pc, v_ee, a_ee)
+                out = self._step(t, p, held, scene, pc, v_ee, a_ee, ego)
         if held is not None:
             out.goal_held = True
             if out.flagged:  # no plan to the held goal either: forget it
@@ -290,8 +289,8 @@ class GoalTrigger:
             self.reach_goal = g.copy()
         return out
 
-    def _step(self, t, p, g, scene, pc, v_ee, a_ee) -> TriggerOutput:
-        """:meth:`step` toward the goal ``g`` (ĝ_t or the held goal)."""
+    def _step(self, t, p, g, scene, pc, v_ee, a_ee, ego: EgoParams) -> TriggerOutput:
+        """:meth:`step` toward the goal ``g`` (ĝ_t or the held goal), planning with ``ego``."""
         prm = self.params
         do_plan, reason, d, los = needs_planning(scene, p, g, prm.d_th, self.ego_params.goal_push_max)
         if not do_plan and prm.finish_plan and self.plan is not None:
@@ -322,7 +321,7 @@ class GoalTrigger:
                 v_ee = self.plan.velocity_at(tp_c)
                 a_ee = self.plan.acceleration_at(tp_c)
         g_plan = np.clip(g + np.array([0.0, 0.0, prm.approach_height]), scene.lo, scene.hi)
-        res = self._planner(p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=self._ego)
+        res = self._planner(p, g_plan, scene, start_v=v_ee, start_a=a_ee, limits=self.limits, params=ego)
         if not res.success:
             self._drop_plan()
             return TriggerOutput(
