@@ -13,8 +13,9 @@ through :class:`EpisodeLog`. Two kinds of rows:
   ``obs_step``, ``effect`` (the step it took effect at), ``delta`` (δ), ``accepted``,
   ``committed`` (B, T_f, 10) the plan it replaced (NaN where none), ``new`` (B, T_f, 10) its first
   T_f actions, ``source``/``trigger`` (the planner's), ``goal`` (B, 3), ``refined``, ``arrival``
-  (the step time, in steps, it reached the executor) and ``latency_ms`` (B, 3): the inference, planning and
-  refining times the chunk carries (NaN where it carries none), which tell a late answer's cause;
+  (the step time, in steps, it reached the executor), ``latency_ms`` (B, 3): the inference, planning and
+  refining times the chunk carries (NaN where it carries none), which tell a late answer's cause,
+  and ``held``: the steps an episode's first answer was shifted later (its latency is δ + held);
 
 and the episode's ``obstacles`` (the ``scene`` format). On disk the command fields carry the
 prefix ``log_``, the boundary fields ``b_``, and ``schema`` the version. Version 1 (files without
@@ -60,6 +61,7 @@ _BOUNDARY = {
     "refined": bool,
     "arrival": np.float64,
     "latency_ms": np.float64,
+    "held": np.int64,
 }
 #: the stage times a chunk carries, in the order of ``latency_ms``'s columns
 _LATENCIES = ("inference_ms", "plan_ms", "refine_ms")
@@ -95,6 +97,7 @@ class EpisodeLog:
     refined: np.ndarray | None = None
     arrival: np.ndarray | None = None
     latency_ms: np.ndarray | None = None
+    held: np.ndarray | None = None
     obstacles: list = field(default_factory=list)
     schema: int = SCHEMA_VERSION
 
@@ -123,6 +126,7 @@ class EpisodeLog:
             refined=np.array([r.refined for r in b], bool),
             arrival=np.array([r.arrival_step_time for r in b], np.float64),
             latency_ms=np.array([[_ms(r.meta, k) for k in _LATENCIES] for r in b], np.float64).reshape(-1, 3),
+            held=np.array([r.held for r in b], np.int64),
             obstacles=[_plain(o) for o in obstacles],
         )
 

@@ -56,6 +56,11 @@ class ExecutorConfig:
     #: there, the difference faded out by a quintic over this many steps (0: spliced as it is,
     #: and the command chases the jump at the acceleration bound)
     late_join_steps: float = 4.0
+    #: realtime: until the episode's first answer the robot holds still, so the observation it
+    #: answers is still current however late it comes. That answer takes effect as if on time:
+    #: its actions are shifted by its lateness instead of that many being dropped (its boundary
+    #: records the shift as ``held``). False: dropped like any late answer's
+    first_answer_waits: bool = True
     forced_shift: int = 0  # A^c taken from steps t+s .. t+s+T_f-1 (experiments)
     action_abs_max: float = 10.0  # a chunk value beyond this is rejected (the wire bound)
     spin_s: float = 1e-3  # realtime clock: spin this long before each deadline instead of sleeping

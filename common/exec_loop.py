@@ -265,6 +265,8 @@ class ControlLoop:
             rec = self.plan.commit(arr, effect, p, self.cfg)
             # every answer's latency feeds T_d, stale ones too: arrival, not the effect it waited for
             rq.delivered(arr.request_id, p, arrival_step(tau) - arr.obs_step)
+            if rec.held:
+                rq.shift_schedule(rec.held)
             self.log.boundaries.append(rec)
             if rec.accepted:
                 c["chunks_accepted"] += 1

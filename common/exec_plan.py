@@ -11,7 +11,7 @@ Not thread-safe by itself: the executor calls it with its lock held.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -132,6 +132,14 @@ class CommittedPlan:
     def commit(self, arr: Arrival, effect: int, p: Pending | None, cfg: ExecutorConfig) -> BoundaryRecord:
         """Take in an answer at ``effect`` (its trajectory's own start when later): the boundary
         record, and, unless stale (δ > usable, or nothing left to cover), the splice."""
+        held = self._first_answer_shift(arr, effect, p, cfg)
+        if held:
+            traj0 = arr.trajectory
+            arr = replace(
+                arr,
+                obs_step=arr.obs_step + held,
+                trajectory=None if traj0 is None else replace(traj0, t0=traj0.t0 + held),
+            )
         t = arr.obs_step
         traj = arr.trajectory
         if traj is not None:
@@ -167,6 +175,7 @@ class CommittedPlan:
             goal=arr.goal.copy(),
             refined=traj is not None,
             meta=arr.meta,
+            held=held,
         )
         if stale:
             return rec
@@ -203,6 +212,18 @@ class CommittedPlan:
         self.splice(effect, covered.tolist(), vals, arr.request_id, span)
         self.goal = arr.goal.copy()
         return rec
+
+    def _first_answer_shift(self, arr: Arrival, effect: int, p: Pending | None, cfg: ExecutorConfig) -> int:
+        """How many steps the episode's first answer is shifted later (``first_answer_waits``):
+        its lateness past the step its request announced (its own step when none), so that it
+        drops the actions an answer on time would drop, and no more. 0 for any other answer."""
+        if cfg.mode != "realtime" or not cfg.first_answer_waits or self.ever_committed:
+            return 0
+        announced = None if p is None else p.request.effect_step
+        base = arr.obs_step if announced is None else max(announced, arr.obs_step)
+        if arr.trajectory is not None:
+            base = max(base, int(math.ceil(arr.trajectory.t0 - EPS)))
+        return max(0, effect - base)
 
     def splice(self, effect: int, steps: list[int], vals, chunk: int, span: Span | None = None) -> None:
         """Replace everything from step ``effect`` on by chunk ``chunk``: ``vals[i]`` at

@@ -230,6 +230,12 @@ class RequestSchedule:
             self.in_flight = -1
         self.delay.add(delta)
 
+    def shift_schedule(self, steps: int) -> None:
+        """The answer to the last request took effect ``steps`` later than its own steps (the
+        episode's first answer, ``first_answer_waits``): the next request (eq. 4) follows it."""
+        if self.last_step is not None:
+            self.last_step += int(steps)
+
     def waiting(self, step: int) -> bool:
         """Stepped clock: ``step`` cannot run before the answer in flight (due at t + d) is in."""
         if self.cfg.mode != "stepped":

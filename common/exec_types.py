@@ -144,6 +144,9 @@ class BoundaryRecord:
     goal: np.ndarray  # (3,)
     refined: bool  # a continuous trajectory was given
     meta: dict
+    #: steps the answer's actions were shifted later (first_answer_waits); its latency in steps
+    #: is delta + held
+    held: int = 0
 
 
 @dataclass(frozen=True)

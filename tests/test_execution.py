@@ -293,10 +293,13 @@ def test_delta_within_one_step_in_realtime_fake_clock(latency):
     bs = ex.boundaries
     assert len(bs) >= 4
     for b in bs:
-        assert abs(b.delta - latency / 0.1) <= 1.0
+        # the answer's latency in steps (the first answer's is shifted, not dropped: held)
+        lat = b.delta + b.held
+        assert abs(lat - latency / 0.1) <= 1.0
         # exactly: the first step whose start comes after the arrival (at least the next step)
-        assert b.delta == max(1, math.ceil(latency / 0.1 - 1e-9))
+        assert lat == max(1, math.ceil(latency / 0.1 - 1e-9))
         assert b.accepted
+    assert all(b.held == 0 for b in bs[1:])
 
 
 def test_delta_within_one_step_real_clock():
@@ -328,8 +331,9 @@ def test_delta_within_one_step_real_clock():
     bs = ex.boundaries
     assert len(bs) >= 2
     for b in bs:
-        assert abs(b.delta - latency / cfg.dt) <= 1.0 + 0.5  # one step, plus scheduling slack
-        assert b.delta >= 2  # cannot take effect before the answer exists
+        lat = b.delta + b.held  # the first answer's lateness is shifted, not dropped
+        assert abs(lat - latency / cfg.dt) <= 1.0 + 0.5  # one step, plus scheduling slack
+        assert lat >= 2  # cannot take effect before the answer exists
     log = ex.executed_log()
     assert len(log["t"]) == 130
     assert np.all(np.diff(log["t"]) > 0)
@@ -365,12 +369,13 @@ def test_trigger_with_varying_delays_uses_percentile_estimate():
     bs = {b.request_id: b for b in ex.boundaries}
     deltas = []
     for (q_prev, _), (q, _) in zip(log[:-1], log[1:]):
-        deltas.append(bs[q_prev.request_id].delta)
+        b = bs[q_prev.request_id]
+        deltas.append(b.delta + b.held)  # T_d follows the latency (the first answer's is shifted)
         window = np.asarray(deltas[-5:], dtype=float)
         t_d = int(min(max(math.ceil(np.percentile(window, 90.0) - 1e-9), 0), 7))
-        arrival = bs[q_prev.request_id].effect_step
-        # eq. 4, but never two requests in flight: at the latest of the trigger and the arrival
-        assert q.obs_step == max(q_prev.obs_step + 8 - t_d, arrival), (q_prev.obs_step, q.obs_step, t_d)
+        # eq. 4 from the answer's (shifted) step, but never two requests in flight: at the latest
+        # of the trigger and the arrival
+        assert q.obs_step == max(b.obs_step + 8 - t_d, b.effect_step), (b.obs_step, q.obs_step, t_d)
     assert len(log) > 10
 
 
@@ -989,5 +994,50 @@ def test_realtime_announced_start_is_the_plan_in_force_at_the_effect_step():
         if b.effect_step != step or not prev.effect_step <= step:
             continue  # late: it took effect on arrival instead
         checked += 1
-        np.testing.assert_allclose(pos, trajs[prev.request_id].evaluate(float(step))[0:3], atol=1e-9)
+        # (the episode's first answer was shifted by its lateness: held)
+        np.testing.assert_allclose(pos, trajs[prev.request_id].evaluate(float(step - prev.held))[0:3], atol=1e-9)
     assert checked >= 5
+
+
+@pytest.mark.parametrize("waits", [True, False])
+def test_realtime_first_answer_takes_effect_as_if_on_time(waits):
+    """Until the episode's first answer the robot holds still, so that answer's observation is
+    current however late it comes: it is shifted later by its lateness past the announced step
+    (``held``) instead of losing that many actions, and covers as many steps as an answer on
+    time. With ``first_answer_waits=False`` it drops them like any late answer."""
+    ex, robot, mt = manual_realtime(first_answer_waits=waits)
+    R = ex.cfg.ticks_per_step
+    asked: list = []
+
+    def latency(q):
+        asked.append(q)
+        return 0.95 if len(asked) == 1 else None  # the first answer is ~9 steps late; no other comes
+
+    drive_manual(ex, 11 * R, latency, lambda q: tagged_chunk(q.obs_step, q.request_id))
+    b = ex.boundaries[0]
+    q = asked[0]
+    assert b.request_id == q.request_id and b.accepted
+    late = b.effect_step - q.effect_step
+    assert late >= 8
+    if waits:
+        assert b.held == late and b.obs_step == q.obs_step + late
+        assert b.delta == q.effect_step - q.obs_step  # the actions an answer on time drops
+        # the action the request announced for its effect step drives the step it took effect at
+        x = ex.plan_value(float(b.effect_step))[0]
+        assert x == pytest.approx(0.3 + 0.001 * q.effect_step)
+        # and the plan covers the rest of the chunk from there
+        assert ex.plan_value(float(q.obs_step + late + ex.cfg.T_p - 1)) is not None
+    else:
+        assert b.held == 0 and b.obs_step == q.obs_step and b.delta == b.effect_step - q.obs_step
+        assert ex.plan_value(float(b.effect_step))[0] == pytest.approx(0.3 + 0.001 * b.effect_step)
+    # a later answer is never shifted
+    ex2, _, _ = manual_realtime(first_answer_waits=waits)
+    n = [0]
+
+    def lat2(q):
+        n[0] += 1
+        return 0.95 if n[0] == 1 else 0.45
+
+    drive_manual(ex2, 60 * R, lat2, lambda q: tagged_chunk(q.obs_step, q.request_id))
+    later = ex2.boundaries[1:]
+    assert later and all(r.held == 0 for r in later)

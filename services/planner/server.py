@@ -38,12 +38,13 @@ from services.planner.trigger import GoalTrigger, TriggerParams
 log = logging.getLogger("lago.planner")
 
 # the algorithms' defaults, which PlannerParams exposes by name
-_SCENE, _TRIGGER = SceneParams(), TriggerParams()
+_SCENE, _TRIGGER, _EGO = SceneParams(), TriggerParams(), EgoParams()
 
 
 class PlannerParams(BaseModel):
-    """``services.planner.params``. The geometry and trigger keys are the fields of the same name
-    of :class:`SceneParams` and :class:`TriggerParams`, whose defaults (and reasons) they take."""
+    """``services.planner.params``. The geometry, trigger and EGO keys are the fields of the same
+    name of :class:`SceneParams`, :class:`TriggerParams` and :class:`EgoParams`, whose defaults
+    (and reasons) they take."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -56,6 +57,10 @@ class PlannerParams(BaseModel):
     approach_height: float = Field(_TRIGGER.approach_height, ge=0)
     finish_plan: bool = _TRIGGER.finish_plan
     hold_goal_s: float = Field(_TRIGGER.hold_goal_s, ge=0)
+    reanchor_tol: float = Field(_TRIGGER.reanchor_tol, ge=0)
+    #: a goal inside the clearance is moved to the nearest free point at most this far (m);
+    #: farther: the goal is blocked (``EgoParams.goal_push_max``)
+    goal_push_max: float = Field(_EGO.goal_push_max, ge=0)
     #: goal mode: chunks the policy drives (near the goal, or where planning failed) still pass
     #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
     #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
@@ -100,8 +105,9 @@ def algorithm_params(config, p: PlannerParams) -> PlannerAlgoParams:
         approach_height=p.approach_height,
         finish_plan=p.finish_plan,
         hold_goal_s=p.hold_goal_s,
+        reanchor_tol=p.reanchor_tol,
     )
-    return PlannerAlgoParams(scene, limits, trigger, EgoParams())
+    return PlannerAlgoParams(scene, limits, trigger, EgoParams(goal_push_max=p.goal_push_max))
 
 
 def splice_state(
@@ -269,6 +275,8 @@ class PlannerService(Service):
                         trigger = f"{trigger} {cap}"
                 if res.goal_held:
                     trigger = f"{trigger} (held goal)"
+                if res.reanchored_s > 0:
+                    self.counters.inc("plan_reanchored")
                 if res.source == "policy" and self.filter_scene is not None and len(self.filter_scene):
                     filt = local_filter(out[i0:], p_s, self.filter_scene)
                     if filt.changed:

@@ -65,6 +65,13 @@ class TriggerParams:
     #: obstacle between its two sides, and the policy's own chunks then stalled against it
     #: (docs/ARCHITECTURE.md, "A blocked goal"). Off until it is shown to raise success
     hold_goal_s: float = 0.0
+    #: a kept plan found more than this far (m) from the hand at this cycle's plan time, but
+    #: within it at an earlier time (at least one step, at most ``reanchor_window_s`` earlier),
+    #: is followed from that time: the executor started its chunk late (the episode's first
+    #: answer takes effect as if on time), and the plan would otherwise run ahead of the hand
+    #: and its next chunk jump (0: off)
+    reanchor_tol: float = 0.01
+    reanchor_window_s: float = 1.6
 
     def __post_init__(self) -> None:
         if not (self.d_th > 0):
@@ -79,6 +86,10 @@ class TriggerParams:
             raise ValueError(f"approach_height must be in [0, d_th), got {self.approach_height}")
         if not (self.hold_goal_s >= 0):
             raise ValueError(f"hold_goal_s must be >= 0, got {self.hold_goal_s}")
+        if not (self.reanchor_tol >= 0 and self.reanchor_window_s >= 0):
+            raise ValueError(
+                f"reanchor_tol and reanchor_window_s must be >= 0, got {self.reanchor_tol}, {self.reanchor_window_s}"
+            )
 
 
 @dataclass
@@ -95,6 +106,8 @@ class TriggerOutput:
     plan: PlanResult | None = field(default=None, repr=False)
     #: the goal driven toward was the held one, not ĝ_t (``TriggerParams.hold_goal_s``)
     goal_held: bool = False
+    #: seconds the kept plan's start moved later this cycle (``TriggerParams.reanchor_tol``)
+    reanchored_s: float = 0.0
 
 
 def _vec3(x, name: str) -> np.ndarray:
@@ -236,6 +249,27 @@ class GoalTrigger:
             return False
         return bool(np.any(scene.signed_distance(x) < scene.params.clearance - 1e-6))
 
+    def _reanchor(self, tp: float, p: np.ndarray) -> float:
+        """The kept plan's time for the hand at ``p`` (see ``TriggerParams.reanchor_tol``):
+        ``tp``, or the earlier time nearest to ``p``, the plan's start moved by the difference."""
+        assert self.plan is not None and self.plan.spline is not None
+        prm, sp = self.params, self.plan.spline
+        if prm.reanchor_tol <= 0:
+            return tp
+        tc = min(max(tp, 0.0), sp.duration)
+        if float(np.linalg.norm(sp.evaluate(np.array([tc]))[0] - p)) <= prm.reanchor_tol:
+            return tp
+        ts = np.arange(min(tc, tp - prm.dt), tp - prm.reanchor_window_s - 1e-9, -prm.dt / 4.0)
+        ts = ts[ts >= 0.0]
+        if ts.size == 0:
+            return tp
+        d = np.linalg.norm(sp.evaluate(ts) - p, axis=1)
+        k = int(np.argmin(d))
+        if d[k] > prm.reanchor_tol:
+            return tp
+        self.plan_t0 += tp - float(ts[k])
+        return float(ts[k])
+
     def _kept_plan_cause(self, tp: float, goal: np.ndarray, scene: Scene, expired: bool) -> str:
         """Why the kept plan can no longer drive at plan time ``tp`` ("goal_moved",
         "plan_expired", "plan_collides"), or "" when it still can."""
@@ -309,12 +343,18 @@ class GoalTrigger:
             return TriggerOutput("policy", reason, pc.copy(), d_goal=d, los_free=los)
 
         cause = "new"
+        shift = 0.0
         if self.plan is not None and self.plan_goal is not None:
             tp = t - self.plan_t0
+            if self.plan.spline is not None:
+                tp_a = self._reanchor(tp, p)
+                shift, tp = tp - tp_a, tp_a
             cause = self._kept_plan_cause(tp, g, scene, expired=tp > self.plan.duration + prm.dt)
             if not cause:
                 chunk = self._chunk_from_plan(self.plan, tp, pc)
-                return TriggerOutput("planner", "keep_plan", chunk, d_goal=d, los_free=los, plan=self.plan)
+                return TriggerOutput(
+                    "planner", "keep_plan", chunk, d_goal=d, los_free=los, plan=self.plan, reanchored_s=shift
+                )
             # Start the new plan from the kept plan's state when we were following it (continuity).
             if v_ee is None and cause != "plan_expired":
                 tp_c = min(max(tp, 0.0), self.plan.duration)

@@ -80,6 +80,9 @@ class RobotSimParams(BaseModel):
     clock: Literal["realtime", "stepped"] = "realtime"
     delay: int = Field(0, ge=0, le=15)  # stepped: the chunk for step t takes effect at t + delay
     shift: int = Field(0, ge=0, le=8)  # forced A^c shift (experiments)
+    #: realtime: the episode's first answer takes effect as if on time (the robot held still
+    #: for it); false where the scene can change while the robot waits
+    first_answer_waits: bool = ExecutorConfig.first_answer_waits
     chunk_timeout_s: float = Field(60.0, gt=0)
     #: services that must be alive before the first episode starts (liveliness)
     wait_for: list[str] = Field(default_factory=lambda: ["inference", "planner", "refiner"])
@@ -187,6 +190,7 @@ class RobotSimService(Service):
             mode=self.p.clock,
             stepped_delay=self.p.delay,
             forced_shift=self.p.shift,
+            first_answer_waits=self.p.first_answer_waits,
             rt_priority=self.p.rt_priority if self.p.clock == "realtime" else 0,
         )
         self.stop = threading.Event()

@@ -54,13 +54,13 @@ def test_state_machine_transitions():
     assert sc.signed_distance(o.chunk[:, :3]).min() >= sc.params.clearance - 1e-9
     first_plan = tr.plan
     # Follow the plan: kept across cycles, no re-plan.
-    p = o.chunk[0, :3]
+    p = o.chunk[1, :3]  # the hand where the plan is at the cycle's time
     o2 = tr.step(0.1, p, GOAL + [0.01, 0.0, 0.0], sc, pc)
     assert (o2.source, o2.reason, o2.replanned) == ("planner", "keep_plan", False)
     assert tr.plan is first_plan
     assert np.allclose(o2.chunk[:, :3], first_plan.position_at(0.1 + 0.1 * (np.arange(16) + tr.params.lead_steps)))
     # Goal moves by more than the tolerance: re-plan from the kept plan's state.
-    o3 = tr.step(0.2, o2.chunk[0, :3], GOAL + [0.0, 0.1, 0.0], sc, pc)
+    o3 = tr.step(0.2, o2.chunk[1, :3], GOAL + [0.0, 0.1, 0.0], sc, pc)
     assert o3.replanned and o3.replan_cause == "goal_moved" and o3.source == "planner"
     assert np.allclose(tr.plan.spline.evaluate(0.0, 1), first_plan.velocity_at(0.2))
     # A new obstacle on the kept plan: re-plan.
@@ -249,3 +249,34 @@ def test_a_held_goal_that_cannot_be_planned_to_is_dropped():
     o = tr.step(0.5, HAND, INSIDE, sc, pc)
     assert (o.goal_held, o.flagged, o.source) == (True, True, "policy") and tr.reach_goal is None
     assert not tr.step(0.6, HAND, INSIDE, sc, pc).goal_held
+
+
+def test_a_kept_plan_follows_a_hand_that_started_late():
+    """The executor can start a chunk later than its step (an episode's first answer takes
+    effect as if on time): the kept plan is then followed from where the hand is on it, not
+    from the cycle's time, which would make its next chunk jump ahead; a hand off the plan
+    altogether leaves the plan's time as it was."""
+    sc = Scene(BOX)
+    tr = GoalTrigger()
+    pc = _policy_chunk()
+    tr.step(0.0, START, GOAL, sc, pc)
+    first = tr.plan
+    lag = 0.4  # the hand is where the plan was 4 steps ago
+    p = first.position_at(1.2 - lag)
+    o2 = tr.step(1.2, p, GOAL, sc, pc)
+    assert (o2.reason, o2.replanned) == ("keep_plan", False) and tr.plan is first
+    assert o2.reanchored_s == pytest.approx(lag, abs=0.05)
+    assert np.linalg.norm(o2.chunk[0, :3] - p) <= tr.params.reanchor_tol
+    # the next cycle follows the moved start without moving it again
+    o3 = tr.step(1.3, first.position_at(1.3 - o2.reanchored_s), GOAL, sc, pc)
+    assert o3.reason == "keep_plan" and o3.reanchored_s == 0.0
+    # off the plan (not on it at any earlier time): the plan's time is kept
+    tr2 = GoalTrigger()
+    tr2.step(0.0, START, GOAL, sc, pc)
+    o4 = tr2.step(1.2, tr2.plan.position_at(1.2) + [0.0, 0.0, 0.05], GOAL, sc, pc)
+    assert o4.reanchored_s == 0.0
+    # off: the cycle's time
+    tr3 = GoalTrigger(TriggerParams(reanchor_tol=0.0))
+    tr3.step(0.0, START, GOAL, sc, pc)
+    o5 = tr3.step(1.2, p, GOAL, sc, pc)
+    assert o5.reanchored_s == 0.0 and np.allclose(o5.chunk[0, :3], tr3.plan.position_at(1.2))
