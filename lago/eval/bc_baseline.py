@@ -26,7 +26,15 @@ from torch import nn
 
 from common.config import DEFAULT_TIMING
 from lago.eval.policy_check import HELD_OUT_SEED
-from services.inference.dataset import NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset, derive_obs
+from services.inference.dataset import (
+    ACTION_FRAMES,
+    NORM_MODES,
+    OBS_FEATURES,
+    Normalizer,
+    ReplayDataset,
+    derive_obs,
+    from_action_frame,
+)
 from services.inference.model import ModelConfig
 from services.inference.train import TrainConfig
 
@@ -45,6 +53,7 @@ class RegressorConfig:
     # the policies' own training defaults, so the baseline sees what they see
     norm: str = TrainConfig.norm
     obs_features: str = TrainConfig.obs_features
+    action_frame: str = TrainConfig.action_frame
     seed: int = 0
 
 
@@ -80,7 +89,8 @@ class RegressorPolicy:
         obs = self.derive(obs)
         x = torch.from_numpy(self.normalizer.normalize("obs", obs).reshape(1, -1))
         a = self.net(x).reshape(self.horizon, self.action_dim).numpy()
-        return self.normalizer.unnormalize("action", a).astype(np.float32), np.zeros(3, np.float32)
+        a = from_action_frame(self.normalizer.unnormalize("action", a), obs[-1, 0:3], self.rcfg.action_frame)
+        return a.astype(np.float32), np.zeros(3, np.float32)
 
 
 def _mlp(d_in: int, d_out: int, hidden: int, depth: int) -> nn.Module:
@@ -98,7 +108,13 @@ def train_regressor(
     """Train on the windows of ``data`` (optionally only ``episodes``); returns the policy and stats."""
     torch.manual_seed(cfg.seed)
     ds = ReplayDataset(
-        data, cfg.n_obs_steps, cfg.horizon, n_action_steps=8, episodes=episodes, obs_features=cfg.obs_features
+        data,
+        cfg.n_obs_steps,
+        cfg.horizon,
+        n_action_steps=8,
+        episodes=episodes,
+        obs_features=cfg.obs_features,
+        action_frame=cfg.action_frame,
     )
     raw_dim = int(ds.attrs.get("obs_dim", ds.obs_dim))
     normalizer = ds.fit_normalizer(cfg.norm)
@@ -141,6 +157,7 @@ def train_regressor(
         "episodes": len(ds.train_episodes),
         "norm": cfg.norm,
         "obs_features": cfg.obs_features,
+        "action_frame": cfg.action_frame,
     }
     return RegressorPolicy(net, normalizer, cfg, raw_dim, ds.action_dim, ds.attrs.get("obs_keys", ())), stats
 
@@ -159,6 +176,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         choices=OBS_FEATURES,
         default=RegressorConfig.obs_features,
         help="observation features (lago train --help)",
+    )
+    p.add_argument(
+        "--action-frame",
+        choices=ACTION_FRAMES,
+        default=RegressorConfig.action_frame,
+        help="action positions in world coordinates or relative to the hand (lago train --help)",
     )
     p.add_argument(
         "--train-episodes",
@@ -190,6 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lr=args.lr,
         norm=args.norm,
         obs_features=args.obs_features,
+        action_frame=args.action_frame,
     )
     eps = list(range(args.train_episodes)) if args.train_episodes > 0 else None
     policy, stats = train_regressor(args.data, cfg, eps, progress=not args.no_progress)

@@ -372,7 +372,9 @@ def episode_metrics(
     action-level ISJ, which does not see the per-tick limiting the control-rate figure is
     dominated by), isj_ee (on the measured ``log_ee_pos``, at the same times), isj_dropped,
     collisions, starvation, stale, chunks, n_boundaries, n_con (boundaries CON averaged over),
-    sources (counts of accepted chunks per source), deltas (δ of every boundary), stale_deltas.
+    sources (counts of accepted chunks per source), collisions_by_body, collisions_by_source
+    (contact onsets by the source of the chunk driving the tick they began at, where the summary
+    has ``contact_onsets``), deltas (δ of every boundary), stale_deltas.
     """
     for k in ("outcome", "time_s"):
         if k not in summary:
@@ -409,6 +411,7 @@ def episode_metrics(
         c_all = c_pos = float("nan")
         n_con = 0
     src_counts = Counter(s for s, a in zip(sources, accepted) if a) if sources else Counter()
+    by_source = _onsets_by_source(log, sources, accepted, summary.get("contact_onsets"))
     return {
         "episode": int(summary.get("episode", -1)),
         "seed": int(summary.get("seed", -1)),
@@ -424,6 +427,7 @@ def episode_metrics(
         "collisions_by_body": {
             k[len("collisions_") :]: float(v) for k, v in sorted(summary.items()) if k.startswith("collisions_")
         },
+        "collisions_by_source": by_source,
         "starvation": float(summary.get("starvation", 0.0)),
         "stale": float(summary.get("stale", int(np.sum(~accepted)))),
         "chunks": float(summary.get("chunks", int(np.sum(accepted)))),
@@ -433,6 +437,31 @@ def episode_metrics(
         "deltas": deltas.tolist(),
         "stale_deltas": deltas[~accepted].tolist(),
     }
+
+
+def _onsets_by_source(log: "EpisodeLog", sources: list[str], accepted: np.ndarray, onsets) -> dict[str, float]:
+    """Contact onsets (the summary's ``contact_onsets``: [control tick, body] pairs) counted by
+    the source of the chunk that drove the tick each began at: the planner's ``source`` of that
+    chunk's boundary, ``hold`` where no chunk drove, ``unknown`` where the log cannot tell (a
+    tick beyond it, an old log without chunks or sources)."""
+    if not onsets:
+        return {}
+    chunk = None if log.chunk is None else np.asarray(log.chunk).reshape(-1)
+    rids = [] if log.request_id is None else np.asarray(log.request_id).reshape(-1).tolist()
+    src_of = {int(r): s for r, s, a in zip(rids, sources, accepted) if a}
+    out: Counter = Counter()
+    for item in onsets:
+        try:
+            k = int(item[0])
+        except (TypeError, ValueError, IndexError):
+            continue
+        if chunk is None or not 0 <= k < chunk.size:
+            out["unknown"] += 1
+        elif int(chunk[k]) < 0:
+            out["hold"] += 1
+        else:
+            out[src_of.get(int(chunk[k]), "unknown") or "unknown"] += 1
+    return {k: float(v) for k, v in sorted(out.items())}
 
 
 def _jerk_metrics(cmd: np.ndarray, ee: np.ndarray, step, t, keep: np.ndarray, dt_control, dt_action: float) -> dict:
@@ -480,7 +509,8 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
     starvation and stale are totals over the run. Extra keys: con_success, con_pos_m_success,
     isj_success (means over successful rollouts), sr_ci95 (Wilson 95 % interval of sr), isj_ee, outcomes (counts), con_space,
     boundaries, sources (accepted chunks per source), collisions_by_body (contact onsets per arm
-    body, where the robot counts them), delta_hist (see :func:`delta_histogram`,
+    body, where the robot counts them), collisions_by_source (the same by the source of the chunk
+    that drove the tick of each onset), delta_hist (see :func:`delta_histogram`,
     last bin = ``>= max_delta``), delta_max_bin, delta_mean.
     """
     eps = list(episodes)
@@ -491,9 +521,11 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
     deltas = [d for e in eps for d in e.get("deltas", [])]
     sources: Counter = Counter()
     by_body: Counter = Counter()
+    by_source: Counter = Counter()
     for e in eps:
         sources.update(e.get("sources", {}))
         by_body.update(e.get("collisions_by_body", {}))
+        by_source.update(e.get("collisions_by_source", {}))
     spaces = sorted({e.get("con_space", "raw") for e in eps})
     out = {
         "episodes": len(eps),
@@ -517,6 +549,7 @@ def aggregate(episodes: Sequence[dict], max_delta: int = 16) -> dict:
         "boundaries": int(sum(e.get("n_boundaries", 0) for e in eps)),
         "sources": dict(sorted(sources.items())),
         "collisions_by_body": dict(sorted(by_body.items())),
+        "collisions_by_source": dict(sorted(by_source.items())),
         "delta_hist": delta_histogram(deltas, max_delta).tolist(),
         "delta_max_bin": int(max_delta),
         "delta_mean": float(np.mean(deltas)) if deltas else float("nan"),

@@ -68,6 +68,8 @@ def format_table(aggregate: dict, title: str | None = None) -> str:
         rows.append(("chunk sources", ", ".join(f"{k}={v}" for k, v in aggregate["sources"].items())))
     if aggregate.get("collisions_by_body"):
         rows.append(("collisions by body", _by_body(aggregate["collisions_by_body"])))
+    if aggregate.get("collisions_by_source"):
+        rows.append(("collisions by chunk source", _by_body(aggregate["collisions_by_source"])))
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
     line = "+" + "-" * (w0 + 2) + "+" + "-" * (w1 + 2) + "+"
@@ -120,6 +122,8 @@ def _markdown(episodes: Sequence[dict], agg: dict, title: str, command: str, plo
         L.append("| outcomes | " + ", ".join(f"{k}={v}" for k, v in agg["outcomes"].items()) + " |")
     if agg.get("collisions_by_body"):
         L.append(f"| collisions by body | {_by_body(agg['collisions_by_body'])} |")
+    if agg.get("collisions_by_source"):
+        L.append(f"| collisions by chunk source | {_by_body(agg['collisions_by_source'])} |")
     if agg.get("sources"):
         L.append("| chunk sources | " + ", ".join(f"{k}={v}" for k, v in agg["sources"].items()) + " |")
     L += [

@@ -19,6 +19,13 @@ Normalization: per-dimension min-max to [-1, 1] (DP's "limits" mode) for obs, ac
 fitted on the training episodes. A dimension whose range is below 1e-4 is only recentred
 (scale 1), as DP does, so constant dims neither blow up nor get clipped.
 
+Action frame ``ee`` (``action_frame``): the chunk's and the condition's positions are taken
+relative to the end-effector position of the newest observation (step t), orientation and
+gripper as they are; the goal stays in world coordinates. The normalizer is fitted on the
+relative positions of every window, so its range is the chunk's reach (centimetres), not the
+workspace's: a millimetre is a larger step of the normalized action. ``world``: absolute, as in
+Diffusion Policy's low-dim tasks.
+
 Mode ``rot_identity`` (the paper's Appendix A.1 and DP's robomimic datasets) leaves the rot6d
 components of observation and action unscaled: they are unit-vector entries, already in
 [-1, 1]. Min-max scaling them turns a component that barely moves in the demonstrations (an
@@ -44,6 +51,9 @@ __all__ = [
     "rotation_dims",
     "derive_obs",
     "derived_obs_keys",
+    "ACTION_FRAMES",
+    "to_action_frame",
+    "from_action_frame",
 ]
 
 RANGE_EPS = 1e-4
@@ -51,6 +61,7 @@ NORM_MODES = ("limits", "rot_identity")
 # rot6d entries of the 10-D action [pos(3), rot6d(6), gripper(1)]
 ACTION_ROT_DIMS = tuple(range(3, 9))
 OBS_FEATURES = ("absolute", "relative", "pairwise", "proprio")
+ACTION_FRAMES = ("world", "ee")
 #: the robot's own state at the head of every observation (``proprio`` keeps only these)
 PROPRIO_KEYS = ("ee_pos", "ee_rot6d", "gripper")
 
@@ -96,6 +107,32 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     if mode == "pairwise":
         extra += [pos[b] - pos[a] for a in range(len(pos)) for b in range(a + 1, len(pos))]
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
+
+
+def _check_frame(frame: str) -> None:
+    if frame not in ACTION_FRAMES:
+        raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, got {frame!r}")
+
+
+def to_action_frame(actions: np.ndarray, ee: np.ndarray, frame: str) -> np.ndarray:
+    """Actions ``(..., T, D_a)`` in ``frame``: ``ee`` subtracts the end-effector position
+    ``ee`` ``(..., 3)`` (the newest observation's) from their positions; ``world`` leaves them."""
+    _check_frame(frame)
+    if frame == "world":
+        return actions
+    out = np.array(actions, copy=True)
+    out[..., :3] -= np.asarray(ee, dtype=out.dtype)[..., None, :]
+    return out
+
+
+def from_action_frame(actions: np.ndarray, ee: np.ndarray, frame: str) -> np.ndarray:
+    """The inverse of :func:`to_action_frame`: world-frame actions."""
+    _check_frame(frame)
+    if frame == "world":
+        return actions
+    out = np.array(actions, copy=True)
+    out[..., :3] += np.asarray(ee, dtype=out.dtype)[..., None, :]
+    return out
 
 
 def _proprio_width(obs_keys) -> int:
@@ -218,8 +255,12 @@ class ReplayDataset:
         cameras: Sequence[str] = (),
         episodes: Sequence[int] | None = None,
         obs_features: str = "absolute",
+        action_frame: str = "world",
     ):
         import zarr
+
+        _check_frame(action_frame)
+        self.action_frame = action_frame
 
         for name, v in (
             ("n_obs_steps", n_obs_steps),
@@ -308,7 +349,20 @@ class ReplayDataset:
                 raise ValueError("norm: rot_identity needs the dataset's obs_keys attribute")
             keys = derived_obs_keys(self.attrs["obs_keys"], self.obs_features)
             identity = {"obs": rotation_dims(keys), "action": list(ACTION_ROT_DIMS)}
-        return Normalizer.fit({"obs": self.obs[rows], "action": self.action[rows], "goal": self.goal[rows]}, identity)
+        action = self.action[rows]
+        if self.action_frame != "world":
+            # every position a window can hold relative to its step's hand: the chunk and the
+            # condition's source, edge-padded at the episode's end as get_batch pads them
+            last = np.concatenate(
+                [
+                    np.full(self.episode_ends[e] - self.episode_starts[e], self.episode_ends[e] - 1)
+                    for e in self.train_episodes
+                ]
+            )
+            k = np.arange(max(self.horizon, self.delta_max + self.n_future_steps))
+            win = self.action[np.minimum(rows[:, None] + k[None], last[:, None])]
+            action = to_action_frame(win, self.obs[rows, 0:3], self.action_frame).reshape(-1, self.action.shape[1])
+        return Normalizer.fit({"obs": self.obs[rows], "action": action, "goal": self.goal[rows]}, identity)
 
     def get_batch(self, idx: np.ndarray, normalizer: Normalizer | None = None) -> dict[str, np.ndarray]:
         """Windows for dataset indices ``idx`` (B,). Keys: obs (B,T_o,D_o), action (B,T_p,D_a),
@@ -329,6 +383,10 @@ class ReplayDataset:
             "goal": self.goal[t[:, 0]],
             "t": t[:, 0].copy(),
         }
+        if self.action_frame != "world":
+            ee = self.obs[t[:, 0], 0:3]  # the newest observation's hand
+            out["action"] = to_action_frame(out["action"], ee, self.action_frame)
+            out["ac_src"] = to_action_frame(out["ac_src"], ee, self.action_frame)
         for c, arr in self.images.items():
             out[f"img_{c}"] = arr[obs_steps]
         if normalizer is not None:

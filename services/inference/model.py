@@ -26,7 +26,7 @@ from torch import nn
 
 from common.config import DEFAULT_TIMING
 
-from .dataset import OBS_FEATURES
+from .dataset import ACTION_FRAMES, OBS_FEATURES
 
 __all__ = [
     "ModelConfig",
@@ -76,6 +76,9 @@ class ModelConfig:
     # of the observation the robot sends.
     obs_features: str = "absolute"
     obs_keys: tuple = ()
+    # Action positions in world coordinates, or relative to the newest observation's hand ("ee":
+    # services.inference.dataset.to_action_frame); a checkpoint without the key is "world".
+    action_frame: str = "world"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANT_NAMES:
@@ -88,6 +91,8 @@ class ModelConfig:
         self.obs_keys = tuple((str(k), int(n)) for k, n in self.obs_keys)
         if self.obs_features not in OBS_FEATURES:
             raise ValueError(f"obs_features must be one of {OBS_FEATURES}, got {self.obs_features!r}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.obs_features != "absolute" and not self.obs_keys:
             raise ValueError(f"obs_features {self.obs_features!r} needs obs_keys")
         if len(self.down_dims) < 1:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from .dataset import Normalizer, derive_obs
+from .dataset import Normalizer, derive_obs, from_action_frame, to_action_frame
 from .diffusion import DDIM_STEPS, DDIMSampler, DDPMSchedule, sample_actions
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 
@@ -208,7 +208,9 @@ class Policy:
         obs_n = torch.from_numpy(self.normalizer.normalize("obs", obs))[None].to(dev)
         feat = self.net.obs_features(obs_n, imgs_t)
         uncond = None
+        ee = obs[-1, 0:3]  # the hand of the newest observation: the "ee" action frame's origin
         if c.uses_condition and ac is not None:
+            ac = to_action_frame(ac, ee, c.action_frame)
             ac_n = torch.from_numpy(self.normalizer.normalize("action", ac))[None].to(dev)
             cond = self.net.encode(feat, ac_n, torch.ones(1, device=dev))
             if w != 1.0:  # the unconditional half is only needed when guidance mixes the two
@@ -220,5 +222,6 @@ class Policy:
         noise = torch.randn((1, c.horizon, c.action_dim), generator=gen).to(dev)
         x0, goal = sample_actions(self.net.unet, sampler, noise, cond, uncond, w, mode)
         actions = self.normalizer.unnormalize("action", x0[0].float().cpu().numpy())
+        actions = from_action_frame(actions, ee, c.action_frame)
         goal = self.normalizer.unnormalize("goal", goal[0].float().cpu().numpy())
         return actions.astype(np.float32), goal.astype(np.float32)

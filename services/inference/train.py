@@ -32,7 +32,7 @@ from safetensors.torch import load_file, save_file
 
 from common.config import DEFAULT_TIMING
 
-from .dataset import NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset
+from .dataset import ACTION_FRAMES, NORM_MODES, OBS_FEATURES, Normalizer, ReplayDataset
 from .diffusion import DDIM_STEPS, DDPMSchedule
 from .model import ModelConfig, PolicyNet, count_params, resolve_device
 from .variants import TrainSpec, compute_loss, get_variant
@@ -90,6 +90,9 @@ class TrainConfig:
     norm: str = "rot_identity"
     # Observation features (services.inference.dataset.OBS_FEATURES), saved in the model config.
     obs_features: str = "absolute"
+    # Action frame (services.inference.dataset.ACTION_FRAMES), saved in the model config: "ee"
+    # takes the chunk's positions relative to the newest observation's hand.
+    action_frame: str = "world"
     # Train on the first N demonstrations only (None: all); the overfit diagnostic uses it.
     train_episodes: int | None = None
 
@@ -108,6 +111,8 @@ class TrainConfig:
             raise ValueError(f"norm: expected one of {NORM_MODES}, got {self.norm!r}")
         if self.obs_features not in OBS_FEATURES:
             raise ValueError(f"obs_features: expected one of {OBS_FEATURES}, got {self.obs_features!r}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.obs_features == "proprio" and not self.cameras:
             raise ValueError(
                 "obs_features 'proprio' needs cameras (--cameras ext0,wrist): without object poses "
@@ -253,6 +258,7 @@ def build_model_config(
         obs_dim=obs_dim,
         obs_features=cfg.obs_features,
         obs_keys=tuple(obs_keys) if cfg.obs_features != "absolute" else (),
+        action_frame=cfg.action_frame,
         action_dim=action_dim,
         horizon=cfg.horizon,
         n_obs_steps=cfg.n_obs_steps,
@@ -283,6 +289,7 @@ def train(config: TrainConfig) -> Path:
         cfg.cameras,
         episodes=None if cfg.train_episodes is None else range(cfg.train_episodes),
         obs_features=cfg.obs_features,
+        action_frame=cfg.action_frame,
     )
     task_attr = ds.attrs.get("task")
     if task_attr is not None and str(task_attr) != cfg.task:
@@ -294,6 +301,10 @@ def train(config: TrainConfig) -> Path:
         model_cfg = ModelConfig.from_json(saved["model"])
         if model_cfg.variant != cfg.variant:
             raise ValueError(f"variant: checkpoint in {out} is {model_cfg.variant!r}, not {cfg.variant!r}")
+        if model_cfg.action_frame != cfg.action_frame:
+            raise ValueError(
+                f"action_frame: checkpoint in {out} was trained with {model_cfg.action_frame!r}, not {cfg.action_frame!r}"
+            )
         normalizer = Normalizer.load(resume_from / "normalizer.json")
     else:
         hw = None
@@ -425,6 +436,13 @@ def main(argv: list[str] | None = None) -> int:
         "proprio (the robot's own pose and gripper only, no object poses: for image policies, with --cameras)",
     )
     p.add_argument(
+        "--action-frame",
+        choices=ACTION_FRAMES,
+        default=TrainConfig.action_frame,
+        help="world (absolute positions, as Diffusion Policy's low-dim tasks) or ee (the chunk's positions "
+        "relative to the newest observation's hand: the normalized action resolves finer steps)",
+    )
+    p.add_argument(
         "--train-episodes", type=int, default=None, help="train on the first N demonstrations only (default: all)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -455,6 +473,7 @@ def main(argv: list[str] | None = None) -> int:
             norm=a.norm,
             train_episodes=a.train_episodes,
             obs_features=a.obs_features,
+            action_frame=a.action_frame,
         )
         path = train(cfg)
     except ValueError as e:

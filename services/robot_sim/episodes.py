@@ -262,6 +262,12 @@ class EpisodeRunner:
             )
         )
         result = {"episode": ep, "seed": seed, "task": self.p.task, "outcome": outcome, **metrics}
+        try:  # each onset's control tick and body, where the driver logs them (the simulator does)
+            onsets = [[int(k), str(b)] for k, b in getattr(self.robot, "contact_onsets", [])]
+            if onsets:
+                result["contact_onsets"] = onsets
+        except Exception:  # a broken driver must not hide the episode's end
+            pass
         if reason is not None:
             result["reason"] = reason
         if self.p.log_dir:

@@ -24,6 +24,8 @@ from services.robot_sim.tasks import make_task
 from services.robot_sim.tasks.base import TaskEpisode
 
 CAMERAS = ("ext0", "ext1", "wrist")
+#: contact onsets whose tick an episode keeps (a stall pressing on an obstacle makes dozens)
+MAX_ONSETS_LOGGED = 500
 
 
 class SimRobot(TaskEpisode, Robot):
@@ -106,6 +108,9 @@ class SimRobot(TaskEpisode, Robot):
         self.collision_ticks = 0  # control ticks with an arm-obstacle contact
         self._in_contact = False
         self.collisions_by_body: dict[str, int] = {}  # contact onsets of each arm body
+        #: (control tick of the episode, body) of each onset, the first MAX_ONSETS_LOGGED: the
+        #: tick is the episode log's command row, which tells the chunk (and its source) that touched
+        self.contact_onsets: list[tuple[int, str]] = []
         self._bodies_in_contact: set[str] = set()
         self._target = self.read_state().as_action()
         return self.observe()
@@ -136,8 +141,10 @@ class SimRobot(TaskEpisode, Robot):
             self.collision_ticks += 1
             if not self._in_contact:
                 self.collisions += 1
-        for b in bodies - self._bodies_in_contact:
+        for b in sorted(bodies - self._bodies_in_contact):
             self.collisions_by_body[b] = self.collisions_by_body.get(b, 0) + 1
+            if len(self.contact_onsets) < MAX_ONSETS_LOGGED:
+                self.contact_onsets.append((self.ticks, b))
         self._in_contact, self._bodies_in_contact = touching, bodies
         self.ticks += 1
         self.task.update()

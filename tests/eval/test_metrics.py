@@ -452,3 +452,20 @@ def test_contact_onsets_per_body_are_summed_and_shown():
     assert agg["collisions_by_body"] == {"hand": 3.0, "link6": 1.0}
     assert "collisions by body" in format_table(agg) and "hand=3" in format_table(agg)
     assert "collisions by body" not in format_table(M.aggregate(eps[2:]))  # no counts, no row
+
+
+def test_contact_onsets_are_counted_by_the_source_of_the_chunk_that_drove_their_tick():
+    arrays, summary, _ = synthetic_episode(sources=["policy", "local_filter", "planner", "policy"])
+    arrays["b_request_id"] = np.arange(4)  # log_chunk is -1 for the first 5 ticks, then chunk 1
+    summary["contact_onsets"] = [[2, "hand"], [100, "hand"], [101, "link6"], [10_000, "hand"], ["x"]]
+    m = M.episode_metrics(arrays, summary)
+    assert m["collisions_by_source"] == {"hold": 1.0, "local_filter": 2.0, "unknown": 1.0}
+    summary.pop("contact_onsets")
+    assert M.episode_metrics(arrays, summary)["collisions_by_source"] == {}
+    agg = M.aggregate(
+        [
+            dict(M.episode_metrics(arrays, {**summary, "contact_onsets": [[100, "hand"]]})),
+            dict(M.episode_metrics(arrays, {**summary, "contact_onsets": [[3, "hand"]]})),
+        ]
+    )
+    assert agg["collisions_by_source"] == {"hold": 1.0, "local_filter": 1.0}

@@ -217,3 +217,27 @@ def test_proprio_features_keep_the_robot_state_only(ds_path, raw):
         derive_obs(raw["obs"][:, :11], keys, "proprio")
     with pytest.raises(ValueError, match="must begin with"):
         derive_obs(raw["obs"], [("object_pos", 3), *keys[:3]], "proprio")
+
+
+def test_ee_action_frame_takes_positions_relative_to_the_newest_hand(ds_path, raw):
+    from services.inference.dataset import from_action_frame, to_action_frame
+
+    world = ReplayDataset(ds_path, 2, 16, 8, 4, 4)
+    ee = ReplayDataset(ds_path, 2, 16, 8, 4, 4, action_frame="ee")
+    idx = np.arange(len(ee))
+    bw, be = world.get_batch(idx), ee.get_batch(idx)
+    hand = raw["obs"][bw["t"], 0:3]
+    np.testing.assert_allclose(be["action"][..., :3], bw["action"][..., :3] - hand[:, None], atol=1e-6)
+    np.testing.assert_allclose(be["ac_src"][..., :3], bw["ac_src"][..., :3] - hand[:, None], atol=1e-6)
+    np.testing.assert_array_equal(be["action"][..., 3:], bw["action"][..., 3:])
+    np.testing.assert_array_equal(be["goal"], bw["goal"])  # the goal stays in world coordinates
+    np.testing.assert_allclose(from_action_frame(be["action"], hand, "ee"), bw["action"], atol=1e-6)
+    assert to_action_frame(bw["action"], hand, "world") is bw["action"]
+    # fitted on every relative window: the normalized chunks and conditions stay within [-1, 1]
+    n = ee.fit_normalizer("rot_identity")
+    b = ee.get_batch(idx, n)
+    assert np.abs(b["action"]).max() <= 1.0 + 1e-5 and np.abs(b["ac_src"]).max() <= 1.0 + 1e-5
+    # and they use the range: fitted on the relative windows, not on the world positions
+    assert np.all(np.abs(b["action"][..., :3]).reshape(-1, 3).max(0) >= 0.99)
+    with pytest.raises(ValueError, match="action_frame"):
+        ReplayDataset(ds_path, 2, 16, 8, 4, 4, action_frame="tool")

@@ -298,3 +298,29 @@ def test_relative_features_and_rot_identity_checkpoint_takes_the_robots_observat
         p.predict(np.zeros((2, raw.shape[1] + 3), np.float32), None)
     n = json.loads((ck / "normalizer.json").read_text())
     assert n["action"]["scale"][3:9] == [1.0] * 6 and n["action"]["offset"][3:9] == [0.0] * 6
+
+
+def test_ee_action_frame_checkpoint_answers_in_world_coordinates(data, tmp_path):
+    """A checkpoint trained with ``action_frame="ee"`` takes and returns world-frame actions: the
+    frame travels in the checkpoint, the condition is moved into it and the answer out of it,
+    about the newest observation's hand."""
+    import dataclasses
+
+    ck = train(_cfg(data, tmp_path / "ee", action_frame="ee", norm="rot_identity"))
+    p = Policy.load(ck, device="cpu")
+    assert p.cfg.action_frame == "ee"
+    g = zarr.open_group(str(data), mode="r")
+    obs, act = g["data/obs"][3:5], g["data/action"][4:8]
+    hand = obs[-1, 0:3]
+    a, goal = p.predict(obs, act, seed=0)
+    # the same network read in the world frame, given the condition moved by hand
+    w = Policy.load(ck, device="cpu")
+    w.cfg = dataclasses.replace(w.cfg, action_frame="world")
+    rel = act.copy()
+    rel[:, :3] -= hand
+    b, goal_b = w.predict(obs, rel, seed=0)
+    np.testing.assert_allclose(a[:, :3], b[:, :3] + hand, atol=1e-5)
+    np.testing.assert_allclose(a[:, 3:], b[:, 3:], atol=1e-6)
+    np.testing.assert_allclose(goal, goal_b, atol=1e-6)
+    with pytest.raises(ValueError, match="action_frame"):
+        train(_cfg(data, tmp_path / "ee", action_frame="world", resume=True))

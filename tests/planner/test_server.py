@@ -106,3 +106,9 @@ def test_service_plans_over_zenoh(serve):
     assert wait_until(lambda: (scene_pub.put(WALL), pub.put(through_wall()), len(got) >= 1)[2], 20)
     assert wait_until(lambda: any(m.source == "planner" for m in got), 10), [m.trigger for m in got]
     assert wait_until(lambda: sp.counter("rejected/chunk/policy") == 1, 5)
+
+
+def test_goal_push_and_reanchor_come_from_the_service_params():
+    svc = PlannerService(StackConfig(), {"mode": "goal", "goal_push_max": 0.12, "reanchor_tol": 0.0})
+    assert svc.trigger.ego_params.goal_push_max == 0.12 and svc.trigger.params.reanchor_tol == 0.0
+    assert PlannerService(StackConfig(), {"mode": "goal"}).trigger.ego_params.goal_push_max == 0.05

@@ -121,8 +121,11 @@ def test_contact_onsets_are_counted_per_body(sim):
     assert sim.collisions == 1
     assert "link6" in sim.collisions_by_body
     assert all(b in ARM_PART_BODIES or b.startswith("link") for b in sim.collisions_by_body)
+    assert sim.contact_onsets and all(k == 0 for k, _ in sim.contact_onsets)  # the episode's tick 0
+    assert {b for _, b in sim.contact_onsets} == set(sim.collisions_by_body)
     sim.advance()  # still touching: no new onset
     assert sim.collisions == 1 and sim.collisions_by_body["link6"] == 1
+    assert len(sim.contact_onsets) == sum(sim.collisions_by_body.values())
     sim.reset(3)
 
 
