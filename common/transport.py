@@ -14,6 +14,7 @@ import asyncio
 import collections
 import json
 import logging
+import queue
 import threading
 import time
 from typing import Any, Callable, Generic, TypeVar
@@ -31,6 +32,7 @@ M = TypeVar("M", bound=Message)
 __all__ = [
     "Transport",
     "TypedPublisher",
+    "ThreadedPublisher",
     "AsyncSubscription",
     "StampOrder",
     "ChunkOrder",
@@ -326,6 +328,42 @@ class TypedPublisher(Generic[M]):
         self._pub.undeclare()
 
 
+class ThreadedPublisher(Generic[M]):
+    """A waiting (``BLOCK``) publisher fed through a queue by a thread of its own: ``put`` never
+    blocks its caller (a control thread), and a congested route delays the message instead of
+    dropping it. For one-shot messages a realtime thread sends, whose loss costs a whole cycle
+    (a policy request: with ``DROP`` one in about a hundred episodes vanished under load)."""
+
+    def __init__(self, pub: TypedPublisher[M]) -> None:
+        self._pub = pub
+        self.msg_type, self.key = pub.msg_type, pub.key
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=f"send {pub.key}", daemon=True)
+        self._thread.start()
+
+    def put(self, msg: M) -> None:
+        """Queue ``msg`` (TypeError for another type, at once, on the caller's thread)."""
+        if not isinstance(msg, self.msg_type):
+            raise TypeError(f"{self.key} carries {self.msg_type.__name__}, not {type(msg).__name__}")
+        self._q.put(msg)
+
+    def _run(self) -> None:
+        while True:
+            msg = self._q.get()
+            if msg is None:
+                return
+            try:
+                self._pub.put(msg)
+            except Exception as exc:  # a closed session at shutdown: nothing left to send to
+                log.warning("%s: not sent: %s", self.key, exc)
+
+    def undeclare(self, timeout: float = 1.0) -> None:
+        """Send what is queued (for at most ``timeout`` s), stop the thread, undeclare."""
+        self._q.put(None)
+        self._thread.join(timeout)
+        self._pub.undeclare()
+
+
 class AsyncSubscription(Generic[M]):
     """Messages of one topic, delivered on an asyncio loop.
 
@@ -414,10 +452,22 @@ class Transport:
 
     # ------------------------------------------------------------------ publish
     def publisher(
-        self, msg_type: type[M], topic: str | None = None, *, express: bool = True, block: bool = False
-    ) -> TypedPublisher[M]:
-        """A typed publisher; ``block=True`` waits for a congested route instead of dropping."""
-        pub = TypedPublisher(self, msg_type, self.key(topic or msg_type.TOPIC), express=express, block=block)
+        self,
+        msg_type: type[M],
+        topic: str | None = None,
+        *,
+        express: bool = True,
+        block: bool = False,
+        threaded: bool = False,
+    ) -> TypedPublisher[M] | ThreadedPublisher[M]:
+        """A typed publisher; ``block=True`` waits for a congested route instead of dropping.
+        ``threaded=True``: a :class:`ThreadedPublisher` (waiting, sent from a thread of its own)."""
+        key = self.key(topic or msg_type.TOPIC)
+        pub: TypedPublisher[M] | ThreadedPublisher[M] = TypedPublisher(
+            self, msg_type, key, express=express, block=block or threaded
+        )
+        if threaded:
+            pub = ThreadedPublisher(pub)
         self._entities.append(pub)
         return pub
 

@@ -141,7 +141,9 @@ def test_async_bridge_latest_only_and_bounded_fifo(router, client):
     async def scenario() -> None:
         latest = client.subscribe_async(ExecState)  # a LATEST_ONLY topic
         fifo = client.subscribe_async(PolicyChunk, maxsize=4)
-        spub, cpub = sender.publisher(ExecState), sender.publisher(PolicyChunk)
+        # the chunks wait for a congested route (as the services' do): the check is of the
+        # receiver's FIFO, not of drops at a loaded sender
+        spub, cpub = sender.publisher(ExecState), sender.publisher(PolicyChunk, block=True)
         # wait for routes: publish until the first message arrives
         for i in range(200):
             spub.put(state(0))
@@ -149,7 +151,7 @@ def test_async_bridge_latest_only_and_bounded_fifo(router, client):
                 break
         # the same for the FIFO topic: its route may come up later than the state topic's
         for i in range(200):
-            cpub.put(chunk(1000 + i))
+            cpub.put(chunk(999))  # probes (an id the check below does not use)
             if await fifo.get(timeout=0.05) is not None:
                 break
         await asyncio.sleep(0.1)  # stragglers of the route probes land before the count starts
@@ -233,3 +235,28 @@ def test_concurrent_publishers_keep_distinct_sequences(client):
     [t.start() for t in ts]
     [t.join() for t in ts]
     assert sorted(seqs) == list(range(1, 201))
+
+
+def test_threaded_publisher_sends_in_order_from_its_own_thread(router, client):
+    """``threaded=True``: the caller only queues (never blocks on the route), a thread of the
+    publisher's own sends, waiting instead of dropping: a burst arrives whole and in order."""
+    sender = Transport(ZenohConfig(connect=[router]), robot_id="t1", service="sender")
+    got: list[int] = []
+    client.subscribe(PolicyChunk, lambda m: got.append(m.request_id))
+    try:
+        pub = sender.publisher(PolicyChunk, threaded=True)
+        with pytest.raises(TypeError):
+            pub.put(state(0))
+        # wait for the route (probes carry id 999), then let the last probes land
+        assert wait_until(lambda: (pub.put(chunk(999)), bool(got))[1], 10)
+        time.sleep(0.2)
+        t0 = time.perf_counter()
+        for i in range(200):
+            pub.put(chunk(i))
+        queued_s = time.perf_counter() - t0
+        assert wait_until(lambda: len([g for g in got if g != 999]) == 200, 10)
+        assert [g for g in got if g != 999] == list(range(200))
+        assert queued_s < 1.0  # queueing only: no encoding or sending on the caller's thread
+    finally:
+        sender.close()  # stops the thread (its undeclare) before the session closes
+    assert not pub._thread.is_alive()

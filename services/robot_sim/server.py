@@ -238,7 +238,10 @@ class RobotSimService(Service):
         # refiner's splice step, so there requests and states wait for a congested route instead
         stepped = self.p.clock == "stepped"
         pubs = {
-            "request": ctx.transport.publisher(PolicyRequest, block=stepped),
+            # realtime: sent from a thread of its own, waiting for a congested route. The control
+            # thread must not block, and a dropped request left the plan to run out (1 in about
+            # 100 busy-core episodes; reports/reliability.md)
+            "request": ctx.transport.publisher(PolicyRequest, block=True, threaded=not stepped),
             "state": ctx.transport.publisher(ExecState, block=stepped),
             "scene": ctx.transport.publisher(Scene),
             # one-shot, at episode boundaries only: never dropped
