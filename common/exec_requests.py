@@ -170,9 +170,10 @@ class RequestSchedule:
         return None
 
     def _budget_ms(self, step: int, steps_ahead: Callable[[int], int] | None) -> float | None:
-        """Realtime clock: the time (ms) until the committed plan runs out, the answer's whole
-        budget; with nothing committed (the robot holds) until the answer would be stale. None
-        on the stepped clock."""
+        """Realtime clock: the answer's whole budget (ms), the steps committed from ``step``
+        times dt (the plan runs out one step before that: the planner's reserve covers it); with
+        nothing committed (the robot holds) until the answer would be stale. None on the
+        stepped clock."""
         if self.cfg.mode == "stepped" or steps_ahead is None:
             return None
         n = int(steps_ahead(step))

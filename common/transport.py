@@ -332,7 +332,7 @@ class ThreadedPublisher(Generic[M]):
     """A waiting (``BLOCK``) publisher fed through a queue by a thread of its own: ``put`` never
     blocks its caller (a control thread), and a congested route delays the message instead of
     dropping it. For one-shot messages a realtime thread sends, whose loss costs a whole cycle
-    (a policy request: with ``DROP`` one in about a hundred episodes vanished under load)."""
+    (a policy request)."""
 
     def __init__(self, pub: TypedPublisher[M]) -> None:
         self._pub = pub

@@ -281,6 +281,11 @@ class ReplayDataset:
         for k in ("obs", "action", "goal"):
             if k not in keys:
                 raise ValueError(f"data: dataset {path} has no data/{k}")
+        keys0 = [str(k) for k, _ in self.attrs.get("obs_keys", [])[:1]]
+        if action_frame == "ee" and keys0 and keys0 != ["ee_pos"]:
+            raise ValueError(
+                f"action_frame: 'ee' needs observations that begin with ee_pos, {path} begins with {keys0}"
+            )
         self.obs = np.asarray(data["obs"][:], dtype=np.float32)
         self.obs_features = obs_features
         if obs_features != "absolute":

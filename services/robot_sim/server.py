@@ -239,8 +239,8 @@ class RobotSimService(Service):
         stepped = self.p.clock == "stepped"
         pubs = {
             # realtime: sent from a thread of its own, waiting for a congested route. The control
-            # thread must not block, and a dropped request left the plan to run out (1 in about
-            # 100 busy-core episodes; reports/reliability.md)
+            # thread must not block, and with DROP, the chain's only hop that may lose a message,
+            # an answer never came in 2 of ~350 busy-core episodes (reports/reliability.md)
             "request": ctx.transport.publisher(PolicyRequest, block=True, threaded=not stepped),
             "state": ctx.transport.publisher(ExecState, block=stepped),
             "scene": ctx.transport.publisher(Scene),
