@@ -444,7 +444,7 @@ def _onsets_by_source(log: "EpisodeLog", sources: list[str], accepted: np.ndarra
     the source of the chunk that drove the tick each began at: the planner's ``source`` of that
     chunk's boundary, ``hold`` where no chunk drove, ``unknown`` where the log cannot tell (a
     tick beyond it, an old log without chunks or sources)."""
-    if not onsets:
+    if not onsets or not isinstance(onsets, (list, tuple)):
         return {}
     chunk = None if log.chunk is None else np.asarray(log.chunk).reshape(-1)
     rids = [] if log.request_id is None else np.asarray(log.request_id).reshape(-1).tolist()

@@ -460,6 +460,8 @@ def test_contact_onsets_are_counted_by_the_source_of_the_chunk_that_drove_their_
     summary["contact_onsets"] = [[2, "hand"], [100, "hand"], [101, "link6"], [10_000, "hand"], ["x"]]
     m = M.episode_metrics(arrays, summary)
     assert m["collisions_by_source"] == {"hold": 1.0, "local_filter": 2.0, "unknown": 1.0}
+    summary["contact_onsets"] = 7  # a malformed summary: no figure, no crash
+    assert M.episode_metrics(arrays, summary)["collisions_by_source"] == {}
     summary.pop("contact_onsets")
     assert M.episode_metrics(arrays, summary)["collisions_by_source"] == {}
     agg = M.aggregate(
