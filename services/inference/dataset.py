@@ -114,25 +114,24 @@ def _check_frame(frame: str) -> None:
         raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, got {frame!r}")
 
 
-def to_action_frame(actions: np.ndarray, ee: np.ndarray, frame: str) -> np.ndarray:
-    """Actions ``(..., T, D_a)`` in ``frame``: ``ee`` subtracts the end-effector position
-    ``ee`` ``(..., 3)`` (the newest observation's) from their positions; ``world`` leaves them."""
+def _move_positions(actions: np.ndarray, ee: np.ndarray, frame: str, sign: float) -> np.ndarray:
     _check_frame(frame)
     if frame == "world":
         return actions
     out = np.array(actions, copy=True)
-    out[..., :3] -= np.asarray(ee, dtype=out.dtype)[..., None, :]
+    out[..., :3] += sign * np.asarray(ee, dtype=out.dtype)[..., None, :]
     return out
+
+
+def to_action_frame(actions: np.ndarray, ee: np.ndarray, frame: str) -> np.ndarray:
+    """Actions ``(..., T, D_a)`` in ``frame``: ``ee`` subtracts the end-effector position
+    ``ee`` ``(..., 3)`` (the newest observation's) from their positions; ``world`` leaves them."""
+    return _move_positions(actions, ee, frame, -1.0)
 
 
 def from_action_frame(actions: np.ndarray, ee: np.ndarray, frame: str) -> np.ndarray:
     """The inverse of :func:`to_action_frame`: world-frame actions."""
-    _check_frame(frame)
-    if frame == "world":
-        return actions
-    out = np.array(actions, copy=True)
-    out[..., :3] += np.asarray(ee, dtype=out.dtype)[..., None, :]
-    return out
+    return _move_positions(actions, ee, frame, 1.0)
 
 
 def _proprio_width(obs_keys) -> int:
