@@ -170,14 +170,22 @@ class RequestSchedule:
         return None
 
     def _budget_ms(self, step: int, steps_ahead: Callable[[int], int] | None) -> float | None:
-        """Realtime clock: the answer's whole budget (ms), the steps committed from ``step``
-        times dt (the plan runs out one step before that: the planner's reserve covers it); with
-        nothing committed (the robot holds) until the answer would be stale. None on the
-        stepped clock."""
+        """Realtime clock: the wall time (ms) by which the answer must arrive so that neither it
+        nor the next answer starves; with nothing committed (the robot holds), the time until
+        it would be stale. None on the stepped clock.
+
+        Two deadlines, in steps from ``step``: the committed plan's last step (``n - 1``, n
+        steps committed), and the last arrival from which the next cycle, asked on arrival and
+        as slow as T_d, still lands within this answer's chunk (``T_p - 1 - T_d``). A slow
+        plan that only met the first left the next answer too few steps under load: it is the
+        next cycle's time that the second keeps (reports/reliability.md)."""
         if self.cfg.mode == "stepped" or steps_ahead is None:
             return None
         n = int(steps_ahead(step))
-        return (n if n > 0 else self.cfg.usable) * self.cfg.dt * 1e3
+        if n <= 0:
+            return self.cfg.usable * self.cfg.dt * 1e3
+        steps = min(n - 1, self.cfg.T_p - 1 - self.delay.t_d)
+        return max(steps, 0) * self.cfg.dt * 1e3
 
     def pop(self) -> list[Request]:
         """The requests made since the last call (oldest first)."""

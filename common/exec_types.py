@@ -103,8 +103,9 @@ class Request:
     #: with ``effect_step``: (3, 10) value, velocity, acceleration of the plan there (step time)
     effect_pva: np.ndarray | None = None
     #: realtime clock: the wall time (ms) from the request within which its answer must arrive
-    #: before the plan in force runs out (starvation), or with nothing committed before it would
-    #: be stale; None on the stepped clock (the world waits for the answer)
+    #: so that neither it (the plan in force runs out) nor the next answer (asked on arrival,
+    #: as slow as T_d) starves; with nothing committed, before it would be stale. None on the
+    #: stepped clock (the world waits for the answer)
     budget_ms: float | None = None
 
 

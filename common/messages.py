@@ -129,8 +129,8 @@ class PolicyRequest(Message):
     #: change the plan there before the answer: the start of the answer is known exactly
     effect_pva: StartPVA | None = None
     #: realtime clock: the wall time (ms) from the request within which the answer must reach
-    #: the executor before the plan in force runs out; None on the stepped clock (the world waits).
-    #: The planner fits its work into what inference left of it
+    #: the executor so that neither it nor the next answer starves (docs/PROTOCOL.md); None on
+    #: the stepped clock (the world waits). The planner fits its work into what inference left of it
     budget_ms: float | None = Field(None, ge=0, le=1e6, allow_inf_nan=False)
 
     @field_validator("obs")

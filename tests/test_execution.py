@@ -929,28 +929,34 @@ def test_bench_cli_smoke(capsys):
     assert out["config"]["executor"]["control_hz"] == 100.0 and out["config"]["executor"]["rt_priority"] == 10
 
 
-def test_realtime_requests_carry_the_time_until_the_plan_runs_out():
-    """A realtime request's ``budget_ms`` is the time the committed plan still covers from its
-    step (the planner fits its work into it); before the first commit, the time until its
+def test_realtime_requests_carry_the_time_until_their_answer_must_arrive():
+    """A realtime request's ``budget_ms`` is the time until its answer must arrive: before the
+    committed plan's last step, and early enough that the next answer, asked on arrival and
+    T_d steps slow, lands within this one's chunk; before the first commit, the time until its
     answer would be stale; none on the stepped clock."""
     ex, robot, mt = manual_realtime()
+    cfg = ex.cfg
     made = []
 
     def asked(q) -> float:
         # the newest answer that arrived by now committed steps up to its obs_step + T_p - 1
         end = max((b.obs_step for b in ex.boundaries if b.accepted), default=None)
-        made.append((q, None if end is None else end + ex.cfg.T_p - 1))
-        return 0.25 + 0.05 * (len(made) % 3)
+        made.append((q, None if end is None else end + cfg.T_p - 1, ex.t_d))
+        return 0.25 + 0.15 * (len(made) % 4)  # 3-6 steps: T_d moves
 
     def answer(q) -> None:
         ex.submit_chunk(q.request_id, q.obs_step, tagged_chunk(q.obs_step, q.request_id), None, np.zeros(3), {})
 
-    drive_manual(ex, 10 * 40, asked, None, submit=answer)
+    drive_manual(ex, 10 * 60, asked, None, submit=answer)
     assert len(made) >= 6 and made[0][1] is None
-    assert made[0][0].budget_ms == pytest.approx(ex.cfg.usable * ex.cfg.dt * 1e3)
-    for q, end in made[1:]:
-        assert q.budget_ms == pytest.approx((end - q.obs_step + 1) * ex.cfg.dt * 1e3)
-        assert 0 < q.budget_ms <= ex.cfg.T_p * ex.cfg.dt * 1e3
+    assert made[0][0].budget_ms == pytest.approx(cfg.usable * cfg.dt * 1e3)
+    bound_by_next = 0
+    for q, end, t_d in made[1:]:
+        steps = min(end - q.obs_step, cfg.T_p - 1 - t_d)
+        bound_by_next += steps < end - q.obs_step
+        assert q.budget_ms == pytest.approx(steps * cfg.dt * 1e3)
+        assert 0 <= q.budget_ms < cfg.T_p * cfg.dt * 1e3
+    assert len({t for *_, t in made}) > 1 and bound_by_next > 0  # both deadlines were met here
     ex_st, _ = stepped(d=3)
     log: list = []
     drive_stepped(ex_st, 100, lambda q: tagged_chunk(q.obs_step, q.request_id), log)

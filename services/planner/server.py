@@ -65,16 +65,14 @@ class PlannerParams(BaseModel):
     #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
     #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
     policy_filter_clearance: float | None = Field(0.08, gt=0)
-    #: realtime clock: of a chunk's time budget (the request's ``budget_ms``, the time until the
-    #: executor's plan runs out), what planning may use is what inference left less this reserve,
-    #: and at least ``min_plan_ms``. The reserve covers this chunk's local filter, refining and
-    #: transport (p99 under load about 250 ms) and a whole next cycle (p90 about 350 ms): the
-    #: next request goes out when this answer arrives, and its budget is what this one left.
-    #: With 250 ms, a slow plan that still fitted its own budget left the next one 0.6 s, and it
-    #: starved (reports/reliability.md). A plan over it fails as ``work_cap plan_wall``; the
+    #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
+    #: must reach the executor, the next cycle's time already left out by the executor), what
+    #: planning may use is what inference left less this reserve, and at least ``min_plan_ms``.
+    #: The reserve covers this chunk's local filter, refining and transport (p99 under load
+    #: 231-254 ms, reports/reliability.md). A plan over it fails as ``work_cap plan_wall``; the
     #: policy chunk then passes the local filter. The stepped clock sends no budget: the world
     #: waits, and a run does not depend on the machine's load
-    budget_reserve_ms: float = Field(500.0, ge=0)
+    budget_reserve_ms: float = Field(250.0, ge=0)
     min_plan_ms: float = Field(30.0, gt=0)
 
 
