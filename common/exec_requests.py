@@ -23,6 +23,11 @@ from common.exec_config import ExecutorConfig
 from common.exec_types import EPS, Request
 from common.robot import Observation
 
+#: steps beyond T_d that a budget leaves the next cycle: T_d is a percentile (p90) of recent δ,
+#: and a load spike outruns it. In the busy-core realtime logs, the next cycle took longer than
+#: T_d for ~3 % of answers and longer than T_d + 1 for ~0.4 % (reports/reliability.md)
+NEXT_CYCLE_MARGIN = 1
+
 
 class DelayEstimate:
     """T_d = ceil(percentile of the last ``window`` δ), within [0, T_a - 1]; a δ histogram."""
@@ -176,7 +181,8 @@ class RequestSchedule:
 
         Two deadlines, in steps from ``step``: the committed plan's last step (``n - 1``, n
         steps committed), and the last arrival from which the next cycle, asked on arrival and
-        as slow as T_d, still lands within this answer's chunk (``T_p - 1 - T_d``). A slow
+        as slow as T_d (plus :data:`NEXT_CYCLE_MARGIN`), still lands within this answer's chunk
+        (``T_p - 1 - T_d - margin``). A slow
         plan that only met the first left the next answer too few steps under load: it is the
         next cycle's time that the second keeps (reports/reliability.md)."""
         if self.cfg.mode == "stepped" or steps_ahead is None:
@@ -184,7 +190,7 @@ class RequestSchedule:
         n = int(steps_ahead(step))
         if n <= 0:
             return self.cfg.usable * self.cfg.dt * 1e3
-        steps = min(n - 1, self.cfg.T_p - 1 - self.delay.t_d)
+        steps = min(n - 1, self.cfg.T_p - 1 - self.delay.t_d - NEXT_CYCLE_MARGIN)
         return max(steps, 0) * self.cfg.dt * 1e3
 
     def pop(self) -> list[Request]:

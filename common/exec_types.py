@@ -104,7 +104,7 @@ class Request:
     effect_pva: np.ndarray | None = None
     #: realtime clock: the wall time (ms) from the request within which its answer must arrive
     #: so that neither it (the plan in force runs out) nor the next answer (asked on arrival,
-    #: as slow as T_d) starves; with nothing committed, before it would be stale. None on the
+    #: as slow as T_d + 1) starves; with nothing committed, before it would be stale. None on the
     #: stepped clock (the world waits for the answer)
     budget_ms: float | None = None
 

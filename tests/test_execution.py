@@ -952,7 +952,7 @@ def test_realtime_requests_carry_the_time_until_their_answer_must_arrive():
     assert made[0][0].budget_ms == pytest.approx(cfg.usable * cfg.dt * 1e3)
     bound_by_next = 0
     for q, end, t_d in made[1:]:
-        steps = min(end - q.obs_step, cfg.T_p - 1 - t_d)
+        steps = min(end - q.obs_step, cfg.T_p - 2 - t_d)  # one step beyond T_d for the next cycle
         bound_by_next += steps < end - q.obs_step
         assert q.budget_ms == pytest.approx(steps * cfg.dt * 1e3)
         assert 0 <= q.budget_ms < cfg.T_p * cfg.dt * 1e3
