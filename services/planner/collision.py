@@ -154,13 +154,15 @@ def parse_arm(parts: Iterable[Any] | None) -> list[tuple[np.ndarray, np.ndarray,
     return out
 
 
-def arm_spheres(parts, r_ee: float, max_spheres: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def arm_spheres(
+    parts, r_ee: float, max_spheres: int | None = None, margin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Spheres (offsets (K, 3), radii (K,)) whose union covers the capsules ``parts``.
 
     Centres every h <= r along each segment, ends included, with radius sqrt(r^2 + (h/2)^2):
     a point within r of the segment is within r of its nearest axis point, which is within h/2
-    of a centre along the axis. Spheres inside the hand sphere (centre 0, ``r_ee``) or inside
-    another sphere (where parts meet) are dropped. More than ``max_spheres`` after the drops, or
+    of a centre along the axis. Spheres that, grown by ``margin``, lie inside the hand sphere
+    (centre 0, ``r_ee``), or inside another sphere (where parts meet), are dropped. More than ``max_spheres`` after the drops, or
     4 x that before them (checked first), raises :class:`WorkCapExceeded`.
     """
     caps = parse_arm(parts)
@@ -180,7 +182,7 @@ def arm_spheres(parts, r_ee: float, max_spheres: int | None = None) -> tuple[np.
     if not offs:
         return np.zeros((0, 3)), np.zeros(0)
     o, rr = np.concatenate(offs), np.concatenate(rads)
-    keep = np.linalg.norm(o, axis=1) + rr > float(r_ee) + 1e-12
+    keep = np.linalg.norm(o, axis=1) + rr + float(margin) > float(r_ee) + 1e-12
     o, rr = o[keep], rr[keep]
     # parts meet at joints: drop a sphere that a kept one contains
     kept: list[int] = []
@@ -232,6 +234,9 @@ class SceneParams:
     #: episodes against 57 with 9 cm; reports/architecture_history.md §7)
     r_ee: float = 0.09
     s_m: float = 0.03  # safety margin beyond the sphere
+    #: margin each arm part keeps beyond its radius, on top of s_m (the policy filter's: it
+    #: keeps the hand sphere with no margin, so that a grasp beside an obstacle stays possible)
+    arm_margin: float = 0.0
     resolution: float = 0.02  # occupancy grid cell size
     #: workspace box (end-effector limits): the stack's ``limits.workspace_lo/hi``
     lo: tuple[float, float, float] = tuple(DEFAULT_LIMITS.workspace_lo)
@@ -260,8 +265,10 @@ class SceneParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
-        if not (np.isfinite(self.s_m) and self.s_m >= 0):
-            raise ValueError(f"s_m must be >= 0, got {self.s_m}")
+        for name in ("s_m", "arm_margin"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, got {v}")
         lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
         if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo):
             raise ValueError(f"lo/hi must be 3-vectors with hi > lo, got lo={self.lo} hi={self.hi}")
@@ -371,12 +378,13 @@ class Scene:
         self.lo = np.asarray(self.params.lo, dtype=np.float64)
         self.hi = np.asarray(self.params.hi, dtype=np.float64)
         # the hand sphere (offset 0, pad 0), then the spheres covering the arm parts
-        offs, rads = arm_spheres(arm, self.params.r_ee, self.params.max_arm_spheres)
+        prm = self.params
+        offs, rads = arm_spheres(arm, prm.r_ee, prm.max_arm_spheres, margin=prm.arm_margin)
         copies_need = len(self.obstacles) * (1 + len(rads))
         if copies_need > self.params.max_obstacle_copies:
             raise WorkCapExceeded("obstacle_copies", copies_need, self.params.max_obstacle_copies)
         self.arm_offsets = np.vstack([np.zeros((1, 3)), offs])
-        self.arm_pads = np.concatenate([[0.0], rads - self.params.r_ee])
+        self.arm_pads = np.concatenate([[0.0], rads + prm.arm_margin - prm.r_ee])
         # One copy of each obstacle per sphere, shifted by -offset, with the sphere's pad (the
         # distance it must keep beyond the hand sphere's): q_local = (p - pos) @ R, sdf - pad.
         copies = [(ob, ob.pos - o, pad) for o, pad in zip(self.arm_offsets, self.arm_pads) for ob in self.obstacles]

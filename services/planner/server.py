@@ -65,6 +65,10 @@ class PlannerParams(BaseModel):
     #: the local filter with this clearance (about the palm's half-width, no margin, so a grasp
     #: beside an obstacle stays possible); None: the paper's goal mode, policy chunks unchecked
     policy_filter_clearance: float | None = Field(0.08, gt=0)
+    #: the margin the local filter keeps each arm part (palm and fingers included) beyond its
+    #: radius, where the hand sphere keeps none: the filter checks the actions and straight
+    #: segments between them, and the refined path and the arm's shape drift from both
+    policy_filter_arm_margin: float = Field(0.0, ge=0)
     #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
     #: must reach the executor, the next cycle's time already left out by the executor), what
     #: planning may use is what inference left less this reserve, and at least ``min_plan_ms``.
@@ -167,7 +171,12 @@ class PlannerService(Service):
             (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
         )
         params = dataclasses.replace(
-            self.scene_params, r_ee=self.p.policy_filter_clearance, s_m=0.0, lo=tuple(lo), hi=tuple(hi)
+            self.scene_params,
+            r_ee=self.p.policy_filter_clearance,
+            s_m=0.0,
+            arm_margin=self.p.policy_filter_arm_margin,
+            lo=tuple(lo),
+            hi=tuple(hi),
         )
         return _scene(msg, params)
 

@@ -8,6 +8,8 @@ around a pillar keeps the forearm clear of it where the hand sphere alone does n
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -54,8 +56,12 @@ def test_spheres_cover_the_capsules_and_skip_what_the_hand_sphere_holds():
     assert offs.shape == (0, 3) and rads.shape == (0,)
 
 
-def test_a_position_called_clear_keeps_every_part_clear_by_the_margin():
-    sp = SceneParams()
+@pytest.mark.parametrize(
+    "sp",
+    [SceneParams(), SceneParams(r_ee=0.08, s_m=0.0, arm_margin=0.02)],  # the planner's; the policy filter's
+    ids=["planner", "filter_arm_margin"],
+)
+def test_a_position_called_clear_keeps_every_part_clear_by_the_margin(sp):
     sc = Scene(PILLAR, sp, arm=FOREARM, build_grid=False)
     bare = Scene(PILLAR, sp, build_grid=False)
     surf = _capsule_points(FOREARM)
@@ -66,7 +72,12 @@ def test_a_position_called_clear_keeps_every_part_clear_by_the_margin():
     clear = d >= sp.clearance
     assert clear.sum() > 50 and (~clear).sum() > 50
     for p in tcp[clear]:
-        assert bare.signed_distance(p + surf).min() >= sp.s_m - 1e-9
+        assert bare.signed_distance(p + surf).min() >= sp.s_m + sp.arm_margin - 1e-9
+    if sp.arm_margin > 0:  # the margin takes clearance from the arm's parts only
+        no_margin = Scene(PILLAR, dataclasses.replace(sp, arm_margin=0.0), arm=FOREARM, build_grid=False)
+        d0 = no_margin.signed_distance(tcp)
+        assert np.all(d <= d0 + 1e-12) and np.any(d < d0 - 0.01)
+        assert np.all(d <= bare.signed_distance(tcp) + 1e-12)
     # and the cross-check through FCL agrees with the analytic distance
     for p in tcp[:20]:
         assert sc.fcl_distance(p, 0.0) == pytest.approx(float(sc.signed_distance(p)), abs=2e-3)
