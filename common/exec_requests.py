@@ -182,9 +182,9 @@ class RequestSchedule:
         Two deadlines, in steps from ``step``: the committed plan's last step (``n - 1``, n
         steps committed), and the last arrival from which the next cycle, asked on arrival and
         as slow as T_d (plus :data:`NEXT_CYCLE_MARGIN`), still lands within this answer's chunk
-        (``T_p - 1 - T_d - margin``). A slow
-        plan that only met the first left the next answer too few steps under load: it is the
-        next cycle's time that the second keeps (reports/reliability.md)."""
+        (``T_p - 1 - T_d - margin``). A slow plan that only met the first left the next answer
+        too few steps under load: the second keeps the next cycle's time
+        (reports/reliability.md)."""
         if self.cfg.mode == "stepped" or steps_ahead is None:
             return None
         n = int(steps_ahead(step))

@@ -162,8 +162,9 @@ def arm_spheres(
     Centres every h <= r along each segment, ends included, with radius sqrt(r^2 + (h/2)^2):
     a point within r of the segment is within r of its nearest axis point, which is within h/2
     of a centre along the axis. Spheres that, grown by ``margin``, lie inside the hand sphere
-    (centre 0, ``r_ee``), or inside another sphere (where parts meet), are dropped. More than ``max_spheres`` after the drops, or
-    4 x that before them (checked first), raises :class:`WorkCapExceeded`.
+    (centre 0, ``r_ee``), or inside another sphere (where parts meet), are dropped. More than
+    ``max_spheres`` after the drops, or 4 x that before them (checked first), raises
+    :class:`WorkCapExceeded`.
     """
     caps = parse_arm(parts)
     counts = [max(1, int(np.ceil(float(np.linalg.norm(b - a)) / r - 1e-9))) for a, b, r in caps]

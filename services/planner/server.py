@@ -67,7 +67,8 @@ class PlannerParams(BaseModel):
     policy_filter_clearance: float | None = Field(0.08, gt=0)
     #: the margin the local filter keeps each arm part (palm and fingers included) beyond its
     #: radius, where the hand sphere keeps none: the filter checks the actions and straight
-    #: segments between them, and the refined path and the arm's shape drift from both
+    #: segments between them, and the refined path and the arm's shape drift from both. At 2 cm
+    #: it reshaped six times as many chunks and success fell (reports/planner.md), hence 0
     policy_filter_arm_margin: float = Field(0.0, ge=0)
     #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
     #: must reach the executor, the next cycle's time already left out by the executor), what
