@@ -6,7 +6,9 @@ problems from pipeline problems:
   next to the demonstrations' own jitter;
 - ``closed-loop``: synchronous rollouts in the simulator in one process (no latency, no planner
   or refiner; the 10 Hz actions are followed by linear interpolation exactly as the scripted
-  experts are), so a failure here is the policy's, not the pipeline's.
+  experts are), so a failure here is the policy's, not the pipeline's. A conditioned variant
+  (la_cfg) runs its unconditional branch, unless ``--condition`` gives it the previous chunk's
+  actions not yet executed: the committed plan the executor would send at δ = 0.
 
 This is a diagnostic; ``lago eval`` is the evaluation (real services over Zenoh).
 
@@ -68,11 +70,21 @@ def open_loop(policy, data: str, n: int = 30, horizon: int = 8) -> dict:
 
 
 def closed_loop(
-    policy, task: str, episodes: int, seed: int = HELD_OUT_SEED, T_a: int = DEFAULT_TIMING.T_a, progress: bool = False
+    policy,
+    task: str,
+    episodes: int,
+    seed: int = HELD_OUT_SEED,
+    T_a: int = DEFAULT_TIMING.T_a,
+    progress: bool = False,
+    condition: bool = False,
 ) -> dict:
     """Synchronous rollouts; besides the success rate, how far the normalized observations the
     policy saw left the training range [-1, 1]: per observation component, the largest |x_n|
-    over all rollouts, and the fraction of steps with any |x_n| > 1.1."""
+    over all rollouts, and the fraction of steps with any |x_n| > 1.1.
+
+    ``condition``: each chunk after an episode's first is conditioned on the previous chunk's
+    actions from T_a on (T_f of them; none where the chunk is shorter), as a conditioned
+    variant is in the stack at δ = 0; the first chunk, like the executor's, has none."""
     from services.robot_sim.expert import execute_step
     from services.robot_sim.sim import SimRobot
 
@@ -90,6 +102,8 @@ def closed_loop(
     from services.inference.dataset import derived_obs_keys
 
     keys = derived_obs_keys(sim.obs_keys, policy.obs_features)
+    # a policy without a model config (the baseline regressor) takes no condition
+    n_future = int(getattr(getattr(policy, "cfg", None), "n_future_steps", 0) or 0)
     outcomes, seen = [], []
     bar = None
     if progress:
@@ -102,9 +116,12 @@ def closed_loop(
             prev = sim.read_state().as_action()
             obs_list = [sim.observe()] * policy.n_obs_steps
             step = 0
+            future = None
             while not sim.done():
                 low = np.stack([o.lowdim for o in obs_list[-policy.n_obs_steps :]])
-                acts, _ = policy.predict(low, None, seed=seed + step, images=frames(obs_list))
+                acts, _ = policy.predict(low, future, seed=seed + step, images=frames(obs_list))
+                if condition and 0 < n_future and T_a + n_future <= len(acts):
+                    future = acts[T_a : T_a + n_future]
                 for a in acts[:T_a]:
                     execute_step(sim, prev, a, ticks)
                     prev, step = a, step + 1
@@ -194,6 +211,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--seed", type=int, default=HELD_OUT_SEED, help="closed loop: seed of the first episode (default %(default)s)"
     )
+    p.add_argument(
+        "--condition",
+        action="store_true",
+        help="closed loop, la_cfg: condition each chunk on the previous one's actions not yet "
+        "executed (the committed plan at δ = 0); default: the unconditional branch",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--replay-demos",
@@ -229,9 +252,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"--t-a must be in 1..{policy.cfg.horizon}", file=sys.stderr)
             return 2
         out["closed_loop"] = closed_loop(
-            policy, task, args.episodes, seed=args.seed, T_a=args.t_a, progress=not args.no_progress
+            policy,
+            task,
+            args.episodes,
+            seed=args.seed,
+            T_a=args.t_a,
+            progress=not args.no_progress,
+            condition=args.condition,
         )
         out["closed_loop"]["t_a"] = args.t_a
+        out["closed_loop"]["condition"] = args.condition
     print(json.dumps(out))
     return 0
 

@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import numpy as np
+
 from tests.conftest import ROOT
 
 
@@ -77,3 +79,31 @@ def test_policy_check_reports_open_and_closed_loop(tmp_path):
     # what the policy saw, against the training range, per observation component
     assert set(cl["obs_max_abs_norm"]) == {"ee_pos", "ee_rot6d", "gripper", "cube_pos", "cube_rot6d", "pad_pos"}
     assert 0.0 <= cl["obs_out_of_range_frac"] <= 1.0
+
+
+def test_closed_loop_condition_is_the_previous_chunks_unexecuted_actions():
+    """``condition``: a la_cfg chunk after the episode's first is conditioned on the previous
+    chunk's actions from T_a on (the committed plan at δ = 0); without it, on nothing."""
+    from lago.eval.policy_check import closed_loop
+    from services.inference.policy import Policy
+
+    policy = Policy.load(ROOT / "checkpoints" / "pick_place_la_cfg")
+    T_a, T_f = 8, policy.cfg.n_future_steps
+    calls: list = []
+    predict = policy.predict
+
+    def recording(obs, future, **kw):
+        acts, goal = predict(obs, future, **kw)
+        calls.append((None if future is None else np.array(future), acts))
+        return acts, goal
+
+    policy.predict = recording
+    for condition in (True, False):
+        calls.clear()
+        closed_loop(policy, "pick_place", 1, seed=5000, T_a=T_a, condition=condition)
+        assert len(calls) >= 3 and calls[0][0] is None
+        for (fut, _), (_, prev) in zip(calls[1:], calls[:-1]):
+            if condition:
+                np.testing.assert_array_equal(fut, prev[T_a : T_a + T_f])
+            else:
+                assert fut is None
