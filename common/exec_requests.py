@@ -24,8 +24,8 @@ from common.exec_types import EPS, Request
 from common.robot import Observation
 
 #: steps beyond T_d that a budget leaves the next cycle: T_d is a percentile (p90) of recent δ,
-#: and a load spike outruns it. In the busy-core realtime logs, the next cycle took longer than
-#: T_d for ~3 % of answers and longer than T_d + 1 for ~0.4 % (reports/reliability.md)
+#: and a load spike outruns it. In the busy-core realtime logs, 5-7 % of answers took more steps
+#: than the T_d before them, 2 % more than T_d + 1 (scripts/realtime_breakdown.py)
 NEXT_CYCLE_MARGIN = 1
 
 

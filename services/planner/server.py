@@ -74,10 +74,10 @@ class PlannerParams(BaseModel):
     #: must reach the executor, the next cycle's time already left out by the executor), what
     #: planning may use is what inference left less this reserve, and at least ``min_plan_ms``.
     #: The reserve covers this chunk's local filter, refining and transport (p99 under load
-    #: 231-290 ms, reports/reliability.md) and a plan's overrun of its cap (up to ~50 ms: the
-    #: cap is checked between iterations). A plan over it fails as ``work_cap plan_wall``; the
-    #: policy chunk then passes the local filter. The stepped clock sends no budget: the world
-    #: waits, and a run does not depend on the machine's load
+    #: 143-254 ms, 287 ms in one starving answer; reports/reliability.md) and a plan's overrun
+    #: of its cap (up to ~50 ms: the cap is checked between iterations). A plan over it fails
+    #: as ``work_cap plan_wall``; the policy chunk then passes the local filter. The stepped
+    #: clock sends no budget: the world waits, and a run does not depend on the machine's load
     budget_reserve_ms: float = Field(350.0, ge=0)
     min_plan_ms: float = Field(30.0, gt=0)
 
