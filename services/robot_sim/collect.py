@@ -73,6 +73,7 @@ def collect(
     obstacles: bool = False,
     max_attempts: int | None = None,
     cameras: tuple[str, ...] = CAMERAS,
+    image_size: int = 96,
     progress: bool = True,
     perturb: float = PERTURB_DEFAULT,
     clean_frac: float = 0.0,
@@ -105,6 +106,11 @@ def collect(
         raise ValueError(f"clean_frac must be in [0, 1], got {clean_frac}")
     if not 0.0 <= insert_miss <= 1.0:
         raise ValueError(f"insert_miss must be in [0, 1], got {insert_miss}")
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown or (images and not cameras):
+        raise ValueError(f"cameras: unknown {unknown} (known: {CAMERAS})" if unknown else "cameras: none given")
+    if images and not 8 <= image_size <= 256:
+        raise ValueError(f"image_size must be in [8, 256] px, got {image_size}")
     expert_cfg = ExpertConfig(insert_miss_prob=float(insert_miss))
     out = Path(out)
     if out.exists():
@@ -112,7 +118,7 @@ def collect(
             raise FileExistsError(f"output {out} already exists (use --force to overwrite)")
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     max_attempts = max_attempts or 3 * episodes + 10
-    sim = SimRobot(task, seed=seed, obstacles=obstacles, images=images, cameras=cameras)
+    sim = SimRobot(task, seed=seed, obstacles=obstacles, images=images, cameras=cameras, image_size=image_size)
     root = zarr.open_group(str(out), mode="w")
     D = sim.obs_dim
     arrs = {
@@ -229,7 +235,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--task", required=True, choices=TASK_NAMES)
     p.add_argument("--episodes", type=int, required=True, help="number of successful episodes to keep")
-    p.add_argument("--images", action="store_true", help="also record 96x96 images of ext0, ext1, wrist")
+    p.add_argument("--images", action="store_true", help="also record camera images (see --cameras, --image-size)")
+    p.add_argument(
+        "--cameras",
+        type=lambda v: tuple(c for c in v.split(",") if c),
+        default=CAMERAS,
+        help=f"with --images: cameras to record (default {','.join(CAMERAS)})",
+    )
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=96,
+        help="with --images: square image side in pixels (default 96; a policy trained on the data "
+        "is evaluated at the same size)",
+    )
     p.add_argument(
         "--expert",
         default="scripted",
@@ -286,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
             args.episodes,
             args.out,
             images=args.images,
+            cameras=args.cameras,
+            image_size=args.image_size,
             expert=args.expert,
             seed=args.seed,
             force=args.force,

@@ -80,3 +80,17 @@ def test_collect_images(tmp_path):
     d = C.load_dataset(out)
     assert d["img_ext0"].shape == (len(d["obs"]), 96, 96, 3) and d["img_ext0"].dtype == np.uint8
     assert "img_wrist" not in d
+
+
+def test_collect_cli_records_the_cameras_at_the_size_asked(tmp_path):
+    from services.robot_sim.sim import rendering_available
+
+    if not rendering_available():
+        pytest.skip("offscreen rendering unavailable")
+    out = tmp_path / "img.zarr"
+    args = ["--task", "pick_place", "--episodes", "1", "--seed", "2", "--out", str(out)]
+    assert C.main([*args, "--images", "--cameras", "wrist", "--image-size", "32"]) == 0
+    d = C.load_dataset(out)
+    assert d["img_wrist"].shape == (len(d["obs"]), 32, 32, 3) and "img_ext0" not in d
+    assert C.main([*args, "--force", "--images", "--cameras", "ext9"]) == 2  # unknown camera: an error
+    assert C.load_dataset(out)["img_wrist"].shape[1] == 32  # refused before --force removed anything
