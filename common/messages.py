@@ -328,6 +328,9 @@ class ArmPart(BaseModel):
     a: Array("float64", (3,), lo=-ARM_REACH_MAX, hi=ARM_REACH_MAX)
     b: Array("float64", (3,), lo=-ARM_REACH_MAX, hi=ARM_REACH_MAX)
     radius: float = Field(ge=0.005, le=0.3, allow_inf_nan=False)
+    #: the part turns with the hand (no joint between it and the TCP: the hand, the fingers, the
+    #: flange), so a planner may turn it with each action's orientation (``Scene.tcp_rot6d``)
+    rigid: bool = False
 
 
 class Scene(Message):
@@ -346,6 +349,19 @@ class Scene(Message):
     workspace_lo: Position
     workspace_hi: Position
     arm: list[ArmPart] = Field(default_factory=list, max_length=16)
+    #: the hand's orientation (rot6d, world axes) when ``arm`` was measured; None: not given
+    tcp_rot6d: Array("float64", (6,), lo=-1.0 - 1e-6, hi=1.0 + 1e-6) | None = None
+
+    @field_validator("tcp_rot6d")
+    @classmethod
+    def _rotation(cls, r: np.ndarray | None) -> np.ndarray | None:
+        if r is None:
+            return r
+        a, b = r[:3], r[3:]
+        # two unit columns, orthogonal: a rotation's first two columns (loosely, for float32 senders)
+        if abs(np.linalg.norm(a) - 1) > 1e-3 or abs(np.linalg.norm(b) - 1) > 1e-3 or abs(a @ b) > 1e-3:
+            raise ValueError("tcp_rot6d must be the first two columns of a rotation matrix")
+        return r
 
     @field_validator("workspace_hi")
     @classmethod

@@ -43,7 +43,7 @@ def breakdown(run_dir: Path) -> None:
         f"{run_dir}: SR {ok}/{len(eps)}, starvation {starved:.0f}, ISJ mean {isj.mean():.3g} median {np.median(isj):.3g}"
     )
     chunks = cut = clamped = ticks = 0
-    lat, parts, starving = [], [], []
+    lat, parts, starving, deltas = [], [], [], []
     over = [0, 0, 0]  # answers slower than the T_d before them, than T_d + 1; answers counted
     for f in sorted((run_dir / "episodes").glob("episode_*.npz")):
         log = EpisodeLog.load(f)
@@ -51,6 +51,7 @@ def breakdown(run_dir: Path) -> None:
         cut += sum("plan_wall" in t for t in log.trigger)
         clamped += int(np.count_nonzero(log.flags & FLAG_CLAMP_ACC))
         ticks += log.n_commands
+        deltas += list(log.delta[log.accepted])
         if log.latency_ms is not None:
             lat += list((log.arrival - log.obs_step) * STEP_MS)
             parts.append(log.latency_ms)
@@ -74,6 +75,7 @@ def breakdown(run_dir: Path) -> None:
         for j, name in enumerate(("inference", "plan", "refine")):
             print(f"    {name:<9} {_pct(p[:, j])}")
         print(f"    after the plan (refine, transport) {_pct(np.array(lat) - p[:, 0] - p[:, 1])}")
+        print(f"  delay δ of accepted chunks, steps: {_pct(np.array(deltas, dtype=float))}")
         print(
             f"  answers slower than the T_d before them {100 * over[0] / max(over[2], 1):.1f} %,"
             f" than T_d + 1 {100 * over[1] / max(over[2], 1):.1f} % (of {over[2]})"

@@ -7,6 +7,11 @@ gradient, i.e. onto the inflated obstacle surface), and each run of colliding ac
 by a short A* detour on the inflated grid between the last free action before it and the next
 free action after it, resampled by arc length to the same number of actions. Orientation and
 gripper are left as the policy produced them. The result always has the chunk's length.
+
+The scene's arm parts are offsets from the TCP measured in one pose of the arm. Given a
+:class:`TurningHand`, the parts that turn with the hand are checked and projected at each
+action's own orientation instead (the others, and the detours' grid, keep the measured pose;
+a detour stands only where it clears the turned parts, else the projected actions do).
 """
 
 from __future__ import annotations
@@ -15,10 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.geometry import rot6d_to_matrix
 from services.planner.astar import SNAP_RADIUS, AStarParams, astar_world
-from services.planner.collision import Scene
+from services.planner.collision import Scene, SceneParams, arm_spheres
 
-__all__ = ["LocalFilterParams", "LocalFilterResult", "local_filter", "project_free"]
+__all__ = ["LocalFilterParams", "LocalFilterResult", "TurningHand", "local_filter", "project_free"]
+
+_PROBES = np.concatenate([np.eye(3), -np.eye(3)])
 
 
 @dataclass(frozen=True)
@@ -40,25 +48,97 @@ class LocalFilterResult:
     detour_failed: int = 0  # runs where A* failed (projection kept)
 
 
-def project_free(scene: Scene, points: np.ndarray, clearance: float, iters: int = 4) -> np.ndarray:
-    """Move points with signed distance below ``clearance`` along the distance gradient until
-    they reach it (exact in one step for a single convex obstacle; iterated for several)."""
-    P = np.atleast_2d(np.asarray(points, dtype=np.float64)).copy()
+@dataclass(frozen=True)
+class TurningHand:
+    """The arm parts that turn with the hand, to be checked at each action's own orientation.
+
+    ``scene``: the obstacles with the hand sphere and the parts that do not turn; ``spheres``:
+    centres (K, 3) covering the turning parts, offsets from the TCP in world axes at the
+    orientation ``R_s`` they were measured at, and ``pads`` (K,), each sphere's radius (plus the
+    arm margin) beyond the hand sphere's, so that one signed distance serves both: an action
+    collides below ``r_ee`` and is clear at ``r_ee + s_m``.
+    """
+
+    scene: Scene
+    bare: Scene  # the obstacles alone, for the turned spheres
+    spheres: np.ndarray
+    pads: np.ndarray
+    R_s: np.ndarray
+
+    @classmethod
+    def build(cls, obstacles, params: SceneParams, arm, tcp_rot6d) -> "TurningHand | None":
+        """From a scene's obstacles, the filter's params, its arm parts and ``tcp_rot6d``; None
+        where no part turns with the hand or the orientation is not given. Raises
+        :class:`WorkCapExceeded` beyond the scene's caps."""
+        arm = list(arm or [])
+        turning = [p for p in arm if getattr(p, "rigid", False)]
+        if not turning or tcp_rot6d is None:
+            return None
+        offs, rads = arm_spheres(turning, params.r_ee, params.max_arm_spheres, margin=params.arm_margin)
+        fixed = [p for p in arm if not getattr(p, "rigid", False)]
+        obst = list(obstacles)
+        return cls(
+            scene=Scene(obst, params, build_grid=False, arm=fixed),
+            bare=Scene(obst, params, build_grid=False),
+            spheres=offs,
+            pads=rads + params.arm_margin - params.r_ee,
+            R_s=rot6d_to_matrix(np.asarray(tcp_rot6d, dtype=np.float64)),
+        )
+
+    def distance(self, P: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Signed distance (M,) of TCP positions ``P`` (M, 3) at orientations ``R`` (M, 3, 3),
+        in the hand sphere's terms (the smallest over the hand, the fixed and the turned parts)."""
+        d = self.scene.signed_distance(P)
+        if len(self.bare) == 0 or len(self.pads) == 0:
+            return d
+        turn = R @ self.R_s.T  # (M, 3, 3): from the measured orientation to each action's
+        pts = P[:, None, :] + np.einsum("mij,kj->mki", turn, self.spheres)
+        dt = self.bare.signed_distance(pts.reshape(-1, 3)).reshape(len(P), -1) - self.pads[None]
+        return np.minimum(d, dt.min(axis=1))
+
+    def distance_gradient(self, P: np.ndarray, R: np.ndarray, eps: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`distance` and its unit gradient in the position (central differences)."""
+        m = len(P)
+        probe = (P[:, None, :] + eps * _PROBES[None]).reshape(-1, 3)
+        dd = self.distance(np.concatenate([P, probe]), np.concatenate([R, np.repeat(R, 6, axis=0)]))
+        d0, dp = dd[:m], dd[m:].reshape(m, 6)
+        g = (dp[:, :3] - dp[:, 3:]) / (2 * eps)
+        g = np.where(np.isfinite(g), g, 0.0)
+        n = np.linalg.norm(g, axis=1)
+        return d0, np.where(n[:, None] > 1e-9, g / np.maximum(n, 1e-12)[:, None], 0.0)
+
+
+def _project(dist_grad, P: np.ndarray, clearance: float, iters: int, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    P = P.copy()
     for _ in range(iters):
-        d, g = scene.distance_gradient(P)
+        d, g = dist_grad(P)
         bad = d < clearance
         if not bad.any():
             break
         P[bad] += (clearance - d[bad])[:, None] * g[bad]
-        P = np.clip(P, scene.lo, scene.hi)
+        P = np.clip(P, lo, hi)
     return P
 
 
-def _colliding(scene: Scene, p_ee: np.ndarray, P: np.ndarray, step: float) -> np.ndarray:
-    """Per action: its sphere or the segment reaching it touches an obstacle (r_ee)."""
+def project_free(scene: Scene, points: np.ndarray, clearance: float, iters: int = 4) -> np.ndarray:
+    """Move points with signed distance below ``clearance`` along the distance gradient until
+    they reach it (exact in one step for a single convex obstacle; iterated for several)."""
+    P = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    return _project(scene.distance_gradient, P, clearance, iters, scene.lo, scene.hi)
+
+
+def _colliding(
+    scene: Scene, p_ee: np.ndarray, P: np.ndarray, step: float, hand: TurningHand | None = None, R=None
+) -> np.ndarray:
+    """Per action: its sphere or the segment reaching it touches an obstacle (r_ee). With a
+    ``hand``, the turning parts count at each action's orientation ``R``, and the segments
+    keep the hand sphere and the other parts clear."""
     r = scene.params.r_ee
     if len(scene) == 0:
         return np.zeros(P.shape[0], dtype=bool)
+    if hand is not None:
+        seg = hand.scene.polyline_clearance(np.vstack([p_ee, P]), step)
+        return (hand.distance(P, R) < r) | (seg < r)
     seg = scene.polyline_clearance(np.vstack([p_ee, P]), step)  # segment k ends at action k
     return (scene.signed_distance(P) < r) | (seg < r)
 
@@ -78,8 +158,10 @@ def local_filter(
     p_ee: np.ndarray,
     scene: Scene,
     params: LocalFilterParams | None = None,
+    hand: TurningHand | None = None,
 ) -> LocalFilterResult:
-    """Filter a policy chunk (T, 10) given the current end-effector position (3,).
+    """Filter a policy chunk (T, 10) given the current end-effector position (3,); ``hand``:
+    check the parts that turn with the hand at each action's orientation (module doc).
 
     Raises :class:`~services.planner.collision.WorkCapExceeded` when the segment checks would
     sample more than the scene's ``max_check_samples`` (a chunk or position far outside the
@@ -93,14 +175,21 @@ def local_filter(
     if p0.shape != (3,) or not np.all(np.isfinite(p0)):
         raise ValueError(f"p_ee must be 3 finite numbers, got {p_ee!r}")
     P = C[:, :3].copy()
-    bad = _colliding(scene, p0, P, prm.seg_step)
+    R = rot6d_to_matrix(C[:, 3:9]) if hand is not None else None
+    bad = _colliding(scene, p0, P, prm.seg_step, hand, R)
     n_bad = int(bad.sum())
     if n_bad == 0:
         return LocalFilterResult(C.copy(), False, 0, True)
     if scene.grid is None:
         raise ValueError("scene must be built with build_grid=True for the local filter")
     target = scene.params.clearance + prm.project_extra
-    P[bad] = project_free(scene, P[bad], target, prm.project_iters)
+    if hand is None:
+        P[bad] = project_free(scene, P[bad], target, prm.project_iters)
+    else:
+        Rb = R[bad]
+        P[bad] = _project(
+            lambda Q: hand.distance_gradient(Q, Rb), P[bad], target, prm.project_iters, scene.lo, scene.hi
+        )
     detours = failed = 0
     T = P.shape[0]
     k = 0
@@ -116,13 +205,16 @@ def local_filter(
         n_inner = (j - k + 1) if j + 1 < T else (j - k)
         res = astar_world(scene.grid, a, b, prm.astar, snap_radius=prm.snap_radius)
         if res.ok and n_inner > 0:
-            path = np.vstack([a, res.path, b])
-            P[k : k + n_inner] = _resample(path, n_inner)
-            detours += 1
+            cand = _resample(np.vstack([a, res.path, b]), n_inner)
+            # the grid keeps the parts in their measured pose: with turning parts a detour
+            # stands only where it clears them at the actions' own orientations
+            if hand is None or (hand.distance(cand, R[k : k + n_inner]) >= scene.params.r_ee).all():
+                P[k : k + n_inner] = cand
+                detours += 1
         elif not res.ok:
             failed += 1
         k = j + 1
     out = C.copy()
     out[:, :3] = P
-    still = _colliding(scene, p0, P, prm.seg_step)
+    still = _colliding(scene, p0, P, prm.seg_step, hand, R)
     return LocalFilterResult(out, True, n_bad, not bool(still.any()), detours, failed)

@@ -32,7 +32,7 @@ from common.service import Service, ServiceContext, run_service, service_argpars
 from common.transport import ChunkOrder, Counters, StampOrder
 from services.planner.collision import Scene, SceneParams, WorkCapExceeded
 from services.planner.ego import EgoParams, Limits
-from services.planner.local_filter import local_filter
+from services.planner.local_filter import TurningHand, local_filter
 from services.planner.trigger import GoalTrigger, TriggerParams
 
 log = logging.getLogger("lago.planner")
@@ -70,6 +70,10 @@ class PlannerParams(BaseModel):
     #: segments between them, and the refined path and the arm's shape drift from both. At 2 cm
     #: it reshaped six times as many chunks and success fell (reports/planner.md), hence 0
     policy_filter_arm_margin: float = Field(0.0, ge=0)
+    #: the local filter checks the arm parts that turn with the hand (``ArmPart.rigid``) at each
+    #: action's own orientation instead of the one the scene was measured at (the hand turns
+    #: 15-45 degrees within a scene interval before many contacts; reports/planner.md)
+    policy_filter_turn_hand: bool = False
     #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
     #: must reach the executor, the next cycle's time already left out by the executor), what
     #: planning may use is what inference left less this reserve, and at least ``min_plan_ms``.
@@ -145,6 +149,7 @@ class PlannerService(Service):
         self.trigger = GoalTrigger(algo.trigger, limits=self.limits, ego_params=algo.ego)
         self.scene = self._build_scene(None)
         self.filter_scene = self._build_filter_scene(None)
+        self.filter_hand: TurningHand | None = None
         self.scene_id: int | None = None
         self.episode: int | None = None
         # stale, duplicate and out-of-order messages are dropped before they reach the loop: a
@@ -171,7 +176,10 @@ class PlannerService(Service):
         lo, hi = (
             (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
         )
-        params = dataclasses.replace(
+        return _scene(msg, self._filter_params(lo, hi))
+
+    def _filter_params(self, lo, hi):
+        return dataclasses.replace(
             self.scene_params,
             r_ee=self.p.policy_filter_clearance,
             s_m=0.0,
@@ -179,7 +187,12 @@ class PlannerService(Service):
             lo=tuple(lo),
             hi=tuple(hi),
         )
-        return _scene(msg, params)
+
+    def _build_filter_hand(self, msg: SceneMsg) -> TurningHand | None:
+        if self.p.mode != "goal" or self.p.policy_filter_clearance is None or not self.p.policy_filter_turn_hand:
+            return None
+        params = self._filter_params(msg.workspace_lo, msg.workspace_hi)
+        return TurningHand.build([o.as_dict() for o in msg.obstacles], params, msg.arm, msg.tcp_rot6d)
 
     def set_scene(self, msg: SceneMsg) -> None:
         """Build the scene (and the policy filter's); raises ValueError (WorkCapExceeded for a
@@ -194,6 +207,7 @@ class PlannerService(Service):
         try:
             scene = self._build_scene(msg)
             filter_scene = self._build_filter_scene(msg)
+            hand = self._build_filter_hand(msg)
         except WorkCapExceeded as exc:
             if not msg.arm:
                 raise
@@ -203,7 +217,8 @@ class PlannerService(Service):
             bare = msg.model_copy(update={"arm": []})
             scene = self._build_scene(bare)
             filter_scene = self._build_filter_scene(bare)
-        self.scene, self.filter_scene, self.scene_id = scene, filter_scene, msg.scene_id
+            hand = None
+        self.scene, self.filter_scene, self.filter_hand, self.scene_id = scene, filter_scene, hand, msg.scene_id
 
     def receive_scene(self, msg: SceneMsg) -> bool:
         """:meth:`set_scene`, counting a refusal (``rejected_scenes``, and ``work_cap_<cap>``
@@ -287,7 +302,7 @@ class PlannerService(Service):
                 if res.reanchored_s > 0:
                     self.counters.inc("plan_reanchored")
                 if res.source == "policy" and self.filter_scene is not None and len(self.filter_scene):
-                    filt = local_filter(out[i0:], p_s, self.filter_scene)
+                    filt = local_filter(out[i0:], p_s, self.filter_scene, hand=self.filter_hand)
                     if filt.changed:
                         out = np.concatenate([acts[:i0], filt.chunk])
                         source = "local_filter"

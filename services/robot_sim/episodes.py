@@ -22,6 +22,7 @@ import numpy as np
 
 from common.episode_log import EpisodeLog, episode_paths
 from common.execution import DriverFaultError, Executor, ExecutorConfig
+from common.geometry import matrix_to_rot6d, rot6d_to_matrix
 from common.messages import ArmPart, EpisodeEvent, FaultStatus, Obstacle, Scene
 from services.robot_sim.latch import FaultLatch
 
@@ -50,6 +51,7 @@ class EpisodeRunner:
         # planner rebuilds its collision model on a new id only
         self.scene_id = 0
         self._arm_sent: list[ArmPart] | None = None
+        self._arm_rot_sent: np.ndarray | None = None
         self._arm_warned = False
 
     @property
@@ -98,30 +100,37 @@ class EpisodeRunner:
         """The scene to publish: a new id when ``new`` (a new episode) or when an arm part moved
         more than ``arm_tolerance_m`` relative to the TCP since the id was given."""
         lim = self.config.limits
-        arm = self.arm_parts()
+        arm, rot = self.arm_parts()
         if new or self._arm_sent is None or _arm_moved(self._arm_sent, arm, self.p.arm_tolerance_m):
             self.scene_id += 1
-            self._arm_sent = arm
+            self._arm_sent, self._arm_rot_sent = arm, rot
         return Scene(
             scene_id=self.scene_id,
             obstacles=[Obstacle(**o) for o in self.robot.obstacles()],
             workspace_lo=np.asarray(lim.workspace_lo, float),
             workspace_hi=np.asarray(lim.workspace_hi, float),
             arm=self._arm_sent,
+            tcp_rot6d=self._arm_rot_sent,
         )
 
-    def arm_parts(self) -> list[ArmPart]:
-        """The driver's arm parts; none (the planner keeps its hand sphere clear only) when it
-        has no such call or its answer is refused, said once in the log."""
+    def arm_parts(self) -> tuple[list[ArmPart], np.ndarray | None]:
+        """The driver's arm parts and the hand's orientation (rot6d) they were measured at;
+        none (the planner keeps its hand sphere clear only) when it has no such call or its
+        answer is refused, said once in the log. The orientation is None without parts that
+        turn with the hand."""
         if not self.p.arm_model:
-            return []
+            return [], None
         try:
-            return [ArmPart(**p) for p in getattr(self.robot, "arm_parts", list)()]
+            parts = [ArmPart(**p) for p in getattr(self.robot, "arm_parts", list)()]
+            if not any(p.rigid for p in parts):
+                return parts, None
+            R = rot6d_to_matrix(np.asarray(self.robot.read_state().ee_rot6d, dtype=np.float64))
+            return parts, matrix_to_rot6d(R)  # re-orthonormalized: the message checks it
         except Exception as exc:
             if not self._arm_warned:
                 log.error("arm_parts() refused, the planner keeps the hand clear only: %s", exc)
                 self._arm_warned = True
-            return []
+            return [], None
 
     def episode(self, ctx, ex: Executor, ep: int, pub: Publish) -> dict:
         seed = self.p.seed + ep

@@ -65,3 +65,45 @@ def test_bad_input():
         local_filter(np.zeros((4, 3)), [0.3, 0, 0.3], Scene([]))
     with pytest.raises(ValueError, match="p_ee"):
         local_filter(np.zeros((4, 10)), [0.3, 0], Scene([]))
+
+
+PILLAR = [{"kind": "box", "pos": [0.5, 0.0, 0.15], "quat": [1, 0, 0, 0], "size": [0.03, 0.03, 0.15]}]
+# a palm reaching 6-14 cm from the TCP along +y when it was measured (orientation identity)
+PALM = [{"name": "hand", "a": [0.0, 0.06, 0.0], "b": [0.0, 0.14, 0.0], "radius": 0.02, "rigid": True}]
+IDENTITY = np.array([1.0, 0, 0, 0, 1.0, 0])
+
+
+def _held(pos, rot6d, T=4):
+    c = np.zeros((T, 10))
+    c[:, :3], c[:, 3:9], c[:, 9] = pos, rot6d, 1.0
+    return c
+
+
+@pytest.mark.parametrize("turning", [False, True])
+def test_the_hand_parts_are_checked_at_each_actions_orientation(turning):
+    from types import SimpleNamespace
+
+    from services.planner.collision import SceneParams
+    from services.planner.local_filter import TurningHand
+
+    sp = SceneParams()
+    parts = [SimpleNamespace(**p) for p in PALM]
+    sc = Scene(PILLAR, sp, arm=parts)
+    hand = TurningHand.build(PILLAR, sp, parts, IDENTITY) if turning else None
+    # turned half a turn about z the palm points away from the pillar: only the measured pose hits it
+    away = local_filter(_held([0.5, -0.15, 0.2], [-1.0, 0, 0, 0, -1.0, 0]), np.array([0.5, -0.15, 0.2]), sc, hand=hand)
+    assert away.changed is not turning
+    # turned a quarter turn the palm points into the pillar, which the measured pose clears
+    c = _held([0.65, 0.0, 0.2], [0.0, 1.0, 0, -1.0, 0, 0])
+    into = local_filter(c, np.array([0.65, 0.0, 0.2]), sc, hand=hand)
+    assert into.changed is turning
+    if turning:
+        assert into.collision_free
+        R = np.repeat(np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])[None], 4, axis=0)
+        # the turned palm itself is clear of the pillar (its axis points 6-14 cm along -x)
+        tip = into.chunk[:, :3] + np.einsum("mij,j->mi", R, [0.0, 0.14, 0.0])
+        assert (Scene(PILLAR, sp, build_grid=False).signed_distance(tip) > 0.02).all()
+        assert np.array_equal(into.chunk[:, 3:], c[:, 3:])
+    # without the orientation, or with no part that turns, there is nothing to turn
+    assert TurningHand.build(PILLAR, sp, parts, None) is None
+    assert TurningHand.build(PILLAR, sp, [SimpleNamespace(**{**PALM[0], "rigid": False})], IDENTITY) is None

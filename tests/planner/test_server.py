@@ -112,3 +112,21 @@ def test_goal_push_and_reanchor_come_from_the_service_params():
     svc = PlannerService(StackConfig(), {"mode": "goal", "goal_push_max": 0.12, "reanchor_tol": 0.0})
     assert svc.trigger.ego_params.goal_push_max == 0.12 and svc.trigger.params.reanchor_tol == 0.0
     assert PlannerService(StackConfig(), {"mode": "goal"}).trigger.ego_params.goal_push_max == 0.05
+
+
+def test_the_filter_turns_the_hand_parts_only_when_asked_and_told_the_orientation():
+    palm = ArmPart(name="hand", a=[0.0, 0.06, 0.0], b=[0.0, 0.14, 0.0], radius=0.02, rigid=True)
+    told = WALL.model_copy(update={"scene_id": 2, "arm": [palm], "tcp_rot6d": np.array([1.0, 0, 0, 0, 1, 0])})
+    off = PlannerService(StackConfig(), {"mode": "goal"})
+    off.set_scene(told)
+    assert off.filter_hand is None  # the default: the measured pose
+    on = PlannerService(StackConfig(), {"mode": "goal", "policy_filter_turn_hand": True})
+    on.set_scene(told)
+    assert on.filter_hand is not None and len(on.filter_hand.pads) > 0
+    on.set_scene(told.model_copy(update={"scene_id": 3, "tcp_rot6d": None}))
+    assert on.filter_hand is None
+    # a policy chunk still passes the filter with it and keeps its orientation and gripper
+    on.set_scene(told.model_copy(update={"scene_id": 4}))
+    msg, _ = on.process(through_wall(goal=(0.5, 0.0, 0.15)), None)
+    assert msg.source == "local_filter"
+    np.testing.assert_array_equal(msg.actions[:, 3:], through_wall().actions[:, 3:])

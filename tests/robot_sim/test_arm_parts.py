@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from common.codec import decode, encode
 from common.config import StackConfig
 from common.execution import ExecutorConfig
+from common.geometry import rot6d_to_matrix
 from common.messages import ArmPart, Scene
 from services.robot_sim.episodes import EpisodeRunner
 from services.robot_sim.server import RobotSimParams
@@ -93,6 +94,12 @@ def test_scene_id_changes_per_episode_and_when_the_arm_moves(sim):
     back = decode(encode(big), Scene)
     assert [x.name for x in back.arm] == [x.name for x in big.arm]
     assert all(np.array_equal(x.a, y.a) for x, y in zip(back.arm, big.arm))
+    # the parts after the last joint turn with the hand; the scene says in which orientation
+    assert {x.name for x in big.arm if x.rigid} == {"link7", "hand", "finger_l_body", "finger_r_body"}
+    np.testing.assert_allclose(rot6d_to_matrix(back.tcp_rot6d), rot6d_to_matrix(sim.read_state().ee_rot6d), atol=1e-6)
+    assert off.scene(new=True).tcp_rot6d is None
+    with pytest.raises(ValueError, match="tcp_rot6d"):
+        big.model_validate({**big.model_dump(), "tcp_rot6d": np.array([1.0, 0, 0, 1.0, 0, 0])})
     sim.reset(3)
 
 

@@ -304,6 +304,8 @@ def sample_pair(rng: np.random.Generator, lo, hi, dmin: float, dmax: float, trie
 #: the arm's bodies whose geoms the planner keeps clear of obstacles (beyond its hand sphere):
 #: the forearm onwards; the upper arm stays behind the workspace's near edge
 ARM_PART_BODIES = ("link4", "link5", "link6", "link7", "hand", "finger_l_body", "finger_r_body")
+#: the parts after the last joint: they turn with the hand (the fingers only slide in it)
+HAND_RIGID_BODIES = ("link7", "hand", "finger_l_body", "finger_r_body")
 
 
 def geom_capsule(model, data, g: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -375,8 +377,9 @@ class TaskEpisode:
 
     def arm_parts(self) -> list[dict]:
         """The arm's geoms from the forearm on (:data:`ARM_PART_BODIES`) as capsules
-        ``{"name", "a", "b", "radius"}``, ``a``/``b`` offsets from the TCP in world axes, for
-        the current joint positions (the ``scene`` message's ``arm``)."""
+        ``{"name", "a", "b", "radius", "rigid"}``, ``a``/``b`` offsets from the TCP in world
+        axes, for the current joint positions (the ``scene`` message's ``arm``); ``rigid``: the
+        part turns with the hand (:data:`HAND_RIGID_BODIES`)."""
         if not hasattr(self, "_arm_geoms"):
             bodies = {self.model.body(n).id: n for n in ARM_PART_BODIES}
             self._arm_geoms = [
@@ -388,7 +391,7 @@ class TaskEpisode:
         out = []
         for g, name in self._arm_geoms:
             a, b, r = geom_capsule(self.model, self.data, g)
-            out.append({"name": name, "a": a - tcp, "b": b - tcp, "radius": r})
+            out.append({"name": name, "a": a - tcp, "b": b - tcp, "radius": r, "rigid": name in HAND_RIGID_BODIES})
         return out
 
     @property
