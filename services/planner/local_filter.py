@@ -10,8 +10,9 @@ gripper are left as the policy produced them. The result always has the chunk's 
 
 The scene's arm parts are offsets from the TCP measured in one pose of the arm. Given a
 :class:`TurningHand`, the parts that turn with the hand are checked and projected at each
-action's own orientation instead (the others, and the detours' grid, keep the measured pose;
-a detour stands only where it clears the turned parts, else the projected actions do).
+action's own orientation as well as in the measured pose (the segments and the detours' grid
+keep the measured pose). Checking them at the action's orientation only, or refusing detours
+that the grid could not check so, made contacts more frequent (reports/planner.md).
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ class LocalFilterResult:
 class TurningHand:
     """The arm parts that turn with the hand, to be checked at each action's own orientation.
 
-    ``scene``: the obstacles with the hand sphere and the parts that do not turn; ``spheres``:
+    ``scene``: the obstacles with the hand sphere and every part in its measured pose (the hand
+    turns on its way to an action's orientation, so the measured pose stays checked); ``spheres``:
     centres (K, 3) covering the turning parts, offsets from the TCP in world axes at the
     orientation ``R_s`` they were measured at, and ``pads`` (K,), each sphere's radius (plus the
     arm margin) beyond the hand sphere's, so that one signed distance serves both: an action
@@ -75,10 +77,9 @@ class TurningHand:
         if not turning or tcp_rot6d is None:
             return None
         offs, rads = arm_spheres(turning, params.r_ee, params.max_arm_spheres, margin=params.arm_margin)
-        fixed = [p for p in arm if not getattr(p, "rigid", False)]
         obst = list(obstacles)
         return cls(
-            scene=Scene(obst, params, build_grid=False, arm=fixed),
+            scene=Scene(obst, params, build_grid=False, arm=arm),
             bare=Scene(obst, params, build_grid=False),
             spheres=offs,
             pads=rads + params.arm_margin - params.r_ee,
@@ -87,7 +88,8 @@ class TurningHand:
 
     def distance(self, P: np.ndarray, R: np.ndarray) -> np.ndarray:
         """Signed distance (M,) of TCP positions ``P`` (M, 3) at orientations ``R`` (M, 3, 3),
-        in the hand sphere's terms (the smallest over the hand, the fixed and the turned parts)."""
+        in the hand sphere's terms (the smallest over the hand, the parts as measured and the
+        turned parts)."""
         d = self.scene.signed_distance(P)
         if len(self.bare) == 0 or len(self.pads) == 0:
             return d
@@ -131,8 +133,7 @@ def _colliding(
     scene: Scene, p_ee: np.ndarray, P: np.ndarray, step: float, hand: TurningHand | None = None, R=None
 ) -> np.ndarray:
     """Per action: its sphere or the segment reaching it touches an obstacle (r_ee). With a
-    ``hand``, the turning parts count at each action's orientation ``R``, and the segments
-    keep the hand sphere and the other parts clear."""
+    ``hand``, the turning parts count at each action's orientation ``R`` too."""
     r = scene.params.r_ee
     if len(scene) == 0:
         return np.zeros(P.shape[0], dtype=bool)
@@ -205,12 +206,9 @@ def local_filter(
         n_inner = (j - k + 1) if j + 1 < T else (j - k)
         res = astar_world(scene.grid, a, b, prm.astar, snap_radius=prm.snap_radius)
         if res.ok and n_inner > 0:
-            cand = _resample(np.vstack([a, res.path, b]), n_inner)
-            # the grid keeps the parts in their measured pose: with turning parts a detour
-            # stands only where it clears them at the actions' own orientations
-            if hand is None or (hand.distance(cand, R[k : k + n_inner]) >= scene.params.r_ee).all():
-                P[k : k + n_inner] = cand
-                detours += 1
+            path = np.vstack([a, res.path, b])
+            P[k : k + n_inner] = _resample(path, n_inner)
+            detours += 1
         elif not res.ok:
             failed += 1
         k = j + 1

@@ -70,9 +70,9 @@ class PlannerParams(BaseModel):
     #: segments between them, and the refined path and the arm's shape drift from both. At 2 cm
     #: it reshaped six times as many chunks and success fell (reports/planner.md), hence 0
     policy_filter_arm_margin: float = Field(0.0, ge=0)
-    #: the local filter checks the arm parts that turn with the hand (``ArmPart.rigid``) at each
-    #: action's own orientation instead of the one the scene was measured at (the hand turns
-    #: 15-45 degrees within a scene interval before many contacts; reports/planner.md)
+    #: the local filter also checks the arm parts that turn with the hand (``ArmPart.rigid``) at
+    #: each action's own orientation, not only in the pose the scene was measured in (the hand
+    #: turns 15-45 degrees within a scene interval before many contacts; reports/planner.md)
     policy_filter_turn_hand: bool = False
     #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
     #: must reach the executor, the next cycle's time already left out by the executor), what

@@ -90,12 +90,13 @@ def test_the_hand_parts_are_checked_at_each_actions_orientation(turning):
     parts = [SimpleNamespace(**p) for p in PALM]
     sc = Scene(PILLAR, sp, arm=parts)
     hand = TurningHand.build(PILLAR, sp, parts, IDENTITY) if turning else None
-    # turned half a turn about z the palm points away from the pillar: only the measured pose hits it
+    # turned half a turn about z the palm points away from the pillar: the measured pose, which
+    # the hand passes on its way, still hits it, and stays checked
     away = local_filter(_held([0.5, -0.15, 0.2], [-1.0, 0, 0, 0, -1.0, 0]), np.array([0.5, -0.15, 0.2]), sc, hand=hand)
-    assert away.changed is not turning
+    assert away.changed
     # turned a quarter turn the palm points into the pillar, which the measured pose clears
     c = _held([0.65, 0.0, 0.2], [0.0, 1.0, 0, -1.0, 0, 0])
-    into = local_filter(c, np.array([0.65, 0.0, 0.2]), sc, hand=hand)
+    into = local_filter(c, np.array([0.75, 0.0, 0.2]), sc, hand=hand)  # from a free start
     assert into.changed is turning
     if turning:
         assert into.collision_free
