@@ -72,8 +72,9 @@ class PlannerParams(BaseModel):
     policy_filter_arm_margin: float = Field(0.0, ge=0)
     #: the local filter also checks the arm parts that turn with the hand (``ArmPart.rigid``) at
     #: each action's own orientation, not only in the pose the scene was measured in (the hand
-    #: turns 15-45 degrees within a scene interval before many contacts; reports/planner.md)
-    policy_filter_turn_hand: bool = False
+    #: turns 15-45 degrees within a scene interval before many contacts): contact onsets 16 -> 13
+    #: and 10 -> 2 on two 50-episode seed sets, success unchanged (reports/planner.md)
+    policy_filter_turn_hand: bool = True
     #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
     #: must reach the executor, the next cycle's time already left out by the executor), what
     #: planning may use is what inference left less this reserve, and at least ``min_plan_ms``.

@@ -117,10 +117,10 @@ def test_goal_push_and_reanchor_come_from_the_service_params():
 def test_the_filter_turns_the_hand_parts_only_when_asked_and_told_the_orientation():
     palm = ArmPart(name="hand", a=[0.0, 0.06, 0.0], b=[0.0, 0.14, 0.0], radius=0.02, rigid=True)
     told = WALL.model_copy(update={"scene_id": 2, "arm": [palm], "tcp_rot6d": np.array([1.0, 0, 0, 0, 1, 0])})
-    off = PlannerService(StackConfig(), {"mode": "goal"})
+    off = PlannerService(StackConfig(), {"mode": "goal", "policy_filter_turn_hand": False})
     off.set_scene(told)
-    assert off.filter_hand is None  # the default: the measured pose
-    on = PlannerService(StackConfig(), {"mode": "goal", "policy_filter_turn_hand": True})
+    assert off.filter_hand is None  # the measured pose only
+    on = PlannerService(StackConfig(), {"mode": "goal"})  # the default
     on.set_scene(told)
     assert on.filter_hand is not None and len(on.filter_hand.pads) > 0
     on.set_scene(told.model_copy(update={"scene_id": 3, "tcp_rot6d": None}))
