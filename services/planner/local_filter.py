@@ -23,7 +23,7 @@ import numpy as np
 
 from common.geometry import rot6d_to_matrix
 from services.planner.astar import SNAP_RADIUS, AStarParams, astar_world
-from services.planner.collision import Scene, SceneParams, arm_spheres
+from services.planner.collision import Scene, arm_spheres
 
 __all__ = ["LocalFilterParams", "LocalFilterResult", "TurningHand", "local_filter", "project_free"]
 
@@ -53,44 +53,41 @@ class LocalFilterResult:
 class TurningHand:
     """The arm parts that turn with the hand, to be checked at each action's own orientation.
 
-    ``scene``: the obstacles with the hand sphere and every part in its measured pose (the hand
-    turns on its way to an action's orientation, so the measured pose stays checked); ``spheres``:
+    Used with the filter's scene, which keeps every part in its measured pose (the hand turns on
+    its way to an action's orientation, so the measured pose stays checked). ``spheres``:
     centres (K, 3) covering the turning parts, offsets from the TCP in world axes at the
     orientation ``R_s`` they were measured at, and ``pads`` (K,), each sphere's radius (plus the
     arm margin) beyond the hand sphere's, so that one signed distance serves both: an action
     collides below ``r_ee`` and is clear at ``r_ee + s_m``.
     """
 
-    scene: Scene
-    bare: Scene  # the obstacles alone, for the turned spheres
+    bare: Scene  # the scene's obstacles alone, for the turned spheres
     spheres: np.ndarray
     pads: np.ndarray
     R_s: np.ndarray
 
     @classmethod
-    def build(cls, obstacles, params: SceneParams, arm, tcp_rot6d) -> "TurningHand | None":
-        """From a scene's obstacles, the filter's params, its arm parts and ``tcp_rot6d``; None
-        where no part turns with the hand or the orientation is not given. Raises
-        :class:`WorkCapExceeded` beyond the scene's caps."""
-        arm = list(arm or [])
-        turning = [p for p in arm if getattr(p, "rigid", False)]
+    def build(cls, scene: Scene, arm, tcp_rot6d) -> "TurningHand | None":
+        """For the filter's ``scene`` (built with ``arm``) and ``tcp_rot6d``; None where no part
+        turns with the hand or the orientation is not given. Raises :class:`WorkCapExceeded`
+        beyond the scene's caps."""
+        turning = [p for p in arm or [] if getattr(p, "rigid", False)]
         if not turning or tcp_rot6d is None:
             return None
-        offs, rads = arm_spheres(turning, params.r_ee, params.max_arm_spheres, margin=params.arm_margin)
-        obst = list(obstacles)
+        prm = scene.params
+        offs, rads = arm_spheres(turning, prm.r_ee, prm.max_arm_spheres, margin=prm.arm_margin)
         return cls(
-            scene=Scene(obst, params, build_grid=False, arm=arm),
-            bare=Scene(obst, params, build_grid=False),
+            bare=Scene(scene.obstacles, prm, build_grid=False),
             spheres=offs,
-            pads=rads + params.arm_margin - params.r_ee,
+            pads=rads + prm.arm_margin - prm.r_ee,
             R_s=rot6d_to_matrix(np.asarray(tcp_rot6d, dtype=np.float64)),
         )
 
-    def distance(self, P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    def distance(self, scene: Scene, P: np.ndarray, R: np.ndarray) -> np.ndarray:
         """Signed distance (M,) of TCP positions ``P`` (M, 3) at orientations ``R`` (M, 3, 3),
-        in the hand sphere's terms (the smallest over the hand, the parts as measured and the
-        turned parts)."""
-        d = self.scene.signed_distance(P)
+        in the hand sphere's terms: the smallest of ``scene``'s (the hand and the parts as
+        measured) and the turned parts'."""
+        d = scene.signed_distance(P)
         if len(self.bare) == 0 or len(self.pads) == 0:
             return d
         turn = R @ self.R_s.T  # (M, 3, 3): from the measured orientation to each action's
@@ -98,11 +95,13 @@ class TurningHand:
         dt = self.bare.signed_distance(pts.reshape(-1, 3)).reshape(len(P), -1) - self.pads[None]
         return np.minimum(d, dt.min(axis=1))
 
-    def distance_gradient(self, P: np.ndarray, R: np.ndarray, eps: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    def distance_gradient(
+        self, scene: Scene, P: np.ndarray, R: np.ndarray, eps: float = 1e-5
+    ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`distance` and its unit gradient in the position (central differences)."""
         m = len(P)
         probe = (P[:, None, :] + eps * _PROBES[None]).reshape(-1, 3)
-        dd = self.distance(np.concatenate([P, probe]), np.concatenate([R, np.repeat(R, 6, axis=0)]))
+        dd = self.distance(scene, np.concatenate([P, probe]), np.concatenate([R, np.repeat(R, 6, axis=0)]))
         d0, dp = dd[:m], dd[m:].reshape(m, 6)
         g = (dp[:, :3] - dp[:, 3:]) / (2 * eps)
         g = np.where(np.isfinite(g), g, 0.0)
@@ -137,11 +136,9 @@ def _colliding(
     r = scene.params.r_ee
     if len(scene) == 0:
         return np.zeros(P.shape[0], dtype=bool)
-    if hand is not None:
-        seg = hand.scene.polyline_clearance(np.vstack([p_ee, P]), step)
-        return (hand.distance(P, R) < r) | (seg < r)
     seg = scene.polyline_clearance(np.vstack([p_ee, P]), step)  # segment k ends at action k
-    return (scene.signed_distance(P) < r) | (seg < r)
+    d = scene.signed_distance(P) if hand is None else hand.distance(scene, P, R)
+    return (d < r) | (seg < r)
 
 
 def _resample(path: np.ndarray, n: int) -> np.ndarray:
@@ -189,7 +186,7 @@ def local_filter(
     else:
         Rb = R[bad]
         P[bad] = _project(
-            lambda Q: hand.distance_gradient(Q, Rb), P[bad], target, prm.project_iters, scene.lo, scene.hi
+            lambda Q: hand.distance_gradient(scene, Q, Rb), P[bad], target, prm.project_iters, scene.lo, scene.hi
         )
     detours = failed = 0
     T = P.shape[0]

@@ -177,10 +177,7 @@ class PlannerService(Service):
         lo, hi = (
             (msg.workspace_lo, msg.workspace_hi) if msg is not None else (self.scene_params.lo, self.scene_params.hi)
         )
-        return _scene(msg, self._filter_params(lo, hi))
-
-    def _filter_params(self, lo, hi):
-        return dataclasses.replace(
+        params = dataclasses.replace(
             self.scene_params,
             r_ee=self.p.policy_filter_clearance,
             s_m=0.0,
@@ -188,12 +185,12 @@ class PlannerService(Service):
             lo=tuple(lo),
             hi=tuple(hi),
         )
+        return _scene(msg, params)
 
-    def _build_filter_hand(self, msg: SceneMsg) -> TurningHand | None:
-        if self.p.mode != "goal" or self.p.policy_filter_clearance is None or not self.p.policy_filter_turn_hand:
+    def _build_filter_hand(self, filter_scene: Scene | None, msg: SceneMsg) -> TurningHand | None:
+        if filter_scene is None or not self.p.policy_filter_turn_hand:
             return None
-        params = self._filter_params(msg.workspace_lo, msg.workspace_hi)
-        return TurningHand.build([o.as_dict() for o in msg.obstacles], params, msg.arm, msg.tcp_rot6d)
+        return TurningHand.build(filter_scene, msg.arm, msg.tcp_rot6d)
 
     def set_scene(self, msg: SceneMsg) -> None:
         """Build the scene (and the policy filter's); raises ValueError (WorkCapExceeded for a
@@ -208,7 +205,7 @@ class PlannerService(Service):
         try:
             scene = self._build_scene(msg)
             filter_scene = self._build_filter_scene(msg)
-            hand = self._build_filter_hand(msg)
+            hand = self._build_filter_hand(filter_scene, msg)
         except WorkCapExceeded as exc:
             if not msg.arm:
                 raise

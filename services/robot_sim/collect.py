@@ -106,19 +106,15 @@ def collect(
         raise ValueError(f"clean_frac must be in [0, 1], got {clean_frac}")
     if not 0.0 <= insert_miss <= 1.0:
         raise ValueError(f"insert_miss must be in [0, 1], got {insert_miss}")
-    unknown = [c for c in cameras if c not in CAMERAS]
-    if unknown or (images and not cameras):
-        raise ValueError(f"cameras: unknown {unknown} (known: {CAMERAS})" if unknown else "cameras: none given")
-    if images and not 8 <= image_size <= 256:
-        raise ValueError(f"image_size must be in [8, 256] px, got {image_size}")
     expert_cfg = ExpertConfig(insert_miss_prob=float(insert_miss))
     out = Path(out)
+    if out.exists() and not force:
+        raise FileExistsError(f"output {out} already exists (use --force to overwrite)")
+    # the simulator checks the cameras and the image size: before --force removes anything
+    sim = SimRobot(task, seed=seed, obstacles=obstacles, images=images, cameras=cameras, image_size=image_size)
     if out.exists():
-        if not force:
-            raise FileExistsError(f"output {out} already exists (use --force to overwrite)")
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     max_attempts = max_attempts or 3 * episodes + 10
-    sim = SimRobot(task, seed=seed, obstacles=obstacles, images=images, cameras=cameras, image_size=image_size)
     root = zarr.open_group(str(out), mode="w")
     D = sim.obs_dim
     arrs = {

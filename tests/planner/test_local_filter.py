@@ -89,7 +89,7 @@ def test_the_hand_parts_are_checked_at_each_actions_orientation(turning):
     sp = SceneParams()
     parts = [SimpleNamespace(**p) for p in PALM]
     sc = Scene(PILLAR, sp, arm=parts)
-    hand = TurningHand.build(PILLAR, sp, parts, IDENTITY) if turning else None
+    hand = TurningHand.build(sc, parts, IDENTITY) if turning else None
     # turned half a turn about z the palm points away from the pillar: the measured pose, which
     # the hand passes on its way, still hits it, and stays checked
     away = local_filter(_held([0.5, -0.15, 0.2], [-1.0, 0, 0, 0, -1.0, 0]), np.array([0.5, -0.15, 0.2]), sc, hand=hand)
@@ -106,5 +106,5 @@ def test_the_hand_parts_are_checked_at_each_actions_orientation(turning):
         assert (Scene(PILLAR, sp, build_grid=False).signed_distance(tip) > 0.02).all()
         assert np.array_equal(into.chunk[:, 3:], c[:, 3:])
     # without the orientation, or with no part that turns, there is nothing to turn
-    assert TurningHand.build(PILLAR, sp, parts, None) is None
-    assert TurningHand.build(PILLAR, sp, [SimpleNamespace(**{**PALM[0], "rigid": False})], IDENTITY) is None
+    assert TurningHand.build(sc, parts, None) is None
+    assert TurningHand.build(sc, [SimpleNamespace(**{**PALM[0], "rigid": False})], IDENTITY) is None
