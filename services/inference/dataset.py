@@ -13,7 +13,10 @@ Window for current observation step t of an episode of length L (local indices):
 - A^c source: demonstration actions at steps t .. t+delta_max+T_f-1 with a per-step flag
   ``inside`` (step <= L-1); the variant's sampler picks the delay and slices it (variants.py),
   and a slice that leaves the episode is flagged invalid (treated as absent);
-- goal label: ``data/goal[t]``.
+- goal label: ``data/goal[t]``;
+- auxiliary state (``aux_state``): the task positions of the full observation at the T_o
+  observation steps, kept when ``proprio`` removes them from the input. An image policy
+  learns to predict them from its per-step features, a training-only loss (variants.py).
 
 Normalization: per-dimension min-max to [-1, 1] (DP's "limits" mode) for obs, action and goal,
 fitted on the training episodes. A dimension whose range is below 1e-4 is only recentred
@@ -54,6 +57,7 @@ __all__ = [
     "ACTION_FRAMES",
     "to_action_frame",
     "from_action_frame",
+    "aux_state_dims",
 ]
 
 RANGE_EPS = 1e-4
@@ -107,6 +111,18 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     if mode == "pairwise":
         extra += [pos[b] - pos[a] for a in range(len(pos)) for b in range(a + 1, len(pos))]
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
+
+
+def aux_state_dims(obs_keys) -> list[int]:
+    """Indices of the task positions (objects, targets) in the observation the robot sends:
+    the state an image policy's auxiliary head learns to read from its images (training only)."""
+    dims, i = [], 0
+    for name, n in obs_keys:
+        n = int(n)
+        if _task_position(str(name), n):
+            dims += list(range(i, i + n))
+        i += n
+    return dims
 
 
 def _check_frame(frame: str) -> None:
@@ -255,6 +271,7 @@ class ReplayDataset:
         episodes: Sequence[int] | None = None,
         obs_features: str = "absolute",
         action_frame: str = "world",
+        aux_state: bool = False,
     ):
         import zarr
 
@@ -286,6 +303,12 @@ class ReplayDataset:
                 f"action_frame: 'ee' needs observations that begin with ee_pos, {path} begins with {keys0}"
             )
         self.obs = np.asarray(data["obs"][:], dtype=np.float32)
+        self.aux = None
+        if aux_state:
+            dims = aux_state_dims(self.attrs.get("obs_keys", []))
+            if not dims:
+                raise ValueError(f"aux_state: dataset {path} lists no task positions in its obs_keys")
+            self.aux = self.obs[:, dims].copy()
         self.obs_features = obs_features
         if obs_features != "absolute":
             if "obs_keys" not in self.attrs:
@@ -366,12 +389,20 @@ class ReplayDataset:
             k = np.arange(max(self.horizon, self.delta_max + self.n_future_steps))
             win = self.action[np.minimum(rows[:, None] + k[None], last[:, None])]
             action = to_action_frame(win, self.obs[rows, 0:3], self.action_frame).reshape(-1, self.action.shape[1])
-        return Normalizer.fit({"obs": self.obs[rows], "action": action, "goal": self.goal[rows]}, identity)
+        arrays = {"obs": self.obs[rows], "action": action, "goal": self.goal[rows]}
+        if self.aux is not None:
+            arrays["aux"] = self.aux[rows]
+        return Normalizer.fit(arrays, identity)
+
+    @property
+    def aux_dim(self) -> int:
+        return 0 if self.aux is None else int(self.aux.shape[1])
 
     def get_batch(self, idx: np.ndarray, normalizer: Normalizer | None = None) -> dict[str, np.ndarray]:
         """Windows for dataset indices ``idx`` (B,). Keys: obs (B,T_o,D_o), action (B,T_p,D_a),
         ac_src (B,delta_max+T_f,D_a), ac_src_inside (B,delta_max+T_f) bool, goal (B,3),
-        t (B,) global step, img_<cam> (B,T_o,H,W,3) u8. Normalized if a normalizer is given."""
+        t (B,) global step, img_<cam> (B,T_o,H,W,3) u8, aux (B,T_o,A) with ``aux_state``.
+        Normalized if a normalizer is given."""
         idx = np.asarray(idx, dtype=np.int64)
         t = self.idx_t[idx][:, None]
         s = self.idx_start[idx][:, None]
@@ -393,8 +424,12 @@ class ReplayDataset:
             out["ac_src"] = to_action_frame(out["ac_src"], ee, self.action_frame)
         for c, arr in self.images.items():
             out[f"img_{c}"] = arr[obs_steps]
+        if self.aux is not None:
+            out["aux"] = self.aux[obs_steps]
         if normalizer is not None:
             out["obs"] = normalizer.normalize("obs", out["obs"])
+            if "aux" in out:
+                out["aux"] = normalizer.normalize("aux", out["aux"])
             out["action"] = normalizer.normalize("action", out["action"])
             out["ac_src"] = normalizer.normalize("action", out["ac_src"])
             out["goal"] = normalizer.normalize("goal", out["goal"])

@@ -79,6 +79,9 @@ class ModelConfig:
     # Action positions in world coordinates, or relative to the newest observation's hand ("ee":
     # services.inference.dataset.to_action_frame); a checkpoint without the key is "world".
     action_frame: str = "world"
+    # Auxiliary head (training only): a linear map from each step's features to the task
+    # positions the observation no longer holds (ReplayDataset's aux_state). 0 = none.
+    aux_dim: int = 0
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANT_NAMES:
@@ -97,6 +100,8 @@ class ModelConfig:
             raise ValueError(f"obs_features {self.obs_features!r} needs obs_keys")
         if len(self.down_dims) < 1:
             raise ValueError("down_dims must not be empty")
+        if self.aux_dim < 0:
+            raise ValueError(f"aux_dim must be >= 0, got {self.aux_dim}")
         if self.horizon % (2 ** (len(self.down_dims) - 1)) != 0:
             raise ValueError(f"horizon {self.horizon} must be divisible by 2**(len(down_dims)-1)")
         for d in self.down_dims:
@@ -466,6 +471,8 @@ class PolicyNet(nn.Module):
             }
         )
         per_step = self.lowdim.out_dim + cfg.image_feature_dim * len(cfg.cameras)
+        # reads c_k, so its loss shapes the encoders; the policy's sampling never calls it
+        self.aux_head = nn.Linear(per_step, cfg.aux_dim) if cfg.aux_dim > 0 else None
         ac_flat = cfg.n_future_steps * cfg.action_dim + 1
         if cfg.variant == "sail":
             per_step += ac_flat

@@ -95,6 +95,11 @@ class TrainConfig:
     action_frame: str = "world"
     # Train on the first N demonstrations only (None: all); the overfit diagnostic uses it.
     train_episodes: int | None = None
+    # Image policies: an auxiliary head learns the task positions (which the input lacks) from
+    # each step's features, weight lambda_aux (variants.py). Training only; the policy still
+    # reads images and the robot's own state.
+    aux_state: bool = False
+    lambda_aux: float = TrainSpec.lambda_aux
 
     def __post_init__(self) -> None:
         get_variant(self.variant)
@@ -113,6 +118,8 @@ class TrainConfig:
             raise ValueError(f"obs_features: expected one of {OBS_FEATURES}, got {self.obs_features!r}")
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, got {self.action_frame!r}")
+        if self.aux_state and not self.cameras:
+            raise ValueError("aux_state: the auxiliary head trains image encoders; it needs --cameras")
         if self.obs_features == "proprio" and not self.cameras:
             raise ValueError(
                 "obs_features 'proprio' needs cameras (--cameras ext0,wrist): without object poses "
@@ -246,7 +253,12 @@ def _prune(out: Path, keep: int) -> None:
 
 
 def build_model_config(
-    cfg: TrainConfig, obs_dim: int, action_dim: int, image_hw: tuple[int, int] | None = None, obs_keys=()
+    cfg: TrainConfig,
+    obs_dim: int,
+    action_dim: int,
+    image_hw: tuple[int, int] | None = None,
+    obs_keys=(),
+    aux_dim: int = 0,
 ) -> ModelConfig:
     image = {}
     if image_hw is not None:
@@ -270,6 +282,7 @@ def build_model_config(
         step_embed_dim=cfg.step_embed_dim,
         goal_hidden=cfg.goal_hidden,
         cond_embed_dim=cfg.cond_embed_dim,
+        aux_dim=aux_dim,
     )
 
 
@@ -290,6 +303,7 @@ def train(config: TrainConfig) -> Path:
         episodes=None if cfg.train_episodes is None else range(cfg.train_episodes),
         obs_features=cfg.obs_features,
         action_frame=cfg.action_frame,
+        aux_state=cfg.aux_state,
     )
     task_attr = ds.attrs.get("task")
     if task_attr is not None and str(task_attr) != cfg.task:
@@ -305,6 +319,8 @@ def train(config: TrainConfig) -> Path:
             raise ValueError(
                 f"action_frame: checkpoint in {out} was trained with {model_cfg.action_frame!r}, not {cfg.action_frame!r}"
             )
+        if (model_cfg.aux_dim > 0) != cfg.aux_state:
+            raise ValueError(f"aux_state: checkpoint in {out} was trained with aux_state={model_cfg.aux_dim > 0}")
         normalizer = Normalizer.load(resume_from / "normalizer.json")
     else:
         hw = None
@@ -313,7 +329,7 @@ def train(config: TrainConfig) -> Path:
             if len(shapes) != 1:
                 raise ValueError(f"cameras: image sizes differ between cameras: {sorted(shapes)}")
             hw = shapes.pop()
-        model_cfg = build_model_config(cfg, ds.obs_dim, ds.action_dim, hw, ds.attrs.get("obs_keys", ()))
+        model_cfg = build_model_config(cfg, ds.obs_dim, ds.action_dim, hw, ds.attrs.get("obs_keys", ()), ds.aux_dim)
         normalizer = ds.fit_normalizer(cfg.norm)
     net = PolicyNet(model_cfg).to(device)
     ema = EMA(net, cfg.ema_power, cfg.ema_max)
@@ -331,7 +347,7 @@ def train(config: TrainConfig) -> Path:
             gen.set_state(ts["rng.generator"])
         step = int(scal["step"])
     schedule = DDPMSchedule(cfg.num_train_timesteps)
-    spec = TrainSpec(cfg.p_drop, cfg.lambda_goal, cfg.delta_max)
+    spec = TrainSpec(cfg.p_drop, cfg.lambda_goal, cfg.delta_max, cfg.lambda_aux)
     warmup = min(cfg.warmup, max(1, cfg.steps // 10))
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "log.jsonl"
@@ -361,7 +377,8 @@ def train(config: TrainConfig) -> Path:
         if bar is not None:
             bar.update(1)
             if step % 10 == 0 or step == cfg.steps:
-                bar.set_postfix(loss=f"{running:.4f}", goal=f"{info['l_goal']:.4f}")
+                extra = {"aux": f"{info['l_aux']:.4f}"} if "l_aux" in info else {}
+                bar.set_postfix(loss=f"{running:.4f}", goal=f"{info['l_goal']:.4f}", **extra)
         if step % cfg.log_every == 0 or step == end:
             with log_path.open("a") as f:
                 f.write(json.dumps({"step": step, **info, "lr": opt.param_groups[0]["lr"]}) + "\n")
@@ -445,6 +462,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--train-episodes", type=int, default=None, help="train on the first N demonstrations only (default: all)"
     )
+    p.add_argument(
+        "--aux-state",
+        action="store_true",
+        help="image policies: train an auxiliary head to predict the object and target positions from each "
+        "step's image and robot-state features (the simulator records them; the policy does not read them)",
+    )
+    p.add_argument(
+        "--lambda-aux", type=float, default=TrainConfig.lambda_aux, help="auxiliary-loss weight (default %(default)s)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object with the result on stdout")
     a = p.parse_args(argv)
@@ -474,6 +500,8 @@ def main(argv: list[str] | None = None) -> int:
             train_episodes=a.train_episodes,
             obs_features=a.obs_features,
             action_frame=a.action_frame,
+            aux_state=a.aux_state,
+            lambda_aux=a.lambda_aux,
         )
         path = train(cfg)
     except ValueError as e:

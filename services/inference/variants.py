@@ -25,6 +25,10 @@ Choices (the paper states neither value):
 - ``lambda_goal = 0.1``: goals are normalized to [-1, 1] like the actions, so L_goal has the same
   scale as the epsilon MSE at the start of training; 0.1 keeps goal regression a secondary
   objective on the shared trunk so it does not slow the denoiser (the main task) down.
+- ``lambda_aux = 1.0`` (only for a network with an auxiliary head, ``aux_dim > 0``): the head
+  predicts the normalized task positions from each observation step's features, an MSE on the
+  same [-1, 1] scale as the epsilon loss. An image policy's encoders otherwise learn where the
+  objects are from the denoising loss alone, a weak, indirect signal (reports/training.md).
 - ``P_delta`` = uniform on {0, ..., delta_max}, delta_max = 4: the paper's shift study covers
   0-4 steps, and with T_a = 8, T_f = 4 larger delays leave little of the previous chunk.
 """
@@ -71,6 +75,7 @@ class TrainSpec:
     p_drop: float = 0.2
     lambda_goal: float = 0.1
     delta_max: int = 4
+    lambda_aux: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.p_drop <= 1.0:
@@ -79,6 +84,8 @@ class TrainSpec:
             raise ValueError(f"lambda_goal must be >= 0, got {self.lambda_goal}")
         if self.delta_max < 0:
             raise ValueError(f"delta_max must be >= 0, got {self.delta_max}")
+        if self.lambda_aux < 0:
+            raise ValueError(f"lambda_aux must be >= 0, got {self.lambda_aux}")
 
 
 def make_condition(
@@ -120,7 +127,8 @@ def compute_loss(
     spec: TrainSpec,
     generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L = L_DP + lambda_goal * L_goal for one batch of normalized tensors (Algorithm 1)."""
+    """L = L_DP + lambda_goal * L_goal (Algorithm 1), plus lambda_aux * L_aux for a network with
+    an auxiliary head, for one batch of normalized tensors."""
     variant = get_variant(net.cfg.variant)
     x0 = batch["action"]
     B = x0.shape[0]
@@ -140,4 +148,11 @@ def compute_loss(
     l_dp = F.mse_loss(eps_pred, eps)
     l_goal = F.mse_loss(goal_pred, batch["goal"])
     loss = l_dp + spec.lambda_goal * l_goal
-    return loss, {"loss": float(loss.detach()), "l_dp": float(l_dp.detach()), "l_goal": float(l_goal.detach())}
+    info = {"l_dp": float(l_dp.detach()), "l_goal": float(l_goal.detach())}
+    if net.aux_head is not None:
+        if "aux" not in batch:
+            raise ValueError("batch: the network has an auxiliary head but the batch has no 'aux' target")
+        l_aux = F.mse_loss(net.aux_head(feat), batch["aux"])
+        loss = loss + spec.lambda_aux * l_aux
+        info["l_aux"] = float(l_aux.detach())
+    return loss, {"loss": float(loss.detach()), **info}

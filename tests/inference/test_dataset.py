@@ -241,3 +241,21 @@ def test_ee_action_frame_takes_positions_relative_to_the_newest_hand(ds_path, ra
     assert np.all(np.abs(b["action"][..., :3]).reshape(-1, 3).max(0) >= 0.99)
     with pytest.raises(ValueError, match="action_frame"):
         ReplayDataset(ds_path, 2, 16, 8, 4, 4, action_frame="tool")
+
+
+def test_aux_state_keeps_the_task_positions_proprio_removes(ds_path, raw):
+    from services.inference.dataset import aux_state_dims
+
+    keys = ReplayDataset(ds_path).attrs["obs_keys"]
+    dims = aux_state_dims(keys)
+    assert dims and not set(dims) & set(range(10))  # task positions, never the robot's own state
+    ds = ReplayDataset(ds_path, obs_features="proprio", aux_state=True)
+    assert ds.obs_dim == 10 and ds.aux_dim == len(dims)
+    norm = ds.fit_normalizer("rot_identity")
+    b = ds.get_batch(np.arange(len(ds))[:5])
+    t = b["t"]
+    np.testing.assert_array_equal(b["aux"][:, -1], raw["obs"][t][:, dims])  # the newest observation step
+    bn = ds.get_batch(np.arange(len(ds))[:5], norm)
+    assert bn["aux"].shape == (5, ds.n_obs_steps, len(dims))
+    assert np.abs(bn["aux"]).max() <= 1.0 + 1e-5  # min-max scaled on the training episodes
+    assert "aux" not in ReplayDataset(ds_path, obs_features="proprio").get_batch(np.arange(2))

@@ -324,3 +324,43 @@ def test_ee_action_frame_checkpoint_answers_in_world_coordinates(data, tmp_path)
     np.testing.assert_allclose(goal, goal_b, atol=1e-6)
     with pytest.raises(ValueError, match="action_frame"):
         train(_cfg(data, tmp_path / "ee", action_frame="world", resume=True))
+
+
+def test_aux_state_head_trains_the_encoder_and_leaves_sampling_alone(tmp_path):
+    from services.inference.diffusion import DDPMSchedule
+    from services.inference.variants import TrainSpec, compute_loss
+
+    data = write_synthetic_dataset(
+        tmp_path / "img.zarr", n_episodes=1, length=20, cameras=("ext0",), image_size=32, seed=5
+    )
+    with pytest.raises(ValueError, match="needs --cameras"):
+        _cfg(data, tmp_path / "x", aux_state=True)
+    kw = dict(steps=2, batch=2, ckpt_every=2, cameras=("ext0",), image_widths=(8, 8), obs_features="proprio")
+    ck = train(_cfg(data, tmp_path / "r", aux_state=True, **kw))
+    log = [json.loads(x) for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["l_aux"]) for r in log)
+    p = Policy.load(ck, device="cpu")
+    assert p.cfg.aux_dim > 0 and p.obs_dim == 10  # the input is still the robot's own state
+    imgs = {"ext0": np.random.default_rng(1).integers(0, 255, size=(2, 32, 32, 3), dtype=np.uint8)}
+    a, _ = p.predict(np.zeros((2, 10), np.float32), None, images=imgs, seed=0)
+    assert np.isfinite(a).all()
+    # the auxiliary loss reaches the image encoder, and a zero weight removes it from the loss
+    from services.inference.dataset import ReplayDataset
+
+    ds = ReplayDataset(data, cameras=("ext0",), obs_features="proprio", aux_state=True)
+    norm = ds.fit_normalizer("rot_identity")
+    batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in ds.get_batch(np.arange(4), norm).items()}
+    net = p.net.train()
+    for lam in (1.0, 0.0):
+        net.zero_grad()
+        g = torch.Generator().manual_seed(0)
+        loss, info = compute_loss(net, DDPMSchedule(), batch, TrainSpec(lambda_aux=lam), g)
+        aux = net.aux_head(net.obs_features(batch["obs"], {"ext0": batch["img_ext0"]}))
+        aux_loss = torch.nn.functional.mse_loss(aux, batch["aux"])
+        aux_loss.backward()
+        assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in net.cams["ext0"].parameters())
+        expect = info["l_dp"] + 0.1 * info["l_goal"] + lam * info["l_aux"]
+        assert info["loss"] == pytest.approx(expect, rel=1e-5)
+    # resuming with another aux setting is refused
+    with pytest.raises(ValueError, match="aux_state"):
+        train(_cfg(data, tmp_path / "r", resume=True, **{**kw, "steps": 4}))
