@@ -13,6 +13,11 @@ The scene's arm parts are offsets from the TCP measured in one pose of the arm. 
 action's own orientation as well as in the measured pose (the segments and the detours' grid
 keep the measured pose). Checking them at the action's orientation only, or refusing detours
 that the grid could not check so, made contacts more frequent (reports/planner.md).
+
+A :class:`StallGuard` ends a stall: where the filter has reshaped the policy's chunks for
+several cycles in a row while the goal is blocked, the policy is pushing toward a point it
+cannot reach, and each reshaped chunk runs along the obstacle's edge; the guard then holds the
+hand (:func:`hold_chunk`) until the policy sends a chunk that needs no such reshaping.
 """
 
 from __future__ import annotations
@@ -25,7 +30,15 @@ from common.geometry import rot6d_to_matrix
 from services.planner.astar import SNAP_RADIUS, AStarParams, astar_world
 from services.planner.collision import Scene, arm_spheres
 
-__all__ = ["LocalFilterParams", "LocalFilterResult", "TurningHand", "local_filter", "project_free"]
+__all__ = [
+    "LocalFilterParams",
+    "LocalFilterResult",
+    "StallGuard",
+    "TurningHand",
+    "hold_chunk",
+    "local_filter",
+    "project_free",
+]
 
 _PROBES = np.concatenate([np.eye(3), -np.eye(3)])
 
@@ -107,6 +120,32 @@ class TurningHand:
         g = np.where(np.isfinite(g), g, 0.0)
         n = np.linalg.norm(g, axis=1)
         return d0, np.where(n[:, None] > 1e-9, g / np.maximum(n, 1e-12)[:, None], 0.0)
+
+
+@dataclass
+class StallGuard:
+    """Counts consecutive stalled cycles (a filter-reshaped chunk against a blocked goal) and
+    says when to hold: from the ``chunks + 1``-th in a row (``chunks`` = 0: never). Any other
+    cycle, and a new episode (:meth:`reset`), end the run."""
+
+    chunks: int
+    run: int = 0
+
+    def step(self, stalled: bool) -> bool:
+        self.run = self.run + 1 if stalled else 0
+        return self.chunks > 0 and self.run > self.chunks
+
+    def reset(self) -> None:
+        self.run = 0
+
+
+def hold_chunk(chunk: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The chunk (T, 10) held at position ``p`` (3,), with its first action's orientation and
+    gripper throughout: a stop where the hand is, turning and gripping nothing."""
+    C = np.asarray(chunk, dtype=np.float64)
+    out = np.repeat(C[:1], C.shape[0], axis=0)
+    out[:, :3] = np.asarray(p, dtype=np.float64).reshape(3)
+    return out
 
 
 def _project(dist_grad, P: np.ndarray, clearance: float, iters: int, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

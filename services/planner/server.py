@@ -32,7 +32,7 @@ from common.service import Service, ServiceContext, run_service, service_argpars
 from common.transport import ChunkOrder, Counters, StampOrder
 from services.planner.collision import Scene, SceneParams, WorkCapExceeded
 from services.planner.ego import EgoParams, Limits
-from services.planner.local_filter import TurningHand, local_filter
+from services.planner.local_filter import StallGuard, TurningHand, hold_chunk, local_filter
 from services.planner.trigger import GoalTrigger, TriggerParams
 
 log = logging.getLogger("lago.planner")
@@ -75,6 +75,12 @@ class PlannerParams(BaseModel):
     #: turns 15-45 degrees within a scene interval before many contacts): contact onsets 16 -> 13
     #: and 10 -> 2 on two 50-episode seed sets, success unchanged (reports/planner.md)
     policy_filter_turn_hand: bool = True
+    #: after this many chunks in a row that the filter reshaped while the goal was blocked
+    #: (``plan_failed: goal_blocked``), hold the hand where it is instead, until the policy
+    #: sends a chunk that is not so (0: never). Such runs are the policy pushing toward a point
+    #: inside an obstacle's clearance; the reshaped chunks ran along the obstacle and made the
+    #: contacts, and no episode that succeeded had more than 2 of them in a row (reports/planner.md)
+    policy_filter_stall_chunks: int = Field(3, ge=0)
     #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
     #: must reach the executor, the next cycle's time already left out by the executor), what
     #: planning may use is what inference left less this reserve, and at least ``min_plan_ms``.
@@ -151,6 +157,7 @@ class PlannerService(Service):
         self.scene = self._build_scene(None)
         self.filter_scene = self._build_filter_scene(None)
         self.filter_hand: TurningHand | None = None
+        self.stall = StallGuard(self.p.policy_filter_stall_chunks)
         self.scene_id: int | None = None
         self.episode: int | None = None
         # stale, duplicate and out-of-order messages are dropped before they reach the loop: a
@@ -251,6 +258,7 @@ class PlannerService(Service):
         t0 = time.perf_counter()
         if chunk.episode != self.episode:
             self.trigger.reset()
+            self.stall.reset()
             self.episode = chunk.episode
         base = {
             k: getattr(chunk, k)
@@ -299,11 +307,17 @@ class PlannerService(Service):
                     trigger = f"{trigger} (held goal)"
                 if res.reanchored_s > 0:
                     self.counters.inc("plan_reanchored")
+                stalled = False
                 if res.source == "policy" and self.filter_scene is not None and len(self.filter_scene):
                     filt = local_filter(out[i0:], p_s, self.filter_scene, hand=self.filter_hand)
                     if filt.changed:
                         out = np.concatenate([acts[:i0], filt.chunk])
                         source = "local_filter"
+                        stalled = res.flagged and res.plan_reason == "goal_blocked"
+                if self.stall.step(stalled):
+                    out = np.concatenate([acts[:i0], hold_chunk(out[i0:], p_s)])
+                    self.counters.inc("stall_hold")
+                    trigger = f"{trigger} (stall hold)"
         except WorkCapExceeded as exc:  # e.g. segment checks from a position far outside the workspace
             caps.add(exc.cap)
             log.warning("chunk %d passed through: %s", chunk.request_id, exc)

@@ -130,3 +130,29 @@ def test_the_filter_turns_the_hand_parts_only_when_asked_and_told_the_orientatio
     msg, _ = on.process(through_wall(goal=(0.5, 0.0, 0.15)), None)
     assert msg.source == "local_filter"
     np.testing.assert_array_equal(msg.actions[:, 3:], through_wall().actions[:, 3:])
+
+
+def test_a_stall_against_a_blocked_goal_holds_the_hand_until_the_policy_lets_go():
+    svc = PlannerService(StackConfig(), {"mode": "goal"})  # the default: hold from the 4th in a row
+    svc.set_scene(WALL)
+    blocked = [through_wall(rid=i, goal=(0.5, 0.0, 0.15)) for i in range(1, 6)]
+    msgs = [svc.process(c, None)[0] for c in blocked]
+    assert [m.source for m in msgs] == ["local_filter"] * 5
+    assert ["stall hold" in m.trigger for m in msgs] == [False, False, False, True, True]
+    held = msgs[3].actions
+    np.testing.assert_array_equal(held[:, :3], np.repeat(blocked[3].actions[:1, :3], 16, axis=0))  # where it is
+    np.testing.assert_array_equal(held[:, 3:], np.repeat(blocked[3].actions[:1, 3:], 16, axis=0))
+    assert svc.counters.get("stall_hold") == 2
+    # a chunk the filter leaves alone ends the stall; the next blocked ones are reshaped again
+    free = through_wall(rid=6, goal=(0.3, 0.3, 0.3))
+    free.actions[:, 0] = 0.35
+    assert "stall hold" not in svc.process(free, None)[0].trigger
+    assert "stall hold" not in svc.process(through_wall(rid=7, goal=(0.5, 0.0, 0.15)), None)[0].trigger
+    # so does a new episode; and 0 turns the guard off
+    for i in range(8, 11):
+        svc.process(through_wall(rid=i, goal=(0.5, 0.0, 0.15)), None)
+    other = through_wall(rid=11, goal=(0.5, 0.0, 0.15)).model_copy(update={"episode": 1})
+    assert "stall hold" not in svc.process(other, None)[0].trigger
+    off = PlannerService(StackConfig(), {"mode": "goal", "policy_filter_stall_chunks": 0})
+    off.set_scene(WALL)
+    assert not any("stall hold" in off.process(c, None)[0].trigger for c in blocked)
