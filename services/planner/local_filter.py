@@ -139,11 +139,16 @@ class StallGuard:
         self.run = 0
 
 
-def hold_chunk(chunk: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """The chunk (T, 10) held at position ``p`` (3,), with its first action's orientation and
-    gripper throughout: a stop where the hand is, turning and gripping nothing."""
+def hold_chunk(chunk: np.ndarray, p: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
+    """The chunk (T, 10) held at position ``p`` (3,), with the orientation and gripper of
+    ``pose`` (10,: the command where the chunk takes effect) throughout, or of the chunk's first
+    action without one: a stop where the hand is. The policy's own orientation and gripper
+    would turn the palm or open the fingers toward the obstacle it is stalled against."""
     C = np.asarray(chunk, dtype=np.float64)
-    out = np.repeat(C[:1], C.shape[0], axis=0)
+    src = C[0] if pose is None else np.asarray(pose, dtype=np.float64).reshape(-1)
+    if src.shape != (C.shape[1],) or not np.all(np.isfinite(src)):
+        src = C[0]
+    out = np.repeat(src[None], C.shape[0], axis=0)
     out[:, :3] = np.asarray(p, dtype=np.float64).reshape(3)
     return out
 

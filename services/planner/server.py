@@ -315,7 +315,9 @@ class PlannerService(Service):
                         source = "local_filter"
                         stalled = res.flagged and res.plan_reason == "goal_blocked"
                 if self.stall.step(stalled):
-                    out = np.concatenate([acts[:i0], hold_chunk(out[i0:], p_s)])
+                    pva = None if state is None else state.committed_pva(splice)
+                    pose = None if pva is None else pva[0]
+                    out = np.concatenate([acts[:i0], hold_chunk(out[i0:], p_s, pose)])
                     self.counters.inc("stall_hold")
                     trigger = f"{trigger} (stall hold)"
         except WorkCapExceeded as exc:  # e.g. segment checks from a position far outside the workspace

@@ -108,3 +108,18 @@ def test_the_hand_parts_are_checked_at_each_actions_orientation(turning):
     # without the orientation, or with no part that turns, there is nothing to turn
     assert TurningHand.build(sc, parts, None) is None
     assert TurningHand.build(sc, [SimpleNamespace(**{**PALM[0], "rigid": False})], IDENTITY) is None
+
+
+def test_hold_chunk_and_stall_guard():
+    from services.planner.local_filter import StallGuard, hold_chunk
+
+    C = np.random.default_rng(0).normal(size=(8, 10))
+    pose = np.arange(10.0)
+    h = hold_chunk(C, [0.4, 0.1, 0.2], pose)
+    assert h.shape == C.shape and (h[:, :3] == [0.4, 0.1, 0.2]).all() and (h[:, 3:] == pose[3:]).all()
+    for bad in (None, np.full(10, np.nan), np.zeros(3)):  # no usable pose: the chunk's first action's
+        assert (hold_chunk(C, [0.4, 0.1, 0.2], bad)[:, 3:] == C[0, 3:]).all()
+    g = StallGuard(2)
+    assert [g.step(s) for s in (True, True, True, True, False, True)] == [False, False, True, True, False, False]
+    g.reset()
+    assert not g.step(True) and not StallGuard(0).step(True)

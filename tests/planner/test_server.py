@@ -156,3 +156,34 @@ def test_a_stall_against_a_blocked_goal_holds_the_hand_until_the_policy_lets_go(
     off = PlannerService(StackConfig(), {"mode": "goal", "policy_filter_stall_chunks": 0})
     off.set_scene(WALL)
     assert not any("stall hold" in off.process(c, None)[0].trigger for c in blocked)
+
+
+def test_a_stall_hold_keeps_the_commanded_orientation_and_gripper():
+    from common.messages import ExecState
+
+    com = np.zeros((16, 10), np.float32)
+    com[:, 0], com[:, 2] = 0.35, 0.15
+    com[:, 4], com[:, 6] = 1.0, -1.0  # the hand turned 90 degrees about z from the policy's actions
+    com[:, 9] = 0.0  # and the gripper closed, where the policy's actions open it
+    st = ExecState(
+        episode=0,
+        step=0,
+        ee_pos=np.array([0.35, 0, 0.15]),
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=0.0,
+        committed_start_step=0,
+        committed=com,
+        active_chunk=1,
+        delta_last=0,
+        t_d=0,
+    )
+    svc = PlannerService(StackConfig(), {"mode": "goal"})
+    svc.set_scene(WALL)
+    for i in range(1, 4):
+        svc.process(through_wall(rid=i, goal=(0.5, 0.0, 0.15)), st)
+    msg, _ = svc.process(through_wall(rid=4, goal=(0.5, 0.0, 0.15)), st)
+    assert "stall hold" in msg.trigger
+    i0 = svc.splice_lead  # the actions before the splice step are the policy's, never executed
+    np.testing.assert_allclose(msg.actions[i0:, :3], np.repeat(com[:1, :3], 16 - i0, axis=0), atol=1e-6)
+    np.testing.assert_allclose(msg.actions[i0:, 3:], np.repeat(com[:1, 3:], 16 - i0, axis=0), atol=1e-6)
