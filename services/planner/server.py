@@ -79,7 +79,8 @@ class PlannerParams(BaseModel):
     #: (``plan_failed: goal_blocked``), hold the hand where it is instead, until the policy
     #: sends a chunk that is not so (0: never). Such runs are the policy pushing toward a point
     #: inside an obstacle's clearance; the reshaped chunks ran along the obstacle and made the
-    #: contacts, and no episode that succeeded had more than 2 of them in a row (reports/planner.md)
+    #: contacts; no pick_place or cup_transfer success had more than 2 in a row, and on
+    #: box_organizing it cost one of 4 successes for 26 -> 8 onsets (reports/planner.md)
     policy_filter_stall_chunks: int = Field(3, ge=0)
     #: realtime clock: of a chunk's time budget (the request's ``budget_ms``: by when the answer
     #: must reach the executor, the next cycle's time already left out by the executor), what
