@@ -127,15 +127,13 @@ def algorithm_params(config, p: PlannerParams) -> PlannerAlgoParams:
 
 
 def splice_state(
-    chunk: PolicyChunk, state: ExecState | None, step: int, dt: float
-) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
-    """Position, velocity (m/s) and acceleration (m/s²) where the chunk takes effect
-    (:meth:`PolicyChunk.start_pva`: announced by the request, else from ``exec/state``); no
-    position without either."""
-    if state is None and chunk.effect_pva is None:
-        return None, np.zeros(3), np.zeros(3)
-    pva = chunk.start_pva(state, step, np.zeros(3), dt)
-    return pva[0, :3], pva[1, :3] / dt, pva[2, :3] / dt**2
+    chunk: PolicyChunk, state: ExecState | None, step: int, dt: float, fallback: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose (D_a,), velocity (m/s) and acceleration (m/s²) of the position where the chunk takes
+    effect (:meth:`PolicyChunk.start_pva`: announced by the request, else from ``exec/state``,
+    else at rest at ``fallback``, the chunk's own action there)."""
+    pva = chunk.start_pva(state, step, np.asarray(fallback, dtype=np.float64), dt)
+    return pva[0], pva[1, :3] / dt, pva[2, :3] / dt**2
 
 
 class PlannerService(Service):
@@ -271,9 +269,8 @@ class PlannerService(Service):
             state = None
         splice = chunk.splice_step(state, self.splice_lead)
         i0 = min(splice - chunk.obs_step, len(acts) - 1)
-        p_s, v_s, a_s = splice_state(chunk, state, splice, self.dt)
-        if p_s is None:
-            p_s = acts[i0, :3]
+        pose_s, v_s, a_s = splice_state(chunk, state, splice, self.dt, acts[i0])
+        p_s = pose_s[:3]
         source, trigger, failed, out = "policy", self.p.mode, False, acts
         caps: set[str] = set()  # work caps this chunk hit, each counted once
         try:
@@ -314,11 +311,9 @@ class PlannerService(Service):
                     if filt.changed:
                         out = np.concatenate([acts[:i0], filt.chunk])
                         source = "local_filter"
-                        stalled = res.flagged and res.plan_reason == "goal_blocked"
+                        stalled = res.plan_reason == "goal_blocked"
                 if self.stall.step(stalled):
-                    pva = None if state is None else state.committed_pva(splice)
-                    pose = None if pva is None else pva[0]
-                    out = np.concatenate([acts[:i0], hold_chunk(out[i0:], p_s, pose)])
+                    out = np.concatenate([acts[:i0], hold_chunk(out[i0:], p_s, pose_s)])
                     self.counters.inc("stall_hold")
                     trigger = f"{trigger} (stall hold)"
         except WorkCapExceeded as exc:  # e.g. segment checks from a position far outside the workspace

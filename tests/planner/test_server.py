@@ -187,3 +187,20 @@ def test_a_stall_hold_keeps_the_commanded_orientation_and_gripper():
     i0 = svc.splice_lead  # the actions before the splice step are the policy's, never executed
     np.testing.assert_allclose(msg.actions[i0:, :3], np.repeat(com[:1, :3], 16 - i0, axis=0), atol=1e-6)
     np.testing.assert_allclose(msg.actions[i0:, 3:], np.repeat(com[:1, 3:], 16 - i0, axis=0), atol=1e-6)
+
+
+def test_the_splice_pose_falls_back_to_the_chunks_own_action_not_the_origin():
+    from services.planner.server import splice_state
+
+    c = through_wall()
+    pva = np.zeros((3, 10), np.float32)
+    pva[0] = c.actions[2]
+    pva[1, 0] = 0.01  # 0.01 m per step
+    announced = c.model_copy(update={"effect_step": 2, "effect_pva": pva})
+    pose, v, a = splice_state(announced, None, 2, 0.1, c.actions[2])
+    np.testing.assert_allclose(pose, c.actions[2])
+    np.testing.assert_allclose(v, [0.1, 0, 0])
+    # announced for another step and no state seen: at rest at the chunk's own action there
+    pose, v, a = splice_state(announced, None, 3, 0.1, c.actions[3])
+    np.testing.assert_allclose(pose, c.actions[3])
+    assert not v.any() and not a.any()
