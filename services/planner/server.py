@@ -27,7 +27,7 @@ from typing import Literal, NamedTuple, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.messages import ExecState, PlannedChunk, PolicyChunk, Scene as SceneMsg
+from common.messages import ACTION_DIM, ExecState, PlannedChunk, PolicyChunk, Scene as SceneMsg
 from common.service import Service, ServiceContext, run_service, service_argparser
 from common.transport import ChunkOrder, Counters, StampOrder
 from services.planner.collision import Scene, SceneParams, WorkCapExceeded
@@ -269,7 +269,9 @@ class PlannerService(Service):
             state = None
         splice = chunk.splice_step(state, self.splice_lead)
         i0 = min(splice - chunk.obs_step, len(acts) - 1)
-        pose_s, v_s, a_s = splice_state(chunk, state, splice, self.dt, acts[i0])
+        # an empty chunk (well formed, but nothing to plan) falls through to the flagged pass below
+        here = acts[i0] if len(acts) else np.zeros(ACTION_DIM)
+        pose_s, v_s, a_s = splice_state(chunk, state, splice, self.dt, here)
         p_s = pose_s[:3]
         source, trigger, failed, out = "policy", self.p.mode, False, acts
         caps: set[str] = set()  # work caps this chunk hit, each counted once

@@ -204,3 +204,28 @@ def test_the_splice_pose_falls_back_to_the_chunks_own_action_not_the_origin():
     pose, v, a = splice_state(announced, None, 3, 0.1, c.actions[3])
     np.testing.assert_allclose(pose, c.actions[3])
     assert not v.any() and not a.any()
+
+
+@pytest.mark.parametrize("with_state", [False, True])
+def test_an_empty_chunk_passes_through_flagged(with_state):
+    from common.messages import ExecState
+
+    st = ExecState(
+        episode=0,
+        step=0,
+        ee_pos=np.array([0.35, 0, 0.15]),
+        ee_vel=np.zeros(3),
+        ee_acc=np.zeros(3),
+        gripper=1.0,
+        committed_start_step=0,
+        committed=through_wall().actions,
+        active_chunk=1,
+        delta_last=0,
+        t_d=0,
+    )
+    empty = through_wall().model_copy(update={"actions": np.zeros((0, 10), np.float32)})
+    for mode in ("goal", "local"):
+        svc = PlannerService(StackConfig(), {"mode": mode})
+        svc.set_scene(WALL)
+        msg, failed = svc.process(empty, st if with_state else None)
+        assert failed and msg.plan_failed and len(msg.actions) == 0
