@@ -77,6 +77,7 @@ def closed_loop(
     T_a: int = DEFAULT_TIMING.T_a,
     progress: bool = False,
     condition: bool = False,
+    num_steps: int | None = None,
 ) -> dict:
     """Synchronous rollouts; besides the success rate, how far the normalized observations the
     policy saw left the training range [-1, 1]: per observation component, the largest |x_n|
@@ -84,7 +85,8 @@ def closed_loop(
 
     ``condition``: each chunk after an episode's first is conditioned on the previous chunk's
     actions from T_a on (T_f of them; none where the chunk is shorter), as a conditioned
-    variant is in the stack at δ = 0; the first chunk, like the executor's, has none."""
+    variant is in the stack at δ = 0; the first chunk, like the executor's, has none.
+    ``num_steps``: DDIM steps per chunk (None: the checkpoint's)."""
     from services.robot_sim.expert import execute_step
     from services.robot_sim.sim import SimRobot
 
@@ -119,7 +121,7 @@ def closed_loop(
             future = None
             while not sim.done():
                 low = np.stack([o.lowdim for o in obs_list[-policy.n_obs_steps :]])
-                acts, _ = policy.predict(low, future, seed=seed + step, images=frames(obs_list))
+                acts, _ = policy.predict(low, future, seed=seed + step, images=frames(obs_list), num_steps=num_steps)
                 if condition and 0 < n_future and T_a + n_future <= len(acts):
                     future = acts[T_a : T_a + n_future]
                 for a in acts[:T_a]:
@@ -217,6 +219,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="closed loop, la_cfg: condition each chunk on the previous one's actions not yet "
         "executed (the committed plan at δ = 0); default: the unconditional branch",
     )
+    p.add_argument(
+        "--ddim-steps",
+        type=int,
+        default=None,
+        help="closed loop: DDIM steps per chunk (default: the checkpoint's, usually 8)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--replay-demos",
@@ -251,6 +259,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not 1 <= args.t_a <= policy.cfg.horizon:
             print(f"--t-a must be in 1..{policy.cfg.horizon}", file=sys.stderr)
             return 2
+        if args.ddim_steps is not None and not 1 <= args.ddim_steps <= policy.schedule.num_train_steps:
+            print(f"--ddim-steps must be in 1..{policy.schedule.num_train_steps}", file=sys.stderr)
+            return 2
         out["closed_loop"] = closed_loop(
             policy,
             task,
@@ -259,8 +270,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             T_a=args.t_a,
             progress=not args.no_progress,
             condition=args.condition,
+            num_steps=args.ddim_steps,
         )
         out["closed_loop"]["t_a"] = args.t_a
+        out["closed_loop"]["ddim_steps"] = args.ddim_steps or policy.sampler.num_steps
         out["closed_loop"]["condition"] = args.condition
     print(json.dumps(out))
     return 0

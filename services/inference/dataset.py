@@ -51,6 +51,7 @@ __all__ = [
     "RANGE_EPS",
     "NORM_MODES",
     "OBS_FEATURES",
+    "near_dims",
     "rotation_dims",
     "derive_obs",
     "derived_obs_keys",
@@ -64,7 +65,11 @@ RANGE_EPS = 1e-4
 NORM_MODES = ("limits", "rot_identity")
 # rot6d entries of the 10-D action [pos(3), rot6d(6), gripper(1)]
 ACTION_ROT_DIMS = tuple(range(3, 9))
-OBS_FEATURES = ("absolute", "relative", "pairwise", "proprio")
+OBS_FEATURES = ("absolute", "relative", "pairwise", "near", "proprio")
+#: ``near`` features: each difference squashed as tanh(d / NEAR_SCALE) (metres). Min-max scaling
+#: spreads a workspace-wide difference over [-1, 1], so a millimetre is ~0.5 % of it; squashed
+#: at 1 cm a millimetre near zero is ~10 %, the resolution an insertion's last centimetre needs.
+NEAR_SCALE = 0.01
 ACTION_FRAMES = ("world", "ee")
 #: the robot's own state at the head of every observation (``proprio`` keeps only these)
 PROPRIO_KEYS = ("ee_pos", "ee_rot6d", "gripper")
@@ -83,7 +88,9 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
     to close (object - hand, target - hand) is an input rather than a difference the network must
     form between two separately normalized coordinates. ``pairwise``: ``relative``, then each
     task position minus each earlier one (the target - object error of a place or an
-    insertion: tasks list objects before their targets). ``proprio``: the robot's own state only
+    insertion: tasks list objects before their targets). ``near``: ``pairwise``, then every one
+    of those differences again as ``tanh(d / NEAR_SCALE)`` (millimetre resolution near
+    contact, saturated far from it). ``proprio``: the robot's own state only
     (:data:`PROPRIO_KEYS`), no object or target pose: what a robot with cameras and no object
     tracker has besides its images.
     """
@@ -108,8 +115,10 @@ def derive_obs(obs: np.ndarray, obs_keys, mode: str = "absolute") -> np.ndarray:
         i += n
     pos = [obs[..., j : j + 3] for j in starts]
     extra = [p - ee for p in pos]
-    if mode == "pairwise":
+    if mode in ("pairwise", "near"):
         extra += [pos[b] - pos[a] for a in range(len(pos)) for b in range(a + 1, len(pos))]
+    if mode == "near":
+        extra += [np.tanh(d / NEAR_SCALE) for d in extra]
     return np.concatenate([obs, *extra], axis=-1).astype(obs.dtype, copy=False)
 
 
@@ -160,17 +169,31 @@ def _proprio_width(obs_keys) -> int:
 
 def derived_obs_keys(obs_keys, mode: str = "absolute") -> list[tuple[str, int]]:
     """The layout of :func:`derive_obs`'s output: ``obs_keys``, then ``<name>_rel`` per task
-    position, then (``pairwise``) ``<later>-<earlier>`` per pair of them."""
+    position, then (``pairwise``, ``near``) ``<later>-<earlier>`` per pair of them, then
+    (``near``) ``<difference>_near`` per difference."""
     keys = [(str(k), int(n)) for k, n in obs_keys]
     if mode == "proprio":
         _proprio_width(keys)
         return keys[: len(PROPRIO_KEYS)]
     task = [k for k, n in keys if _task_position(k, n)]
-    if mode in ("relative", "pairwise"):
-        keys += [(f"{k}_rel", 3) for k in task]
-    if mode == "pairwise":
-        keys += [(f"{task[b]}-{task[a]}", 3) for a in range(len(task)) for b in range(a + 1, len(task))]
-    return keys
+    diffs = []
+    if mode in ("relative", "pairwise", "near"):
+        diffs += [(f"{k}_rel", 3) for k in task]
+    if mode in ("pairwise", "near"):
+        diffs += [(f"{task[b]}-{task[a]}", 3) for a in range(len(task)) for b in range(a + 1, len(task))]
+    if mode == "near":
+        diffs += [(f"{k}_near", n) for k, n in diffs]
+    return keys + diffs
+
+
+def near_dims(obs_keys) -> list[int]:
+    """Indices of the squashed ``near`` features (``*_near``) in a derived observation layout."""
+    dims, i = [], 0
+    for name, n in obs_keys:
+        if str(name).endswith("_near"):
+            dims += list(range(i, i + int(n)))
+        i += int(n)
+    return dims
 
 
 def rotation_dims(obs_keys) -> list[int]:
@@ -376,6 +399,11 @@ class ReplayDataset:
                 raise ValueError("norm: rot_identity needs the dataset's obs_keys attribute")
             keys = derived_obs_keys(self.attrs["obs_keys"], self.obs_features)
             identity = {"obs": rotation_dims(keys), "action": list(ACTION_ROT_DIMS)}
+        if self.obs_features == "near":
+            # squashed features are in [-1, 1] by construction; min-max would blow up the ones
+            # the data holds saturated (hole - peg height: always below -1 cm, tanh -1)
+            keys = derived_obs_keys(self.attrs["obs_keys"], self.obs_features)
+            identity["obs"] = sorted(set(identity.get("obs", [])) | set(near_dims(keys)))
         action = self.action[rows]
         if self.action_frame != "world":
             # every position a window can hold relative to its step's hand: the chunk and the

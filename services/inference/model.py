@@ -71,7 +71,8 @@ class ModelConfig:
     image_keypoints: int = 32
     image_feature_dim: int = 64
     # Observation features (services.inference.dataset.derive_obs): "relative" appends task
-    # positions relative to the hand, "pairwise" also target - object, "proprio" keeps the robot's
+    # positions relative to the hand, "pairwise" also target - object, "near" those differences
+    # again squashed at 1 cm for contact precision, "proprio" keeps the robot's
     # own state only (image policies); obs_dim is then the derived width and obs_keys the layout
     # of the observation the robot sends.
     obs_features: str = "absolute"

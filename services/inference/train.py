@@ -449,7 +449,9 @@ def main(argv: list[str] | None = None) -> int:
         choices=OBS_FEATURES,
         default=TrainConfig.obs_features,
         help="absolute (as the robot sends them), relative (task positions minus the hand appended), "
-        "pairwise (relative, plus each task position minus each earlier one: target - object) or "
+        "pairwise (relative, plus each task position minus each earlier one: target - object), "
+        "near (pairwise, plus each of those differences as tanh(d / 1 cm): millimetre resolution at "
+        "contact, for insertions) or "
         "proprio (the robot's own pose and gripper only, no object poses: for image policies, with --cameras)",
     )
     p.add_argument(

@@ -107,3 +107,34 @@ def test_closed_loop_condition_is_the_previous_chunks_unexecuted_actions():
                 np.testing.assert_array_equal(fut, prev[T_a : T_a + T_f])
             else:
                 assert fut is None
+
+
+def test_closed_loop_samples_with_the_ddim_steps_asked_for():
+    from lago.eval.policy_check import closed_loop, main
+    from services.inference.policy import Policy
+
+    policy = Policy.load(ROOT / "checkpoints" / "pick_place_la_cfg")
+    seen: list = []
+    predict = policy.predict
+
+    def recording(obs, future, **kw):
+        seen.append(kw.get("num_steps"))
+        return predict(obs, future, **kw)
+
+    policy.predict = recording
+    closed_loop(policy, "pick_place", 1, seed=5000, num_steps=2)
+    assert seen and set(seen) == {2} and 2 in policy._samplers
+    assert (
+        main(
+            [
+                str(ROOT / "checkpoints" / "pick_place_la_cfg"),
+                "--task",
+                "pick_place",
+                "--episodes",
+                "1",
+                "--ddim-steps",
+                "0",
+            ]
+        )
+        == 2
+    )

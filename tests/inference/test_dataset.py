@@ -200,6 +200,36 @@ def test_pairwise_features_append_target_minus_object():
     np.testing.assert_allclose(o[:, 28:], obs[:, 19:22] - obs[:, 10:13], atol=1e-6)
 
 
+def test_near_features_resolve_millimetres_near_contact_and_saturate_far_from_it():
+    from services.inference.dataset import NEAR_SCALE, derive_obs, derived_obs_keys
+
+    keys = [("ee_pos", 3), ("ee_rot6d", 6), ("gripper", 1), ("peg_pos", 3), ("peg_rot6d", 6), ("hole_pos", 3)]
+    obs = np.random.default_rng(1).normal(scale=0.2, size=(5, 22)).astype(np.float32)
+    obs[0, 19:22] = obs[0, 10:13] + [0.001, -0.002, 0.0]  # the hole 1-2 mm from the peg
+    o = derive_obs(obs, keys, "near")
+    layout = derived_obs_keys(keys, "near")
+    assert o.shape == (5, sum(n for _, n in layout)) == (5, 31 + 9)
+    assert [k for k, _ in layout][-3:] == ["peg_pos_rel_near", "hole_pos_rel_near", "hole_pos-peg_pos_near"]
+    np.testing.assert_array_equal(o[:, :31], derive_obs(obs, keys, "pairwise"))
+    np.testing.assert_allclose(o[:, 31:], np.tanh(o[:, 22:31] / NEAR_SCALE), atol=1e-6)
+    fine = o[0, 37:40]  # hole - peg, squashed: a millimetre is a tenth of the feature's range
+    assert 0.09 < fine[0] < 0.11 and -0.2 < fine[1] < -0.19 and fine[2] == 0.0
+    assert np.all(np.abs(o[:, 31:]) <= 1.0)
+
+
+@pytest.mark.parametrize("norm", ["limits", "rot_identity"])
+def test_near_features_are_left_unscaled_by_the_normalizer(ds_path, norm):
+    from services.inference.dataset import derived_obs_keys, near_dims
+
+    ds = ReplayDataset(ds_path, obs_features="near")
+    dims = near_dims(derived_obs_keys(ds.attrs["obs_keys"], "near"))
+    assert len(dims) == 3 and ds.obs_dim == dims[-1] + 1  # object - hand, squashed, last
+    p = ds.fit_normalizer(norm).params["obs"]
+    np.testing.assert_array_equal(p.scale[dims], 1.0)
+    np.testing.assert_array_equal(p.offset[dims], 0.0)
+    assert not np.all(p.scale[: dims[0]] == 1.0)  # the rest is still min-max scaled
+
+
 def test_proprio_features_keep_the_robot_state_only(ds_path, raw):
     from services.inference.dataset import derive_obs, derived_obs_keys
 
