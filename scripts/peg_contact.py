@@ -1,0 +1,124 @@
+"""How far off the hole does a peg policy bring the peg, and is it the command or the tracking?
+
+    python scripts/peg_contact.py runs/train/peg_la_cfg_n1000/ckpt_0006000 --episodes 20
+    python scripts/peg_contact.py --regressor data/peg_insertion_dart030_n1000 --episodes 20
+
+Rolls the policy out in process (``lago.eval.policy_check``'s execution: no latency, planner or
+refiner) on held-out seeds. At the first step where the peg's bottom is within 4 mm above the
+socket's top and within 3 cm of the hole, it records the bottom's offset from the hole's centre
+(largest horizontal axis), the offset the command of that step implies if the hand reached it
+with the peg fixed in the fingers (the policy's error), and how far the hand lags its command
+(the tracking's). The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
+chunk regressor of ``lago.eval.bc_baseline`` on DATA first (its recipe options below).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int | None = None, sim=None) -> list[dict]:
+    """One row per episode: its seed, success and (when the peg reached the socket) the offsets
+    at that step. ``sim``: a peg_insertion :class:`SimRobot` to use (closed here either way)."""
+    from services.robot_sim.expert import execute_step
+    from services.robot_sim.sim import SimRobot
+    from services.robot_sim.tasks.peg_insertion import PEG_HALF, SOCKET_H
+
+    sim = sim or SimRobot("peg_insertion", seed=seed)
+    ticks = int(round(sim.control_hz * 0.1))
+    rows = []
+    try:
+        for ep in range(episodes):
+            sim.reset(seed + ep)
+            prev = sim.read_state().as_action()
+            obs = [sim.observe()] * policy.n_obs_steps
+            step, rec = 0, None
+            while not sim.done():
+                low = np.stack([o.lowdim for o in obs[-policy.n_obs_steps :]])
+                acts, _ = policy.predict(low, None, seed=seed + step, num_steps=num_steps)
+                for a in acts[:T_a]:
+                    p, R = sim.task.body_pose("peg")
+                    bottom = p - PEG_HALF * R[:, 2]
+                    err = bottom[:2] - sim.task.hole_xy
+                    near = bottom[2] < SOCKET_H + 0.004 and np.linalg.norm(err) < 0.03 and p[2] > 0.06
+                    if rec is None and near:
+                        hand = obs[-1].lowdim[0:3]
+                        lag = a[:2] - hand[:2]
+                        rec = {
+                            "offset_mm": round(float(np.abs(err).max() * 1e3), 2),
+                            "commanded_mm": round(float(np.abs(err + lag).max() * 1e3), 2),
+                            "lag_mm": round(float(np.abs(lag).max() * 1e3), 2),
+                            "tilt_deg": round(float(np.degrees(np.arccos(np.clip(R[2, 2], -1, 1)))), 2),
+                        }
+                    execute_step(sim, prev, a, ticks)
+                    prev, step = a, step + 1
+                    obs.append(sim.observe())
+                    if sim.done():
+                        break
+            rows.append({"seed": seed + ep, "success": bool(sim.success()), **(rec or {})})
+    finally:
+        sim.close()
+    return rows
+
+
+def summary(rows: list[dict]) -> dict:
+    """Medians of the offsets over all episodes that reached the socket, successes and failures."""
+    keys = ("offset_mm", "commanded_mm", "lag_mm")
+
+    def med(sel) -> dict:
+        return {k: (round(float(np.median(v)), 2) if (v := [r[k] for r in sel if k in r]) else None) for k in keys}
+
+    return {
+        "episodes": len(rows),
+        "successes": sum(r["success"] for r in rows),
+        "reached_socket": sum("offset_mm" in r for r in rows),
+        "all": med(rows),
+        "success": med([r for r in rows if r["success"]]),
+        "failure": med([r for r in rows if not r["success"]]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint", nargs="?", help="a peg_insertion checkpoint (or use --regressor)")
+    p.add_argument("--regressor", metavar="DATA", help="train lago.eval.bc_baseline's regressor on DATA instead")
+    p.add_argument("--steps", type=int, default=3000, help="--regressor: training steps (default 3000)")
+    p.add_argument("--obs-features", default="pairwise", help="--regressor: observation features")
+    p.add_argument("--action-frame", default="ee", help="--regressor: action frame")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=2000, help="seed of the first episode (default 2000, held out)")
+    p.add_argument("--t-a", type=int, default=8, help="actions executed per chunk (default 8)")
+    p.add_argument("--ddim-steps", type=int, default=None, help="diffusion checkpoints: DDIM steps per chunk")
+    p.add_argument("--rows", action="store_true", help="also print each episode's row")
+    a = p.parse_args(argv)
+    if (a.checkpoint is None) == (a.regressor is None):
+        print("error: give a checkpoint or --regressor DATA", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(1)
+    if a.regressor:
+        from lago.eval.bc_baseline import RegressorConfig, train_regressor
+
+        cfg = RegressorConfig(
+            steps=a.steps, norm="rot_identity", obs_features=a.obs_features, action_frame=a.action_frame
+        )
+        policy, _ = train_regressor(a.regressor, cfg)
+    else:
+        from services.inference.policy import Policy
+
+        policy = Policy.load(a.checkpoint, device="cpu")
+    rows = contact_offsets(policy, a.episodes, a.seed, a.t_a, a.ddim_steps)
+    out = summary(rows)
+    if a.rows:
+        out["rows"] = rows
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
