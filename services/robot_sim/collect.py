@@ -12,6 +12,9 @@ expert's plan plus smooth noise (:class:`services.robot_sim.expert.PositionNoise
 per axis), while the recorded ``action`` is the expert's correction from the perturbed state;
 ``data/executed`` (N, 10) then holds what was executed. Perturbed episodes that fail are dropped
 and counted (``dropped``). A share ``clean_frac`` of the attempts is collected without noise.
+Insertions can also get fine noise (``perturb_fine`` m per horizontal axis) on the final descent
+onto the socket, where the coarse noise is off, down to ``ExpertConfig.fine_margin`` above
+first contact: the data then shows the millimetre corrections onto the hole's axis.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ PERTURB_DEFAULT = 0.0  # m: position noise of a collection (0: clean demonstrati
 PERTURB_SUGGESTED = 0.03  # m: what a bare ``--perturb`` means (cup_transfer: 43/50 against 2/50 at 0.015)
 PERTURB_HOLD = (4, 8)  # steps over which the noise moves to its next random offset
 NOISE_SEED_OFFSET = 104729  # the noise of attempt seed s is drawn from seed s + this
+FINE_NOISE_SEED_OFFSET = 130363  # and its fine noise from s + this (its own stream)
 
 
 def goal_labels(action: np.ndarray, ee_pos: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
@@ -78,13 +82,15 @@ def collect(
     perturb: float = PERTURB_DEFAULT,
     clean_frac: float = 0.0,
     insert_miss: float = 0.0,
+    perturb_fine: float = 0.0,
 ) -> dict:
     """Collect ``episodes`` successful demonstrations of ``task`` into the zarr group at ``out``.
 
     ``perturb``: position noise (m per axis) for demonstrations with recoveries (see the module
     doc); ``clean_frac``: share of the attempts collected without it; ``insert_miss``: share of
     the insertions whose first try misses the hole on purpose and recovers
-    (:attr:`~services.robot_sim.expert.ExpertConfig.insert_miss_prob`).
+    (:attr:`~services.robot_sim.expert.ExpertConfig.insert_miss_prob`); ``perturb_fine``:
+    horizontal noise (m per axis) on an insertion's final descent, in every attempt.
 
     Returns ``{"episodes", "success_rate", "steps", "attempts", "out", "perturbed", "dropped",
     "clean_failed", "noisy_step_frac", "deviation_rms"}`` (``perturbed``: kept episodes collected
@@ -106,12 +112,17 @@ def collect(
         raise ValueError(f"clean_frac must be in [0, 1], got {clean_frac}")
     if not 0.0 <= insert_miss <= 1.0:
         raise ValueError(f"insert_miss must be in [0, 1], got {insert_miss}")
+    if not perturb_fine >= 0:
+        raise ValueError(f"perturb_fine must be >= 0 (m), got {perturb_fine}")
     expert_cfg = ExpertConfig(insert_miss_prob=float(insert_miss))
     out = Path(out)
     if out.exists() and not force:
         raise FileExistsError(f"output {out} already exists (use --force to overwrite)")
     # the simulator checks the cameras and the image size: before --force removes anything
     sim = SimRobot(task, seed=seed, obstacles=obstacles, images=images, cameras=cameras, image_size=image_size)
+    if perturb_fine > 0 and not any(j.contact_above_place > 0 for j in sim.task.expert_jobs()):
+        sim.close()
+        raise ValueError(f"perturb_fine: {task} has no insertion (it perturbs the descent onto a socket)")
     if out.exists():
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     max_attempts = max_attempts or 3 * episodes + 10
@@ -122,7 +133,7 @@ def collect(
         "action": root.create_array("data/action", shape=(0, 10), dtype="float32", chunks=(4096, 10)),
         "ee_pos": root.create_array("data/ee_pos", shape=(0, 3), dtype="float32", chunks=(4096, 3)),
     }
-    if perturb > 0:
+    if perturb > 0 or perturb_fine > 0:
         arrs["executed"] = root.create_array("data/executed", shape=(0, 10), dtype="float32", chunks=(4096, 10))
     if images:
         for c in cameras:
@@ -151,14 +162,17 @@ def collect(
                 nrng = np.random.default_rng(s + NOISE_SEED_OFFSET)
                 if nrng.random() >= clean_frac:
                     noise = PositionNoise(perturb, nrng, PERTURB_HOLD)
-            ep = rollout(sim, Expert(sim, s + 7919, expert, expert_cfg), images=images, noise=noise)
+            fine = None
+            if perturb_fine > 0:
+                fine = PositionNoise(perturb_fine, np.random.default_rng(s + FINE_NOISE_SEED_OFFSET), PERTURB_HOLD)
+            ep = rollout(sim, Expert(sim, s + 7919, expert, expert_cfg), images=images, noise=noise, fine_noise=fine)
             if not ep["success"]:
-                if noise is not None:
+                if noise is not None or fine is not None:
                     dropped += 1
                 else:
                     clean_failed += 1
                 continue
-            perturbed += noise is not None
+            perturbed += noise is not None or fine is not None
             noisy += ep["noisy_steps"]
             dev_sq += float(np.sum(ep["deviation"].astype(np.float64) ** 2))
             for k, arr in arrs.items():
@@ -196,6 +210,7 @@ def collect(
             "perturb": float(perturb),
             "clean_frac": float(clean_frac),
             "insert_miss": float(insert_miss),
+            "perturb_fine": float(perturb_fine),
             "perturbed_episodes": int(perturbed),
             "dropped": int(dropped),
         }
@@ -286,6 +301,15 @@ def main(argv: list[str] | None = None) -> int:
         "shows the recovery from a jam (default 0: every insertion goes straight in)",
     )
     p.add_argument(
+        "--perturb-fine",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="insertion tasks: horizontal position noise of SIGMA m per axis on the final descent "
+        "onto the socket (where --perturb's noise is off), ending 1 cm above first contact, so "
+        "the data shows millimetre corrections onto the hole's axis (default 0; e.g. 0.003)",
+    )
+    p.add_argument(
         "--json",
         action="store_true",
         help='print {"episodes", "success_rate", "steps"} on stdout (with --perturb also "perturbed", '
@@ -311,18 +335,19 @@ def main(argv: list[str] | None = None) -> int:
             perturb=args.perturb,
             clean_frac=args.clean_frac,
             insert_miss=args.insert_miss,
+            perturb_fine=args.perturb_fine,
         )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:
         keys = ["episodes", "success_rate", "steps"] + (
-            ["perturbed", "dropped", "deviation_rms"] if args.perturb else []
+            ["perturbed", "dropped", "deviation_rms"] if args.perturb or args.perturb_fine else []
         )
         print(json.dumps({k: res[k] for k in keys}))
     else:
         extra = ""
-        if args.perturb:
+        if args.perturb or args.perturb_fine:
             extra = (
                 f"; {res['perturbed']} perturbed, {res['dropped']} perturbed attempts dropped, hand "
                 f"{res['deviation_rms'] * 100:.1f} cm RMS off the plan"

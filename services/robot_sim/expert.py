@@ -87,6 +87,9 @@ class ExpertConfig:
     insert_miss: tuple[float, float] = (0.004, 0.012)
     insert_press: float = 0.003  # m below first contact the missed try presses to
     insert_backoff: float = 0.012  # m the hand lifts after the missed try, before re-centring
+    #: insertions: the fine noise of a perturbed collection (``rollout``'s ``fine_noise``) is
+    #: allowed on the final descent onto the socket down to this far above first contact
+    fine_margin: float = 0.01
 
 
 def minjerk(s: np.ndarray) -> np.ndarray:
@@ -113,12 +116,14 @@ class Expert:
         self.speed = self.rng.uniform(*cfg.speed)
         self.queue: list = []  # pending actions (10,): the plan
         self.quiet: list = []  # per pending action: no perturbation there (grasp, release, final descents)
+        self.fine: list = []  # per pending action: fine (millimetre) noise allowed there (insertions)
         self.phases = self._plan_phases(sim.task.expert_jobs())
         self.finished = False
         self.hand: np.ndarray | None = None  # actual commanded position, when act() is told it
         self.nominal: np.ndarray | None = None  # the plan's action for the last step handed out
         self.deviation = np.zeros(3)  # position offset from the plan the last correction started from
         self.last_quiet = False
+        self.last_fine = False
 
     # ------------------------------------------------------------------ public
     def act(self, current: np.ndarray | None = None) -> np.ndarray | None:
@@ -138,6 +143,7 @@ class Expert:
             phase()
         a = self.queue.pop(0)
         self.last_quiet = self.quiet.pop(0)
+        self.last_fine = self.fine.pop(0)
         prev_nominal, self.nominal = self.nominal, a
         self.deviation = np.zeros(3)
         if self.hand is None or prev_nominal is None:
@@ -165,11 +171,19 @@ class Expert:
         (not a grasp, a release, their settling pauses or a final descent onto them)."""
         return not self.last_quiet and not any(self.quiet[:lookahead])
 
+    def fine_perturbable(self, lookahead: int = 3) -> bool:
+        """Whether fine noise may push the step just handed out and the next ``lookahead`` ones:
+        an insertion's final descent, from ``fine_margin`` above first contact up. Strict at a
+        phase's end (fewer than ``lookahead`` planned), so the noise is gone before the peg
+        reaches the socket."""
+        return self.last_fine and len(self.fine) >= lookahead and all(self.fine[:lookahead])
+
     # ------------------------------------------------------------------ primitives
-    def _emit(self, pos, R, g, quiet: bool = False) -> None:
+    def _emit(self, pos, R, g, quiet: bool = False, fine: bool = False) -> None:
         self.pos, self.R, self.g = np.asarray(pos, float), np.asarray(R, float), float(g)
         self.queue.append(np.concatenate([self.pos, matrix_to_rot6d(self.R), [self.g]]))
         self.quiet.append(bool(quiet))
+        self.fine.append(bool(fine))
 
     def _seg_speed(self, scale: float = 1.0) -> float:
         j = self.cfg.speed_jitter
@@ -185,9 +199,11 @@ class Expert:
         min_steps: int = 3,
         quiet: bool = False,
         quiet_below: float = -np.inf,
+        fine_above: float = np.inf,
     ) -> None:
         """Minimum-jerk move to ``target`` (optionally reorienting), with an optional lateral bulge.
-        Its steps are not to be perturbed if ``quiet``, or where the path is below ``quiet_below``."""
+        Its steps are not to be perturbed if ``quiet``, or where the path is below ``quiet_below``;
+        fine noise may push them where the path is above ``fine_above``."""
         p0, R0 = self.pos.copy(), self.R.copy()
         p1 = np.asarray(target, float)
         R1 = R0 if R1 is None else R1
@@ -216,7 +232,11 @@ class Expert:
             n += 1
         for k in range(1, n + 1):
             self._emit(
-                path[k], axis_angle_to_matrix(float(s[k, 0]) * w) @ R0, self.g, quiet or path[k][2] < quiet_below
+                path[k],
+                axis_angle_to_matrix(float(s[k, 0]) * w) @ R0,
+                self.g,
+                quiet or path[k][2] < quiet_below,
+                bool(path[k][2] > fine_above),
             )
 
     def _grip(self, g1: float) -> None:
@@ -347,6 +367,9 @@ class Expert:
             # Not perturbed until the body is clear of the table: a push down there makes it slip.
             self._move([p[0], p[1], lift], speed=0.8, max_accel=job.max_accel, quiet_below=p[2] + NOISE_CLEARANCE)
 
+        def fine_above(pp) -> float:  # insertions only: where the fine noise of the descent ends
+            return pp[2] + job.contact_above_place + cfg.fine_margin if job.contact_above_place > 0 else np.inf
+
         def carry():
             pp = place_point()
             side = 1.0 if rng.random() < 0.5 else -1.0
@@ -356,6 +379,7 @@ class Expert:
                 speed=job.carry_speed,
                 arc=arc,
                 max_accel=job.max_accel,
+                fine_above=fine_above(pp),  # so the fine noise is fully in when the descent starts
             )
             self._maybe_pause()
 
@@ -371,6 +395,7 @@ class Expert:
                 speed=job.descend_speed,
                 max_accel=job.max_accel,
                 quiet_below=pp[2] + job.contact_above_place + NOISE_CLEARANCE,
+                fine_above=fine_above(pp),
             )
 
         def missed_try():
@@ -388,7 +413,9 @@ class Expert:
                 pre_place(pp)
             else:  # after the missed try: re-centre at the height it lifted to, from the true grasp
                 self._move([pp[0], pp[1], self.pos[2]], speed=0.5, max_accel=job.max_accel, quiet=True)
-            self._move(pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True)
+            self._move(
+                pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True, fine_above=fine_above(pp)
+            )
             self._pause(1, 2, quiet=True)
             self._grip(1.0)
             self._pause(*cfg.settle_steps, quiet=True)
@@ -438,7 +465,12 @@ class PositionNoise:
 
 
 def rollout(
-    sim, expert: Expert, max_steps: int | None = None, images: bool = False, noise: PositionNoise | None = None
+    sim,
+    expert: Expert,
+    max_steps: int | None = None,
+    images: bool = False,
+    noise: PositionNoise | None = None,
+    fine_noise: PositionNoise | None = None,
 ) -> dict:
     """Run one expert episode at 10 Hz; 100 Hz control interpolates linearly between actions.
 
@@ -447,7 +479,9 @@ def rollout(
     executed action at every step). The injected noise, ``executed - action``, is thus the offset
     less the part of the previous offset the correction would have removed; defining it by the
     offset keeps the perturbed path smooth and within ``sigma`` of the plan (a push added to the
-    correction instead would accumulate while it lasts).
+    correction instead would accumulate while it lasts). ``fine_noise`` adds its horizontal
+    offset where :meth:`Expert.fine_perturbable` (an insertion's final descent, where ``noise``
+    is off): the data then shows millimetre corrections onto the hole's axis.
 
     Returns arrays ``obs`` (T, D_o), ``action`` (T, 10), ``executed`` (T, 10), ``ee_pos`` (T, 3),
     ``deviation`` (T, 3) (how far the hand was off the plan when the step's action was chosen),
@@ -467,6 +501,9 @@ def rollout(
         e, off = a, np.zeros(3)
         if noise is not None:
             off = noise(expert.perturbable())
+        if fine_noise is not None:
+            off = off + fine_noise(expert.fine_perturbable()) * np.array([1.0, 1.0, 0.0])
+        if noise is not None or fine_noise is not None:
             if np.any(off) or np.any(expert.deviation):
                 e = a.copy()
                 e[:3] = expert.nominal[:3] + off

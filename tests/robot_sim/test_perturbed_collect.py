@@ -116,3 +116,40 @@ def test_perturbed_collection_records_labels_and_counts(tmp_path):
     assert np.any(d["executed"][:, :3] != d["action"][:, :3])
     np.testing.assert_array_equal(d["executed"][:, 3:], d["action"][:, 3:])
     assert d["attrs"]["perturb"] == pytest.approx(0.015) and d["attrs"]["perturbed_episodes"] == 2
+
+
+def test_fine_noise_pushes_an_insertions_descent_sideways_and_ends_before_contact(sims, tmp_path):
+    """``fine_noise``: horizontal only, on the peg's descent onto the socket, gone by
+    ``fine_margin`` above first contact; the clean plan and a task without an insertion are
+    untouched."""
+    from services.robot_sim.tasks.peg_insertion import SOCKET_H
+
+    sim = sims["peg_insertion"]
+    cfg = ExpertConfig()
+    for seed in (5, 6):
+        sim.reset(seed)
+        clean = rollout(sim, Expert(sim, seed + 7919))
+        sim.reset(seed)
+        ep = rollout(sim, Expert(sim, seed + 7919), fine_noise=PositionNoise(0.003, np.random.default_rng(seed)))
+        assert ep["success"] and ep["noisy_steps"] >= 10
+        d = ep["executed"] - ep["action"]
+        noisy = np.nonzero(np.any(d != 0, axis=1))[0]
+        np.testing.assert_array_equal(d[:, 2:], 0.0)  # sideways only: z, rotation and gripper as labelled
+        # the clean plan's release height is the inserted TCP height; first contact SOCKET_H above it
+        a = clean["action"].astype(np.float64)
+        release = int(np.nonzero(np.diff(a[:, 9]) > 0.05)[0][-1])
+        contact = a[release, 2] + SOCKET_H
+        assert ep["ee_pos"][noisy, 2].min() > contact + cfg.fine_margin - 0.002
+        # before the release, the executed plan is back on the hole's axis (under 1 mm)
+        np.testing.assert_allclose(ep["executed"][release, :2], a[release, :2], atol=1e-3)
+    pick = sims[TASK]
+    pick.reset(3)
+    plain = rollout(pick, Expert(pick, 3 + 7919))
+    pick.reset(3)
+    ep = rollout(pick, Expert(pick, 3 + 7919), fine_noise=PositionNoise(0.003, np.random.default_rng(0)))
+    assert ep["noisy_steps"] == 0
+    np.testing.assert_array_equal(ep["action"], plain["action"])
+    with pytest.raises(ValueError, match="no insertion"):
+        C.collect(TASK, 1, tmp_path / "bad", perturb_fine=0.003, progress=False)
+    with pytest.raises(ValueError, match="perturb_fine"):
+        C.collect("peg_insertion", 1, tmp_path / "bad", perturb_fine=-0.001, progress=False)
