@@ -9,7 +9,8 @@ socket's top and within 3 cm of the hole, it records the bottom's offset from th
 (largest horizontal axis), the offset the command of that step implies if the hand reached it
 with the peg fixed in the fingers (the policy's error), and how far the hand lags its command
 (the tracking's). The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
-chunk regressor of ``lago.eval.bc_baseline`` on DATA first (its recipe options below).
+chunk regressor of ``lago.eval.bc_baseline`` on DATA first (its recipe options below);
+``--expert`` measures the scripted expert (one action per chunk), the reference.
 """
 
 from __future__ import annotations
@@ -19,6 +20,27 @@ import json
 import sys
 
 import numpy as np
+
+
+class ExpertPolicy:
+    """The scripted expert behind the policy interface, one action per chunk (run with T_a = 1)."""
+
+    n_obs_steps = 1
+
+    def __init__(self, sim):
+        self.sim, self.expert, self.last = sim, None, None
+
+    def reset(self) -> None:
+        self.expert = None
+
+    def predict(self, obs, future=None, **_):
+        from services.robot_sim.expert import Expert
+
+        if self.expert is None:  # planned from the scene just reset
+            self.expert = Expert(self.sim, seed=0)
+        a = self.expert.act()
+        self.last = self.last if a is None else np.asarray(a, np.float32)
+        return self.last[None], np.zeros(3, np.float32)
 
 
 def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int | None = None, sim=None) -> list[dict]:
@@ -34,6 +56,8 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
     try:
         for ep in range(episodes):
             sim.reset(seed + ep)
+            if hasattr(policy, "reset"):
+                policy.reset()
             prev = sim.read_state().as_action()
             obs = [sim.observe()] * policy.n_obs_steps
             step, rec = 0, None
@@ -86,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", nargs="?", help="a peg_insertion checkpoint (or use --regressor)")
     p.add_argument("--regressor", metavar="DATA", help="train lago.eval.bc_baseline's regressor on DATA instead")
+    p.add_argument("--expert", action="store_true", help="measure the scripted expert instead (the reference)")
     p.add_argument("--steps", type=int, default=3000, help="--regressor: training steps (default 3000)")
     p.add_argument("--obs-features", default="pairwise", help="--regressor: observation features")
     p.add_argument("--action-frame", default="ee", help="--regressor: action frame")
@@ -95,13 +120,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ddim-steps", type=int, default=None, help="diffusion checkpoints: DDIM steps per chunk")
     p.add_argument("--rows", action="store_true", help="also print each episode's row")
     a = p.parse_args(argv)
-    if (a.checkpoint is None) == (a.regressor is None):
-        print("error: give a checkpoint or --regressor DATA", file=sys.stderr)
+    if sum((a.checkpoint is not None, a.regressor is not None, a.expert)) != 1:
+        print("error: give one of a checkpoint, --regressor DATA or --expert", file=sys.stderr)
         return 2
     import torch
 
     torch.set_num_threads(1)
-    if a.regressor:
+    sim = None
+    if a.expert:
+        from services.robot_sim.sim import SimRobot
+
+        sim = SimRobot("peg_insertion", seed=a.seed)
+        policy, a.t_a = ExpertPolicy(sim), 1
+    elif a.regressor:
         from lago.eval.bc_baseline import RegressorConfig, train_regressor
 
         cfg = RegressorConfig(
@@ -112,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         from services.inference.policy import Policy
 
         policy = Policy.load(a.checkpoint, device="cpu")
-    rows = contact_offsets(policy, a.episodes, a.seed, a.t_a, a.ddim_steps)
+    rows = contact_offsets(policy, a.episodes, a.seed, a.t_a, a.ddim_steps, sim=sim)
     out = summary(rows)
     if a.rows:
         out["rows"] = rows

@@ -7,40 +7,21 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
-import numpy as np
-
 _PATH = Path(__file__).resolve().parents[2] / "scripts" / "peg_contact.py"
 _spec = importlib.util.spec_from_file_location("peg_contact", _PATH)
 peg_contact = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(peg_contact)
 
 
-class _ExpertPolicy:
-    """The scripted expert behind the policy interface: one action per chunk."""
-
-    n_obs_steps = 1
-
-    def __init__(self, sim):
-        self.sim, self.expert, self.last = sim, None, None
-
-    def predict(self, obs, future=None, **_):
-        from services.robot_sim.expert import Expert
-
-        if self.expert is None:
-            self.expert = Expert(self.sim, seed=0)
-        a = self.expert.act()
-        self.last = self.last if a is None else np.asarray(a, np.float32)
-        return self.last[None], np.zeros(3, np.float32)
-
-
 def test_the_expert_reaches_the_socket_inside_the_clearance():
     from services.robot_sim.sim import SimRobot
 
     sim = SimRobot("peg_insertion", seed=3)
-    rows = peg_contact.contact_offsets(_ExpertPolicy(sim), episodes=1, seed=3, T_a=1, sim=sim)
-    (row,) = rows
-    assert row["success"] and row["seed"] == 3
-    assert 0.0 <= row["offset_mm"] < 1.5 and 0.0 <= row["commanded_mm"] < 1.5
+    rows = peg_contact.contact_offsets(peg_contact.ExpertPolicy(sim), episodes=2, seed=3, T_a=1, sim=sim)
+    assert [r["seed"] for r in rows] == [3, 4]
+    for row in rows:  # the expert is re-planned for every episode
+        assert row["success"] and 0.0 <= row["offset_mm"] < 1.5 and 0.0 <= row["commanded_mm"] < 1.5
+    rows = rows[:1]
     s = peg_contact.summary(rows + [{"seed": 4, "success": False}])
     assert (s["episodes"], s["successes"], s["reached_socket"]) == (2, 1, 1)
     assert s["success"] == s["all"] and s["failure"] == {"offset_mm": None, "commanded_mm": None, "lag_mm": None}
