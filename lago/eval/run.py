@@ -9,8 +9,10 @@ one process. The stack's own output goes to ``runs/<name>/stack.log``; per-episo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import os
 import shlex
 import socket
 import sys
@@ -63,7 +65,10 @@ class EvalSpec:
     def run_name(self) -> str:
         if self.name:
             return self.name
-        ck = Path(self.checkpoint).name
+        path = Path(self.checkpoint)
+        ck = path.name
+        if ck.startswith("ckpt_"):  # a training run's checkpoint: every run has a ckpt_0006000
+            ck = f"{path.parent.name}_{ck}"
         obst = "_obst" if self.obstacles else ""
         return f"{self.task}{obst}_{ck}_{self.planner}_ref{self.refiner}_{self.clock}_d{self.delay}_s{self.shift}"
 
@@ -169,8 +174,6 @@ def run_eval(
     spec: EvalSpec, runs_dir: Path = ROOT / "runs", live: bool = True, command: str = ""
 ) -> tuple[dict, list, Path]:
     """Run the rollouts; returns (aggregate metrics, per-episode metrics, run directory)."""
-    from lago.eval.metrics import aggregate, episode_metrics, load_run
-
     ck = Path(spec.checkpoint)
     if not ck.is_absolute() and not ck.exists() and (ROOT / ck).exists():
         spec.checkpoint = str(ROOT / ck)
@@ -178,6 +181,55 @@ def run_eval(
     if not Path(spec.checkpoint).exists():
         raise FileNotFoundError(f"checkpoint {spec.checkpoint} does not exist")
     run_dir = runs_dir / spec.run_name()
+    with _run_dir_lock(run_dir):
+        return _run_locked(spec, run_dir, live, command)
+
+
+@contextlib.contextmanager
+def _run_dir_lock(run_dir: Path):
+    """Hold ``run_dir`` for one evaluation: two at once would delete and mix each other's
+    episode logs. A lock left by a process that is gone is taken over."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = run_dir / ".lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid > 0 and _alive(pid):
+                raise RuntimeError(
+                    f"run directory {run_dir} is in use by the evaluation in process {pid}; "
+                    "give this one another --name"
+                ) from None
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        break
+    else:
+        raise RuntimeError(f"could not lock {run_dir}")
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _run_locked(spec: EvalSpec, run_dir: Path, live: bool, command: str) -> tuple[dict, list, Path]:
+    from lago.eval.metrics import aggregate, episode_metrics, load_run
+
     ep_dir = run_dir / "episodes"
     if ep_dir.exists():
         for f in ep_dir.glob("episode_*"):
