@@ -12,9 +12,10 @@ expert's plan plus smooth noise (:class:`services.robot_sim.expert.PositionNoise
 per axis), while the recorded ``action`` is the expert's correction from the perturbed state;
 ``data/executed`` (N, 10) then holds what was executed. Perturbed episodes that fail are dropped
 and counted (``dropped``). A share ``clean_frac`` of the attempts is collected without noise.
-Insertions can also get fine noise (``perturb_fine`` m per horizontal axis) on the final descent
-onto the socket, where the coarse noise is off, down to ``ExpertConfig.fine_margin`` above
-first contact: the data then shows the millimetre corrections onto the hole's axis.
+Insertions can also get fine noise (``perturb_fine`` m per horizontal axis) on the carry to the
+socket and the descent onto it (near the socket the coarse noise is off), down to
+``ExpertConfig.fine_margin`` above first contact: the data then shows the millimetre
+corrections onto the hole's axis.
 """
 
 from __future__ import annotations
@@ -305,8 +306,9 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=0.0,
         metavar="SIGMA",
-        help="insertion tasks: horizontal position noise of SIGMA m per axis on the final descent "
-        "onto the socket (where --perturb's noise is off), ending 1 cm above first contact, so "
+        help="insertion tasks: horizontal position noise of SIGMA m per axis on the carry to the "
+        "socket and the descent onto it (near the socket --perturb's noise is off), ending 1 cm "
+        "above first contact, so "
         "the data shows millimetre corrections onto the hole's axis (default 0; e.g. 0.003)",
     )
     p.add_argument(

@@ -88,7 +88,8 @@ class ExpertConfig:
     insert_press: float = 0.003  # m below first contact the missed try presses to
     insert_backoff: float = 0.012  # m the hand lifts after the missed try, before re-centring
     #: insertions: the fine noise of a perturbed collection (``rollout``'s ``fine_noise``) is
-    #: allowed on the final descent onto the socket down to this far above first contact
+    #: allowed on the carry to the socket and the descent onto it, down to this far above first
+    #: contact
     fine_margin: float = 0.01
 
 
@@ -173,7 +174,7 @@ class Expert:
 
     def fine_perturbable(self, lookahead: int = 3) -> bool:
         """Whether fine noise may push the step just handed out and the next ``lookahead`` ones:
-        an insertion's final descent, from ``fine_margin`` above first contact up. Strict at a
+        an insertion's carry and descent, down to ``fine_margin`` above first contact. Strict at a
         phase's end (fewer than ``lookahead`` planned), so the noise is gone before the peg
         reaches the socket."""
         return self.last_fine and len(self.fine) >= lookahead and all(self.fine[:lookahead])
@@ -480,8 +481,8 @@ def rollout(
     less the part of the previous offset the correction would have removed; defining it by the
     offset keeps the perturbed path smooth and within ``sigma`` of the plan (a push added to the
     correction instead would accumulate while it lasts). ``fine_noise`` adds its horizontal
-    offset where :meth:`Expert.fine_perturbable` (an insertion's final descent, where ``noise``
-    is off): the data then shows millimetre corrections onto the hole's axis.
+    offset where :meth:`Expert.fine_perturbable` (an insertion's carry and descent; near the
+    socket ``noise`` is off): the data then shows millimetre corrections onto the hole's axis.
 
     Returns arrays ``obs`` (T, D_o), ``action`` (T, 10), ``executed`` (T, 10), ``ee_pos`` (T, 3),
     ``deviation`` (T, 3) (how far the hand was off the plan when the step's action was chosen),
