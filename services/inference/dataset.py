@@ -186,25 +186,24 @@ def derived_obs_keys(obs_keys, mode: str = "absolute") -> list[tuple[str, int]]:
     return keys + diffs
 
 
-def near_dims(obs_keys) -> list[int]:
-    """Indices of the squashed ``near`` features (``*_near``) in a derived observation layout."""
+def _dims_ending(obs_keys, suffix: str) -> list[int]:
     dims, i = [], 0
     for name, n in obs_keys:
-        if str(name).endswith("_near"):
+        if str(name).endswith(suffix):
             dims += list(range(i, i + int(n)))
         i += int(n)
     return dims
+
+
+def near_dims(obs_keys) -> list[int]:
+    """Indices of the squashed ``near`` features (``*_near``) in a derived observation layout."""
+    return _dims_ending(obs_keys, "_near")
 
 
 def rotation_dims(obs_keys) -> list[int]:
     """Indices of the rot6d components in an observation laid out by ``obs_keys``
     (``[(name, size), ...]``, the dataset's ``obs_keys`` attribute)."""
-    dims, i = [], 0
-    for name, n in obs_keys:
-        if str(name).endswith("rot6d"):
-            dims += list(range(i, i + int(n)))
-        i += int(n)
-    return dims
+    return _dims_ending(obs_keys, "rot6d")
 
 
 @dataclass
