@@ -158,26 +158,31 @@ def test_a_stall_against_a_blocked_goal_holds_the_hand_until_the_policy_lets_go(
     assert not any("stall hold" in off.process(c, None)[0].trigger for c in blocked)
 
 
-def test_a_stall_hold_keeps_the_commanded_orientation_and_gripper():
+def _held_state(committed: np.ndarray, gripper: float):
+    """The executor's state at step 0, the hand at rest at (0.35, 0, 0.15), ``committed`` its plan."""
     from common.messages import ExecState
 
-    com = np.zeros((16, 10), np.float32)
-    com[:, 0], com[:, 2] = 0.35, 0.15
-    com[:, 4], com[:, 6] = 1.0, -1.0  # the hand turned 90 degrees about z from the policy's actions
-    com[:, 9] = 0.0  # and the gripper closed, where the policy's actions open it
-    st = ExecState(
+    return ExecState(
         episode=0,
         step=0,
         ee_pos=np.array([0.35, 0, 0.15]),
         ee_vel=np.zeros(3),
         ee_acc=np.zeros(3),
-        gripper=0.0,
+        gripper=gripper,
         committed_start_step=0,
-        committed=com,
+        committed=committed,
         active_chunk=1,
         delta_last=0,
         t_d=0,
     )
+
+
+def test_a_stall_hold_keeps_the_commanded_orientation_and_gripper():
+    com = np.zeros((16, 10), np.float32)
+    com[:, 0], com[:, 2] = 0.35, 0.15
+    com[:, 4], com[:, 6] = 1.0, -1.0  # the hand turned 90 degrees about z from the policy's actions
+    com[:, 9] = 0.0  # and the gripper closed, where the policy's actions open it
+    st = _held_state(com, gripper=0.0)
     svc = PlannerService(StackConfig(), {"mode": "goal"})
     svc.set_scene(WALL)
     for i in range(1, 4):
@@ -208,21 +213,7 @@ def test_the_splice_pose_falls_back_to_the_chunks_own_action_not_the_origin():
 
 @pytest.mark.parametrize("with_state", [False, True])
 def test_an_empty_chunk_passes_through_flagged(with_state):
-    from common.messages import ExecState
-
-    st = ExecState(
-        episode=0,
-        step=0,
-        ee_pos=np.array([0.35, 0, 0.15]),
-        ee_vel=np.zeros(3),
-        ee_acc=np.zeros(3),
-        gripper=1.0,
-        committed_start_step=0,
-        committed=through_wall().actions,
-        active_chunk=1,
-        delta_last=0,
-        t_d=0,
-    )
+    st = _held_state(through_wall().actions, gripper=1.0)
     empty = through_wall().model_copy(update={"actions": np.zeros((0, 10), np.float32)})
     for mode in ("goal", "local"):
         svc = PlannerService(StackConfig(), {"mode": mode})
