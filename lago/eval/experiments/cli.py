@@ -1,14 +1,16 @@
 """``lago study``: train what the paper's studies need and run them, with cached results.
 
-    lago study train [--tasks ...] [--variants ...] [--demos scripted|keyboard] [--steps N] [--device D]
+    lago study train [--tasks ...] [--variants ...] [--demos scripted|keyboard] [--jobs N] [--device D]
     lago study q1|q2|q3|long|all [--episodes N] [--delay d] [--tasks ...] [--rerun] [--report-only]
 
-``train`` collects each task's demonstrations once (``data/<task>``), trains each variant in
-``runs/train/study/<name>`` (resumable: a rerun continues, a finished run is skipped) and exports
-the weights to ``checkpoints/studies/<name>``, which the studies use in preference to a
-shipped ``checkpoints/<name>`` (so every compared variant has the same budget). Every study point is one ``lago eval``
-cached under ``runs/studies/<study>/``; reports go to ``reports/studies/``. On a GPU host,
-``lago study train --device cuda`` then ``lago study all`` reruns everything.
+``train`` collects each task's demonstrations once and trains each variant, both by the task's
+recipe (``lago.eval.experiments.recipes``: the best measured on this machine, the same for every
+variant of a task), in ``runs/train/study/<name>`` (resumable: a rerun continues, a finished run
+is skipped), and exports the weights to ``checkpoints/studies/<name>``, which the studies use in
+preference to a shipped ``checkpoints/<name>``. ``--jobs N`` runs N collections or trainings at
+once. Every study point is one ``lago eval`` cached under ``runs/studies/<study>/``; reports go
+to ``reports/studies/``. On a GPU host, ``lago study train --device cuda --jobs 11`` then
+``lago study all`` reruns everything.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from lago.eval.experiments.recipes import Recipe, recipe
 from lago.eval.experiments.studies import POINTS, REPORTS, STUDIES, TASKS, StudySettings, run_points, write_report
 from lago.eval.run import ROOT
 
@@ -56,78 +59,174 @@ def reproducing_command(argv: Sequence[str]) -> str:
     return "lago study " + " ".join(shlex.quote(x) for x in argv if x not in ("--report-only", "--rerun"))
 
 
-def train_all(
-    tasks: Sequence[str],
-    variants: Sequence[str],
-    demos: str,
-    steps: int,
-    lr: float,
-    batch: int,
-    device: str,
-    threads: int | None,
-    n_demos: int,
-    checkpoints: Path,
-) -> list[dict]:
-    """Collect and train what is missing; returns one timing record per dataset and per run."""
-    from services.inference.export import export_checkpoint
-    from services.inference.train import TrainConfig, latest_checkpoint, train
+def _dataset_episodes(path: Path) -> tuple[dict, int] | None:
+    """A finished dataset's attributes and episode count, or None when there is none."""
+    import zarr
+
+    if not (path / "zarr.json").exists() and not (path / ".zgroup").exists():
+        return None
+    g = zarr.open_group(str(path), mode="r")
+    return dict(g.attrs), int(g["meta/episode_ends"].shape[0])
+
+
+def _collect_job(task: str, demos: str, rec: Recipe, data: str, progress: bool) -> dict:
     from services.robot_sim.collect import collect
 
-    if threads:
-        import torch
+    t0 = time.monotonic()
+    res = collect(
+        task,
+        rec.episodes,
+        data,
+        expert=demos,
+        seed=rec.seed,
+        perturb=rec.perturb,
+        force=Path(data).exists(),
+        progress=progress,
+    )
+    name = Path(data).name
+    return {
+        "job": f"collect {name}",
+        "wall_s": time.monotonic() - t0,
+        "episodes": res["episodes"],
+        "steps": res["steps"],
+    }
 
+
+def _train_job(cfg, threads: int | None) -> tuple[str, float]:
+    import torch
+
+    from services.inference.train import train
+
+    if threads:
         torch.set_num_threads(threads)
-    records = []
-    for task in tasks:
-        suffix = "" if demos == "scripted" else f"_{demos}"
-        data = ROOT / "data" / f"{task}{suffix}"
-        if not (data / "zarr.json").exists() and not (data / ".zgroup").exists():
-            print(f"collect {task} ({demos}, {n_demos} episodes) -> {data.relative_to(ROOT)}", file=sys.stderr)
-            t0 = time.monotonic()
-            res = collect(task, n_demos, data, expert=demos, force=data.exists())
+    t0 = time.monotonic()
+    ck = train(cfg)
+    return str(ck), time.monotonic() - t0
+
+
+def _run_step(step: int, out: Path) -> int:
+    """The last logged step of a training run (0 before its first log line)."""
+    try:
+        lines = (out / "log.jsonl").read_text().splitlines()
+        return int(json.loads(lines[-1])["step"]) if lines else 0
+    except (OSError, ValueError, KeyError, IndexError):
+        return step
+
+
+def _run_jobs(fn, jobs: list[tuple], n_workers: int, label, watch=None) -> list:
+    """``fn(*args)`` for every job: inline when ``n_workers`` is 1 (with each job's own progress
+    bar), otherwise in that many spawned processes (training holds no Zenoh session, but spawn
+    keeps torch and MuJoCo state out of the children), printing a status line every 30 s."""
+    if n_workers <= 1 or len(jobs) <= 1:
+        return [fn(*args) for args in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    results: list = [None] * len(jobs)
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(fn, *args): i for i, args in enumerate(jobs)}
+        pending = set(futs)
+        t0 = time.monotonic()
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=30, return_when=FIRST_COMPLETED)
+                for f in done:
+                    results[futs[f]] = f.result()
+                    print(f"  done: {label(futs[f])} ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+                if pending and watch is not None:
+                    line = "; ".join(watch(futs[f]) for f in sorted(pending, key=futs.get))
+                    print(f"  [{time.monotonic() - t0:.0f} s] {line}", file=sys.stderr)
+        except BaseException:
+            # queued jobs are dropped; running ones finish their run (they checkpoint, and a
+            # rerun resumes them) before the error is raised
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    return results
+
+
+def train_all(
+    wanted: Sequence[tuple[str, str, str]],
+    overrides: dict,
+    device: str,
+    threads: int | None,
+    checkpoints: Path,
+    workers: int = 1,
+    fp16: bool = False,
+    root: Path = ROOT,
+) -> list[dict]:
+    """Collect and train what is missing for each ``(task, variant, demos)``, each task by its
+    recipe (``overrides`` replace recipe fields for every task): data under ``root/data``, runs
+    under ``root/runs/train/study``; returns one timing record per dataset and per run."""
+    from services.inference.export import export_checkpoint
+    from services.inference.train import TrainConfig, latest_checkpoint
+
+    recs = {t: recipe(t).with_overrides(**overrides) for t, _, _ in wanted}
+    records: list[dict] = []
+    collections = []
+    for task, demos in dict.fromkeys((t, d) for t, _, d in wanted):
+        rec = recs[task]
+        data = rec.data_dir(root, demos)
+        found = _dataset_episodes(data)
+        if found is None:
+            collections.append((task, demos, rec, str(data), workers <= 1))
+            continue
+        bad = rec.data_mismatch(found[0], found[1], demos)
+        if bad:
+            raise ValueError(
+                f"{data.relative_to(root)} holds other demonstrations than {task}'s recipe: {', '.join(bad)}; "
+                "move it away to collect the recipe's"
+            )
+    for c in collections:
+        print(f"collect {c[0]} ({c[1]}, {c[2].episodes} episodes) -> {Path(c[3]).relative_to(root)}", file=sys.stderr)
+    records += _run_jobs(_collect_job, collections, workers, lambda i: f"collect {collections[i][0]}")
+
+    runs = []
+    for task, v, demos in wanted:
+        rec = recs[task]
+        name = f"{task}{'' if demos == 'scripted' else '_' + demos}_{v}"
+        out = root / "runs" / "train" / "study" / name
+        before = latest_checkpoint(out)
+        start = int(json.loads((before / "config.json").read_text()).get("step", 0)) if before else 0
+        cfg = TrainConfig(
+            task=task,
+            variant=v,
+            data=str(rec.data_dir(root, demos)),
+            out=str(out),
+            steps=rec.steps,
+            batch=rec.batch,
+            lr=rec.lr,
+            norm=rec.norm,
+            obs_features=rec.obs_features,
+            action_frame=rec.action_frame,
+            device=device,
+            resume=True,
+            progress=workers <= 1,
+        )
+        if start < rec.steps:
+            print(f"train {name}: steps {start}..{rec.steps} on {device}", file=sys.stderr)
+        runs.append((name, out, start, cfg))
+
+    def watch(i: int) -> str:
+        name, out, start, cfg = runs[i]
+        return f"{name} {_run_step(start, out)}/{cfg.steps}"
+
+    results = _run_jobs(_train_job, [(r[3], threads) for r in runs], workers, lambda i: f"train {runs[i][0]}", watch)
+    for (name, _out, start, cfg), (ck, wall) in zip(runs, results):
+        if start < cfg.steps:
             records.append(
                 {
-                    "job": f"collect {task}{suffix}",
-                    "wall_s": time.monotonic() - t0,
-                    "episodes": res["episodes"],
-                    "steps": res["steps"],
+                    "job": f"train {name}",
+                    "steps": cfg.steps - start,
+                    "wall_s": wall,
+                    "steps_per_s": (cfg.steps - start) / max(wall, 1e-9),
+                    "device": device,
+                    "batch": cfg.batch,
+                    "workers": workers,
                 }
             )
-        for v in variants:
-            name = f"{task}{suffix}_{v}"
-            out = ROOT / "runs" / "train" / "study" / name
-            before = latest_checkpoint(out)
-            start = int(json.loads((before / "config.json").read_text()).get("step", 0)) if before else 0
-            cfg = TrainConfig(
-                task=task,
-                variant=v,
-                data=str(data),
-                out=str(out),
-                steps=steps,
-                batch=batch,
-                lr=lr,
-                device=device,
-                resume=True,
-            )
-            if start < steps:
-                print(f"train {name}: steps {start}..{steps} on {device}", file=sys.stderr)
-            t0 = time.monotonic()
-            ck = train(cfg)
-            wall = time.monotonic() - t0
-            if start < steps:
-                records.append(
-                    {
-                        "job": f"train {name}",
-                        "steps": steps - start,
-                        "wall_s": wall,
-                        "steps_per_s": (steps - start) / max(wall, 1e-9),
-                        "device": device,
-                        "batch": batch,
-                    }
-                )
-            dest = checkpoints / "studies" / name
-            export_checkpoint(ck, dest)
-            print(f"  exported {ck.relative_to(ROOT)} -> {dest.relative_to(ROOT)}", file=sys.stderr)
+        dest = checkpoints / "studies" / name
+        export_checkpoint(ck, dest, fp16=fp16)
+        print(f"  exported {ck} -> {dest}", file=sys.stderr)
     return records
 
 
@@ -173,11 +272,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     # train
     p.add_argument("--variants", type=_names, default=None, help="train: variants (default: what the studies need)")
     p.add_argument("--demos", choices=["scripted", "keyboard"], default=None, help="train: demonstration style")
-    p.add_argument("--steps", type=int, default=12000, help="train: gradient steps per variant (default 12000)")
-    p.add_argument("--lr", type=float, default=5e-4, help="train: learning rate (default 5e-4)")
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--threads", type=int, default=None, help="train: torch CPU threads")
-    p.add_argument("--demo-episodes", type=int, default=200, help="train: demonstrations per task (default 200)")
+    p.add_argument(
+        "--steps", type=int, default=None, help="train: gradient steps per variant (default: the task's recipe)"
+    )
+    p.add_argument("--lr", type=float, default=None, help="train: learning rate (default: the task's recipe)")
+    p.add_argument("--batch", type=int, default=None, help="train: batch size (default: the task's recipe)")
+    p.add_argument(
+        "--demo-episodes", type=int, default=None, help="train: demonstrations per task (default: the task's recipe)"
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="train: collections and trainings run at once, each in its own process (default 1: one "
+        "after another). On a GPU host, --jobs 11 trains all eleven study checkpoints at once",
+    )
+    p.add_argument(
+        "--threads", type=int, default=None, help="train: torch CPU threads per job (default: the cores / --jobs)"
+    )
+    p.add_argument("--fp16", action="store_true", help="train: export the checkpoints' weights as float16")
     a = p.parse_args(argv)
     bad = [t for t in a.tasks if t not in TASKS]
     if bad:
@@ -197,19 +310,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as exc:
             p.error(f"--checkpoint {name}: {exc}")
     if a.what == "train":
-        jobs = []
+        groups = []
         if a.variants or a.demos:
-            jobs.append((a.tasks, a.variants or VARIANTS, a.demos or "scripted"))
+            groups.append((a.tasks, a.variants or VARIANTS, a.demos or "scripted"))
         else:
             for study, (tasks, variants, demos) in NEEDS.items():
-                jobs.append((tasks or (a.q1_task,), variants, demos))
+                groups.append((tasks or (a.q1_task,), variants, demos))
+        # every checkpoint once, all in one run (so --jobs can train them all at once)
+        wanted = list(
+            dict.fromkeys(
+                (t, v, demos)
+                for tasks, variants, demos in groups
+                for t in tasks
+                if t in a.tasks or tasks == (a.q1_task,)
+                for v in variants
+            )
+        )
+        if a.jobs < 1:
+            p.error(f"--jobs must be >= 1, got {a.jobs}")
+        threads = a.threads or max(1, (os.cpu_count() or 1) // a.jobs)
+        fields = {"steps": a.steps, "lr": a.lr, "batch": a.batch, "episodes": a.demo_episodes}
         records: list[dict] = []
         try:
-            for tasks, variants, demos in jobs:
-                tasks = [t for t in tasks if t in a.tasks or tasks == (a.q1_task,)]
-                records += train_all(
-                    tasks, variants, demos, a.steps, a.lr, a.batch, a.device, a.threads, a.demo_episodes, ckroot
-                )
+            records += train_all(wanted, fields, a.device, threads, ckroot, workers=a.jobs, fp16=a.fp16)
+        except ValueError as exc:  # a recipe or a dataset that does not fit it
+            p.error(str(exc))
         finally:
             _log_training(records, command)
         return 0
