@@ -8,7 +8,8 @@ refiner) on held-out seeds. At the first step where the peg's bottom is within 4
 socket's top and within 3 cm of the hole, it records the bottom's offset from the hole's centre
 (largest horizontal axis), the offset the command of that step implies if the hand reached it
 with the peg fixed in the fingers (the policy's error), and how far the hand lags its command
-(the tracking's). The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
+(the tracking's), with the peg's tilt from upright there and where it was first lifted 3 cm
+(what the grasp left it at). The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
 chunk regressor of ``lago.eval.bc_baseline`` on DATA first (its recipe options below);
 ``--expert`` measures the scripted expert (one action per chunk), the reference.
 """
@@ -20,6 +21,8 @@ import json
 import sys
 
 import numpy as np
+
+LIFTED = 0.03  # m: the peg's bottom this far above the table counts as lifted
 
 
 class ExpertPolicy:
@@ -60,7 +63,7 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
                 policy.reset()
             prev = sim.read_state().as_action()
             obs = [sim.observe()] * policy.n_obs_steps
-            step, rec = 0, None
+            step, rec, lift_tilt = 0, None, None
             while not sim.done():
                 low = np.stack([o.lowdim for o in obs[-policy.n_obs_steps :]])
                 acts, _ = policy.predict(low, None, seed=seed + step, num_steps=num_steps)
@@ -69,6 +72,9 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
                     bottom = p - PEG_HALF * R[:, 2]
                     err = bottom[:2] - sim.task.hole_xy
                     near = bottom[2] < SOCKET_H + 0.004 and np.linalg.norm(err) < 0.03 and p[2] > 0.06
+                    tilt = round(float(np.degrees(np.arccos(np.clip(R[2, 2], -1, 1)))), 2)
+                    if lift_tilt is None and bottom[2] > LIFTED:
+                        lift_tilt = tilt  # how the grasp left the peg in the fingers
                     if rec is None and near:
                         hand = obs[-1].lowdim[0:3]
                         lag = a[:2] - hand[:2]
@@ -76,22 +82,24 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
                             "offset_mm": round(float(np.abs(err).max() * 1e3), 2),
                             "commanded_mm": round(float(np.abs(err + lag).max() * 1e3), 2),
                             "lag_mm": round(float(np.abs(lag).max() * 1e3), 2),
-                            "tilt_deg": round(float(np.degrees(np.arccos(np.clip(R[2, 2], -1, 1)))), 2),
+                            "tilt_deg": tilt,
                         }
                     execute_step(sim, prev, a, ticks)
                     prev, step = a, step + 1
                     obs.append(sim.observe())
                     if sim.done():
                         break
-            rows.append({"seed": seed + ep, "success": bool(sim.success()), **(rec or {})})
+            lifted = {} if lift_tilt is None else {"lift_tilt_deg": lift_tilt}
+            rows.append({"seed": seed + ep, "success": bool(sim.success()), **lifted, **(rec or {})})
     finally:
         sim.close()
     return rows
 
 
 def summary(rows: list[dict]) -> dict:
-    """Medians of the offsets over all episodes that reached the socket, successes and failures."""
-    keys = ("offset_mm", "commanded_mm", "lag_mm")
+    """Medians of the offsets and tilts over all episodes that reached the socket (the lift's
+    tilt: that were lifted), successes and failures."""
+    keys = ("offset_mm", "commanded_mm", "lag_mm", "lift_tilt_deg", "tilt_deg")
 
     def med(sel) -> dict:
         return {k: (round(float(np.median(v)), 2) if (v := [r[k] for r in sel if k in r]) else None) for k in keys}

@@ -21,7 +21,9 @@ def test_the_expert_reaches_the_socket_inside_the_clearance():
     assert [r["seed"] for r in rows] == [3, 4]
     for row in rows:  # the expert is re-planned for every episode
         assert row["success"] and 0.0 <= row["offset_mm"] < 1.5 and 0.0 <= row["commanded_mm"] < 1.5
+        # the expert grasps the peg upright and keeps it so (a tilted peg cannot enter the hole)
+        assert 0.0 <= row["lift_tilt_deg"] < 5.0 and 0.0 <= row["tilt_deg"] < 5.0
     rows = rows[:1]
     s = peg_contact.summary(rows + [{"seed": 4, "success": False}])
     assert (s["episodes"], s["successes"], s["reached_socket"]) == (2, 1, 1)
-    assert s["success"] == s["all"] and s["failure"] == {"offset_mm": None, "commanded_mm": None, "lag_mm": None}
+    assert s["success"] == s["all"] and set(s["failure"].values()) == {None}
