@@ -9,7 +9,8 @@ socket's top and within 3 cm of the hole, it records the bottom's offset from th
 (largest horizontal axis), the offset the command of that step implies if the hand reached it
 with the peg fixed in the fingers (the policy's error), and how far the hand lags its command
 (the tracking's), with the peg's tilt from upright there and where it was first lifted 3 cm
-(what the grasp left it at). The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
+(what the grasp left it at). At the first command to close the gripper it records the hand's
+speed and its offset from the peg's axis and centre. The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
 chunk regressor of ``lago.eval.bc_baseline`` on DATA first (its recipe options below);
 ``--expert`` measures the scripted expert (one action per chunk), the reference.
 """
@@ -49,7 +50,8 @@ class ExpertPolicy:
 def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int | None = None, sim=None) -> list[dict]:
     """One row per episode: its seed, success and (when the peg reached the socket) the offsets
     at that step. ``sim``: a peg_insertion :class:`SimRobot` to use (closed here either way)."""
-    from services.robot_sim.expert import execute_step
+    from services.robot_sim.collect import GRIP_THRESHOLD
+    from services.robot_sim.expert import DT, execute_step
     from services.robot_sim.sim import SimRobot
     from services.robot_sim.tasks.peg_insertion import PEG_HALF, SOCKET_H
 
@@ -63,7 +65,7 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
                 policy.reset()
             prev = sim.read_state().as_action()
             obs = [sim.observe()] * policy.n_obs_steps
-            step, rec, lift_tilt = 0, None, None
+            step, rec, lift_tilt, grasp = 0, None, None, {}
             while not sim.done():
                 low = np.stack([o.lowdim for o in obs[-policy.n_obs_steps :]])
                 acts, _ = policy.predict(low, None, seed=seed + step, num_steps=num_steps)
@@ -73,6 +75,16 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
                     err = bottom[:2] - sim.task.hole_xy
                     near = bottom[2] < SOCKET_H + 0.004 and np.linalg.norm(err) < 0.03 and p[2] > 0.06
                     tilt = round(float(np.degrees(np.arccos(np.clip(R[2, 2], -1, 1)))), 2)
+                    if not grasp and a[9] < GRIP_THRESHOLD and p[2] < PEG_HALF + 0.01:
+                        # the first close command while the peg stands: where the hand is and how
+                        # fast it moves (the expert closes at rest, centred, 25 mm above the centre)
+                        hand = obs[-1].lowdim[0:3]
+                        speed = np.linalg.norm(hand - obs[max(len(obs) - 2, 0)].lowdim[0:3]) / DT
+                        grasp = {
+                            "grasp_speed_mm_s": round(float(speed * 1e3), 1),
+                            "grasp_xy_mm": round(float(np.abs(hand[:2] - p[:2]).max() * 1e3), 2),
+                            "grasp_dz_mm": round(float((hand[2] - p[2]) * 1e3), 2),
+                        }
                     if lift_tilt is None and bottom[2] > LIFTED:
                         lift_tilt = tilt  # how the grasp left the peg in the fingers
                     if rec is None and near:
@@ -90,16 +102,25 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
                     if sim.done():
                         break
             lifted = {} if lift_tilt is None else {"lift_tilt_deg": lift_tilt}
-            rows.append({"seed": seed + ep, "success": bool(sim.success()), **lifted, **(rec or {})})
+            rows.append({"seed": seed + ep, "success": bool(sim.success()), **grasp, **lifted, **(rec or {})})
     finally:
         sim.close()
     return rows
 
 
 def summary(rows: list[dict]) -> dict:
-    """Medians of the offsets and tilts over all episodes that reached the socket (the lift's
-    tilt: that were lifted), successes and failures."""
-    keys = ("offset_mm", "commanded_mm", "lag_mm", "lift_tilt_deg", "tilt_deg")
+    """Medians of each figure over the episodes that have it (the offsets: those that reached
+    the socket; the grasp: those that closed on the standing peg), successes and failures."""
+    keys = (
+        "offset_mm",
+        "commanded_mm",
+        "lag_mm",
+        "grasp_speed_mm_s",
+        "grasp_xy_mm",
+        "grasp_dz_mm",
+        "lift_tilt_deg",
+        "tilt_deg",
+    )
 
     def med(sel) -> dict:
         return {k: (round(float(np.median(v)), 2) if (v := [r[k] for r in sel if k in r]) else None) for k in keys}

@@ -23,6 +23,8 @@ def test_the_expert_reaches_the_socket_inside_the_clearance():
         assert row["success"] and 0.0 <= row["offset_mm"] < 1.5 and 0.0 <= row["commanded_mm"] < 1.5
         # the expert grasps the peg upright and keeps it so (a tilted peg cannot enter the hole)
         assert 0.0 <= row["lift_tilt_deg"] < 5.0 and 0.0 <= row["tilt_deg"] < 5.0
+        # it closes on the peg's axis, above its centre, nearly at rest
+        assert row["grasp_xy_mm"] < 2.0 and 15.0 < row["grasp_dz_mm"] < 35.0 and row["grasp_speed_mm_s"] < 20.0
     rows = rows[:1]
     s = peg_contact.summary(rows + [{"seed": 4, "success": False}])
     assert (s["episodes"], s["successes"], s["reached_socket"]) == (2, 1, 1)
