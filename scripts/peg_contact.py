@@ -2,6 +2,7 @@
 
     python scripts/peg_contact.py runs/train/peg_la_cfg_n1000/ckpt_0006000 --episodes 20
     python scripts/peg_contact.py --regressor data/peg_insertion_dart030_n1000 --episodes 20
+    python scripts/peg_contact.py CHECKPOINT --open-loop data/peg_insertion_dart030
 
 Rolls the policy out in process (``lago.eval.policy_check``'s execution: no latency, planner or
 refiner) on held-out seeds. At the first step where the peg's bottom is within 4 mm above the
@@ -13,6 +14,7 @@ with the peg fixed in the fingers (the policy's error), and how far the hand lag
 speed and its offset from the peg's axis and centre. The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
 chunk regressor of ``lago.eval.bc_baseline`` on DATA first (its recipe options below);
 ``--expert`` measures the scripted expert (one action per chunk), the reference.
+``--open-loop DATA`` measures the policy's error near the socket on demonstrations instead.
 """
 
 from __future__ import annotations
@@ -108,6 +110,52 @@ def contact_offsets(policy, episodes: int, seed: int, T_a: int, num_steps: int |
     return rows
 
 
+def near_socket_error(policy, data: str, n: int = 150, T_a: int = 8) -> dict:
+    """Open loop on demonstrations: the policy's horizontal error (largest axis, mean over the
+    first ``T_a`` actions) against the demonstration's, on ``n`` windows where the carried peg's
+    bottom is within 3 cm above the socket's top and 3 cm of the hole (the inputs are the
+    demonstration's, so compounding plays no part). Use demonstrations the policy was not
+    trained on."""
+    import zarr
+
+    from services.robot_sim.collect import GRIP_THRESHOLD
+    from services.robot_sim.tasks.peg_insertion import PEG_HALF, SOCKET_H
+
+    g = zarr.open_group(data, mode="r")
+    keys = [(str(k), int(m)) for k, m in g.attrs["obs_keys"]]
+    if g.attrs.get("task") != "peg_insertion":
+        raise ValueError(f"data: {data} is not peg_insertion demonstrations")
+    off = {k: sum(m for _, m in keys[:i]) for i, (k, _) in enumerate(keys)}
+    obs, act = np.asarray(g["data/obs"]), np.asarray(g["data/action"])
+    ends = np.asarray(g["meta/episode_ends"])
+    peg, hole = obs[:, off["peg_pos"] : off["peg_pos"] + 3], obs[:, off["hole_pos"] : off["hole_pos"] + 3]
+    To = policy.n_obs_steps
+    near = (
+        (peg[:, 2] - PEG_HALF - SOCKET_H > 0)
+        & (peg[:, 2] - PEG_HALF - SOCKET_H < 0.03)
+        & (np.abs(peg[:, :2] - hole[:, :2]).max(1) < 0.03)
+        & (act[:, 9] < GRIP_THRESHOLD)
+    )
+    starts = np.concatenate([[0], ends[:-1]])
+    ok = np.zeros(len(act), bool)
+    for s0, e in zip(starts, ends):
+        ok[s0 + To - 1 : e - T_a] = True  # whole windows inside one episode
+    idx = np.flatnonzero(near & ok)
+    if len(idx) == 0:
+        raise ValueError(f"data: {data} has no windows near the socket")
+    idx = np.random.default_rng(0).choice(idx, size=min(n, len(idx)), replace=False)
+    errs = []
+    for t in idx:
+        a, _ = policy.predict(obs[t - To + 1 : t + 1], None, seed=int(t))
+        errs.append(np.abs(a[:T_a, :2] - act[t : t + T_a, :2]).max(1).mean())
+    e = np.asarray(errs) * 1e3
+    return {
+        "windows": len(e),
+        "median_mm": round(float(np.median(e)), 2),
+        "p90_mm": round(float(np.percentile(e, 90)), 2),
+    }
+
+
 def summary(rows: list[dict]) -> dict:
     """Medians of each figure over the episodes that have it (the offsets: those that reached
     the socket; the grasp: those that closed on the standing peg), successes and failures."""
@@ -148,6 +196,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--t-a", type=int, default=8, help="actions executed per chunk (default 8)")
     p.add_argument("--ddim-steps", type=int, default=None, help="diffusion checkpoints: DDIM steps per chunk")
     p.add_argument("--rows", action="store_true", help="also print each episode's row")
+    p.add_argument(
+        "--open-loop",
+        metavar="DATA",
+        help="instead of rolling out: the open-loop error near the socket on the demonstrations DATA",
+    )
     a = p.parse_args(argv)
     if sum((a.checkpoint is not None, a.regressor is not None, a.expert)) != 1:
         print("error: give one of a checkpoint, --regressor DATA or --expert", file=sys.stderr)
@@ -172,6 +225,12 @@ def main(argv: list[str] | None = None) -> int:
         from services.inference.policy import Policy
 
         policy = Policy.load(a.checkpoint, device="cpu")
+    if a.open_loop:
+        if a.expert:
+            print("error: --open-loop measures a policy, not the expert", file=sys.stderr)
+            return 2
+        print(json.dumps(near_socket_error(policy, a.open_loop, T_a=a.t_a)))
+        return 0
     rows = contact_offsets(policy, a.episodes, a.seed, a.t_a, a.ddim_steps, sim=sim)
     out = summary(rows)
     if a.rows:

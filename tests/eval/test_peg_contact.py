@@ -29,3 +29,36 @@ def test_the_expert_reaches_the_socket_inside_the_clearance():
     s = peg_contact.summary(rows + [{"seed": 4, "success": False}])
     assert (s["episodes"], s["successes"], s["reached_socket"]) == (2, 1, 1)
     assert s["success"] == s["all"] and set(s["failure"].values()) == {None}
+
+
+class _HoldHand:
+    """Commands the newest observation's hand, shifted sideways by ``dx``: near the socket the
+    expert descends straight down, so its horizontal error is about ``dx``."""
+
+    n_obs_steps = 2
+
+    def __init__(self, dx: float):
+        self.dx = dx
+
+    def predict(self, obs, future=None, **_):
+        import numpy as np
+
+        a = np.zeros((16, 10), np.float32)
+        a[:, :3] = obs[-1, 0:3] + [self.dx, 0.0, 0.0]
+        return a, np.zeros(3, np.float32)
+
+
+def test_open_loop_error_near_the_socket_is_measured_on_the_demonstrations(tmp_path):
+    import pytest
+
+    from services.robot_sim.collect import collect
+
+    data = tmp_path / "peg"
+    collect("peg_insertion", 2, data, progress=False)
+    still = peg_contact.near_socket_error(_HoldHand(0.0), str(data), n=40)
+    off = peg_contact.near_socket_error(_HoldHand(0.005), str(data), n=40)
+    assert still["windows"] == off["windows"] > 0
+    assert still["median_mm"] < 1.0 and 4.0 < off["median_mm"] < 6.0
+    collect("pick_place", 1, tmp_path / "pick", progress=False)
+    with pytest.raises(ValueError, match="not peg_insertion"):
+        peg_contact.near_socket_error(_HoldHand(0.0), str(tmp_path / "pick"))
