@@ -104,13 +104,13 @@ def _train_job(cfg, threads: int | None) -> tuple[str, float]:
     return str(ck), time.monotonic() - t0
 
 
-def _run_step(step: int, out: Path) -> int:
-    """The last logged step of a training run (0 before its first log line)."""
+def _run_step(start: int, out: Path) -> int:
+    """The last logged step of a training run; ``start`` (where it resumes) until one is logged."""
     try:
         lines = (out / "log.jsonl").read_text().splitlines()
-        return int(json.loads(lines[-1])["step"]) if lines else 0
-    except (OSError, ValueError, KeyError, IndexError):
-        return step
+        return int(json.loads(lines[-1])["step"]) if lines else start
+    except (OSError, ValueError, KeyError, IndexError):  # not started yet, or a line half written
+        return start
 
 
 def _run_jobs(fn, jobs: list[tuple], n_workers: int, label, watch=None) -> list:
