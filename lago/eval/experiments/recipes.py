@@ -66,7 +66,9 @@ RECIPES: dict[str, Recipe] = {
     "cup_transfer": Recipe("cup_transfer", steps=9000, section="11, 12"),
     "box_organizing": Recipe("box_organizing", steps=12000, section="13, 16"),
     # the peg needs millimetres: five times the demonstrations, the pairwise differences and
-    # actions relative to the hand (sections 15 and 19)
+    # actions relative to the hand (sections 15 and 19). The hand frame is dp's and the
+    # regressor's best; la_cfg does better in the world frame in process (10 against 1 of 50)
+    # and the same in the stack (12 of 50), section 20
     "peg_insertion": Recipe(
         "peg_insertion",
         steps=6000,
