@@ -24,16 +24,23 @@ PACKAGES = ("common", "services", "lago")
 #: different things there: name -> (the classes allowed, why)
 OWN_MEANING = {
     "seed": (
-        {"RobotSimParams", "TrainConfig", "RegressorConfig", "EvalSpec"},
-        "each seeds its own generator: episodes from 0, training, held-out rollouts from 1000",
+        {"RobotSimParams", "TrainConfig", "RegressorConfig", "EvalSpec", "Recipe"},
+        "each seeds its own generator: episodes from 0, training, held-out rollouts from 1000, "
+        "a recipe's first demonstration",
     ),
     "episodes": (
-        {"RobotSimParams", "EvalSpec", "StudySettings"},
-        "a service run (1), a quick eval (10), a study point (50)",
+        {"RobotSimParams", "EvalSpec", "StudySettings", "Recipe"},
+        "a service run (1), a quick eval (10), a study point (50), a recipe's demonstrations (200)",
     ),
     "steps": ({"TrainConfig", "RegressorConfig"}, "the diffusion policy's and the regressor's budgets"),
-    "batch": ({"TrainConfig", "RegressorConfig"}, "the diffusion policy's and the regressor's batches"),
-    "lr": ({"TrainConfig", "RegressorConfig"}, "the diffusion policy's and the regressor's rates"),
+    "batch": (
+        {"TrainConfig", "RegressorConfig", "Recipe"},
+        "the diffusion policy's and the regressor's batches, and the one the study recipes share",
+    ),
+    "lr": (
+        {"TrainConfig", "RegressorConfig", "Recipe"},
+        "the diffusion policy's and the regressor's rates, and the one the study recipes share",
+    ),
     "delay": ({"RobotSimParams", "EvalSpec", "StudySettings"}, "0 = none for a run; the studies' δ = 3 is the paper's"),
     "shift": ({"RobotSimParams", "EvalSpec"}, "0 = no forced shift"),
     "check_step": ({"EgoParams", "TriggerParams"}, "the plan's fine check and the kept plan's re-check"),
