@@ -11,9 +11,10 @@ socket's top and within 3 cm of the hole, it records the bottom's offset from th
 with the peg fixed in the fingers (the policy's error), and how far the hand lags its command
 (the tracking's), with the peg's tilt from upright there and where it was first lifted 3 cm
 (what the grasp left it at). At the first command to close the gripper it records the hand's
-speed and its offset from the peg's axis and centre. The hole's clearance is 1.5 mm per side. ``--regressor DATA`` trains the MLP
-chunk regressor of ``lago.eval.bc_baseline`` on DATA first (its recipe options below);
-``--expert`` measures the scripted expert (one action per chunk), the reference.
+speed and its offset from the peg's axis and centre. The hole's clearance is 1.5 mm per side.
+``--regressor DATA`` trains the MLP chunk regressor of ``lago.eval.bc_baseline`` on DATA first
+(its recipe options below); ``--expert`` measures the scripted expert (one action per chunk),
+the reference.
 ``--open-loop DATA`` measures the policy's error near the socket on demonstrations instead.
 """
 
