@@ -308,8 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SIGMA",
         help="insertion tasks: horizontal position noise of SIGMA m per axis on the carry to the "
         "socket and the descent onto it (near the socket --perturb's noise is off), ending 1 cm "
-        "above first contact, so "
-        "the data shows millimetre corrections onto the hole's axis (default 0; e.g. 0.003)",
+        "above first contact, so the data shows millimetre corrections onto the hole's axis "
+        "(default 0; e.g. 0.003)",
     )
     p.add_argument(
         "--json",

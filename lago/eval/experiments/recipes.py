@@ -15,12 +15,16 @@ from pathlib import Path
 
 from services.robot_sim.collect import PERTURB_SUGGESTED
 
+DEMOS = 200  # demonstrations a recipe keeps unless it says otherwise (not in the data's name)
+#: what a recipe's collection leaves off: a dataset recorded with any of these is other data
+PLAIN_COLLECTION = {"perturb_fine": 0.0, "insert_miss": 0.0, "clean_frac": 0.0, "obstacles": False, "cameras": []}
+
 
 @dataclass(frozen=True)
 class Recipe:
     task: str
     steps: int
-    episodes: int = 200  # demonstrations kept
+    episodes: int = DEMOS  # demonstrations kept
     perturb: float = PERTURB_SUGGESTED  # DART-style position noise of the demonstrations (m)
     seed: int = 0  # seed of the first collection attempt
     batch: int = 256
@@ -43,15 +47,15 @@ class Recipe:
         """Where its demonstrations live (``data/<task>[_<demos>]_dart030[_n1000]``)."""
         style = "" if demos == "scripted" else f"_{demos}"
         noise = f"_dart{round(self.perturb * 1000):03d}" if self.perturb > 0 else ""
-        count = f"_n{self.episodes}" if self.episodes != 200 else ""
+        count = f"_n{self.episodes}" if self.episodes != DEMOS else ""
         return root / "data" / f"{self.task}{style}{noise}{count}"
 
     def data_mismatch(self, attrs: dict, n_episodes: int, demos: str = "scripted") -> list[str]:
         """How a collected dataset (its attributes and episode count) differs from this recipe's
         demonstrations; empty when it is them. Training on other data would be a different
         comparison than the report states."""
-        want = {"task": self.task, "expert": demos, "seed": self.seed, "perturb": self.perturb}
-        bad = [f"{k} {attrs.get(k)!r} (recipe: {v!r})" for k, v in want.items() if attrs.get(k) != v]
+        want = {"task": self.task, "expert": demos, "seed": self.seed, "perturb": self.perturb, **PLAIN_COLLECTION}
+        bad = [f"{k} {attrs.get(k, v)!r} (recipe: {v!r})" for k, v in want.items() if attrs.get(k, v) != v]
         if n_episodes != self.episodes:
             bad.append(f"{n_episodes} episodes (recipe: {self.episodes})")
         return bad
