@@ -84,6 +84,7 @@ def collect(
     clean_frac: float = 0.0,
     insert_miss: float = 0.0,
     perturb_fine: float = 0.0,
+    dwell: int = 0,
 ) -> dict:
     """Collect ``episodes`` successful demonstrations of ``task`` into the zarr group at ``out``.
 
@@ -91,7 +92,9 @@ def collect(
     doc); ``clean_frac``: share of the attempts collected without it; ``insert_miss``: share of
     the insertions whose first try misses the hole on purpose and recovers
     (:attr:`~services.robot_sim.expert.ExpertConfig.insert_miss_prob`); ``perturb_fine``:
-    horizontal noise (m per axis) on an insertion's final descent, in every attempt.
+    horizontal noise (m per axis) on an insertion's final descent, in every attempt; ``dwell``:
+    steps the expert holds still before each close and each final descent
+    (:attr:`~services.robot_sim.expert.ExpertConfig.dwell`).
 
     Returns ``{"episodes", "success_rate", "steps", "attempts", "out", "perturbed", "dropped",
     "clean_failed", "noisy_step_frac", "deviation_rms"}`` (``perturbed``: kept episodes collected
@@ -115,7 +118,9 @@ def collect(
         raise ValueError(f"insert_miss must be in [0, 1], got {insert_miss}")
     if not perturb_fine >= 0:
         raise ValueError(f"perturb_fine must be >= 0 (m), got {perturb_fine}")
-    expert_cfg = ExpertConfig(insert_miss_prob=float(insert_miss))
+    if not (isinstance(dwell, int) and 0 <= dwell <= 20):
+        raise ValueError(f"dwell must be an int of 0-20 steps, got {dwell!r}")
+    expert_cfg = ExpertConfig(insert_miss_prob=float(insert_miss), dwell=dwell)
     out = Path(out)
     if out.exists() and not force:
         raise FileExistsError(f"output {out} already exists (use --force to overwrite)")
@@ -212,6 +217,7 @@ def collect(
             "clean_frac": float(clean_frac),
             "insert_miss": float(insert_miss),
             "perturb_fine": float(perturb_fine),
+            "dwell": int(dwell),
             "perturbed_episodes": int(perturbed),
             "dropped": int(dropped),
         }
@@ -312,6 +318,15 @@ def main(argv: list[str] | None = None) -> int:
         "(default 0; e.g. 0.003)",
     )
     p.add_argument(
+        "--dwell",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the scripted expert holds still N steps (0.1 s each) where it closes on a body and "
+        "above where it sets one down, before the close and before the final descent, so a policy "
+        "whose timing is a step off still closes and descends from rest (default 0; 0-20)",
+    )
+    p.add_argument(
         "--json",
         action="store_true",
         help='print {"episodes", "success_rate", "steps"} on stdout (with --perturb also "perturbed", '
@@ -338,6 +353,7 @@ def main(argv: list[str] | None = None) -> int:
             clean_frac=args.clean_frac,
             insert_miss=args.insert_miss,
             perturb_fine=args.perturb_fine,
+            dwell=args.dwell,
         )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -91,6 +91,11 @@ class ExpertConfig:
     #: allowed on the carry to the socket and the descent onto it, down to this far above first
     #: contact
     fine_margin: float = 0.01
+    #: steps the expert holds still where it closes on a body and above where it sets one down,
+    #: before the close and before the final descent. A policy's timing is off by a step or two;
+    #: with a dwell in the data a close or descent that comes early still starts at rest
+    #: (no random draw: the episodes of a seed are otherwise the same). 0: no dwell
+    dwell: int = 0
 
 
 def minjerk(s: np.ndarray) -> np.ndarray:
@@ -250,6 +255,10 @@ class Expert:
         for _ in range(int(self.rng.integers(lo, hi + 1))):
             self._emit(self.pos, self.R, self.g, quiet)
 
+    def _dwell(self) -> None:
+        for _ in range(self.cfg.dwell):
+            self._emit(self.pos, self.R, self.g, True)
+
     def _maybe_pause(self) -> None:
         if self.rng.random() < self.cfg.pause_prob:
             self._pause(*self.cfg.pause_steps)
@@ -360,6 +369,7 @@ class Expert:
             self._move(g + [0, 0, h], R1, arc=float(rng.uniform(-0.03, 0.03)))
             self._maybe_pause()
             self._move(grasp_point(), R1, speed=job.descend_speed, quiet=True)
+            self._dwell()
 
         def grasp():
             self._grip(0.0)
@@ -414,6 +424,7 @@ class Expert:
                 pre_place(pp)
             else:  # after the missed try: re-centre at the height it lifted to, from the true grasp
                 self._move([pp[0], pp[1], self.pos[2]], speed=0.5, max_accel=job.max_accel, quiet=True)
+            self._dwell()
             self._move(
                 pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True, fine_above=fine_above(pp)
             )

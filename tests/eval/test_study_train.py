@@ -33,8 +33,14 @@ def test_data_of_another_recipe_is_named_not_used():
     assert r.data_mismatch(attrs, r.episodes) == []
     bad = r.data_mismatch({**attrs, "seed": 0}, 200)
     assert len(bad) == 2 and "seed" in bad[0] and "200 episodes" in bad[1]
-    # a collection with a knob the recipe leaves off (fine noise, misses, cameras) is other data
-    for extra in ({"perturb_fine": 0.003}, {"insert_miss": 0.5}, {"cameras": ["ext0"]}, {"obstacles": True}):
+    # a collection with a knob the recipe leaves off (fine noise, misses, cameras, a dwell) is other data
+    for extra in (
+        {"perturb_fine": 0.003},
+        {"insert_miss": 0.5},
+        {"cameras": ["ext0"]},
+        {"obstacles": True},
+        {"dwell": 4},
+    ):
         bad = r.data_mismatch({**attrs, **extra}, r.episodes)
         assert len(bad) == 1 and bad[0].startswith(next(iter(extra))), (extra, bad)
 

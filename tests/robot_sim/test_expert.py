@@ -104,3 +104,29 @@ def test_a_missed_insertion_is_pressed_lifted_recentred_and_completed(sims):
     assert miss, "no off-centre touch-down before the insertion"
     # and it lifted from there before re-centring
     assert a[miss[-1] : release, 2].max() > a[miss[-1], 2] + 0.01
+
+
+def test_a_dwell_holds_the_hand_still_before_the_close_and_the_final_descent(sims):
+    from services.robot_sim.expert import ExpertConfig
+
+    sim = sims["peg_insertion"]
+    seed, n = 102, 4
+    sim.reset(seed)
+    plain = rollout(sim, Expert(sim, seed + 7919))["action"].astype(np.float64)
+    sim.reset(seed)
+    ep = rollout(sim, Expert(sim, seed + 7919, "scripted", ExpertConfig(dwell=n)))
+    a = ep["action"].astype(np.float64)
+    assert ep["success"] and len(a) == len(plain) + 2 * n  # one dwell at the grasp, one above the socket
+    close = int(np.nonzero(np.diff(a[:, 9]) < -0.05)[0][0])  # the last step before the close
+    # it and the n - 1 before it repeat the grasp point, the gripper open
+    assert np.abs(a[close - n + 1 : close + 1, :3] - a[close - n, :3]).max() < 1e-9
+    assert np.all(a[close - n : close + 1, 9] == a[0, 9])
+    # up to the close the episode is the plain one, held n steps longer at the grasp point
+    np.testing.assert_array_equal(a[: close - n + 1], plain[: close - n + 1])
+
+    # and n more still steps with the peg held high (above the socket, before the descent)
+    def held_still(x):
+        still = np.all(np.abs(np.diff(x[:, :3], axis=0)) < 1e-9, axis=1)
+        return int(np.sum(still & (x[1:, 2] > a[close, 2] + 0.01) & (x[1:, 9] < 0.5)))
+
+    assert held_still(a) == held_still(plain) + n

@@ -17,7 +17,14 @@ from services.robot_sim.collect import PERTURB_SUGGESTED
 
 DEMOS = 200  # demonstrations a recipe keeps unless it says otherwise (not in the data's name)
 #: what a recipe's collection leaves off: a dataset recorded with any of these is other data
-PLAIN_COLLECTION = {"perturb_fine": 0.0, "insert_miss": 0.0, "clean_frac": 0.0, "obstacles": False, "cameras": []}
+PLAIN_COLLECTION = {
+    "perturb_fine": 0.0,
+    "insert_miss": 0.0,
+    "clean_frac": 0.0,
+    "obstacles": False,
+    "cameras": [],
+    "dwell": 0,
+}
 
 
 @dataclass(frozen=True)
