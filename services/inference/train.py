@@ -407,7 +407,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="lago train",
         description="Train a LAGO policy variant (dp, sail, cfg, la_cfg) on a `lago collect` zarr dataset. "
-        "Writes safetensors checkpoints (EMA weights + JSON config + normalizer) under --out.",
+        "Writes safetensors checkpoints (EMA weights + JSON config + normalizer) under --out. "
+        "The defaults below are Diffusion Policy's optimizer settings; the best measured per task on a "
+        "CPU (batch 256, lr 5e-4, the task's features, frame and steps) are the recipes in "
+        "lago/eval/experiments/recipes.py, which `lago study train` trains by.",
     )
     p.add_argument("--task", required=True, help="task name (must match the dataset's `task` attribute)")
     p.add_argument("--variant", required=True, choices=["dp", "sail", "cfg", "la_cfg"])

@@ -324,7 +324,8 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N",
         help="the scripted expert holds still N steps (0.1 s each) where it closes on a body and "
         "above where it sets one down, before the close and before the final descent, so a policy "
-        "whose timing is a step off still closes and descends from rest (default 0; 0-20)",
+        "whose timing is a step off still closes and descends from rest (default 0; 0-20; on "
+        "peg_insertion 4 steps did not help, reports/training.md section 21)",
     )
     p.add_argument(
         "--json",
