@@ -79,7 +79,8 @@ RECIPES: dict[str, Recipe] = {
     # the peg needs millimetres: five times the demonstrations, the pairwise differences and
     # actions relative to the hand (sections 15 and 19). The hand frame is dp's and the
     # regressor's best; la_cfg does better in the world frame in process (10 against 1 of 50)
-    # and the same in the stack (12 of 50), section 20
+    # and the same in the stack (12 of 50), section 20. 3000 demonstrations in the world frame
+    # are worse for both at this budget (dp 13, la_cfg 3 of 50), section 21
     "peg_insertion": Recipe(
         "peg_insertion",
         steps=6000,
