@@ -408,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="lago train",
         description="Train a LAGO policy variant (dp, sail, cfg, la_cfg) on a `lago collect` zarr dataset. "
         "Writes safetensors checkpoints (EMA weights + JSON config + normalizer) under --out. "
-        "The defaults below are Diffusion Policy's optimizer settings; the best measured per task on a "
+        "The defaults below are a generic start (Diffusion Policy's lr 1e-4, batch 64); the best measured per task on a "
         "CPU (batch 256, lr 5e-4, the task's features, frame and steps) are the recipes in "
         "lago/eval/experiments/recipes.py, which `lago study train` trains by.",
     )
