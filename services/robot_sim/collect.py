@@ -118,7 +118,7 @@ def collect(
         raise ValueError(f"insert_miss must be in [0, 1], got {insert_miss}")
     if not perturb_fine >= 0:
         raise ValueError(f"perturb_fine must be >= 0 (m), got {perturb_fine}")
-    if not (isinstance(dwell, int) and 0 <= dwell <= 20):
+    if isinstance(dwell, bool) or not (isinstance(dwell, int) and 0 <= dwell <= 20):
         raise ValueError(f"dwell must be an int of 0-20 steps, got {dwell!r}")
     expert_cfg = ExpertConfig(insert_miss_prob=float(insert_miss), dwell=dwell)
     out = Path(out)

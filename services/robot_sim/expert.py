@@ -251,13 +251,12 @@ class Expert:
         for k in range(1, n + 1):
             self._emit(self.pos, self.R, g0 + (g1 - g0) * float(minjerk(np.array(k / n))), quiet=True)
 
-    def _pause(self, lo: int, hi: int, quiet: bool = False) -> None:
-        for _ in range(int(self.rng.integers(lo, hi + 1))):
+    def _hold(self, n: int, quiet: bool = False) -> None:
+        for _ in range(n):
             self._emit(self.pos, self.R, self.g, quiet)
 
-    def _dwell(self) -> None:
-        for _ in range(self.cfg.dwell):
-            self._emit(self.pos, self.R, self.g, True)
+    def _pause(self, lo: int, hi: int, quiet: bool = False) -> None:
+        self._hold(int(self.rng.integers(lo, hi + 1)), quiet)
 
     def _maybe_pause(self) -> None:
         if self.rng.random() < self.cfg.pause_prob:
@@ -369,7 +368,7 @@ class Expert:
             self._move(g + [0, 0, h], R1, arc=float(rng.uniform(-0.03, 0.03)))
             self._maybe_pause()
             self._move(grasp_point(), R1, speed=job.descend_speed, quiet=True)
-            self._dwell()
+            self._hold(cfg.dwell, quiet=True)
 
         def grasp():
             self._grip(0.0)
@@ -424,7 +423,7 @@ class Expert:
                 pre_place(pp)
             else:  # after the missed try: re-centre at the height it lifted to, from the true grasp
                 self._move([pp[0], pp[1], self.pos[2]], speed=0.5, max_accel=job.max_accel, quiet=True)
-            self._dwell()
+            self._hold(cfg.dwell, quiet=True)
             self._move(
                 pp, speed=job.descend_speed * 0.7, max_accel=job.max_accel, quiet=True, fine_above=fine_above(pp)
             )

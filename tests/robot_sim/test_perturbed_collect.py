@@ -153,3 +153,7 @@ def test_fine_noise_pushes_an_insertions_descent_sideways_and_ends_before_contac
         C.collect(TASK, 1, tmp_path / "bad", perturb_fine=0.003, progress=False)
     with pytest.raises(ValueError, match="perturb_fine"):
         C.collect("peg_insertion", 1, tmp_path / "bad", perturb_fine=-0.001, progress=False)
+    for bad in (-1, 21, 2.5, True):  # a dwell is a whole number of steps
+        with pytest.raises(ValueError, match="dwell"):
+            C.collect("peg_insertion", 1, tmp_path / "bad", dwell=bad, progress=False)
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
